@@ -1,0 +1,67 @@
+"""Camera conventions and intrinsics.
+
+Two conventions meet in this project:
+
+* OpenCV / COLMAP camera: +x right, +y down, +z forward (pycolmap gives world-to-camera).
+* OpenGL / Blender camera (Lego JSON, nerfstudio, instant-ngp): +x right, +y up, +z back.
+
+Every pose inside the pipeline is a 4×4 camera-to-world matrix in the OpenGL convention,
+as in the Lego transforms JSON. Conversions happen only here.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+# Flips the camera's y and z axes: OpenCV camera frame <-> OpenGL camera frame.
+_FLIP_YZ = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def focal_from_fov(size_px: float, fov_rad: float) -> float:
+    """Focal length in pixels from a field of view across ``size_px`` pixels.
+
+    >>> round(focal_from_fov(800, 0.6911112070083618), 1)
+    1111.1
+    """
+    return 0.5 * size_px / math.tan(0.5 * fov_rad)
+
+
+def fov_from_focal(size_px: float, focal_px: float) -> float:
+    """Field of view (radians) across ``size_px`` pixels for a focal length in pixels."""
+    return 2.0 * math.atan(0.5 * size_px / focal_px)
+
+
+def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """The 3×3 pinhole matrix K."""
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def c2w_opencv_to_opengl(c2w: np.ndarray) -> np.ndarray:
+    """Camera-to-world (…, 4, 4): OpenCV camera axes -> OpenGL camera axes (negate columns 1, 2)."""
+    return np.asarray(c2w, dtype=np.float64) @ _FLIP_YZ
+
+
+def c2w_opengl_to_opencv(c2w: np.ndarray) -> np.ndarray:
+    """Camera-to-world (…, 4, 4): OpenGL camera axes -> OpenCV camera axes (its own inverse)."""
+    return np.asarray(c2w, dtype=np.float64) @ _FLIP_YZ
+
+
+def w2c_opencv_to_c2w_opengl(w2c: np.ndarray) -> np.ndarray:
+    """COLMAP world-to-camera (3×4 or 4×4, OpenCV) -> camera-to-world 4×4 (OpenGL)."""
+    w2c = np.asarray(w2c, dtype=np.float64)
+    if w2c.shape == (3, 4):
+        w2c = np.vstack([w2c, [0.0, 0.0, 0.0, 1.0]])
+    return c2w_opencv_to_opengl(np.linalg.inv(w2c))
+
+
+def project(points: np.ndarray, c2w_gl: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixel coordinates (N, 2) of world points (N, 3) seen by an OpenGL c2w camera with K.
+
+    Pixel (0, 0) is the top-left corner of the top-left pixel; its centre is (0.5, 0.5).
+    """
+    w2c_cv = np.linalg.inv(c2w_opengl_to_opencv(c2w_gl))
+    cam = points @ w2c_cv[:3, :3].T + w2c_cv[:3, 3]
+    uv = cam @ np.asarray(K).T
+    return uv[:, :2] / uv[:, 2:3]
