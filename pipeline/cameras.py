@@ -65,3 +65,29 @@ def project(points: np.ndarray, c2w_gl: np.ndarray, K: np.ndarray) -> np.ndarray
     cam = points @ w2c_cv[:3, :3].T + w2c_cv[:3, 3]
     uv = cam @ np.asarray(K).T
     return uv[:, :2] / uv[:, 2:3]
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """OpenGL camera-to-world (4, 4) at ``eye`` looking at ``target`` (camera −z towards it)."""
+    eye, target, up = (np.asarray(a, dtype=np.float64) for a in (eye, target, up))
+    back = eye - target
+    back /= np.linalg.norm(back)
+    right = np.cross(up, back)
+    if np.linalg.norm(right) < 1e-8:  # looking straight along up: any right vector will do
+        right = np.cross([0.0, 1.0, 0.0], back)
+    right /= np.linalg.norm(right)
+    cam_up = np.cross(back, right)
+    c2w = np.eye(4)
+    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, cam_up, back, eye
+    return c2w
+
+
+def orbit_poses(num: int, radius: float, elevation_deg: float, center=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """(num, 4, 4) OpenGL cameras evenly around the +z axis through ``center``, looking at it."""
+    center = np.asarray(center, dtype=np.float64)
+    elev = np.deg2rad(elevation_deg)
+    poses = []
+    for az in np.linspace(0.0, 2.0 * np.pi, num, endpoint=False):
+        eye = center + radius * np.array([np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az), np.sin(elev)])
+        poses.append(look_at(eye, center))
+    return np.stack(poses) if poses else np.zeros((0, 4, 4))

@@ -1,0 +1,27 @@
+# Phone video -> camera poses -> radiance field -> novel views.
+#   snakemake -c2 results/lego   (or results/<scene> for data/<scene>/video.mp4)
+# Rules live in workflow/rules/, every tunable in workflow/config.yaml, checked against
+# workflow/schemas/config.schema.yaml before any job runs. Each rule runs one
+# `python -m pipeline <stage>` command; the logic lives in the `pipeline` package.
+import os
+
+from snakemake.utils import min_version, validate
+
+min_version("9.0")
+
+configfile: os.path.join(workflow.basedir, "workflow", "config.yaml")
+validate(config, os.path.join(workflow.basedir, "workflow", "schemas", "config.schema.yaml"))
+
+# Scene names are plain words; the folder names results/ uses for itself are not scenes.
+wildcard_constraints:
+    scene=r"(?!(?:train|logs|benchmarks|ablation|image2d)$)[A-Za-z0-9_-]+",
+
+include: "workflow/rules/common.smk"
+include: "workflow/rules/lego.smk"
+include: "workflow/rules/nerf.smk"
+
+
+rule all:
+    default_target: True
+    input:
+        "results/lego",

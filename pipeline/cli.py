@@ -1,0 +1,74 @@
+"""``python -m pipeline <stage> ...``: every Snakemake rule runs one of these commands.
+
+Each stage module defines ``add_arguments(parser)`` and ``run(args)``; modules are imported
+only when their stage runs, so ``--help`` stays fast and one broken stage does not break all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from pipeline import PipelineError, __version__
+
+# stage -> (module, one-line help)
+STAGES: dict[str, tuple[str, str]] = {
+    "prepare_lego": ("pipeline.lego", "Lego (NeRF-synthetic) folder/archive/URL -> Lego-style dataset"),
+    "demo_video": ("pipeline.synthetic", "render the synthetic demo scene into a video with known cameras"),
+    "extract_frames": ("pipeline.video", "video or photo folder -> sharp, evenly spaced frames + frames.json"),
+    "sfm": ("pipeline.sfm", "frames -> COLMAP sparse model (pycolmap): intrinsics and poses"),
+    "to_transforms": ("pipeline.transforms", "COLMAP model -> Lego-style transforms_{train,val,test}.json"),
+    "train": ("pipeline.train", "Lego-style dataset -> trained radiance field (checkpoint + log)"),
+    "evaluate": ("pipeline.evaluate", "checkpoint -> PSNR/SSIM on test views, renders, depth, orbit video"),
+}
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """The config flags every stage that reads settings shares."""
+    group = parser.add_argument_group("configuration")
+    group.add_argument("--config", dest="config_file", metavar="FILE",
+                       help="YAML file merged over workflow/config.yaml")
+    group.add_argument("--config-json", metavar="JSON", help="settings as JSON (what the rules pass)")
+    group.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                       help="override one key, e.g. --set train.iterations=100 (repeatable)")
+    group.add_argument("--scene", default=None, help="apply the `scenes:` overrides of this scene")
+
+
+def settings_from_args(args: argparse.Namespace) -> dict:
+    from pipeline import config
+    return config.resolve(args.config_file, args.config_json, args.overrides, args.scene)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m pipeline",
+        description="Phone video -> camera poses -> radiance field -> novel views.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="stages:\n" + "\n".join(f"  {name:<15} {text}" for name, (_, text) in STAGES.items()),
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    parser.add_argument("stage", choices=list(STAGES), metavar="stage", help="one of the stages below")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = _parser()
+    if not argv or argv[0].startswith("-"):
+        parser.parse_args(argv or ["--help"])
+        return 0
+    stage = argv[0]
+    if stage not in STAGES:
+        parser.parse_args(argv[:1])  # prints the choices and exits 2
+    module_name, text = STAGES[stage]
+    module = importlib.import_module(module_name)
+    sub = argparse.ArgumentParser(prog=f"python -m pipeline {stage}", description=text)
+    module.add_arguments(sub)
+    args = sub.parse_args(argv[1:])
+    try:
+        module.run(args)
+    except PipelineError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0

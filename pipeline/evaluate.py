@@ -1,0 +1,147 @@
+"""Stage ``evaluate``: a trained model -> PSNR/SSIM on the test split, renders and a video.
+
+Writes ``results/<scene>/`` as one unit (built in a temporary folder, then renamed):
+``metrics.json``, ``renders/<view>.png`` (prediction | ground truth), ``depth/<view>.png``,
+``video.mp4`` (an orbit of novel views) and a copy of ``train_log.csv``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import time
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+import torch
+from matplotlib import colormaps
+from tqdm import tqdm
+
+from pipeline import PipelineError, __version__
+from pipeline.cameras import orbit_poses
+from pipeline.dataset import load_split
+from pipeline.io import atomic_dir, write_json
+from pipeline.metrics import psnr, ssim
+from pipeline.models import model_from_state
+from pipeline.render import render_image
+from pipeline.train import load_state, pick_device
+
+STAGE = "evaluate"
+
+
+def to_uint8(img: np.ndarray) -> np.ndarray:
+    return (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def colorize_depth(depth: np.ndarray, acc: np.ndarray, near: float, far: float) -> np.ndarray:
+    """(H, W) depth -> (H, W, 3) uint8 turbo image; empty pixels (low opacity) white."""
+    norm = np.clip((depth / np.maximum(acc, 1e-6) - near) / (far - near), 0.0, 1.0)
+    rgb = colormaps["turbo"](1.0 - norm)[..., :3]  # near is warm
+    rgb = rgb * acc[..., None] + (1.0 - acc[..., None])
+    return to_uint8(rgb)
+
+
+def view_name(file_path: str) -> str:
+    return Path(file_path).stem
+
+
+def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, settings: dict,
+             *, train_log: str | Path | None = None, progress: bool = True) -> dict:
+    """Render the test split's every ``evaluate.every``-th view; write ``out_dir`` atomically."""
+    cfg = settings["evaluate"]
+    device = pick_device(settings["device"])
+    state = load_state(Path(model_path))
+    model = model_from_state(state).to(device).eval()
+    split = load_split(data_dir, "test", settings["downscale"], settings["background"],
+                       settings["near"], settings["far"])
+    if [split.height, split.width] != list(state["image_size"]):
+        print(f"[evaluate] note: trained at {state['image_size']}, evaluating at {[split.height, split.width]}")
+    background = 1.0 if settings["background"] == "white" else 0.0
+    indices = list(range(0, len(split), cfg["every"]))
+    render = dict(num_samples=cfg["samples"], background=background, chunk=cfg["chunk"], device=device)
+
+    with atomic_dir(out_dir) as tmp:
+        (tmp / "renders").mkdir()
+        (tmp / "depth").mkdir()
+        per_view, render_seconds = [], []
+        for i in tqdm(indices, desc="evaluate", disable=not progress, dynamic_ncols=True):
+            t0 = time.perf_counter()
+            out = render_image(model, split.height, split.width, split.K[i], split.c2w[i],
+                               split.near, split.far, **render)
+            render_seconds.append(time.perf_counter() - t0)
+            pred, gt = out["rgb"].numpy(), split.images[i].numpy()
+            name = view_name(split.names[i])
+            row = {"view": name, "psnr": psnr(pred, gt)}
+            if cfg["ssim"]:
+                row["ssim"] = ssim(pred, gt)
+            per_view.append(row)
+            iio.imwrite(tmp / "renders" / f"{name}.png", to_uint8(np.concatenate([pred, gt], axis=1)))
+            iio.imwrite(tmp / "depth" / f"{name}.png",
+                        colorize_depth(out["depth"].numpy(), out["acc"].numpy(), split.near, split.far))
+
+        if cfg["video_frames"] > 0:
+            write_orbit_video(tmp / "video.mp4", model, split, cfg, render)
+        if train_log is not None and Path(train_log).exists():
+            shutil.copyfile(train_log, tmp / "train_log.csv")
+
+        metrics = {
+            "psnr": float(np.mean([r["psnr"] for r in per_view])),
+            "ssim": float(np.mean([r["ssim"] for r in per_view])) if cfg["ssim"] else None,
+            "num_views": len(per_view),
+            "views": [r["view"] for r in per_view],
+            "test_views_total": len(split),
+            "every": cfg["every"],
+            "per_view": per_view,
+            "image_size": [split.height, split.width],
+            "model": state["model_name"],
+            "iterations": int(state["step"]),
+            "train_seconds": float(state["seconds"]),
+            "render_seconds_per_view": float(np.mean(render_seconds)),
+            "samples_per_ray": cfg["samples"],
+            "ssim_settings": "11x11 Gaussian window, sigma 1.5 (mip-NeRF)",
+            "lpips": None,  # needs network weights from the internet; not computed
+            "pipeline_version": __version__,
+            "torch_version": torch.__version__,
+        }
+        write_json(tmp / "metrics.json", metrics)
+    return metrics
+
+
+def write_orbit_video(path: Path, model, split, cfg: dict, render: dict) -> None:
+    """Novel views on a circle around the scene's vertical axis at the training cameras' radius."""
+    centres = split.c2w[:, :3, 3].numpy()
+    radius = float(np.median(np.linalg.norm(centres, axis=1)))
+    poses = orbit_poses(cfg["video_frames"], radius, cfg["video_elevation_deg"])
+    K = split.K[0]
+    frames = []
+    for c2w in tqdm(poses, desc="video", leave=False, dynamic_ncols=True):
+        out = render_image(model, split.height, split.width, K, torch.from_numpy(c2w).float(),
+                           split.near, split.far, **render)
+        frames.append(to_uint8(out["rgb"].numpy()))
+    # H.264 wants even sizes; pad by edge replication rather than resample.
+    h, w = frames[0].shape[:2]
+    pad = ((0, h % 2), (0, w % 2), (0, 0))
+    frames = [np.pad(f, pad, mode="edge") for f in frames]
+    iio.imwrite(path, np.stack(frames), fps=cfg["video_fps"], codec="libx264",
+                macro_block_size=1)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from pipeline.cli import add_config_arguments
+    parser.add_argument("--model", required=True, help="model.pt written by the train stage")
+    parser.add_argument("--data", required=True, help="Lego-style dataset folder (transforms_test.json)")
+    parser.add_argument("--out", required=True, help="results folder to write (replaced as a whole)")
+    parser.add_argument("--train-log", default=None, help="train_log.csv to copy beside the metrics")
+    parser.add_argument("--no-progress", action="store_true")
+    add_config_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> None:
+    from pipeline.cli import settings_from_args
+    if not Path(args.model).exists():
+        raise PipelineError(STAGE, f"{args.model} does not exist: run the train stage first")
+    metrics = evaluate(args.model, args.data, args.out, settings_from_args(args),
+                       train_log=args.train_log, progress=not args.no_progress)
+    print(f"[evaluate] PSNR {metrics['psnr']:.2f} dB, SSIM {metrics['ssim']}, "
+          f"{metrics['num_views']} views -> {args.out}")

@@ -1,0 +1,28 @@
+"""Radiance models, selected by the config key ``model``.
+
+Every model renders through :mod:`pipeline.render`; a checkpoint stores the model's name and
+constructor arguments (``spec``) next to its weights, so it rebuilds without the config.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from pipeline.models.base import RadianceModel
+from pipeline.models.nerf import Nerf, NerfModel
+
+MODELS: dict[str, type[RadianceModel]] = {Nerf.name: Nerf}
+
+__all__ = ["MODELS", "Nerf", "NerfModel", "RadianceModel", "build_model", "model_from_state"]
+
+
+def build_model(settings: dict, aabb: torch.Tensor) -> RadianceModel:
+    """A fresh model of kind ``settings["model"]`` for a scene inside ``aabb`` (2, 3)."""
+    return MODELS[settings["model"]].from_settings(settings, aabb)
+
+
+def model_from_state(state: dict) -> RadianceModel:
+    """Rebuild the model a checkpoint dict describes (``model_name``, ``model_spec``, ``model``)."""
+    model = MODELS[state["model_name"]](**state["model_spec"])
+    model.load_state_dict(state["model"])
+    return model

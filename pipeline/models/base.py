@@ -1,0 +1,51 @@
+"""What every radiance model is: rays in, pixels out, through the shared compositing code.
+
+As in nerfstudio, a *field* answers "what is at this point" (density, colour) and a *model*
+turns rays into pixels: it chooses where to sample and calls :mod:`pipeline.render`.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class RadianceModel(nn.Module):
+    """Base class. Subclasses set ``name`` and implement ``forward`` and ``spec``.
+
+    ``spec()`` returns the constructor keyword arguments (plain numbers, lists, strings), so a
+    checkpoint rebuilds the model with ``cls(**spec)`` and loads with ``weights_only=True``.
+    """
+
+    name: str = ""
+
+    def spec(self) -> dict:
+        raise NotImplementedError
+
+    def forward(self, origins: torch.Tensor, dirs: torch.Tensor, near: torch.Tensor,
+                far: torch.Tensor, *, num_samples: int, perturb: bool,
+                background: torch.Tensor | float | None) -> dict[str, torch.Tensor]:
+        """Render rays.
+
+        Args:
+            origins, dirs: (R, 3) rays (directions with unit depth, see :mod:`pipeline.rays`).
+            near, far: (R,) ray bounds.
+            num_samples: samples per ray (for models that sample on a fixed budget).
+            perturb: stratified jitter (training) or bin midpoints (evaluation).
+            background: colour behind the scene.
+
+        Returns:
+            dict with at least ``rgb`` (R, 3), ``depth`` (R,), ``acc`` (R,).
+        """
+        raise NotImplementedError
+
+    def param_groups(self, lr: float) -> list[dict]:
+        """Optimizer parameter groups; models with grids give them their own learning rates."""
+        return [{"params": [p for p in self.parameters() if p.requires_grad], "lr": lr}]
+
+    def loss(self, out: dict[str, torch.Tensor], target: torch.Tensor) -> torch.Tensor:
+        """Training loss of a batch; the photometric MSE unless a model adds terms."""
+        return torch.mean((out["rgb"] - target) ** 2)
+
+    def after_step(self, step: int, optimizer: torch.optim.Optimizer) -> None:
+        """Called after each optimizer step (grid growth, occupancy updates); no-op by default."""

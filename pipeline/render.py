@@ -1,0 +1,109 @@
+"""Volume rendering: the one compositing path every model uses.
+
+Small pure functions in the style of nerfacc: densities and sample positions in, weights out;
+weights and per-sample values in, pixels out. Shapes: R rays, N samples per ray.
+"""
+
+from __future__ import annotations
+
+import torch
+
+# Length given to the last interval of each ray, as in the original NeRF code: whatever the
+# ray has not absorbed by its last sample is absorbed there.
+LAST_DELTA = 1e10
+
+
+def sample_deltas(t: torch.Tensor, dirs: torch.Tensor | None = None) -> torch.Tensor:
+    """Interval lengths δ_i = t_{i+1} − t_i (last one LAST_DELTA), in world units if ``dirs`` given.
+
+    Args:
+        t: (R, N) sorted ray parameters.
+        dirs: (R, 3) ray directions; δ is scaled by their norm so that density is per world unit.
+
+    Returns:
+        (R, N) interval lengths.
+    """
+    deltas = torch.cat([t[:, 1:] - t[:, :-1], torch.full_like(t[:, :1], LAST_DELTA)], dim=-1)
+    if dirs is not None:
+        deltas = deltas * dirs.norm(dim=-1, keepdim=True)
+    return deltas
+
+
+def compositing_weights(sigma: torch.Tensor, deltas: torch.Tensor) -> torch.Tensor:
+    """w_i = T_i · α_i with α_i = 1 − exp(−σ_i δ_i) and T_i = Π_{j<i} (1 − α_j).
+
+    Args:
+        sigma: (R, N) non-negative densities.
+        deltas: (R, N) interval lengths.
+
+    Returns:
+        (R, N) weights; each row sums to at most 1 (the accumulated opacity).
+
+    >>> compositing_weights(torch.tensor([[0.0, 1e9, 5.0]]), torch.ones(1, 3))
+    tensor([[0., 1., 0.]])
+    """
+    # T_i from the exclusive cumulative sum of σδ: exp(−Σ_{j<i} σ_j δ_j) = Π_{j<i}(1 − α_j).
+    sd = sigma * deltas
+    alpha = 1.0 - torch.exp(-sd)
+    transmittance = torch.exp(-torch.cumsum(torch.cat([torch.zeros_like(sd[:, :1]), sd[:, :-1]], -1), -1))
+    return transmittance * alpha
+
+
+def composite(weights: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor,
+              background: torch.Tensor | float | None = None) -> dict[str, torch.Tensor]:
+    """Pixel colour Σ w_i c_i, depth Σ w_i t_i and opacity Σ w_i of each ray.
+
+    Args:
+        weights: (R, N) from :func:`compositing_weights`.
+        rgb: (R, N, 3) per-sample colours in [0, 1].
+        t: (R, N) sample parameters (depth along the optical axis for unit-depth directions).
+        background: colour behind the scene (a float or (3,) tensor); the ray's remaining
+            transmittance 1 − Σ w_i shows it. None: no background (black).
+
+    Returns:
+        dict with ``rgb`` (R, 3), ``depth`` (R,) and ``acc`` (R,).
+    """
+    acc = weights.sum(-1)
+    color = (weights[..., None] * rgb).sum(-2)
+    if background is not None:
+        color = color + (1.0 - acc)[:, None] * background
+    depth = (weights * t).sum(-1)
+    return {"rgb": color, "depth": depth, "acc": acc}
+
+
+def render_samples(sigma: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, dirs: torch.Tensor,
+                   background: torch.Tensor | float | None = None) -> dict[str, torch.Tensor]:
+    """Densities (R, N) and colours (R, N, 3) at parameters t (R, N) of rays with directions (R, 3)
+    -> pixels: ``rgb`` (R, 3), ``depth`` (R,), ``acc`` (R,) and the ``weights`` (R, N)."""
+    weights = compositing_weights(sigma, sample_deltas(t, dirs))
+    out = composite(weights, rgb, t, background)
+    out["weights"] = weights
+    return out
+
+
+@torch.no_grad()
+def render_image(model, H: int, W: int, K: torch.Tensor, c2w: torch.Tensor, near: float, far: float,
+                 *, num_samples: int, background: float | None, chunk: int = 4096,
+                 device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+    """Render a whole H×W view with ``model`` (a :class:`pipeline.models.RadianceModel`).
+
+    Rays go through the model ``chunk`` at a time, deterministically (bin midpoints).
+
+    Returns:
+        dict with ``rgb`` (H, W, 3), ``depth`` (H, W) and ``acc`` (H, W), on the CPU.
+    """
+    from pipeline.rays import get_rays
+
+    origins, dirs = get_rays(H, W, K, c2w)
+    origins, dirs = origins.reshape(-1, 3), dirs.reshape(-1, 3)
+    parts: dict[str, list[torch.Tensor]] = {"rgb": [], "depth": [], "acc": []}
+    for i in range(0, origins.shape[0], chunk):
+        o, d = origins[i:i + chunk].to(device), dirs[i:i + chunk].to(device)
+        n = torch.full((o.shape[0],), near, device=device)
+        f = torch.full((o.shape[0],), far, device=device)
+        out = model(o, d, n, f, num_samples=num_samples, perturb=False, background=background)
+        for key in parts:
+            parts[key].append(out[key].cpu())
+    return {"rgb": torch.cat(parts["rgb"]).reshape(H, W, 3),
+            "depth": torch.cat(parts["depth"]).reshape(H, W),
+            "acc": torch.cat(parts["acc"]).reshape(H, W)}

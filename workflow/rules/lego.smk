@@ -1,0 +1,23 @@
+# The NeRF-synthetic Lego scene, from the folder, archive or URL named by `lego_source`.
+
+
+rule prepare_lego:
+    output:
+        train="data/lego/transforms_train.json",
+        val="data/lego/transforms_val.json",
+        test="data/lego/transforms_test.json",
+    params:
+        source=config["lego_source"],
+        sha256=config["lego_sha256"] or "",
+        resolution=config["resolution"],
+    log:
+        "results/logs/lego/prepare_lego.log",
+    benchmark:
+        "results/benchmarks/lego/prepare_lego.tsv"
+    threads: 1
+    resources:
+        mem_mb=2000,
+        runtime=30,
+    shell:
+        "python -m pipeline prepare_lego --source {params.source:q} --out data/lego"
+        " --resolution {params.resolution} --sha256 {params.sha256:q} 2>&1 | tee {log:q}"
