@@ -7,9 +7,12 @@ import os
 
 from snakemake.utils import min_version, validate
 
+from pipeline.config import coerce_strings
+
 min_version("9.0")
 
 configfile: os.path.join(workflow.basedir, "workflow", "config.yaml")
+coerce_strings(config)  # --config "train={iterations: 300}" passes nested values as strings
 validate(config, os.path.join(workflow.basedir, "workflow", "schemas", "config.schema.yaml"))
 
 # Scene names are plain words; the folder names results/ uses for itself are not scenes.

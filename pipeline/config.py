@@ -49,6 +49,54 @@ def validate(config: dict, source: str = "config") -> None:
         )
 
 
+def _resolve_ref(node: dict, schema: dict) -> dict:
+    while isinstance(node, dict) and "$ref" in node:
+        target = schema
+        for part in node["$ref"].lstrip("#/").split("/"):
+            target = target[part]
+        node = {**target, **{k: v for k, v in node.items() if k != "$ref"}}
+    return node
+
+
+def _allowed_types(node: dict) -> set[str]:
+    types = node.get("type")
+    found = set([types] if isinstance(types, str) else types or [])
+    for key in ("oneOf", "anyOf"):
+        for option in node.get(key, []):
+            found |= _allowed_types(option)
+    return found
+
+
+def coerce_strings(config: dict, schema: dict | None = None) -> dict:
+    """Parse, in place, string values where the schema wants a number, boolean or null.
+
+    ``snakemake --config "train={iterations: 300}"`` hands nested values over as strings
+    (Snakemake reads them with YAML's BaseLoader); this makes them what the schema expects.
+    """
+    schema = schema or yaml.safe_load(SCHEMA.read_text())
+
+    def walk(value, node):
+        node = _resolve_ref(node, schema)
+        if isinstance(value, dict):
+            props = node.get("properties", {})
+            extra = node.get("additionalProperties")
+            for key in list(value):
+                sub = props.get(key, extra if isinstance(extra, dict) else None)
+                if sub is not None:
+                    value[key] = walk(value[key], sub)
+            return value
+        if isinstance(value, str):
+            allowed = _allowed_types(node)
+            if allowed and "string" not in allowed:
+                try:
+                    return yaml.safe_load(value)
+                except yaml.YAMLError:
+                    return value
+        return value
+
+    return walk(config, schema)
+
+
 def load_defaults() -> dict:
     return yaml.safe_load(DEFAULT_CONFIG.read_text())
 

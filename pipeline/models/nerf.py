@@ -13,7 +13,10 @@ from pipeline.sampling import stratified_samples
 
 class NerfModel(nn.Module):
     """The field: 8 fully connected ReLU layers of width 256, the encoded input re-concatenated
-    after layer ``skip``; a linear head gives density (ReLU, non-negative) and RGB (sigmoid).
+    after layer ``skip``; a linear head gives density (softplus, non-negative) and RGB (sigmoid).
+
+    Softplus rather than the seed's ReLU on the density: a ReLU head that starts negative
+    everywhere renders nothing and gets no gradient (a dead network, seen with small widths).
 
     Position only (no view dependence), as in the seed assignment.
 
@@ -41,7 +44,7 @@ class NerfModel(nn.Module):
                 h = torch.cat([h, x_encoded], dim=-1)
             h = torch.relu(layer(h))
         out = self.head(h)
-        return torch.relu(out[..., 0]), torch.sigmoid(out[..., 1:])
+        return nn.functional.softplus(out[..., 0]), torch.sigmoid(out[..., 1:])
 
 
 class Nerf(RadianceModel):

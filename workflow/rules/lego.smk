@@ -8,7 +8,8 @@ rule prepare_lego:
         test="data/lego/transforms_test.json",
     params:
         source=config["lego_source"],
-        sha256=config["lego_sha256"] or "",
+        # the digest flag only when one is configured (a folder source has no digest)
+        sha256=["--sha256", config["lego_sha256"]] if config["lego_sha256"] else [],
         resolution=config["resolution"],
     log:
         "results/logs/lego/prepare_lego.log",
@@ -20,4 +21,4 @@ rule prepare_lego:
         runtime=30,
     shell:
         "python -m pipeline prepare_lego --source {params.source:q} --out data/lego"
-        " --resolution {params.resolution} --sha256 {params.sha256:q} 2>&1 | tee {log:q}"
+        " --resolution {params.resolution} {params.sha256:q} 2>&1 | tee {log:q}"

@@ -1,0 +1,93 @@
+"""Shared fixtures. Lego is read by path (env LEGO_DIR, default ../shared/data/nerf_synthetic/lego)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+LEGO_DIR = Path(os.environ.get("LEGO_DIR", REPO.parent / "shared" / "data" / "nerf_synthetic" / "lego"))
+
+
+@pytest.fixture(scope="session")
+def lego_dir() -> Path:
+    if not (LEGO_DIR / "transforms_train.json").exists():
+        pytest.skip(f"Lego data not found at {LEGO_DIR} (set LEGO_DIR)")
+    return LEGO_DIR
+
+
+def make_lego_subset(src: Path, dst: Path, counts: dict[str, int]) -> Path:
+    """A Lego-style folder with the first ``counts[split]`` frames of each split of ``src``."""
+    for split, count in counts.items():
+        meta = json.loads((src / f"transforms_{split}.json").read_text())
+        meta["frames"] = meta["frames"][:count]
+        (dst / split).mkdir(parents=True, exist_ok=True)
+        for frame in meta["frames"]:
+            name = Path(frame["file_path"]).name + ".png"
+            shutil.copyfile(src / split / name, dst / split / name)
+        (dst / f"transforms_{split}.json").write_text(json.dumps(meta))
+    return dst
+
+
+@pytest.fixture(scope="session")
+def lego_subset(lego_dir, tmp_path_factory) -> Path:
+    """20 train, 2 val, 3 test views of the real Lego scene (400×400)."""
+    return make_lego_subset(lego_dir, tmp_path_factory.mktemp("lego_subset"),
+                            {"train": 20, "val": 2, "test": 3})
+
+
+def write_synthetic_dataset(root: Path, size: int = 16, views: dict[str, int] | None = None,
+                            fov: float = 0.8, rgba: bool = True) -> Path:
+    """A small Lego-style dataset of random RGBA images on cameras around the origin."""
+    import imageio.v3 as iio
+
+    from pipeline.cameras import orbit_poses
+
+    views = views or {"train": 4, "val": 1, "test": 2}
+    rng = np.random.default_rng(0)
+    for split, count in views.items():
+        (root / split).mkdir(parents=True, exist_ok=True)
+        poses = orbit_poses(count, 4.0, 30.0)
+        frames = []
+        for i, pose in enumerate(poses):
+            channels = 4 if rgba else 3
+            img = rng.integers(0, 256, (size, size, channels), dtype=np.uint8)
+            iio.imwrite(root / split / f"r_{i}.png", img)
+            frames.append({"file_path": f"./{split}/r_{i}", "transform_matrix": pose.tolist()})
+        (root / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": fov, "frames": frames}))
+    return root
+
+
+@pytest.fixture
+def synthetic_dataset(tmp_path) -> Path:
+    return write_synthetic_dataset(tmp_path / "scene")
+
+
+@pytest.fixture
+def subprocess_env() -> dict:
+    """Environment for running `python -m pipeline` / snakemake from this interpreter's venv."""
+    env = dict(os.environ)
+    env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+TINY = ["model=nerf", "nerf.depth=3", "nerf.width=32", "nerf.skip=2", "nerf.pe_freqs=4",
+        "train.batch_rays=256", "train.samples=16", "evaluate.samples=16", "evaluate.video_frames=2",
+        "evaluate.every=1", "downscale=1", "train.lr=0.005", "train.lr_final=0.001"]
+
+
+@pytest.fixture
+def tiny_settings():
+    """Settings of a tiny classic NeRF, for tests that train; extra KEY=VALUE strings override."""
+    from pipeline.config import resolve
+
+    def make(*overrides: str) -> dict:
+        return resolve(overrides=TINY + list(overrides))
+    return make

@@ -1,0 +1,48 @@
+import subprocess
+import sys
+
+import pytest
+
+from pipeline import PipelineError
+from pipeline.config import load_defaults, resolve, validate
+
+
+def test_defaults_are_valid_and_overrides_apply():
+    validate(load_defaults())
+    settings = resolve(overrides=["train.iterations=7", "scenes.lego.train.lr=0.01"], scene="lego")
+    assert settings["train"]["iterations"] == 7 and settings["train"]["lr"] == 0.01
+    assert "scenes" not in settings
+    assert resolve(overrides=["scenes.lego.train.lr=0.01"], scene="other")["train"]["lr"] != 0.01
+
+
+@pytest.mark.parametrize("override, key", [
+    ("no_such_key=1", "no_such_key"),
+    ("train.iterations=ten", "train.iterations"),
+    ("train.batch_rays=0", "train.batch_rays"),
+    ("device=tpu", "device"),
+    ("scenes.lego.train.bogus=1", "bogus"),
+])
+def test_bad_settings_fail_naming_the_key(override, key):
+    with pytest.raises(PipelineError, match=key):
+        resolve(overrides=[override])
+
+
+def test_cli_lists_stages_and_rejects_bad_config(subprocess_env, tmp_path):
+    out = subprocess.run([sys.executable, "-m", "pipeline", "--help"], capture_output=True, text=True,
+                         env=subprocess_env)
+    assert out.returncode == 0
+    for stage in ("prepare_lego", "train", "evaluate", "extract_frames", "sfm", "to_transforms"):
+        assert stage in out.stdout
+    bad = subprocess.run([sys.executable, "-m", "pipeline", "train", "--data", str(tmp_path), "--out",
+                          str(tmp_path / "o"), "--set", "train.lr=-1"], capture_output=True, text=True,
+                         env=subprocess_env)
+    assert bad.returncode == 1 and "train.lr" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_snakemake_style_string_values_are_coerced_by_the_schema():
+    from pipeline.config import coerce_strings
+    config = {"train": {"iterations": "301", "time_budget_s": "null"}, "lego_source": "123",
+              "evaluate": {"ssim": "false"}, "scenes": {"lego": {"train": {"lr": "0.1"}}}}
+    coerce_strings(config)
+    assert config == {"train": {"iterations": 301, "time_budget_s": None}, "lego_source": "123",
+                      "evaluate": {"ssim": False}, "scenes": {"lego": {"train": {"lr": 0.1}}}}

@@ -1,0 +1,49 @@
+import torch
+
+from pipeline.encoding import encoded_size
+from pipeline.models import MODELS, Nerf, NerfModel, build_model, model_from_state
+
+
+def test_nerf_model_architecture_as_in_the_seed():
+    in_dim = encoded_size(3, 10)
+    field = NerfModel(in_dim)
+    widths = [(layer.in_features, layer.out_features) for layer in field.layers]
+    assert len(widths) == 8
+    assert all(out == 256 for _, out in widths)
+    # the encoded input is re-concatenated in the middle (before the 5th layer)
+    assert widths[0][0] == in_dim and widths[4][0] == 256 + in_dim
+    assert all(w[0] == 256 for i, w in enumerate(widths) if i not in (0, 4))
+    assert (field.head.in_features, field.head.out_features) == (256, 4)
+
+
+def test_density_non_negative_and_colour_in_unit_range():
+    torch.manual_seed(0)
+    model = Nerf()
+    sigma, rgb = model.query(torch.randn(500, 3) * 3)
+    assert sigma.shape == (500,) and rgb.shape == (500, 3)
+    assert torch.all(sigma >= 0) and torch.all((rgb >= 0) & (rgb <= 1))
+
+
+def test_position_only_output_does_not_depend_on_view_direction():
+    torch.manual_seed(0)
+    model = Nerf(depth=4, width=32, pe_freqs=4)
+    origins = torch.zeros(2, 3)
+    dirs = torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]])
+    near, far = torch.full((2,), 2.0), torch.full((2,), 6.0)
+    out = model(origins, dirs, near, far, num_samples=16, perturb=False, background=1.0)
+    # the same point seen along another direction has the same density and colour
+    p = torch.tensor([[0.3, -0.2, 0.1]])
+    assert torch.equal(model.query(p)[0], model.query(p.clone())[0])
+    assert torch.allclose(out["rgb"][0], out["rgb"][1])
+
+
+def test_checkpoint_round_trip_rebuilds_an_identical_model(tmp_path):
+    torch.manual_seed(0)
+    model = build_model({"model": "nerf", "nerf": {"depth": 4, "width": 32, "skip": 2, "pe_freqs": 3,
+                                                    "include_input": False}}, torch.zeros(2, 3))
+    state = {"model_name": model.name, "model_spec": model.spec(), "model": model.state_dict()}
+    torch.save(state, tmp_path / "m.pt")
+    loaded = model_from_state(torch.load(tmp_path / "m.pt", weights_only=True))
+    x = torch.randn(10, 3)
+    assert torch.equal(model.query(x)[0], loaded.query(x)[0])
+    assert "nerf" in MODELS

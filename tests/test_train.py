@@ -1,0 +1,94 @@
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from pipeline import PipelineError
+from pipeline.evaluate import evaluate
+from pipeline.train import learning_rate, load_state, train
+from tests.conftest import TINY
+
+
+def read_log(path):
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_training_fits_and_writes_model_log_and_checkpoint(synthetic_dataset, tmp_path, tiny_settings):
+    settings = tiny_settings("train.iterations=60", "train.log_every=10", "train.checkpoint_every=30")
+    summary = train(synthetic_dataset, tmp_path / "run", settings, progress=False)
+    assert summary["iterations"] == 60
+    rows = read_log(tmp_path / "run" / "train_log.csv")
+    assert [int(r["iteration"]) for r in rows] == [10, 20, 30, 40, 50, 60]
+    assert all(float(r["seconds"]) > 0 for r in rows)
+    assert float(rows[-1]["loss"]) < float(rows[0]["loss"])
+    state = load_state(tmp_path / "run" / "model.pt")
+    assert state["model_name"] == "nerf" and state["step"] == 60 and "optimizer" not in state
+
+
+def test_learning_rate_decays_exponentially():
+    assert learning_rate(0, 100, 1e-3, 1e-5) == pytest.approx(1e-3)
+    assert learning_rate(50, 100, 1e-3, 1e-5) == pytest.approx(1e-4)
+    assert learning_rate(100, 100, 1e-3, 1e-5) == pytest.approx(1e-5)
+
+
+def test_a_killed_run_resumes_from_its_last_checkpoint(synthetic_dataset, tmp_path, subprocess_env):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "pipeline", "train", "--data", str(synthetic_dataset), "--out", str(out),
+           "--no-progress"] + [a for s in TINY + ["train.iterations=2000", "train.checkpoint_every=50",
+                                                  "train.log_every=50"] for a in ("--set", s)]
+    proc = subprocess.Popen(cmd, env=subprocess_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    ckpt = out / "checkpoints" / "last.pt"
+    deadline = time.time() + 120
+    while not ckpt.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.1)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert ckpt.exists() and not (out / "model.pt").exists()
+    killed_at = load_state(ckpt)["step"]
+    assert 0 < killed_at < 2000
+    rerun = subprocess.run(cmd, env=subprocess_env, capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stdout + rerun.stderr
+    assert f"resuming from {ckpt} at iteration {killed_at}" in rerun.stdout
+    iters = [int(r["iteration"]) for r in read_log(out / "train_log.csv")]
+    assert iters == list(range(50, 2001, 50))  # one continuous log, no restart, no duplicates
+    assert load_state(out / "model.pt")["step"] == 2000
+
+
+def test_other_settings_start_over(synthetic_dataset, tmp_path, tiny_settings, capsys):
+    train(synthetic_dataset, tmp_path / "run", tiny_settings("train.iterations=20"), progress=False)
+    train(synthetic_dataset, tmp_path / "run", tiny_settings("train.iterations=20", "train.lr=0.002"),
+          progress=False)
+    assert "starting over" in capsys.readouterr().out
+
+
+def test_evaluate_writes_metrics_renders_depth_and_video(synthetic_dataset, tmp_path, tiny_settings):
+    settings = tiny_settings("train.iterations=30")
+    train(synthetic_dataset, tmp_path / "run", settings, progress=False)
+    metrics = evaluate(tmp_path / "run" / "model.pt", synthetic_dataset, tmp_path / "res", settings,
+                       train_log=tmp_path / "run" / "train_log.csv", progress=False)
+    saved = json.loads((tmp_path / "res" / "metrics.json").read_text())
+    assert saved == metrics
+    for key in ("psnr", "ssim", "num_views", "views", "per_view", "train_seconds", "iterations"):
+        assert key in saved
+    assert saved["num_views"] == 2 and saved["views"] == ["r_0", "r_1"] and saved["iterations"] == 30
+    assert all(torch.isfinite(torch.tensor(v["psnr"])) for v in saved["per_view"])
+    import imageio.v3 as iio
+    side = iio.imread(tmp_path / "res" / "renders" / "r_0.png")
+    assert side.shape == (16, 32, 3)  # prediction | ground truth
+    assert iio.imread(tmp_path / "res" / "depth" / "r_1.png").shape == (16, 16, 3)
+    assert iio.imread(tmp_path / "res" / "video.mp4").shape[0] == 2
+    assert (tmp_path / "res" / "train_log.csv").exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".res")]  # no temp folders left
+
+
+def test_missing_dataset_is_a_clear_error(tmp_path, tiny_settings):
+    with pytest.raises(PipelineError, match="transforms_train.json does not exist"):
+        train(tmp_path / "nowhere", tmp_path / "run", tiny_settings(), progress=False)
