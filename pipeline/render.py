@@ -29,6 +29,26 @@ def sample_deltas(t: torch.Tensor, dirs: torch.Tensor | None = None) -> torch.Te
     return deltas
 
 
+def transmittance(sigma: torch.Tensor, deltas: torch.Tensor) -> torch.Tensor:
+    """T_i = exp(−Σ_{j<i} σ_j δ_j) = Π_{j<i} (1 − α_j): the light that reaches sample i.
+
+    Used by models that march in segments (a segment's T_start times this) or stop rays early.
+
+    Args:
+        sigma: (R, N) non-negative densities.
+        deltas: (R, N) interval lengths.
+
+    Returns:
+        (R, N) transmittance before each sample; the first column is 1.
+
+    >>> transmittance(torch.tensor([[1.0, 1.0, 0.0]]), torch.ones(1, 3))
+    tensor([[1.0000, 0.3679, 0.1353]])
+    """
+    sd = sigma * deltas
+    # Exclusive cumulative sum: sample i sees the optical depth of samples 0 … i−1 only.
+    return torch.exp(-torch.cumsum(torch.cat([torch.zeros_like(sd[:, :1]), sd[:, :-1]], -1), -1))
+
+
 def compositing_weights(sigma: torch.Tensor, deltas: torch.Tensor) -> torch.Tensor:
     """w_i = T_i · α_i with α_i = 1 − exp(−σ_i δ_i) and T_i = Π_{j<i} (1 − α_j).
 
@@ -42,11 +62,8 @@ def compositing_weights(sigma: torch.Tensor, deltas: torch.Tensor) -> torch.Tens
     >>> compositing_weights(torch.tensor([[0.0, 1e9, 5.0]]), torch.ones(1, 3))
     tensor([[0., 1., 0.]])
     """
-    # T_i from the exclusive cumulative sum of σδ: exp(−Σ_{j<i} σ_j δ_j) = Π_{j<i}(1 − α_j).
-    sd = sigma * deltas
-    alpha = 1.0 - torch.exp(-sd)
-    transmittance = torch.exp(-torch.cumsum(torch.cat([torch.zeros_like(sd[:, :1]), sd[:, :-1]], -1), -1))
-    return transmittance * alpha
+    alpha = 1.0 - torch.exp(-sigma * deltas)
+    return transmittance(sigma, deltas) * alpha
 
 
 def composite(weights: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor,

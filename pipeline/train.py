@@ -1,9 +1,9 @@
 """Stage ``train``: a Lego-style dataset -> a trained radiance field.
 
 Writes into ``out_dir``: ``model.pt`` (final weights + model spec), ``train_log.csv``
-(iteration, seconds, loss, train PSNR, learning rate) and ``checkpoints/last.pt``, the
-resumable state. A rerun after an interruption continues from ``checkpoints/last.pt`` when it
-was written with the same settings; otherwise it starts over.
+(iteration, seconds, loss, train PSNR, learning rate) and, while training runs,
+``checkpoints/last.pt``, the resumable state. A rerun after an interruption continues from it
+when it was written with the same settings; otherwise it starts over. A finished run removes it.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from pipeline import PipelineError
 from pipeline.dataset import Split, load_split
 from pipeline.io import atomic_file
 from pipeline.metrics import mse_to_psnr
-from pipeline.models import RadianceModel, build_model
+from pipeline.models import RadianceModel, build_model, model_from_state
 from pipeline.rays import rays_from_pixels
 
 STAGE = "train"
@@ -54,9 +54,16 @@ def fingerprint(settings: dict) -> str:
     return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def learning_rate(step: int, total: int, lr: float, lr_final: float) -> float:
-    """Exponential decay from ``lr`` at step 0 to ``lr_final`` at step ``total``."""
-    return lr * (lr_final / lr) ** (step / max(total, 1))
+def learning_rate(progress: float, lr: float, lr_final: float) -> float:
+    """Exponential decay from ``lr`` at progress 0 to ``lr_final`` at progress 1."""
+    return lr * (lr_final / lr) ** min(max(progress, 0.0), 1.0)
+
+
+def training_progress(step: int, total: int, seconds: float, budget: float | None) -> float:
+    """How far training is, in [0, 1]: by steps, or by time when a time budget ends it sooner
+    (so a run stopped by its budget still finishes its learning-rate schedule)."""
+    progress = step / max(total, 1)
+    return max(progress, seconds / budget) if budget else progress
 
 
 class RaySampler:
@@ -67,10 +74,31 @@ class RaySampler:
         self.device = device
         self.pixels = split.images.reshape(-1, 3)
         self.n, self.h, self.w = len(split), split.height, split.width
+        self.index: torch.Tensor | None = None  # (K,) pixels that may be drawn; None: all
+
+    def restrict(self, keep) -> None:
+        """Draw only pixels whose rays ``keep(origins, dirs) -> (R,) bool`` accepts (a model's
+        ``keep_rays``: e.g. rays that miss its scene box give no gradient). None: all pixels."""
+        if keep is None:
+            self.index = None
+            return
+        kept = []
+        v, u = torch.meshgrid(torch.arange(self.h, dtype=torch.float32) + 0.5,
+                              torch.arange(self.w, dtype=torch.float32) + 0.5, indexing="ij")
+        u, v = u.reshape(-1), v.reshape(-1)
+        for i in range(self.n):  # one image at a time keeps memory at one image's rays
+            origins, dirs = rays_from_pixels(u, v, self.split.K[i], self.split.c2w[i])
+            mask = keep(origins.to(self.device), dirs.to(self.device)).cpu()
+            kept.append(torch.nonzero(mask).squeeze(1) + i * self.h * self.w)
+        index = torch.cat(kept)
+        self.index = index if index.numel() > 0 else None
 
     def sample(self, batch: int):
         """-> origins (B, 3), directions (B, 3), target colours (B, 3), on the device."""
-        idx = torch.randint(0, self.n * self.h * self.w, (batch,))
+        if self.index is None:
+            idx = torch.randint(0, self.n * self.h * self.w, (batch,))
+        else:
+            idx = self.index[torch.randint(0, self.index.shape[0], (batch,))]
         img, pix = idx // (self.h * self.w), idx % (self.h * self.w)
         v, u = (pix // self.w).float() + 0.5, (pix % self.w).float() + 0.5
         origins, dirs = rays_from_pixels(u, v, self.split.K[img], self.split.c2w[img])
@@ -101,8 +129,13 @@ def write_log(path: Path, rows: list[list[float]]) -> None:
         writer.writerows(rows)
 
 
-def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress: bool = True) -> dict:
-    """Train ``settings["model"]`` on ``data_dir``'s train split; returns a summary dict."""
+def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress: bool = True,
+          on_log=None) -> dict:
+    """Train ``settings["model"]`` on ``data_dir``'s train split; returns a summary dict.
+
+    ``on_log(iteration, seconds, model)``, if given, runs at every log row (e.g. to evaluate a
+    benchmark's fixed views); its own time is not counted as training time.
+    """
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     cfg = settings["train"]
     device = pick_device(settings["device"])
@@ -110,7 +143,6 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
                        settings["near"], settings["far"])
     torch.manual_seed(settings["seed"])
     model: RadianceModel = build_model(settings, split.aabb).to(device)
-    optimizer = torch.optim.Adam(model.param_groups(cfg["lr"]))
     sampler = RaySampler(split, device)
     background = 1.0 if settings["background"] == "white" else 0.0
     near = torch.full((cfg["batch_rays"],), split.near, device=device)
@@ -119,16 +151,25 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
     ckpt_path = out_dir / "checkpoints" / "last.pt"
     fp = fingerprint(settings)
     start, seconds, rows = 0, 0.0, []
+    resumed = None
     if ckpt_path.exists():
         state = load_state(ckpt_path)
         if state.get("fingerprint") == fp and state["step"] <= cfg["iterations"]:
-            model.load_state_dict(state["model"])
-            optimizer.load_state_dict(state["optimizer"])
-            torch.set_rng_state(state["rng"])
-            start, seconds, rows = state["step"], state["seconds"], state["log"]
-            print(f"[train] resuming from {ckpt_path} at iteration {start}")
+            resumed = state
         else:
             print(f"[train] {ckpt_path} was made with other settings; starting over")
+    if resumed is not None:
+        # Rebuilt from the checkpoint's spec: a model whose grids grew has other shapes than a
+        # fresh one from the settings.
+        model = model_from_state(resumed).to(device)
+    optimizer = torch.optim.Adam(model.param_groups(cfg["lr"]))
+    if resumed is not None:
+        optimizer.load_state_dict(resumed["optimizer"])
+        torch.set_rng_state(resumed["rng"])
+        start, seconds, rows = resumed["step"], resumed["seconds"], resumed["log"]
+        print(f"[train] resuming from {ckpt_path} at iteration {start}")
+    keep_rays = model.keep_rays
+    sampler.restrict(keep_rays)
 
     def state_dict(step: int) -> dict:
         return {"model_name": model.name, "model_spec": model.spec(), "model": model.state_dict(),
@@ -144,7 +185,7 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
     step = start
     t_last = time.perf_counter()
     for step in bar:
-        lr = learning_rate(step, total, cfg["lr"], cfg["lr_final"])
+        lr = learning_rate(training_progress(step, total, seconds, budget), cfg["lr"], cfg["lr_final"])
         for group in optimizer.param_groups:
             group["lr"] = lr * group.get("lr_scale", 1.0)
         origins, dirs, target = sampler.sample(cfg["batch_rays"])
@@ -158,7 +199,8 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        model.after_step(step, optimizer)
+        if model.after_step(step, optimizer):
+            sampler.restrict(keep_rays)  # the model's box changed: re-filter the training rays
         now = time.perf_counter()
         seconds += now - t_last
         t_last = now
@@ -167,6 +209,9 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
             mse = torch.mean((out["rgb"].detach() - target) ** 2).item()
             rows.append([done, round(seconds, 3), loss.item(), mse_to_psnr(mse), lr])
             bar.set_postfix(loss=f"{loss.item():.4f}", psnr=f"{mse_to_psnr(mse):.2f}")
+            if on_log is not None:
+                on_log(done, seconds, model)
+                t_last = time.perf_counter()  # the callback's time is not training time
         if done % cfg["checkpoint_every"] == 0 and done < total:
             save_state(ckpt_path, state_dict(done))
             t_last = time.perf_counter()  # checkpoint I/O is not training time
@@ -176,11 +221,13 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
     bar.close()
     final_step = step + 1 if total > start else start
     final = state_dict(final_step)
-    save_state(ckpt_path, final)
     write_log(out_dir / "train_log.csv", rows)
     weights = {k: final[k] for k in ("model_name", "model_spec", "model", "step", "seconds",
                                      "near", "far", "background", "image_size", "fingerprint")}
     save_state(out_dir / "model.pt", weights)
+    # The resumable state is for unfinished runs only: once model.pt exists it goes, so a
+    # forced rerun (snakemake --forcerun train) trains afresh instead of "resuming" at the end.
+    ckpt_path.unlink(missing_ok=True)
     return {"iterations": final_step, "train_seconds": seconds, "model": model.name}
 
 

@@ -11,7 +11,7 @@ import torch
 
 from pipeline import PipelineError
 from pipeline.evaluate import evaluate
-from pipeline.train import learning_rate, load_state, train
+from pipeline.train import learning_rate, load_state, train, training_progress
 from tests.conftest import TINY
 
 
@@ -32,10 +32,13 @@ def test_training_fits_and_writes_model_log_and_checkpoint(synthetic_dataset, tm
     assert state["model_name"] == "nerf" and state["step"] == 60 and "optimizer" not in state
 
 
-def test_learning_rate_decays_exponentially():
-    assert learning_rate(0, 100, 1e-3, 1e-5) == pytest.approx(1e-3)
-    assert learning_rate(50, 100, 1e-3, 1e-5) == pytest.approx(1e-4)
-    assert learning_rate(100, 100, 1e-3, 1e-5) == pytest.approx(1e-5)
+def test_learning_rate_decays_exponentially_by_steps_or_by_time_budget():
+    assert learning_rate(training_progress(0, 100, 0.0, None), 1e-3, 1e-5) == pytest.approx(1e-3)
+    assert learning_rate(training_progress(50, 100, 99.0, None), 1e-3, 1e-5) == pytest.approx(1e-4)
+    assert learning_rate(training_progress(100, 100, 0.0, None), 1e-3, 1e-5) == pytest.approx(1e-5)
+    # a run that its time budget will end at 10 s is halfway at 5 s, whatever its step count
+    assert training_progress(10, 1000, 5.0, 10.0) == pytest.approx(0.5)
+    assert training_progress(900, 1000, 5.0, 10.0) == pytest.approx(0.9)
 
 
 def test_a_killed_run_resumes_from_its_last_checkpoint(synthetic_dataset, tmp_path, subprocess_env):
@@ -63,8 +66,15 @@ def test_a_killed_run_resumes_from_its_last_checkpoint(synthetic_dataset, tmp_pa
 
 
 def test_other_settings_start_over(synthetic_dataset, tmp_path, tiny_settings, capsys):
-    train(synthetic_dataset, tmp_path / "run", tiny_settings("train.iterations=20"), progress=False)
-    train(synthetic_dataset, tmp_path / "run", tiny_settings("train.iterations=20", "train.lr=0.002"),
+    def crash(step, seconds, model):
+        if step == 20:
+            raise KeyboardInterrupt
+
+    settings = tiny_settings("train.iterations=40", "train.checkpoint_every=10", "train.log_every=10")
+    with pytest.raises(KeyboardInterrupt):
+        train(synthetic_dataset, tmp_path / "run", settings, progress=False, on_log=crash)
+    assert load_state(tmp_path / "run" / "checkpoints" / "last.pt")["step"] == 10
+    train(synthetic_dataset, tmp_path / "run", tiny_settings("train.iterations=40", "train.lr=0.002"),
           progress=False)
     assert "starting over" in capsys.readouterr().out
 
@@ -92,3 +102,10 @@ def test_evaluate_writes_metrics_renders_depth_and_video(synthetic_dataset, tmp_
 def test_missing_dataset_is_a_clear_error(tmp_path, tiny_settings):
     with pytest.raises(PipelineError, match="transforms_train.json does not exist"):
         train(tmp_path / "nowhere", tmp_path / "run", tiny_settings(), progress=False)
+
+
+def test_a_finished_run_leaves_no_resumable_state(synthetic_dataset, tmp_path, tiny_settings):
+    settings = tiny_settings("train.iterations=20", "train.checkpoint_every=5")
+    train(synthetic_dataset, tmp_path / "run", settings, progress=False)
+    assert not (tmp_path / "run" / "checkpoints" / "last.pt").exists()
+    assert (tmp_path / "run" / "model.pt").exists()

@@ -47,5 +47,13 @@ class RadianceModel(nn.Module):
         """Training loss of a batch; the photometric MSE unless a model adds terms."""
         return torch.mean((out["rgb"] - target) ** 2)
 
-    def after_step(self, step: int, optimizer: torch.optim.Optimizer) -> None:
-        """Called after each optimizer step (grid growth, occupancy updates); no-op by default."""
+    def after_step(self, step: int, optimizer: torch.optim.Optimizer) -> bool | None:
+        """Called after each optimizer step (grid growth, occupancy updates); no-op by default.
+
+        Return True when :meth:`keep_rays` would now answer differently (the trainer re-filters).
+        """
+
+    # Which training rays are worth drawing: None (the default) means all of them. A model may
+    # define ``keep_rays(origins (R, 3), dirs (R, 3)) -> (R,) bool``, e.g. the rays that cross
+    # its scene box; the trainer then samples only pixels whose rays it keeps.
+    keep_rays = None
