@@ -1,0 +1,330 @@
+"""A synthetic capture with known cameras: the test bed of the video -> poses stages.
+
+The scene is built here, from nothing downloaded: a few boxes and spheres standing on a
+disc, all with a procedural solid texture (random-coloured cells times value noise, so SIFT
+finds plenty of corners), lit by one fixed directional light, and plain white beyond the
+disc so the scene is bounded like the Lego one. Views are ray cast with numpy, one image
+at a time, from cameras on an orbit around the world +z axis (world z is up).
+
+Cameras are OpenGL camera-to-world 4×4 matrices (the project's convention, see
+:mod:`pipeline.cameras`); K uses the pixel-corner origin of :func:`pipeline.cameras.project`.
+
+Stage ``demo_video`` renders the orbit into ``data/demo/video.mp4`` with its ground truth
+(``ground_truth.json``) beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from pipeline import PipelineError
+from pipeline.cameras import focal_from_fov, intrinsics_matrix
+
+STAGE = "demo_video"
+
+WORLD_UP = np.array([0.0, 0.0, 1.0])
+LOOK_AT = np.array([0.0, 0.0, 0.3])       # the orbit looks at this point, a little above the disc
+DISC_RADIUS = 2.0
+LIGHT_DIR = np.array([0.45, 0.3, 0.84]) / np.linalg.norm([0.45, 0.3, 0.84])
+AMBIENT = 0.4
+
+
+@dataclass(frozen=True)
+class Box:
+    center: tuple[float, float, float]
+    half: tuple[float, float, float]
+    yaw_deg: float        # rotation about world z
+
+
+@dataclass(frozen=True)
+class Sphere:
+    center: tuple[float, float, float]
+    radius: float
+
+
+BOXES = (
+    Box((0.55, -0.35, 0.35), (0.35, 0.35, 0.35), 20.0),
+    Box((-0.65, 0.5, 0.25), (0.5, 0.25, 0.25), -35.0),
+    Box((0.15, 0.9, 0.5), (0.2, 0.2, 0.5), 45.0),
+)
+SPHERES = (
+    Sphere((-0.45, -0.75, 0.4), 0.4),
+    Sphere((0.95, 0.65, 0.3), 0.3),
+)
+
+
+# ----------------------------------------------------------------------------- cameras
+
+def look_at_c2w(eye: np.ndarray, target: np.ndarray = LOOK_AT, up: np.ndarray = WORLD_UP) -> np.ndarray:
+    """OpenGL camera-to-world 4×4 of a camera at ``eye`` looking at ``target`` (-z looks forward)."""
+    back = eye - target
+    back = back / np.linalg.norm(back)
+    right = np.cross(up, back)
+    right = right / np.linalg.norm(right)
+    cam_up = np.cross(back, right)
+    c2w = np.eye(4)
+    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, cam_up, back, eye
+    return c2w
+
+
+def orbit_cameras(count: int, radius: float = 4.0, elevation_deg: float = 25.0,
+                  wobble_deg: float = 5.0, arc_deg: float = 360.0) -> np.ndarray:
+    """``count`` OpenGL c2w matrices (count, 4, 4) evenly along an orbit around world +z.
+
+    The elevation wobbles by ±``wobble_deg`` (two periods per orbit) like a hand-held
+    capture, which also gives SfM some vertical baseline. A full orbit (``arc_deg`` 360)
+    does not repeat its first view.
+    """
+    step = arc_deg / count if arc_deg >= 360.0 else arc_deg / max(count - 1, 1)
+    out = np.empty((count, 4, 4))
+    for i in range(count):
+        az = math.radians(i * step)
+        el = math.radians(elevation_deg + wobble_deg * math.sin(2.0 * az))
+        eye = LOOK_AT + radius * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az),
+                                           math.sin(el)])
+        out[i] = look_at_c2w(eye)
+    return out
+
+
+def intrinsics_for(width: int, height: int, fov_x_deg: float) -> np.ndarray:
+    """Pinhole K (3×3) with square pixels and the principal point at the image centre."""
+    f = focal_from_fov(width, math.radians(fov_x_deg))
+    return intrinsics_matrix(f, f, width / 2.0, height / 2.0)
+
+
+# ----------------------------------------------------------------------------- texture
+
+def _hash01(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: int) -> np.ndarray:
+    """Deterministic pseudo-random value in [0, 1) per integer lattice point (murmur3 finaliser)."""
+    with np.errstate(over="ignore"):
+        h = (ix.astype(np.uint32) * np.uint32(73856093)) ^ (iy.astype(np.uint32) * np.uint32(19349663)) \
+            ^ (iz.astype(np.uint32) * np.uint32(83492791)) ^ np.uint32((seed * 2654435761) & 0xFFFFFFFF)
+        h ^= h >> np.uint32(16)
+        h *= np.uint32(0x85EBCA6B)
+        h ^= h >> np.uint32(13)
+        h *= np.uint32(0xC2B2AE35)
+        h ^= h >> np.uint32(16)
+    return h.astype(np.float64) / 4294967296.0
+
+
+def _value_noise(p: np.ndarray, seed: int) -> np.ndarray:
+    """Smooth value noise in [0, 1] at points p (N, 3): trilinear blend of lattice values."""
+    i0 = np.floor(p).astype(np.int64)
+    f = p - i0
+    f = f * f * (3.0 - 2.0 * f)  # smoothstep: no visible lattice creases
+    out = np.zeros(len(p))
+    for dx in (0, 1):
+        wx = f[:, 0] if dx else 1.0 - f[:, 0]
+        for dy in (0, 1):
+            wy = f[:, 1] if dy else 1.0 - f[:, 1]
+            for dz in (0, 1):
+                wz = f[:, 2] if dz else 1.0 - f[:, 2]
+                out += wx * wy * wz * _hash01(i0[:, 0] + dx, i0[:, 1] + dy, i0[:, 2] + dz, seed)
+    return out
+
+
+def albedo(p: np.ndarray, obj: np.ndarray, seed: int) -> np.ndarray:
+    """Solid texture colour (N, 3) in [0, 1] at world points p (N, 3) of objects ``obj`` (N,).
+
+    Random-coloured cells (sharp corners for SIFT) modulated by two octaves of value
+    noise (texture inside the cells). Each object gets its own cell size and colours.
+    """
+    # Offset off the lattice: faces at z = 0 or x = const must not sit on a cell boundary,
+    # where rounding would flip the cell colour pixel by pixel.
+    p = p + np.array([0.0731, 0.0417, 0.0593])
+    cell_size = 0.09 + 0.02 * (obj % 3)
+    cells = np.floor(p / cell_size[:, None]).astype(np.int64)
+    key = seed * 131 + obj * 7919
+    colour = np.stack([_hash01(cells[:, 0], cells[:, 1], cells[:, 2], key * 3 + c) for c in range(3)], axis=1)
+    colour = 0.1 + 0.85 * colour
+    detail = 0.55 * _value_noise(p * 12.0, seed + 17) + 0.45 * _value_noise(p * 31.0, seed + 29)
+    return colour * (0.3 + 0.7 * detail)[:, None]
+
+
+# ----------------------------------------------------------------------------- ray casting
+
+def _rowmul(a: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``a @ M`` for a (N, 3) and M (3, k), spelled out: numpy's matmul with an inner size of 3
+    is many times slower (BLAS call overhead, thread contention on a busy machine)."""
+    return a[:, 0:1] * M[0] + a[:, 1:2] * M[1] + a[:, 2:3] * M[2]
+
+
+# Each intersector takes one ray origin o (3,) shared by all rays and unit directions d (N, 3),
+# and returns the hit distance t (N,), inf where missed, and the surface normal (N, 3).
+
+def _intersect_disc(o: np.ndarray, d: np.ndarray):
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -o[2] / d[:, 2]
+    hit = np.isfinite(t) & (t > 1e-6)
+    t = np.where(hit, t, 0.0)
+    x, y = o[0] + t * d[:, 0], o[1] + t * d[:, 1]
+    hit &= x * x + y * y <= DISC_RADIUS ** 2
+    return np.where(hit, t, np.inf), np.broadcast_to(WORLD_UP, d.shape)
+
+
+def _intersect_sphere(o: np.ndarray, d: np.ndarray, s: Sphere):
+    c = np.asarray(s.center)
+    oc = o - c
+    b = _rowmul(d, oc[:, None])[:, 0]
+    disc = b * b - (oc @ oc - s.radius ** 2)
+    t = -b - np.sqrt(np.maximum(disc, 0.0))
+    t = np.where((disc >= 0) & (t > 1e-6), t, np.inf)
+    p = o + np.where(np.isfinite(t), t, 0.0)[:, None] * d
+    return t, (p - c) / s.radius
+
+
+def _intersect_box(o: np.ndarray, d: np.ndarray, b: Box):
+    """Slab test in the box's own frame (rotated by yaw about z)."""
+    yaw = math.radians(b.yaw_deg)
+    R = np.array([[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+    ol = (o - np.asarray(b.center)) @ R  # world -> box frame (R is box -> world)
+    dl = _rowmul(d, R)
+    half = np.asarray(b.half)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / dl
+        t1 = (-half - ol) * inv
+        t2 = (half - ol) * inv
+    tmin = np.fmin(t1, t2)   # fmin/fmax ignore the NaN of 0 * inf (a ray in a face's plane)
+    tmax = np.fmax(t1, t2)
+    axis = np.argmax(np.nan_to_num(tmin, nan=-np.inf), axis=1)
+    rows = np.arange(len(d))
+    t_near = tmin[rows, axis]
+    t_far = np.min(np.nan_to_num(tmax, nan=np.inf), axis=1)
+    hit = (t_near <= t_far) & (t_near > 1e-6)
+    n_local = np.zeros_like(dl)
+    n_local[rows, axis] = -np.sign(dl[rows, axis])
+    return np.where(hit, t_near, np.inf), _rowmul(n_local, R.T)
+
+
+def render_view(c2w: np.ndarray, K: np.ndarray, width: int, height: int, seed: int = 0) -> np.ndarray:
+    """Render one view: uint8 RGB image (height, width, 3) of the scene from an OpenGL c2w."""
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    dirs_cv = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
+    c2w_cv = c2w[:3, :3] * np.array([1.0, -1.0, -1.0])  # OpenGL -> OpenCV camera axes
+    d = _rowmul(dirs_cv, c2w_cv.T)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = c2w[:3, 3]
+
+    best_t = np.full(len(d), np.inf)
+    normal = np.zeros_like(d)
+    obj = np.full(len(d), -1, dtype=np.int64)
+    shapes = [_intersect_disc(o, d)]
+    shapes += [_intersect_sphere(o, d, s) for s in SPHERES]
+    shapes += [_intersect_box(o, d, b) for b in BOXES]
+    for k, (t, n) in enumerate(shapes):
+        closer = t < best_t
+        best_t = np.where(closer, t, best_t)
+        normal[closer] = n[closer]
+        obj[closer] = k
+
+    rgb = np.ones_like(d)  # white beyond the disc
+    hit = obj >= 0
+    p = o + best_t[hit, None] * d[hit]
+    shade = AMBIENT + (1.0 - AMBIENT) * np.clip(_rowmul(normal[hit], LIGHT_DIR[:, None])[:, 0], 0.0, 1.0)
+    rgb[hit] = albedo(p, obj[hit], seed) * shade[:, None]
+    return np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8).reshape(height, width, 3)
+
+
+def render_orbit(count: int, width: int, height: int, fov_x_deg: float = 50.0, radius: float = 4.0,
+                 elevation_deg: float = 25.0, wobble_deg: float = 5.0, arc_deg: float = 360.0,
+                 seed: int = 0) -> tuple[dict, Iterator[np.ndarray]]:
+    """Ground truth of an orbit and a generator of its views (uint8 (H, W, 3) each), rendered lazily."""
+    K = intrinsics_for(width, height, fov_x_deg)
+    c2ws = orbit_cameras(count, radius, elevation_deg, wobble_deg, arc_deg)
+    truth = ground_truth(c2ws, K, width, height, orbit={
+        "count": count, "radius": radius, "elevation_deg": elevation_deg, "wobble_deg": wobble_deg,
+        "arc_deg": arc_deg, "fov_x_deg": fov_x_deg, "seed": seed, "look_at": LOOK_AT.tolist()})
+    return truth, (render_view(c, K, width, height, seed) for c in c2ws)
+
+
+def ground_truth(c2ws: np.ndarray, K: np.ndarray, width: int, height: int, **extra) -> dict:
+    """The JSON-able ground truth: intrinsics and per-view OpenGL c2w matrices."""
+    return {
+        "convention": "OpenGL camera-to-world (x right, y up, z back); world z up; "
+                      "K with pixel (0,0) at the top-left corner",
+        "w": width, "h": height,
+        "fl_x": float(K[0, 0]), "fl_y": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
+        "K": K.tolist(),
+        "frames": [{"index": i, "transform_matrix": c.tolist()} for i, c in enumerate(c2ws)],
+        **extra,
+    }
+
+
+# ----------------------------------------------------------------------------- writers
+
+def write_video(frames, path: str | Path, width: int, height: int, fps: float = 24.0, crf: int = 18,
+                extra_output_params: list[str] | None = None) -> int:
+    """Encode uint8 RGB frames (H, W, 3) as H.264 (libx264, constant quality ``crf``); returns the count.
+
+    ``+faststart`` puts the index at the front, as phones do, so a cut-off file still
+    decodes up to the cut.
+    """
+    import imageio_ffmpeg
+
+    if width % 2 or height % 2:
+        raise PipelineError(STAGE, f"video size must be even for yuv420p, got {width}x{height}")
+    writer = imageio_ffmpeg.write_frames(
+        str(path), (width, height), fps=fps, codec="libx264", quality=None, macro_block_size=1,
+        output_params=["-crf", str(crf), "-preset", "medium", "-movflags", "+faststart",
+                       *(extra_output_params or [])])
+    writer.send(None)  # start ffmpeg
+    n = 0
+    try:
+        for frame in frames:
+            writer.send(np.ascontiguousarray(frame))
+            n += 1
+    finally:
+        writer.close()
+    return n
+
+
+def write_demo(video: str | Path, truth_path: str | Path, settings: dict, progress: bool = True) -> dict:
+    """Render the demo orbit of ``settings`` (the ``demo`` config section) into ``video``.
+
+    Both files are written atomically; returns the ground truth written to ``truth_path``.
+    """
+    from tqdm import tqdm
+
+    from pipeline.io import atomic_file, write_json
+
+    truth, views = render_orbit(settings["frames"], settings["width"], settings["height"],
+                                settings["fov_x_deg"], settings["radius"], settings["elevation_deg"],
+                                settings["wobble_deg"], 360.0, settings["seed"])
+    truth["fps"] = settings["fps"]
+    for f in truth["frames"]:
+        f["time_s"] = f["index"] / settings["fps"]
+    video = Path(video)
+    # The temporary name hides the extension ffmpeg picks the container from: name it.
+    container = {".mov": "mov"}.get(video.suffix.lower(), "mp4")
+    with atomic_file(video) as tmp:
+        write_video(tqdm(views, total=settings["frames"], desc="demo_video: render", disable=not progress),
+                    tmp, settings["width"], settings["height"], settings["fps"], settings["crf"],
+                    extra_output_params=["-f", container])
+    write_json(truth_path, truth)
+    return truth
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from pipeline.cli import add_config_arguments
+
+    parser.add_argument("--out", required=True, help="video file to write, e.g. data/demo/video.mp4")
+    parser.add_argument("--truth", default=None,
+                        help="ground-truth cameras JSON (default: ground_truth.json beside the video)")
+    add_config_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> None:
+    from pipeline.cli import settings_from_args
+
+    settings = settings_from_args(args)["demo"]
+    out = Path(args.out)
+    truth = Path(args.truth) if args.truth else out.with_name("ground_truth.json")
+    write_demo(out, truth, settings)
+    print(f"[{STAGE}] wrote {out} ({settings['frames']} frames, {settings['width']}x{settings['height']}) "
+          f"and {truth}")

@@ -1,0 +1,252 @@
+"""Stage ``to_transforms``: COLMAP sparse model -> Lego-style ``transforms_{train,val,test}.json``.
+
+COLMAP's world-to-camera poses (OpenCV axes) become camera-to-world matrices (OpenGL axes,
+as in the Lego JSON) through :mod:`pipeline.cameras`. The world is then normalised like the
+Blender scenes: centred (on the point nearest all optical axes, or the mean camera), rotated
+so that the mean camera up-vector is +z, and scaled so the cameras lie at ``transforms.radius``
+from the centre on average. The applied similarity is stored, so it can be undone::
+
+    "normalization": {"transform": T (4×4), "scale": s, ...}
+    x_normalised = T @ [x_colmap, 1],  T = [[s R, -s R c], [0, 1]]
+
+A camera-to-world pose maps as ``c2w_n = T @ c2w`` with its rotation columns divided by s.
+``near``/``far`` come from the depths of the sparse points in the cameras that see them,
+``aabb`` from the spread of the normalised points (both robust percentiles, padded).
+
+Splits: every ``transforms.test_every``-th registered frame (name order, from the first) is a
+test view, the rest train; ``val`` holds the same views as ``test`` (too few frames to spare
+for a third split; val only steers nothing here).
+
+Intrinsics are those of the undistorted pinhole frames written by ``sfm`` (``sfm.json``):
+``camera_angle_x/y``, ``fl_x, fl_y, cx, cy, w, h``, ``camera_model: PINHOLE`` and zero
+distortion, so the JSON also loads in nerfstudio and instant-ngp.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import PipelineError
+from pipeline.cameras import fov_from_focal, w2c_opencv_to_c2w_opengl
+from pipeline.io import write_json
+
+STAGE = "to_transforms"
+SPLITS = ("train", "val", "test")
+
+
+# ----------------------------------------------------------------------------- geometry
+
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity (s, R, t) minimising sum |dst - (s R src + t)|² for point sets (N, 3) (Umeyama 1991).
+
+    >>> R = np.array([[0., -1, 0], [1, 0, 0], [0, 0, 1]])
+    >>> src = np.array([[0., 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    >>> s, R2, t = umeyama(src, 2 * src @ R.T + [1, 2, 3])
+    >>> round(s, 6), np.allclose(R2, R), np.allclose(t, [1, 2, 3])
+    (2.0, True, True)
+    """
+    src, dst = np.asarray(src, float), np.asarray(dst, float)
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / len(src)
+    U, S, Vt = np.linalg.svd(cov)
+    D = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[2, 2] = -1.0  # a reflection is not a rotation
+    R = U @ D @ Vt
+    s = float(np.trace(np.diag(S) @ D) / (xs ** 2).sum(1).mean()) if with_scale else 1.0
+    return s, R, mu_d - s * R @ mu_s
+
+
+def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation (3×3) taking direction ``a`` onto direction ``b``."""
+    a = np.asarray(a, float) / np.linalg.norm(a)
+    b = np.asarray(b, float) / np.linalg.norm(b)
+    v = np.cross(a, b)
+    c = float(a @ b)
+    if c < -1.0 + 1e-9:  # opposite: half a turn about any axis perpendicular to a
+        axis = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        axis /= np.linalg.norm(axis)
+        return 2.0 * np.outer(axis, axis) - np.eye(3)
+    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + vx + vx @ vx / (1.0 + c)
+
+
+def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """Angle (degrees) of the rotation between two 3×3 rotations."""
+    cos = (np.trace(np.asarray(Ra).T @ np.asarray(Rb)) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def nearest_point_to_axes(origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares point nearest to the lines ``origins + t dirs`` (N, 3); also the
+    conditioning of the 3×3 system (its smallest over largest eigenvalue; ~0 when the
+    axes are parallel, as in a forward-facing capture)."""
+    d = np.asarray(dirs, float)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]   # projectors onto each line's normal plane
+    A = P.sum(0)
+    b = (P @ np.asarray(origins, float)[:, :, None]).sum(0)[:, 0]
+    eig = np.linalg.eigvalsh(A)
+    return np.linalg.lstsq(A, b, rcond=None)[0], float(eig[0] / eig[-1])  # lstsq: parallel axes are singular
+
+
+def normalization(c2w: np.ndarray, center: str = "focus", radius: float = 4.0) -> dict:
+    """The similarity that normalises a set of OpenGL c2w poses (N, 4, 4).
+
+    Returns ``{"transform": T (4×4), "scale": s, "rotation": R, "center": c, "center_method"}``
+    with ``x_n = s R (x - c)``. ``center``: ``focus`` (nearest point to all optical axes,
+    falling back to ``poses`` when the axes are nearly parallel or it lies far outside the
+    cameras) or ``poses`` (mean camera position).
+    """
+    origins = c2w[:, :3, 3]
+    forward = -c2w[:, :3, 2]        # OpenGL cameras look down -z
+    method = center
+    c = origins.mean(0)
+    if center == "focus":
+        focus, cond = nearest_point_to_axes(origins, forward)
+        spread = np.linalg.norm(origins - c, axis=1).max() + 1e-12
+        if cond > 1e-3 and np.linalg.norm(focus - c) < 3.0 * spread:
+            c = focus
+        else:
+            method = "poses (focus ill-posed)"
+    up = c2w[:, :3, 1].mean(0)      # OpenGL camera up is +y
+    R = rotation_between(up, [0.0, 0.0, 1.0])
+    dist = np.linalg.norm(origins - c, axis=1).mean()
+    if not dist > 0:
+        raise PipelineError(STAGE, "all cameras sit at one point: the model cannot be scaled")
+    s = radius / dist
+    T = np.eye(4)
+    T[:3, :3] = s * R
+    T[:3, 3] = -s * R @ c
+    return {"transform": T, "scale": float(s), "rotation": R, "center": c, "center_method": method}
+
+
+def apply_to_poses(T: np.ndarray, scale: float, c2w: np.ndarray) -> np.ndarray:
+    """Poses (N, 4, 4) through the similarity T (scale ``scale``): rotations stay orthonormal."""
+    out = np.einsum("ij,njk->nik", T, c2w)
+    out[:, :3, :3] /= scale
+    return out
+
+
+def undo_on_poses(T: np.ndarray, scale: float, c2w_n: np.ndarray) -> np.ndarray:
+    """The inverse of :func:`apply_to_poses`: normalised poses back to COLMAP's world."""
+    out = np.einsum("ij,njk->nik", np.linalg.inv(T), c2w_n)
+    out[:, :3, :3] *= scale
+    return out
+
+
+# ----------------------------------------------------------------------------- the stage
+
+def _split_of(k: int, test_every: int) -> str:
+    return "test" if k % test_every == 0 else "train"
+
+
+def colmap_to_transforms(colmap_dir: str | Path, undistorted_dir: str | Path, out_dir: str | Path,
+                         settings: dict) -> dict[str, dict]:
+    """Write ``out_dir/transforms_{train,val,test}.json`` from the sfm stage's outputs.
+
+    ``file_path`` entries are relative to ``out_dir`` (the dataset root). ``settings`` is
+    the ``transforms`` config section. Returns the three JSON objects.
+    """
+    import pycolmap
+
+    colmap_dir, undistorted_dir, out_dir = Path(colmap_dir), Path(undistorted_dir), Path(out_dir)
+    sfm_json = colmap_dir / "sfm.json"
+    model_dir = colmap_dir / "sparse" / "0"
+    if not sfm_json.is_file() or not (model_dir / "images.bin").is_file():
+        raise PipelineError(STAGE, f"{colmap_dir} holds no finished COLMAP model (sfm.json, sparse/0/*.bin): "
+                                   "run the sfm stage first")
+    sfm = json.loads(sfm_json.read_text())
+    rec = pycolmap.Reconstruction(str(model_dir))
+    images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    if len(images) < 2:
+        raise PipelineError(STAGE, f"the model in {model_dir} has {len(images)} registered frames: nothing to "
+                                   "train on")
+    missing = [im.name for im in images if not (undistorted_dir / im.name).is_file()]
+    if missing:
+        raise PipelineError(STAGE, f"{len(missing)} undistorted frames are missing from {undistorted_dir} "
+                                   f"(e.g. {missing[0]}): rerun the sfm stage")
+
+    c2w = np.stack([w2c_opencv_to_c2w_opengl(im.cam_from_world().matrix()) for im in images])
+    norm = normalization(c2w, settings["center"], settings["radius"])
+    T, s = norm["transform"], norm["scale"]
+    c2w_n = apply_to_poses(T, s, c2w)
+
+    # Depth of every observation of a sparse point in the normalised cameras (OpenCV z = -z_gl).
+    xyz = {pid: p.xyz for pid, p in rec.points3D.items()}
+    depths = []
+    for im, pose in zip(images, c2w_n):
+        pts = np.array([xyz[p.point3D_id] for p in im.points2D if p.has_point3D()])
+        if len(pts):
+            pts_n = pts @ T[:3, :3].T + T[:3, 3]
+            depths.append(-(pts_n - pose[:3, 3]) @ pose[:3, 2])
+    depths = np.concatenate(depths) if depths else np.zeros(0)
+    depths = depths[depths > 0]
+    if len(depths) < 10 or len(xyz) < 10:
+        raise PipelineError(STAGE, f"the model in {model_dir} has too few 3D points ({len(xyz)}) to bound the "
+                                   "scene: rerun sfm with more frames")
+    lo, hi = np.percentile(depths, settings["depth_percentiles"])
+    pad = settings["depth_padding"]
+    near = max(float(lo) * (1.0 - pad), 1e-3 * settings["radius"])
+    far = float(hi) * (1.0 + pad)
+
+    points_n = np.array(list(xyz.values())) @ T[:3, :3].T + T[:3, 3]
+    pmin, pmax = np.percentile(points_n, settings["aabb_percentiles"], axis=0)
+    grow = settings["aabb_padding"] * (pmax - pmin)
+    aabb = [(pmin - grow).tolist(), (pmax + grow).tolist()]
+
+    cam = sfm["undistorted_camera"]
+    w, h = cam["w"], cam["h"]
+    rel = Path(os.path.relpath(undistorted_dir.resolve(), out_dir.resolve()))
+    common = {
+        "camera_angle_x": fov_from_focal(w, cam["fl_x"]),
+        "camera_angle_y": fov_from_focal(h, cam["fl_y"]),
+        "fl_x": cam["fl_x"], "fl_y": cam["fl_y"], "cx": cam["cx"], "cy": cam["cy"], "w": w, "h": h,
+        "camera_model": "PINHOLE", "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+        "near": near, "far": far, "aabb": aabb,
+        "normalization": {
+            "transform": T.tolist(), "scale": s,
+            "center_colmap": norm["center"].tolist(), "center_method": norm["center_method"],
+            "radius": settings["radius"],
+            "note": "x_normalised = transform @ [x_colmap, 1]; c2w_normalised = transform @ c2w_colmap "
+                    "with its rotation columns divided by scale (c2w_colmap: OpenGL axes)",
+        },
+        "source": {"colmap": str(colmap_dir), "registered": len(images), "total": sfm.get("total"),
+                   "dropped": sfm.get("dropped", [])},
+    }
+    out = {name: {**common, "split": name, "frames": []} for name in SPLITS}
+    for k, (im, pose) in enumerate(zip(images, c2w_n)):
+        frame = {"file_path": (rel / im.name).as_posix(), "transform_matrix": pose.tolist(),
+                 "colmap_image_id": int(im.image_id)}
+        split = _split_of(k, settings["test_every"])
+        out[split]["frames"].append(frame)
+        if split == "test":
+            out["val"]["frames"].append(frame)
+    for name in SPLITS:
+        write_json(out_dir / f"transforms_{name}.json", out[name])
+    print(f"[{STAGE}] {len(out['train']['frames'])} train / {len(out['test']['frames'])} test views, "
+          f"near {near:.3f}, far {far:.3f}, scale {s:.4f} -> {out_dir}/transforms_*.json")
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from pipeline.cli import add_config_arguments
+
+    parser.add_argument("--colmap", required=True, help="the sfm stage's folder, e.g. data/<scene>/colmap")
+    parser.add_argument("--undistorted", required=True,
+                        help="the undistorted frames, e.g. data/<scene>/images_undistorted")
+    parser.add_argument("--out", required=True, help="dataset folder for transforms_*.json, e.g. data/<scene>")
+    add_config_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> None:
+    from pipeline.cli import settings_from_args
+
+    settings = settings_from_args(args)["transforms"]
+    colmap_to_transforms(args.colmap, args.undistorted, args.out, settings)

@@ -1,0 +1,344 @@
+"""Stage ``extract_frames``: a video (or a folder of photos) -> sharp, evenly spaced frames.
+
+Video: the clip is streamed once with OpenCV (only the current frame and, per time window,
+the sharpest frame so far are in memory). It is split into ``frames.target`` equal windows
+by frame index; each window keeps its sharpest frame (variance of the Laplacian at output
+size), which is written as soon as the window closes. Afterwards a window whose best frame
+is far blurrier than its neighbours' (below ``frames.blur_ratio`` × their median) is dropped:
+SfM registers such frames badly and NeRF learns their blur. Rotation metadata is applied
+(OpenCV auto-orientation), so portrait phone videos come out upright.
+
+Photos: every readable photo is kept under its own stem (``IMG_0042.jpg`` ->
+``IMG_0042.png``), EXIF orientation applied, so a frame can be traced back to its photo
+through every later stage.
+
+Outputs: ``<out>/frame_00000.png`` ... (PNG: lossless and bit-identical run to run) and a
+report ``frames.json`` describing every candidate frame (source index, time, sharpness,
+kept or why not). Both are written atomically; the report last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline import PipelineError
+from pipeline.io import atomic_dir, write_json
+
+STAGE = "extract_frames"
+
+VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v")
+PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
+# Formats phones produce that OpenCV cannot read: named in the error so the user can convert.
+UNSUPPORTED_PHOTO_SUFFIXES = (".heic", ".heif", ".dng", ".raw", ".cr2", ".nef", ".arw")
+PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 3]
+
+
+# ----------------------------------------------------------------------------- inputs
+
+def find_capture(scene_dir: str | Path) -> Path:
+    """The capture of a scene folder: ``video.{mp4,mov,m4v}`` (any case) or ``photos/``.
+
+    Returns ``<scene_dir>/video.mp4`` when there is neither, so that Snakemake reports that
+    file as the missing input (or makes it, for the demo scene). Raises PipelineError when
+    the choice is ambiguous.
+    """
+    scene_dir = Path(scene_dir)
+    videos = sorted(p for p in scene_dir.glob("*") if p.is_file() and p.stem.lower() == "video"
+                    and p.suffix.lower() in VIDEO_SUFFIXES) if scene_dir.is_dir() else []
+    photos = scene_dir / "photos"
+    if len(videos) > 1 or (videos and photos.is_dir()):
+        found = [p.name for p in videos] + (["photos/"] if photos.is_dir() else [])
+        raise PipelineError(STAGE, f"{scene_dir} holds several captures ({', '.join(found)}): "
+                                   "keep one video.mp4/.mov/.m4v or one photos/ folder")
+    if videos:
+        return videos[0]
+    if photos.is_dir():
+        return photos
+    return scene_dir / "video.mp4"
+
+
+def sharpness(gray: np.ndarray) -> float:
+    """Variance of the Laplacian of a grayscale uint8 image: higher is sharper."""
+    return float(cv2.Laplacian(gray, cv2.CV_64F).var())
+
+
+def resize_to_max_side(image: np.ndarray, max_side: int) -> np.ndarray:
+    """Shrink (never enlarge) so that the longer side is at most ``max_side`` (area interpolation)."""
+    h, w = image.shape[:2]
+    scale = max_side / max(h, w)
+    if scale >= 1.0:
+        return image
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+
+
+def _measure(image: np.ndarray) -> tuple[float, float]:
+    gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    return sharpness(gray), float(gray.std())
+
+
+# ----------------------------------------------------------------------------- video
+
+def _open_video(video: Path) -> cv2.VideoCapture:
+    if not video.exists():
+        raise PipelineError(STAGE, f"video {video} does not exist: put your clip at "
+                                   f"data/<scene>/video.mp4 (or .mov/.m4v) or photos in data/<scene>/photos/")
+    if not video.is_file():
+        raise PipelineError(STAGE, f"{video} is not a file")
+    cap = cv2.VideoCapture(str(video), cv2.CAP_FFMPEG)
+    if not cap.isOpened():
+        raise PipelineError(STAGE, f"cannot open {video} as a video: it is not a video file, or it was cut "
+                                   "off before its index was written (re-export or re-copy the clip from "
+                                   "the phone; MP4/MOV with H.264 or HEVC works)")
+    cap.set(cv2.CAP_PROP_ORIENTATION_AUTO, 1)  # portrait phone clips come out upright
+    return cap
+
+
+def _count_frames(video: Path) -> int:
+    """Frame count by decoding, for containers whose header does not say."""
+    cap = _open_video(video)
+    n = 0
+    while cap.grab():
+        n += 1
+    cap.release()
+    return n
+
+
+def blurry_windows(sharp: list[float], ratio: float, neighbours: int) -> list[bool]:
+    """Per window: is its best sharpness below ``ratio`` × the median of its ±``neighbours`` windows?
+
+    >>> blurry_windows([100, 90, 10, 95, 100], ratio=0.35, neighbours=2)
+    [False, False, True, False, False]
+    """
+    out = []
+    for i, s in enumerate(sharp):
+        nb = sharp[max(0, i - neighbours):i] + sharp[i + 1:i + 1 + neighbours]
+        out.append(bool(ratio > 0 and nb and s < ratio * float(np.median(nb))))
+    return out
+
+
+def extract_video_frames(video: str | Path, out_dir: str | Path, report_path: str | Path,
+                         settings: dict, progress: bool = True) -> dict:
+    """Extract sharp, evenly spaced frames of ``video`` into ``out_dir``; returns the report.
+
+    ``settings`` is the ``frames`` config section (target, max_side, blur_ratio,
+    blur_neighbours, min_frames).
+    """
+    from tqdm import tqdm
+
+    video, out_dir = Path(video), Path(out_dir)
+    t0 = time.perf_counter()
+    cap = _open_video(video)
+    header_count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    fps = float(cap.get(cv2.CAP_PROP_FPS)) or 0.0
+    rotation = float(cap.get(cv2.CAP_PROP_ORIENTATION_META))
+    total = header_count if header_count > 0 else _count_frames(video)
+    target = settings["target"]
+    windows = max(1, min(target, total))
+
+    candidates: list[dict] = []
+    best: dict[str, object] | None = None   # sharpest frame of the current window
+    window_best: dict[int, dict] = {}       # window -> its chosen candidate
+    size = None
+
+    def close_window(tmp: Path) -> None:
+        w = best["window"]
+        cv2.imwrite(str(tmp / f"w_{w:05d}.png"), best.pop("image"), PNG_PARAMS)
+        window_best[w] = best
+
+    with atomic_dir(out_dir) as tmp:
+        bar = tqdm(total=total, desc=f"{STAGE}: decode", unit="frame", disable=not progress)
+        index = 0
+        while True:
+            ok, frame = cap.read()
+            if not ok:
+                break
+            if frame is None or frame.ndim != 3:
+                break
+            timestamp = cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+            if index >= total:  # the header undercounted: later frames join the last window
+                total = index + 1
+            small = resize_to_max_side(frame, settings["max_side"])
+            size = small.shape[1], small.shape[0]
+            sharp, contrast = _measure(small)
+            window = min(windows - 1, index * windows // max(total, 1))
+            cand = {"index": index, "time_s": round(timestamp if timestamp > 0 or index == 0
+                                                    else index / fps if fps else 0.0, 4),
+                    "window": window, "sharpness": round(sharp, 3), "contrast": round(contrast, 3)}
+            candidates.append(cand)
+            if best is not None and best["window"] != window:
+                close_window(tmp)
+                best = None
+            if best is None or sharp > best["sharpness"]:
+                best = {**cand, "image": small}
+            index += 1
+            bar.update(1)
+        bar.close()
+        cap.release()
+        if best is not None:
+            close_window(tmp)
+        frames_read = index
+
+        if frames_read == 0:
+            raise PipelineError(STAGE, f"{video} contains no decodable frames (an empty or damaged clip): "
+                                       "record or export it again")
+        truncated = header_count > 0 and frames_read < header_count - max(2, header_count // 100)
+
+        order = sorted(window_best)
+        blurry = blurry_windows([window_best[w]["sharpness"] for w in order],
+                                settings["blur_ratio"], settings["blur_neighbours"])
+        kept_windows = [w for w, b in zip(order, blurry) if not b]
+        dropped_blurry = {w for w, b in zip(order, blurry) if b}
+        names = {}
+        for k, w in enumerate(kept_windows):
+            names[w] = f"frame_{k:05d}.png"
+            (tmp / f"w_{w:05d}.png").rename(tmp / names[w])
+        for w in dropped_blurry:
+            (tmp / f"w_{w:05d}.png").unlink()
+
+        chosen = {window_best[w]["index"]: w for w in order}
+        for cand in candidates:
+            w = cand["window"]
+            if chosen.get(cand["index"]) == w and w in names:
+                cand.update(kept=True, file=names[w], reason="sharpest in its window")
+            elif chosen.get(cand["index"]) == w:
+                cand.update(kept=False, reason=f"sharpest in its window but blurry: below "
+                                               f"{settings['blur_ratio']} x the median of its neighbours")
+            else:
+                cand.update(kept=False, reason="a sharper frame in the same window was kept")
+
+        kept = len(kept_windows)
+        if kept < settings["min_frames"]:
+            why = (f"{video} is truncated: only {frames_read} of its {header_count} frames could be decoded"
+                   if truncated else f"{video} has {frames_read} frames")
+            raise PipelineError(STAGE, f"{why}, giving {kept} usable frames; at least frames.min_frames = "
+                                       f"{settings['min_frames']} are needed. Record a longer clip (or re-copy "
+                                       "a damaged one), or lower frames.min_frames")
+
+        report = {
+            "stage": STAGE,
+            "source": {"kind": "video", "path": str(video), "fps": fps, "header_frame_count": header_count,
+                       "frames_read": frames_read, "truncated": truncated, "rotation_deg": rotation},
+            "settings": dict(settings),
+            "summary": {"windows": windows, "kept": kept, "dropped_blurry": len(dropped_blurry),
+                        "empty_windows": windows - len(window_best), "size": list(size),
+                        "seconds": round(time.perf_counter() - t0, 3)},
+            "frames": candidates,
+        }
+    write_json(report_path, report)
+    if truncated:
+        print(f"[{STAGE}] warning: {video} is truncated ({frames_read} of {header_count} frames decoded); "
+              f"using what could be read")
+    print(f"[{STAGE}] {kept} frames of {frames_read} -> {out_dir} ({len(dropped_blurry)} blurry windows dropped)")
+    return report
+
+
+# ----------------------------------------------------------------------------- photos
+
+def _natural_key(name: str):
+    """IMG_2 before IMG_10."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def extract_photo_frames(photos: str | Path, out_dir: str | Path, report_path: str | Path,
+                         settings: dict, progress: bool = True) -> dict:
+    """Copy the photos of ``photos`` (EXIF-upright, resized) as PNGs named by their stems."""
+    from tqdm import tqdm
+
+    photos, out_dir = Path(photos), Path(out_dir)
+    t0 = time.perf_counter()
+    if not photos.is_dir():
+        raise PipelineError(STAGE, f"photo folder {photos} does not exist: put your photos in "
+                                   "data/<scene>/photos/ (or a video at data/<scene>/video.mp4)")
+    files = sorted((p for p in photos.iterdir() if p.is_file() and not p.name.startswith(".")),
+                   key=lambda p: _natural_key(p.name))
+    usable = [p for p in files if p.suffix.lower() in PHOTO_SUFFIXES]
+    unsupported = [p.name for p in files if p.suffix.lower() in UNSUPPORTED_PHOTO_SUFFIXES]
+    stems: dict[str, str] = {}
+    for p in usable:
+        if p.stem in stems:
+            raise PipelineError(STAGE, f"{photos} holds {stems[p.stem]} and {p.name}: two photos with one "
+                                       "name would become one frame; rename one of them")
+        stems[p.stem] = p.name
+
+    entries = []
+    sizes: dict[tuple[int, int], list[str]] = {}
+    with atomic_dir(out_dir) as tmp:
+        for i, p in enumerate(tqdm(usable, desc=f"{STAGE}: photos", disable=not progress)):
+            image = cv2.imread(str(p), cv2.IMREAD_COLOR)  # applies the EXIF orientation
+            if image is None:
+                entries.append({"index": i, "source": p.name, "kept": False, "reason": "unreadable image"})
+                continue
+            small = resize_to_max_side(image, settings["max_side"])
+            sharp, contrast = _measure(small)
+            name = f"{p.stem}.png"
+            cv2.imwrite(str(tmp / name), small, PNG_PARAMS)
+            sizes.setdefault((small.shape[1], small.shape[0]), []).append(p.name)
+            entries.append({"index": i, "source": p.name, "file": name, "kept": True, "reason": "photo",
+                            "sharpness": round(sharp, 3), "contrast": round(contrast, 3)})
+        kept = sum(e["kept"] for e in entries)
+        if kept < settings["min_frames"]:
+            extra = (f"; {len(unsupported)} are in a format OpenCV cannot read ({', '.join(unsupported[:5])}): "
+                     "convert them to JPEG" if unsupported else "")
+            raise PipelineError(STAGE, f"{photos} has {kept} readable photos{extra}; at least "
+                                       f"frames.min_frames = {settings['min_frames']} are needed")
+        if len(sizes) > 1:
+            listing = "; ".join(f"{w}x{h}: {', '.join(n[:3])}{' ...' if len(n) > 3 else ''}"
+                                for (w, h), n in sizes.items())
+            raise PipelineError(STAGE, f"the photos in {photos} differ in size or orientation ({listing}); "
+                                       "one shared camera needs one size: keep photos from one camera in "
+                                       "one orientation")
+        size = next(iter(sizes))
+        report = {
+            "stage": STAGE,
+            "source": {"kind": "photos", "path": str(photos), "files": len(files),
+                       "unsupported": unsupported},
+            "settings": dict(settings),
+            "summary": {"kept": kept, "size": list(size), "seconds": round(time.perf_counter() - t0, 3)},
+            "frames": entries,
+        }
+    write_json(report_path, report)
+    print(f"[{STAGE}] {kept} photos -> {out_dir}")
+    return report
+
+
+def extract_frames(source: str | Path, out_dir: str | Path, report_path: str | Path, settings: dict,
+                   progress: bool = True) -> dict:
+    """A video file or a photo folder -> frames in ``out_dir`` + report (dispatches on the source)."""
+    source = Path(source)
+    if source.is_dir():
+        return extract_photo_frames(source, out_dir, report_path, settings, progress)
+    return extract_video_frames(source, out_dir, report_path, settings, progress)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from pipeline.cli import add_config_arguments
+
+    src = parser.add_mutually_exclusive_group(required=True)
+    src.add_argument("--video", help="video file (.mp4/.mov/.m4v)")
+    src.add_argument("--photos", help="folder of photos")
+    src.add_argument("--source", help="either: a folder means photos, a file a video")
+    parser.add_argument("--out", required=True, help="folder for the frames, e.g. data/<scene>/images")
+    parser.add_argument("--report", required=True, help="frames.json to write, e.g. data/<scene>/frames.json")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_config_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> None:
+    from pipeline.cli import settings_from_args
+
+    settings = settings_from_args(args)["frames"]
+    progress = not args.no_progress
+    if args.video:
+        extract_video_frames(args.video, args.out, args.report, settings, progress)
+    elif args.photos:
+        extract_photo_frames(args.photos, args.out, args.report, settings, progress)
+    else:
+        extract_frames(args.source, args.out, args.report, settings, progress)

@@ -1,0 +1,108 @@
+"""Helpers for the capture tests: synthetic captures with ground truth, and pose comparisons.
+
+Everything is generated in code (pipeline.synthetic); nothing is downloaded.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline import config, synthetic
+from pipeline.cameras import c2w_opengl_to_opencv, project
+from pipeline.transforms import rotation_angle_deg, umeyama
+
+
+def default_settings() -> dict:
+    return config.resolve()
+
+
+def write_orbit_video(path: Path, count: int, width: int, height: int, fps: float = 24.0, **orbit) -> dict:
+    """An H.264 video of the synthetic orbit; returns its ground truth."""
+    truth, views = synthetic.render_orbit(count, width, height, **orbit)
+    synthetic.write_video(views, path, width, height, fps=fps)
+    truth["fps"] = fps
+    return truth
+
+
+def write_orbit_photos(folder: Path, count: int, width: int, height: int, prefix: str = "IMG_",
+                       **orbit) -> dict:
+    """The orbit's views as JPEG 'photos' named ``<prefix><i>.jpg``; returns the ground truth."""
+    folder.mkdir(parents=True, exist_ok=True)
+    truth, views = synthetic.render_orbit(count, width, height, **orbit)
+    for i, view in enumerate(views):
+        cv2.imwrite(str(folder / f"{prefix}{i:03d}.jpg"), view[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
+    return truth
+
+
+def known_reconstruction(c2ws: np.ndarray, K: np.ndarray, width: int, height: int, points: np.ndarray,
+                         names: list[str]):
+    """A pycolmap Reconstruction with exactly these cameras (OpenGL c2w), PINHOLE K and points."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction()
+    cam = pycolmap.Camera.create_from_model_name(1, "PINHOLE", float(K[0, 0]), width, height)
+    cam.params = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
+    rec.add_camera_with_trivial_rig(cam)
+    for i, (c2w, name) in enumerate(zip(c2ws, names)):
+        w2c = np.linalg.inv(c2w_opengl_to_opencv(c2w))[:3]
+        uv = cam.img_from_cam(points @ w2c[:, :3].T + w2c[:, 3])
+        image = pycolmap.Image(name=name, keypoints=uv, camera_id=1, image_id=i + 1)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(w2c))
+    for j, p in enumerate(points):
+        track = pycolmap.Track()
+        for i in range(len(c2ws)):
+            track.add_element(i + 1, j)
+        rec.add_point3D(p, track)
+    return rec
+
+
+def frame_truth(dataset_dir: Path, frames_json: Path, truth: dict, split_names=("train", "test")):
+    """Pairs (transforms frame, ground-truth c2w) for every frame of the given splits."""
+    report = json.loads(frames_json.read_text())
+    source = {f["file"]: f["index"] for f in report["frames"] if f.get("kept")}
+    pairs = []
+    for split in split_names:
+        meta = json.loads((dataset_dir / f"transforms_{split}.json").read_text())
+        for fr in meta["frames"]:
+            index = source[Path(fr["file_path"]).name]
+            pairs.append((np.array(fr["transform_matrix"]), np.array(truth["frames"][index]["transform_matrix"])))
+    return meta, pairs
+
+
+def pose_accuracy(dataset_dir: Path, frames_json: Path, truth: dict, frame_scale: float) -> dict:
+    """Recovered (normalised) cameras against the ground truth after a Sim(3) alignment.
+
+    ``frame_scale``: written frame size / video size (the truth's K is at video size).
+    Returns errors and the aligned cameras, with 3D test points and their projections.
+    """
+    meta, pairs = frame_truth(dataset_dir, frames_json, truth)
+    est = np.stack([p[0] for p in pairs])
+    gt = np.stack([p[1] for p in pairs])
+    s, R, t = umeyama(est[:, :3, 3], gt[:, :3, 3])
+    aligned = est.copy()
+    aligned[:, :3, :3] = np.einsum("ij,njk->nik", R, est[:, :3, :3])
+    aligned[:, :3, 3] = s * est[:, :3, 3] @ R.T + t
+    rot_err = np.array([rotation_angle_deg(a[:3, :3], g[:3, :3]) for a, g in zip(aligned, gt)])
+    centre_err = np.linalg.norm(aligned[:, :3, 3] - gt[:, :3, 3], axis=1)
+    f_true = truth["fl_x"] * frame_scale
+    f_est = 0.5 * (meta["fl_x"] + meta["fl_y"])
+
+    K_true = np.array(truth["K"]) * np.array([[frame_scale], [frame_scale], [1.0]])
+    K_est = np.array([[meta["fl_x"], 0, meta["cx"]], [0, meta["fl_y"], meta["cy"]], [0, 0, 1.0]])
+    rng = np.random.default_rng(0)
+    points = rng.uniform([-1.0, -1.0, 0.0], [1.0, 1.0, 1.0], (200, 3))  # inside the still life
+    pixel_err = np.concatenate([np.linalg.norm(project(points, g, K_true) - project(points, a, K_est), axis=1)
+                                for a, g in zip(aligned, gt)])
+    radius = truth["orbit"]["radius"]
+    return {
+        "n": len(pairs),
+        "median_rotation_deg": float(np.median(rot_err)), "max_rotation_deg": float(rot_err.max()),
+        "median_centre_err_rel": float(np.median(centre_err) / radius),
+        "max_centre_err_rel": float(centre_err.max() / radius),
+        "focal_err_rel": float(abs(f_est - f_true) / f_true),
+        "median_pixel_err": float(np.median(pixel_err)), "p95_pixel_err": float(np.percentile(pixel_err, 95)),
+    }

@@ -1,0 +1,94 @@
+"""The synthetic capture generator: cameras, rendering, video and the demo_video stage."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline import synthetic
+from pipeline.cameras import project
+
+
+def test_orbit_cameras_look_at_the_target_from_the_requested_radius():
+    c2ws = synthetic.orbit_cameras(12, radius=4.0, elevation_deg=25.0, wobble_deg=5.0)
+    K = synthetic.intrinsics_for(64, 48, 50.0)
+    centres = c2ws[:, :3, 3]
+    np.testing.assert_allclose(np.linalg.norm(centres - synthetic.LOOK_AT, axis=1), 4.0)
+    for c2w in c2ws:
+        np.testing.assert_allclose(c2w[:3, :3].T @ c2w[:3, :3], np.eye(3), atol=1e-12)
+        assert np.linalg.det(c2w[:3, :3]) == pytest.approx(1.0)
+        # The look-at point lands on the principal point; world up looks up in the image.
+        np.testing.assert_allclose(project(synthetic.LOOK_AT[None], c2w, K)[0], [32.0, 24.0], atol=1e-9)
+        above = project((synthetic.LOOK_AT + [0, 0, 0.5])[None], c2w, K)[0]
+        assert above[1] < 24.0
+    elevations = np.degrees(np.arcsin((centres[:, 2] - synthetic.LOOK_AT[2]) / 4.0))
+    assert elevations.min() >= 20.0 - 1e-9 and elevations.max() <= 30.0 + 1e-9   # 25 ± 5 (wobble)
+    assert elevations.max() - elevations.min() > 8.0
+
+
+def test_render_is_deterministic_textured_and_white_beyond_the_disc():
+    c2w = synthetic.orbit_cameras(1)[0]
+    K = synthetic.intrinsics_for(160, 90, 50.0)
+    a = synthetic.render_view(c2w, K, 160, 90)
+    b = synthetic.render_view(c2w, K, 160, 90)
+    assert a.shape == (90, 160, 3) and a.dtype == np.uint8
+    assert np.array_equal(a, b)
+    assert (a[0] == 255).all()                       # the top row sees past the disc: white
+    centre = a[30:60, 50:110]
+    assert centre.std() > 30                         # the still life is textured ...
+    keypoints = cv2.SIFT_create().detect(cv2.cvtColor(a, cv2.COLOR_RGB2GRAY), None)
+    assert len(keypoints) > 100                      # ... enough for SIFT even at 160 px
+    other = synthetic.render_view(c2w, K, 160, 90, seed=1)
+    assert np.abs(other.astype(int) - a).mean() > 20  # another seed, another texture
+
+
+def test_rendered_pixel_shows_the_surface_point_it_projects_from():
+    # The renderer and pipeline.cameras.project must agree on the conventions: unproject a
+    # pixel centre independently, hit the disc, project the hit back and compare colours.
+    c2w = synthetic.orbit_cameras(8)[3]
+    K = synthetic.intrinsics_for(320, 180, 50.0)
+    img = synthetic.render_view(c2w, K, 320, 180)
+    shade = synthetic.AMBIENT + (1 - synthetic.AMBIENT) * synthetic.LIGHT_DIR[2]  # disc normal +z
+    for i, j in [(20, 175), (300, 170)]:  # bottom corners: the disc near the camera, unoccluded
+        ray_gl = np.array([(i + 0.5 - K[0, 2]) / K[0, 0], -(j + 0.5 - K[1, 2]) / K[1, 1], -1.0])
+        d = c2w[:3, :3] @ ray_gl
+        p = c2w[:3, 3] + (-c2w[2, 3] / d[2]) * d               # on the plane z = 0
+        np.testing.assert_allclose(project(p[None], c2w, K)[0], [i + 0.5, j + 0.5], atol=1e-6)
+        expected = synthetic.albedo(p[None], np.array([0]), 0)[0] * shade * 255
+        assert np.abs(img[j, i].astype(float) - expected).max() <= 1.0
+
+
+def test_write_video_round_trips_through_opencv(tmp_path):
+    truth, views = synthetic.render_orbit(6, 96, 64)
+    n = synthetic.write_video(views, tmp_path / "v.mp4", 96, 64, fps=12)
+    cap = cv2.VideoCapture(str(tmp_path / "v.mp4"))
+    frames = []
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        frames.append(frame)
+    assert n == 6 and len(frames) == 6 and frames[0].shape == (64, 96, 3)
+    assert cap.get(cv2.CAP_PROP_FPS) == pytest.approx(12)
+    assert len(truth["frames"]) == 6 and truth["w"] == 96 and truth["fl_x"] == pytest.approx(truth["K"][0][0])
+    with pytest.raises(Exception, match="even"):
+        synthetic.write_video(iter([]), tmp_path / "odd.mp4", 95, 64)
+
+
+def test_demo_video_stage_writes_video_and_ground_truth(tmp_path, subprocess_env):
+    out = tmp_path / "demo" / "video.mp4"
+    cmd = [sys.executable, "-m", "pipeline", "demo_video", "--out", str(out),
+           "--set", "demo.frames=5", "--set", "demo.width=64", "--set", "demo.height=48", "--set", "demo.fps=10"]
+    done = subprocess.run(cmd, env=subprocess_env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    truth = json.loads((tmp_path / "demo" / "ground_truth.json").read_text())
+    assert len(truth["frames"]) == 5 and truth["fps"] == 10 and truth["w"] == 64
+    assert truth["frames"][2]["time_s"] == pytest.approx(0.2)
+    cap = cv2.VideoCapture(str(out))
+    assert cap.isOpened() and int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 5
+    assert sorted(p.name for p in out.parent.iterdir()) == ["ground_truth.json", "video.mp4"]  # no temporaries
