@@ -59,6 +59,63 @@ $defs:
           video_frames: {type: integer, minimum: 0, maximum: 10000}
           video_fps: {$ref: "#/$defs/positive_int"}
           video_elevation_deg: {type: number, minimum: -90, maximum: 90}
+      frames:
+        type: object
+        additionalProperties: false
+        properties:
+          target: {type: integer, minimum: 2, maximum: 100000}
+          max_side: {type: integer, minimum: 32, maximum: 16384}
+          blur_ratio: {type: number, minimum: 0, maximum: 1}
+          blur_neighbours: {type: integer, minimum: 1, maximum: 100}
+          min_frames: {type: integer, minimum: 2}
+      sfm:
+        type: object
+        additionalProperties: false
+        properties:
+          camera_model: {type: string, enum: [SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV, FULL_OPENCV]}
+          matcher: {type: string, enum: [auto, sequential, exhaustive]}
+          sequential_overlap: {type: integer, minimum: 1, maximum: 1000}
+          quadratic_overlap: {type: boolean}
+          loop_detection: {type: boolean}
+          vocab_tree_path:
+            oneOf:
+              - {type: "null"}
+              - {type: string, minLength: 1}
+          mapper: {type: string, enum: [incremental, global]}
+          max_num_features: {type: integer, minimum: 64, maximum: 65536}
+          first_octave: {type: integer, minimum: -1, maximum: 4}
+          min_registered_ratio: {type: number, exclusiveMinimum: 0, maximum: 1}
+          seed: {type: integer, minimum: 0}
+          verbose: {type: boolean}
+      transforms:
+        type: object
+        additionalProperties: false
+        properties:
+          test_every: {type: integer, minimum: 2}
+          center: {type: string, enum: [focus, poses]}
+          radius: {$ref: "#/$defs/positive_number"}
+          depth_percentiles: &percentile_pair
+            type: array
+            minItems: 2
+            maxItems: 2
+            items: {type: number, minimum: 0, maximum: 100}
+          depth_padding: {type: number, minimum: 0, exclusiveMaximum: 1}
+          aabb_percentiles: *percentile_pair
+          aabb_padding: {type: number, minimum: 0, maximum: 10}
+      demo:
+        type: object
+        additionalProperties: false
+        properties:
+          frames: {type: integer, minimum: 2, maximum: 100000}
+          width: {type: integer, minimum: 16, maximum: 8192, multipleOf: 2}
+          height: {type: integer, minimum: 16, maximum: 8192, multipleOf: 2}
+          fps: {$ref: "#/$defs/positive_number"}
+          fov_x_deg: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 180}
+          radius: {type: number, minimum: 2.5, maximum: 100}
+          elevation_deg: {type: number, minimum: 5, maximum: 85}
+          wobble_deg: {type: number, minimum: 0, maximum: 30}
+          crf: {type: integer, minimum: 0, maximum: 51}
+          seed: {type: integer, minimum: 0}
       scenes:
         type: object
         propertyNames: {pattern: "^[A-Za-z0-9_-]+$"}
