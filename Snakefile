@@ -17,11 +17,14 @@ validate(config, os.path.join(workflow.basedir, "workflow", "schemas", "config.s
 
 # Scene names are plain words; the folder names results/ uses for itself are not scenes.
 wildcard_constraints:
-    scene=r"(?!(?:train|logs|benchmarks|ablation|image2d)$)[A-Za-z0-9_-]+",
+    scene=r"(?!(?:train|logs|benchmarks|ablation|image2d|runs)$)[A-Za-z0-9_-]+",
+    name=r"(?!runs$)[A-Za-z0-9_-]+",
+    variant=r"[A-Za-z0-9_-]+",
 
 include: "workflow/rules/common.smk"
 include: "workflow/rules/lego.smk"
 include: "workflow/rules/nerf.smk"
+include: "workflow/rules/experiments.smk"
 
 
 rule all:

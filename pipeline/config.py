@@ -141,3 +141,17 @@ def resolve(config_file: str | None = None, config_json: str | None = None,
         config = deep_merge(config, parse_override(item))
     validate(config)
     return scene_config(config, scene) if scene else scene_config(config, "")
+
+
+def variant_settings(settings: dict, variant: str) -> dict:
+    """Settings of one NeRF ablation variant: the scene's settings, the ablation's shared budget
+    (time, resolution, views) and then the variant's own overrides."""
+    ablation = settings["ablation"]
+    if variant not in ablation["variants"]:
+        raise PipelineError("config", f"no ablation variant {variant!r} (ablation.variants has "
+                                      f"{', '.join(ablation['variants'])})")
+    shared = {"downscale": ablation["downscale"],
+              # the budget ends training; iterations only has to be out of reach
+              "train": {"time_budget_s": ablation["time_budget_s"], "iterations": 10_000_000},
+              "evaluate": {"every": ablation["evaluate_every"], "video_frames": 0}}
+    return deep_merge(deep_merge(settings, shared), ablation["variants"][variant])

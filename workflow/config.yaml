@@ -13,7 +13,7 @@ resolution: 400          # side of the prepared Lego images (800 = official; 400
 # --- shared by training and evaluation --------------------------------------------------
 seed: 0
 device: auto             # auto (CUDA when present) | cpu | cuda
-model: nerf              # nerf: the classic MLP of the seed
+model: nerf              # nerf: the classic MLP of the seed | tensorf: the fast grid model
 downscale: 4             # load images at 1/downscale of their stored size (train and evaluate)
 background: white        # white: composite RGBA onto white and render onto white | black
 near: 2.0                # ray range when the dataset JSON carries no near/far (Blender scenes: 2, 6)
@@ -36,6 +36,39 @@ nerf:
   skip: 4                # re-concatenate the encoded input after this many layers
   pe_freqs: 10           # L of the positional encoding of positions
   include_input: true    # concatenate x to its encoding
+  view_dependence: false # colour branch also takes the encoded viewing direction
+  dir_freqs: 4           # L of the direction encoding (with view_dependence)
+  fine_samples: 0        # > 0: hierarchical sampling, a fine network at this many extra samples
+  activation: relu       # relu (with positional encoding) | siren | garf (use with pe_freqs: 0)
+  siren_w0: 30.0         # SIREN's frequency factor omega_0
+  garf_sigma: 0.1        # GARF's Gaussian width
+
+# The fast model (model: tensorf): TensoRF vector-matrix grids + occupancy mask + a small MLP
+# (pipeline/models/tensorf.py). Samples per ray follow from step_ratio and the grid, not from
+# train.samples / evaluate.samples. Steps below count iterations from 1.
+tensorf:
+  init_voxels: 2097152   # grid points at the start (128^3), spread over the scene box by its aspect
+  final_voxels: 8000000  # ... grown log-evenly to this (200^3) at the upsample_steps
+  upsample_steps: [300, 600, 900, 1200]  # iterations after which the grids are resampled finer
+  mask_steps: [200, 1000]  # iterations after which the occupancy mask is rebuilt (the first also shrinks the box)
+  shrink: true           # at the first mask update, crop box and grids to the occupied region
+  density_rank: 16       # components per plane/line pair of the density grid
+  app_rank: 48           # components per plane/line pair of the appearance grid
+  app_dim: 27            # appearance features after the linear basis (input of the MLP)
+  feat_pe: 2             # positional-encoding octaves of the appearance features
+  view_pe: 2             # positional-encoding octaves of the view direction
+  mlp_width: 128         # width of the two hidden layers of the colour MLP
+  density_shift: -10.0   # sigma = softplus(feature + shift) * scale: starts nearly empty ...
+  density_scale: 25.0    # ... and reaches opaque within a few voxels once features grow
+  step_ratio: 0.5        # sample spacing in voxel sides of the current grid
+  early_stop: 1.0e-3     # stop a ray once its transmittance is below this
+  weight_threshold: 1.0e-4  # colour only samples whose compositing weight exceeds this
+  mask_threshold: 1.0e-4 # a grid point is occupied if its alpha over one step exceeds this (then dilated by 1)
+  grid_lr: 0.02          # Adam rate of the grids at step 0 (decays like train.lr -> train.lr_final)
+  network_lr: 1.0e-3     # Adam rate of the basis and MLP at step 0 (same decay)
+  l1_weight: 8.0e-5      # L1 sparsity weight on the density factors before the first mask ...
+  l1_weight_masked: 4.0e-5  # ... and after it
+  march_block: 128       # samples per ray marched at once in the gradient-free pass (memory vs. early stop)
 
 evaluate:
   every: 8               # evaluate every k-th test view (1: all 200 Lego views)
@@ -92,5 +125,43 @@ demo:
   wobble_deg: 5.0        # ... varying by this much, twice per orbit, like a hand-held capture
   crf: 18                # libx264 constant quality (lower: better, larger)
   seed: 0                # texture seed
+
+# --- the seed's experiments ---------------------------------------------------------------
+# 2D image fitting: `snakemake results/image2d/<name>` fits every variant to the image
+# data/image2d/<name>.png|jpg, or to scikit-image's sample image <name> (astronaut, coffee, ...).
+image2d:
+  size: 256              # the target is centre-cropped square and resized to size × size
+  iterations: 10000
+  batch: 4096            # random pixels per step (the score is always on the whole image)
+  log_every: 250
+  defaults:              # every variant starts from these (the seed's baseline model) ...
+    pe_freqs: 6          # L of the positional encoding (0: raw coordinates)
+    include_input: true
+    hidden: 1            # hidden layers between the input and the output layer
+    width: 256
+    activation: relu     # relu | siren | garf
+    siren_w0: 30.0
+    garf_sigma: 0.1
+    lr: 1.0e-3           # Adam, decayed exponentially to lr_final
+    lr_final: 1.0e-3
+  variants:              # ... and override what they change
+    baseline: {}
+    no_encoding: {pe_freqs: 0}
+    improved: {pe_freqs: 10, hidden: 3, width: 256, lr: 2.0e-3, lr_final: 1.0e-4}
+    siren: {pe_freqs: 0, activation: siren, hidden: 3, lr: 1.0e-4, lr_final: 1.0e-5}
+    garf: {pe_freqs: 0, activation: garf, hidden: 3, lr: 1.0e-3, lr_final: 1.0e-4}
+
+# NeRF ablation: `snakemake results/ablation/<scene>` trains each variant (settings merged
+# over the scene's) for the same wall-clock budget at a reduced resolution, then tabulates.
+ablation:
+  time_budget_s: 180     # training seconds per variant
+  downscale: 8           # Lego 400 -> 50×50
+  evaluate_every: 8      # every 8th test view
+  variants:
+    baseline: {model: nerf}
+    view_dependence: {model: nerf, nerf: {view_dependence: true}}
+    hierarchical: {model: nerf, train: {samples: 32}, evaluate: {samples: 32}, nerf: {fine_samples: 64}}
+    siren: {model: nerf, nerf: {activation: siren, pe_freqs: 0}, train: {lr: 2.0e-4, lr_final: 2.0e-5}}
+    garf: {model: nerf, nerf: {activation: garf, pe_freqs: 0}}
 
 scenes: {}

@@ -6,6 +6,19 @@ type: object
 $defs:
   positive_int: {type: integer, minimum: 1}
   positive_number: {type: number, exclusiveMinimum: 0}
+  image2d_variant:
+    type: object
+    additionalProperties: false
+    properties:
+      pe_freqs: {type: integer, minimum: 0, maximum: 32}
+      include_input: {type: boolean}
+      hidden: {type: integer, minimum: 0, maximum: 32}
+      width: {type: integer, minimum: 1, maximum: 4096}
+      activation: {type: string, enum: [relu, siren, garf]}
+      siren_w0: {$ref: "#/$defs/positive_number"}
+      garf_sigma: {$ref: "#/$defs/positive_number"}
+      lr: {$ref: "#/$defs/positive_number"}
+      lr_final: {$ref: "#/$defs/positive_number"}
   settings:
     # Everything a scene may override; `scenes` entries are checked against this too.
     type: object
@@ -19,7 +32,7 @@ $defs:
       resolution: {type: integer, minimum: 8, maximum: 4096}
       seed: {type: integer, minimum: 0}
       device: {type: string, enum: [auto, cpu, cuda]}
-      model: {type: string, enum: [nerf]}
+      model: {type: string, enum: [nerf, tensorf]}
       downscale: {type: integer, minimum: 1, maximum: 64}
       background: {type: string, enum: [white, black]}
       near: {type: number, minimum: 0}
@@ -48,6 +61,38 @@ $defs:
           skip: {type: integer, minimum: 0}
           pe_freqs: {type: integer, minimum: 0, maximum: 32}
           include_input: {type: boolean}
+          view_dependence: {type: boolean}
+          dir_freqs: {type: integer, minimum: 0, maximum: 16}
+          fine_samples: {type: integer, minimum: 0, maximum: 4096}
+          activation: {type: string, enum: [relu, siren, garf]}
+          siren_w0: {$ref: "#/$defs/positive_number"}
+          garf_sigma: {$ref: "#/$defs/positive_number"}
+      tensorf:
+        type: object
+        additionalProperties: false
+        properties:
+          init_voxels: {type: integer, minimum: 8, maximum: 1000000000}
+          final_voxels: {type: integer, minimum: 8, maximum: 1000000000}
+          upsample_steps: {type: array, items: {$ref: "#/$defs/positive_int"}, uniqueItems: true}
+          mask_steps: {type: array, items: {$ref: "#/$defs/positive_int"}, uniqueItems: true}
+          shrink: {type: boolean}
+          density_rank: {type: integer, minimum: 1, maximum: 512}
+          app_rank: {type: integer, minimum: 1, maximum: 512}
+          app_dim: {type: integer, minimum: 1, maximum: 512}
+          feat_pe: {type: integer, minimum: 0, maximum: 16}
+          view_pe: {type: integer, minimum: 0, maximum: 16}
+          mlp_width: {type: integer, minimum: 1, maximum: 4096}
+          density_shift: {type: number, minimum: -100, maximum: 100}
+          density_scale: {$ref: "#/$defs/positive_number"}
+          step_ratio: {type: number, exclusiveMinimum: 0, maximum: 10}
+          early_stop: {type: number, minimum: 0, exclusiveMaximum: 1}
+          weight_threshold: {type: number, minimum: 0, exclusiveMaximum: 1}
+          mask_threshold: {type: number, minimum: 0, exclusiveMaximum: 1}
+          grid_lr: {$ref: "#/$defs/positive_number"}
+          network_lr: {$ref: "#/$defs/positive_number"}
+          l1_weight: {type: number, minimum: 0}
+          l1_weight_masked: {type: number, minimum: 0}
+          march_block: {type: integer, minimum: 1, maximum: 65536}
       evaluate:
         type: object
         additionalProperties: false
@@ -116,6 +161,36 @@ $defs:
           wobble_deg: {type: number, minimum: 0, maximum: 30}
           crf: {type: integer, minimum: 0, maximum: 51}
           seed: {type: integer, minimum: 0}
+      image2d:
+        type: object
+        additionalProperties: false
+        properties:
+          size: {type: integer, minimum: 8, maximum: 4096}
+          iterations: {type: integer, minimum: 1}
+          batch: {$ref: "#/$defs/positive_int"}
+          log_every: {$ref: "#/$defs/positive_int"}
+          defaults: {$ref: "#/$defs/image2d_variant"}
+          variants:
+            type: object
+            minProperties: 1
+            propertyNames: {pattern: "^[A-Za-z0-9_-]+$"}
+            additionalProperties: {$ref: "#/$defs/image2d_variant"}
+      ablation:
+        type: object
+        additionalProperties: false
+        properties:
+          time_budget_s: {$ref: "#/$defs/positive_number"}
+          downscale: {type: integer, minimum: 1, maximum: 64}
+          evaluate_every: {$ref: "#/$defs/positive_int"}
+          variants:
+            type: object
+            minProperties: 1
+            propertyNames: {pattern: "^[A-Za-z0-9_-]+$"}
+            # a variant is a partial set of the same settings, merged over the scene's
+            additionalProperties:
+              $ref: "#/$defs/settings"
+              not:
+                anyOf: [{required: [scenes]}, {required: [ablation]}]
       scenes:
         type: object
         propertyNames: {pattern: "^[A-Za-z0-9_-]+$"}

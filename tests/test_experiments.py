@@ -1,0 +1,95 @@
+"""The seed's experiments: 2D fits (spectral bias, SIREN, GARF) and the ablation report."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from pipeline import PipelineError
+from pipeline.config import resolve, variant_settings
+from pipeline.evaluate import evaluate
+from pipeline.experiments import ablation_report, image2d_report
+from pipeline.image2d import fit_image, load_target
+from pipeline.train import train
+from tests.conftest import REPO, TINY
+
+SMALL_2D = ["image2d.size=32", "image2d.iterations=300", "image2d.batch=512", "image2d.log_every=100",
+            "image2d.defaults.width=64"] + [f"image2d.variants.{v}.width=64" for v in ("improved", "siren", "garf")]
+
+
+def test_positional_encoding_beats_spectral_bias_and_all_variants_report(tmp_path):
+    settings = resolve(overrides=SMALL_2D)
+    runs = []
+    for variant in settings["image2d"]["variants"]:
+        fit_image("skimage:astronaut", tmp_path / variant, settings, variant, progress=False)
+        runs.append(tmp_path / variant)
+    psnr = {p.name: json.loads((p / "metrics.json").read_text())["psnr"] for p in runs}
+    # The same MLP on raw coordinates learns only the low frequencies (spectral bias).
+    assert psnr["baseline"] > psnr["no_encoding"] + 1.0, psnr
+    assert psnr["improved"] > psnr["no_encoding"] + 1.0, psnr
+    summary = image2d_report(runs, tmp_path / "report")
+    assert set(summary["variants"]) == set(psnr)
+    table = (tmp_path / "report" / "table.md").read_text()
+    for variant, value in psnr.items():
+        assert re.search(rf"\| {variant} \| {value:.2f} \|", table)
+    for name in ("psnr.png", "reconstructions.png", "target.png", "table.csv", "metrics.json"):
+        assert (tmp_path / "report" / name).stat().st_size > 0
+
+
+def test_target_images_load_from_files_and_scikit_image(tmp_path):
+    import imageio.v3 as iio
+    import numpy as np
+    iio.imwrite(tmp_path / "a.png", np.full((40, 60, 3), 200, np.uint8))
+    img = load_target(str(tmp_path / "a.png"), 32)
+    assert img.shape == (32, 32, 3) and abs(img.mean() - 200 / 255) < 1e-3
+    assert load_target("skimage:astronaut", 256).shape == (256, 256, 3)
+    with pytest.raises(PipelineError, match="no sample image"):
+        load_target("skimage:nope", 32)
+    with pytest.raises(PipelineError, match="does not exist"):
+        load_target(str(tmp_path / "missing.png"), 32)
+    with pytest.raises(PipelineError, match="smaller than"):
+        load_target(str(tmp_path / "a.png"), 64)
+
+
+def test_ablation_variants_share_the_budget_and_report(synthetic_dataset, tmp_path):
+    base = resolve(overrides=TINY + ["ablation.time_budget_s=2", "ablation.downscale=1", "ablation.evaluate_every=1"])
+    runs = []
+    for variant in ("baseline", "view_dependence"):
+        settings = variant_settings(base, variant)
+        assert settings["train"]["time_budget_s"] == 2 and settings["evaluate"]["video_frames"] == 0
+        train(synthetic_dataset, tmp_path / variant, settings, progress=False)
+        evaluate(tmp_path / variant / "model.pt", synthetic_dataset, tmp_path / variant / "eval", settings,
+                 progress=False)
+        runs.append((variant, tmp_path / variant, tmp_path / variant / "eval"))
+    assert variant_settings(base, "view_dependence")["nerf"]["view_dependence"] is True
+    summary = ablation_report(runs, tmp_path / "report")
+    assert set(summary) == {"baseline", "view_dependence"}
+    assert all(2.0 <= s["train_seconds"] < 4.0 for s in summary.values())  # the budget stopped both
+    for name in ("table.md", "table.csv", "psnr_vs_time.png", "renders.png"):
+        assert (tmp_path / "report" / name).stat().st_size > 0
+    with pytest.raises(PipelineError, match="no ablation variant"):
+        variant_settings(base, "nope")
+
+
+@pytest.mark.slow
+def test_experiment_targets_plan_every_variant(subprocess_env, tmp_path):
+    proc = subprocess.run(["snakemake", "-s", str(REPO / "Snakefile"), "-d", str(tmp_path), "-n",
+                           "results/image2d/astronaut", "results/ablation/lego",
+                           "--config", f"lego_source={tmp_path}"],
+                          env=subprocess_env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    jobs, rule = [], None
+    for line in (proc.stdout + proc.stderr).splitlines():  # each job: "rule X:" ... "wildcards: ..."
+        if m := re.match(r"^(?:local)?rule (\w+):", line):
+            rule = m[1]
+        elif (m := re.match(r"^\s+wildcards: (.*)", line)) and rule:
+            jobs.append((rule, m[1]))
+    fits = {w for rule, w in jobs if rule == "fit_image"}
+    trains = {w for rule, w in jobs if rule == "ablation_train"}
+    settings = resolve()
+    assert len(fits) == len(settings["image2d"]["variants"])
+    assert len(trains) == len(settings["ablation"]["variants"])

@@ -1,0 +1,126 @@
+# The seed's experiments: 2D image fits and the NeRF ablation, each a target with a table.
+#   snakemake -c2 results/image2d/astronaut      (or any data/image2d/<name>.png|jpg)
+#   snakemake -c2 results/ablation/lego
+from pathlib import Path
+
+from pipeline.config import variant_settings
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
+
+
+def image2d_files(wildcards):
+    """A user's image data/image2d/<name>.*, or nothing for a scikit-image sample."""
+    return [str(p) for p in (Path("data/image2d") / f"{wildcards.name}{s}" for s in IMAGE_SUFFIXES)
+            if p.exists()][:1]
+
+
+def image2d_source(wildcards):
+    files = image2d_files(wildcards)
+    return files[0] if files else f"skimage:{wildcards.name}"
+
+
+def image2d_json(variant):
+    """Only what this variant's fit reads, so editing one variant reruns only that one."""
+    cfg = dict(config["image2d"])
+    cfg["variants"] = {variant: cfg["variants"][variant]}
+    return json.dumps({"seed": config["seed"], "image2d": cfg}, sort_keys=True)
+
+
+rule fit_image:
+    input:
+        image2d_files,
+    output:
+        "results/image2d/runs/{name}/{variant}/metrics.json",
+        "results/image2d/runs/{name}/{variant}/reconstruction.png",
+        "results/image2d/runs/{name}/{variant}/log.csv",
+    params:
+        source=image2d_source,
+        settings=lambda w: image2d_json(w.variant),
+    log:
+        "results/logs/image2d/{name}/{variant}.log",
+    benchmark:
+        "results/benchmarks/image2d/{name}/{variant}.tsv"
+    threads: 2
+    resources:
+        mem_mb=2000,
+        runtime=30,
+    shell:
+        "python -m pipeline fit_image --image {params.source:q} --variant {wildcards.variant:q}"
+        " --out results/image2d/runs/{wildcards.name}/{wildcards.variant}"
+        " --config-json {params.settings:q} 2>&1 | tee {log:q}"
+
+
+rule image2d_report:
+    input:
+        lambda w: expand("results/image2d/runs/{name}/{variant}/metrics.json", name=w.name,
+                         variant=config["image2d"]["variants"]),
+    output:
+        directory("results/image2d/{name}"),
+    params:
+        runs=lambda w, input: [a for m in input for a in ("--run", str(Path(m).parent))],
+    log:
+        "results/logs/image2d/{name}/report.log",
+    shell:
+        "python -m pipeline report --kind image2d --out {output:q} {params.runs:q} 2>&1 | tee {log:q}"
+
+
+def ablation_json(scene, variant, keys):
+    settings = variant_settings(scene_config(config, scene), variant)
+    keys = list(keys) + [settings["model"]]
+    return json.dumps({key: settings[key] for key in keys}, sort_keys=True)
+
+
+rule ablation_train:
+    input:
+        "data/{scene}/transforms_train.json",
+    output:
+        model="results/ablation/runs/{scene}/{variant}/model.pt",
+        log="results/ablation/runs/{scene}/{variant}/train_log.csv",
+    params:
+        settings=lambda w: ablation_json(w.scene, w.variant, TRAIN_KEYS),
+    log:
+        "results/logs/ablation/{scene}/{variant}/train.log",
+    benchmark:
+        "results/benchmarks/ablation/{scene}/{variant}/train.tsv"
+    threads: 2
+    resources:
+        mem_mb=4000,
+        runtime=60,
+    shell:
+        "python -m pipeline train --data data/{wildcards.scene}"
+        " --out results/ablation/runs/{wildcards.scene}/{wildcards.variant}"
+        " --config-json {params.settings:q} 2>&1 | tee {log:q}"
+
+
+rule ablation_evaluate:
+    input:
+        model="results/ablation/runs/{scene}/{variant}/model.pt",
+        test="data/{scene}/transforms_test.json",
+    output:
+        directory("results/ablation/runs/{scene}/{variant}/eval"),
+    params:
+        settings=lambda w: ablation_json(w.scene, w.variant, EVALUATE_KEYS),
+    log:
+        "results/logs/ablation/{scene}/{variant}/evaluate.log",
+    threads: 2
+    resources:
+        mem_mb=4000,
+        runtime=30,
+    shell:
+        "python -m pipeline evaluate --model {input.model:q} --data data/{wildcards.scene}"
+        " --out {output:q} --config-json {params.settings:q} 2>&1 | tee {log:q}"
+
+
+rule ablation_report:
+    input:
+        lambda w: expand("results/ablation/runs/{scene}/{variant}/eval", scene=w.scene,
+                         variant=scene_config(config, w.scene)["ablation"]["variants"]),
+    output:
+        directory("results/ablation/{scene}"),
+    params:
+        runs=lambda w, input: [a for e in input for a in
+                               ("--run", f"{Path(e).parent.name}={Path(e).parent},{e}")],
+    log:
+        "results/logs/ablation/{scene}/report.log",
+    shell:
+        "python -m pipeline report --kind ablation --out {output:q} {params.runs:q} 2>&1 | tee {log:q}"
