@@ -1,5 +1,6 @@
 # Phone video -> camera poses -> radiance field -> novel views.
-#   snakemake -c2 results/lego   (or results/<scene> for data/<scene>/video.mp4)
+#   snakemake -c2                 the synthetic demo video, end to end (results/demo)
+#   snakemake -c2 results/<scene> for data/<scene>/video.mp4 (or photos/), or results/lego
 # Rules live in workflow/rules/, every tunable in workflow/config.yaml, checked against
 # workflow/schemas/config.schema.yaml before any job runs. Each rule runs one
 # `python -m pipeline <stage>` command; the logic lives in the `pipeline` package.
@@ -23,11 +24,13 @@ wildcard_constraints:
 
 include: "workflow/rules/common.smk"
 include: "workflow/rules/lego.smk"
+include: "workflow/rules/capture.smk"
 include: "workflow/rules/nerf.smk"
 include: "workflow/rules/experiments.smk"
 
 
+# The embedded default: the synthetic demo video, through every stage.
 rule all:
     default_target: True
     input:
-        "results/lego",
+        "results/demo",
