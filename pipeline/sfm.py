@@ -27,9 +27,12 @@ output behind.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -241,26 +244,14 @@ def _pick_largest(models: dict) -> tuple[object | None, list[int]]:
     return models[best], sorted(sizes.values(), reverse=True)
 
 
-class _Phases:
-    """Times each phase and prints one progress line per phase."""
-
-    def __init__(self):
-        self.seconds: dict[str, float] = {}
-
-    def __call__(self, name: str):
-        phases = self
-
-        class _Timer:
-            def __enter__(self):
-                print(f"[{STAGE}] {name} ...", flush=True)
-                self.t0 = time.perf_counter()
-
-            def __exit__(self, *exc):
-                phases.seconds[name] = round(time.perf_counter() - self.t0, 3)
-                if exc[0] is None:
-                    print(f"[{STAGE}] {name}: {phases.seconds[name]:.1f} s", flush=True)
-
-        return _Timer()
+@contextlib.contextmanager
+def _phase(seconds: dict[str, float], name: str):
+    """Time one phase into ``seconds[name]``, with a progress line before and after."""
+    print(f"[{STAGE}] {name} ...", flush=True)
+    t0 = time.perf_counter()
+    yield
+    seconds[name] = round(time.perf_counter() - t0, 3)
+    print(f"[{STAGE}] {name}: {seconds[name]:.1f} s", flush=True)
 
 
 # ----------------------------------------------------------------------------- the stage
@@ -289,12 +280,12 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
     if not settings["verbose"]:
         pycolmap.logging.minloglevel = 2  # COLMAP's INFO/WARNING lines; errors still show
     pycolmap.set_random_seed(settings["seed"])
-    phases = _Phases()
+    seconds: dict[str, float] = {}
 
     with atomic_dir(out_dir) as tmp:
         db_path = tmp / "database.db"
 
-        with phases("features"):
+        with _phase(seconds, "features"):
             extraction = pycolmap.FeatureExtractionOptions()
             extraction.sift.max_num_features = settings["max_num_features"]
             extraction.sift.first_octave = settings["first_octave"]
@@ -308,7 +299,7 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
         matching = {"method": matcher}
         match_options = pycolmap.FeatureMatchingOptions()
         match_options.num_threads = threads
-        with phases(f"matching ({matcher})"):
+        with _phase(seconds, f"matching ({matcher})"):
             if matcher == "sequential":
                 pairing = pycolmap.SequentialPairingOptions(
                     overlap=settings["sequential_overlap"], quadratic_overlap=settings["quadratic_overlap"])
@@ -329,13 +320,14 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
 
         models_dir = tmp / "models"
         models_dir.mkdir()
-        with phases(f"mapping ({settings['mapper']})"):
+        with _phase(seconds, f"mapping ({settings['mapper']})"):
             if settings["mapper"] == "incremental":
                 options = pycolmap.IncrementalPipelineOptions()
                 options.random_seed = settings["seed"]
                 options.num_threads = threads
                 bar = tqdm(total=len(names), desc=f"{STAGE}: registered", unit="frame", disable=not progress)
                 models = pycolmap.incremental_mapping(db_path, images_dir, models_dir, options=options,
+                                                      initial_image_pair_callback=lambda: bar.update(2),
                                                       next_image_callback=lambda: bar.update(1))
                 bar.close()
             else:
@@ -364,7 +356,7 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
                        f"verified pairs {len(pair_inliers)}, median inliers per pair "
                        f"{np.median(pair_inliers) if pair_inliers else 0:.0f}, models {model_sizes})")
 
-        with phases("writing model"):
+        with _phase(seconds, "writing model"):
             sparse = tmp / "sparse" / "0"
             sparse.mkdir(parents=True)
             rec.write_binary(sparse)
@@ -372,7 +364,7 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
 
         camera = next(iter(rec.cameras.values()))
         pinhole = pinhole_intrinsics(camera)
-        with phases("undistortion"):
+        with _phase(seconds, "undistortion"):
             blank = 0.0
             with atomic_dir(undistorted_dir) as und:
                 if camera.model.name in PINHOLE_MODELS:
@@ -380,10 +372,18 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
                         shutil.copyfile(images_dir / name, und / name)
                 else:
                     map_x, map_y, blank = undistortion_maps(camera)
-                    for name in tqdm(sorted(registered), desc=f"{STAGE}: undistort", disable=not progress):
+
+                    def undistort(name: str) -> None:
                         image = cv2.imread(str(images_dir / name), cv2.IMREAD_UNCHANGED)
                         flat = cv2.remap(image, map_x, map_y, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
                         cv2.imwrite(str(und / name), flat, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+
+                    # OpenCV releases the GIL: threads overlap PNG decoding, remapping and encoding.
+                    workers = threads if threads > 0 else (os.cpu_count() or 1)
+                    with ThreadPoolExecutor(max_workers=workers) as pool:
+                        for _ in tqdm(pool.map(undistort, sorted(registered)), total=len(registered),
+                                      desc=f"{STAGE}: undistort", disable=not progress):
+                            pass
 
         per_image = []
         errors = {}
@@ -422,7 +422,7 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
                        "params": [float(p) for p in camera.params], "params_info": camera.params_info},
             "undistorted_camera": {"camera_model": "PINHOLE", **pinhole,
                                    "border_fraction": round(blank, 5)},
-            "timings_s": phases.seconds,
+            "timings_s": seconds,
             "images": per_image,
         }
         write_json(tmp / "sfm.json", report)

@@ -20,7 +20,6 @@ kept or why not). Both are written atomically; the report last.
 from __future__ import annotations
 
 import argparse
-import math
 import re
 import time
 from pathlib import Path
@@ -144,13 +143,14 @@ def extract_video_frames(video: str | Path, out_dir: str | Path, report_path: st
     windows = max(1, min(target, total))
 
     candidates: list[dict] = []
-    best: dict[str, object] | None = None   # sharpest frame of the current window
+    best: dict[str, object] | None = None   # sharpest frame of the current window, with its pixels
     window_best: dict[int, dict] = {}       # window -> its chosen candidate
     size = None
 
     def close_window(tmp: Path) -> None:
         w = best["window"]
         cv2.imwrite(str(tmp / f"w_{w:05d}.png"), best.pop("image"), PNG_PARAMS)
+        best.pop("raw_sharpness")
         window_best[w] = best
 
     with atomic_dir(out_dir) as tmp:
@@ -162,22 +162,24 @@ def extract_video_frames(video: str | Path, out_dir: str | Path, report_path: st
                 break
             if frame is None or frame.ndim != 3:
                 break
+            # Container timestamps follow variable frame rates; some backends report 0: use fps.
             timestamp = cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+            if timestamp <= 0 and index > 0 and fps > 0:
+                timestamp = index / fps
             if index >= total:  # the header undercounted: later frames join the last window
                 total = index + 1
             small = resize_to_max_side(frame, settings["max_side"])
             size = small.shape[1], small.shape[0]
             sharp, contrast = _measure(small)
             window = min(windows - 1, index * windows // max(total, 1))
-            cand = {"index": index, "time_s": round(timestamp if timestamp > 0 or index == 0
-                                                    else index / fps if fps else 0.0, 4),
-                    "window": window, "sharpness": round(sharp, 3), "contrast": round(contrast, 3)}
+            cand = {"index": index, "time_s": round(timestamp, 4), "window": window,
+                    "sharpness": round(sharp, 3), "contrast": round(contrast, 3)}
             candidates.append(cand)
             if best is not None and best["window"] != window:
                 close_window(tmp)
                 best = None
-            if best is None or sharp > best["sharpness"]:
-                best = {**cand, "image": small}
+            if best is None or sharp > best["raw_sharpness"]:  # ties keep the earlier frame
+                best = {**cand, "image": small, "raw_sharpness": sharp}
             index += 1
             bar.update(1)
         bar.close()

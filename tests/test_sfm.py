@@ -32,7 +32,7 @@ def test_choose_matcher_follows_the_input_kind():
     ([3, 0, 5, 2], [0, 0, 0, 0], [1.0] * 4, [0.5] * 4, "nearly blank"),
     ([40, 60, 50, 30], [0, 1, 0, 0], [40.0] * 4, [5.0] * 4, "blurred"),
     ([40, 60, 50, 30], [0, 1, 0, 0], None, None, "too few features"),
-    ([900, 800, 1000, 700], [0, 0, 1, 1], [40.0] * 4, [300.0] * 4, "too little overlap between frames:"),
+    ([900, 800, 1000, 700], [0, 0, 0, 1], [40.0] * 4, [300.0] * 4, "too little overlap between frames:"),
     ([900, 800, 1000, 700], [0, 0, 1, 0], [40.0] * 4, [10.0] * 4, "overlap between frames or motion blur"),
     ([900, 800, 1000, 700], [3, 2, 3, 2], [40.0] * 4, [300.0] * 4, "too little parallax"),
 ])
@@ -196,6 +196,17 @@ def test_several_models_keep_the_largest(two_scene_run):
 
 
 @pytest.mark.slow
+def test_global_mapper_also_keeps_the_largest_model(two_scene_run, tmp_path):
+    root, _ = two_scene_run
+    report = sfm.run_sfm(root / "images", tmp_path / "colmap", tmp_path / "und",
+                         {**default_settings()["sfm"], "mapper": "global"}, root / "frames.json", progress=False)
+    assert "mapping (global)" in report["timings_s"]
+    assert report["registered"] == 20 and report["models"][0] == 20 and len(report["models"]) >= 2
+    assert report["dropped"] == [f"B_{i:03d}.png" for i in range(12)]
+    assert report["mean_reprojection_error_px"] < 1.0
+
+
+@pytest.mark.slow
 def test_partial_registration_continues_and_lists_the_dropped_frames(two_scene_run, tmp_path):
     root, report = two_scene_run
     dropped = [f"B_{i:03d}.png" for i in range(12)]
@@ -223,3 +234,62 @@ def test_missing_frames_folder_is_a_clear_error(tmp_path, subprocess_env):
     assert done.returncode == 1
     assert done.stderr.startswith("error: [sfm] frame folder") and "run extract_frames first" in done.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+# ----------------------------------------------------------------------------- the Snakemake rules
+
+REPO = Path(__file__).resolve().parent.parent
+CAPTURE_SNAKEFILE = f"""
+import os
+from snakemake.utils import validate
+configfile: {str(REPO / "workflow" / "config.yaml")!r}
+validate(config, {str(REPO / "workflow" / "schemas" / "config.schema.yaml")!r})
+wildcard_constraints:
+    scene=r"[A-Za-z0-9_-]+",
+include: {str(REPO / "workflow" / "rules" / "common.smk")!r}
+include: {str(REPO / "workflow" / "rules" / "lego.smk")!r}
+include: {str(REPO / "workflow" / "rules" / "capture.smk")!r}
+"""
+
+
+def run_snakemake(work: Path, env: dict, *args: str) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "snakemake", "-s", str(work / "Snakefile"), "-d", str(work), "--cores", "2", *args]
+    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+
+
+@pytest.mark.slow
+def test_capture_rules_run_a_video_scene_end_to_end_and_leave_lego_to_its_rule(tmp_path, subprocess_env):
+    """The capture rules alone (capture.smk with the lead's common.smk and lego.smk): a real
+    run from data/<scene>/VIDEO.MOV to the transforms, logs and benchmarks included."""
+    (tmp_path / "Snakefile").write_text(CAPTURE_SNAKEFILE)
+    (tmp_path / "data" / "clip").mkdir(parents=True)
+    write_orbit_video(tmp_path / "data" / "clip" / "VIDEO.MOV", 30, 400, 224, arc_deg=120.0)
+    (tmp_path / "data" / "shots" / "photos").mkdir(parents=True)
+    overrides = tmp_path / "overrides.yaml"
+    overrides.write_text("frames: {min_frames: 10}\nscenes: {clip: {transforms: {test_every: 4}}}\n")
+
+    dry = run_snakemake(tmp_path, subprocess_env, "-n", "data/lego/transforms_train.json",
+                        "data/shots/transforms_train.json")
+    assert dry.returncode == 0, dry.stdout + dry.stderr
+    planned = dry.stdout + dry.stderr
+    assert "rule prepare_lego:" in planned and "data/shots/photos" in planned
+    assert planned.count("rule to_transforms:") == 1             # shots only: Lego keeps its own rule
+
+    done = run_snakemake(tmp_path, subprocess_env, "--configfile=" + str(overrides), "data/clip/transforms_train.json")
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    scene = tmp_path / "data" / "clip"
+    assert {"images", "frames.json", "colmap", "images_undistorted", "transforms_train.json",
+            "transforms_val.json", "transforms_test.json"} <= {p.name for p in scene.iterdir()}
+    test = json.loads((scene / "transforms_test.json").read_text())
+    assert len(test["frames"]) == len(range(0, test["source"]["registered"], 4))   # the scene override applied
+    assert len(load_split(scene, "train")) > 10
+    for rule in ("extract_frames", "sfm", "to_transforms"):
+        assert (tmp_path / "results" / "logs" / "clip" / f"{rule}.log").stat().st_size > 0
+        assert (tmp_path / "results" / "benchmarks" / "clip" / f"{rule}.tsv").exists()
+    assert "[sfm] registered" in (tmp_path / "results" / "logs" / "clip" / "sfm.log").read_text()
+    # Changing only the transforms settings reruns only to_transforms.
+    overrides.write_text(overrides.read_text() + "transforms: {radius: 3.0}\n")
+    again = run_snakemake(tmp_path, subprocess_env, "-n", "--configfile=" + str(overrides),
+                          "data/clip/transforms_train.json")
+    planned = again.stdout + again.stderr
+    assert "rule to_transforms:" in planned and "rule sfm:" not in planned and "rule extract_frames:" not in planned
