@@ -2,12 +2,14 @@
 
 Writes ``results/<scene>/`` as one unit (built in a temporary folder, then renamed):
 ``metrics.json``, ``renders/<view>.png`` (prediction | ground truth), ``depth/<view>.png``,
-``video.mp4`` (an orbit of novel views) and a copy of ``train_log.csv``.
+``video.mp4`` (an orbit of novel views), a copy of ``train_log.csv`` and ``run.json`` (the
+versions and full settings the result was made with).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import time
 from pathlib import Path
@@ -24,6 +26,7 @@ from pipeline.dataset import load_split
 from pipeline.io import atomic_dir, write_json
 from pipeline.metrics import psnr, ssim
 from pipeline.models import model_from_state
+from pipeline.provenance import versions
 from pipeline.render import render_image
 from pipeline.train import load_state, pick_device
 
@@ -105,6 +108,13 @@ def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, 
             "torch_version": torch.__version__,
         }
         write_json(tmp / "metrics.json", metrics)
+        # What this result was made with: versions and the full settings of both stages.
+        write_json(tmp / "run.json", {
+            "versions": versions(),
+            "train_settings": json.loads(state["settings"]) if "settings" in state else None,
+            "evaluate_settings": settings,
+            "model_spec": state["model_spec"],
+        })
     return metrics
 
 

@@ -176,7 +176,9 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
                 "optimizer": optimizer.state_dict(), "rng": torch.get_rng_state(), "step": step,
                 "seconds": seconds, "log": rows, "fingerprint": fp,
                 "near": split.near, "far": split.far, "background": settings["background"],
-                "image_size": [split.height, split.width]}
+                "image_size": [split.height, split.width],
+                # the full resolved settings, as JSON text (plain data for weights_only loading)
+                "settings": json.dumps(settings, sort_keys=True)}
 
     total = cfg["iterations"]
     budget = cfg["time_budget_s"]
@@ -222,8 +224,8 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
     final_step = step + 1 if total > start else start
     final = state_dict(final_step)
     write_log(out_dir / "train_log.csv", rows)
-    weights = {k: final[k] for k in ("model_name", "model_spec", "model", "step", "seconds",
-                                     "near", "far", "background", "image_size", "fingerprint")}
+    weights = {k: final[k] for k in ("model_name", "model_spec", "model", "step", "seconds", "near", "far",
+                                     "background", "image_size", "fingerprint", "settings")}
     save_state(out_dir / "model.pt", weights)
     # The resumable state is for unfinished runs only: once model.pt exists it goes, so a
     # forced rerun (snakemake --forcerun train) trains afresh instead of "resuming" at the end.

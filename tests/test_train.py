@@ -96,6 +96,10 @@ def test_evaluate_writes_metrics_renders_depth_and_video(synthetic_dataset, tmp_
     assert iio.imread(tmp_path / "res" / "depth" / "r_1.png").shape == (16, 16, 3)
     assert iio.imread(tmp_path / "res" / "video.mp4").shape[0] == 2
     assert (tmp_path / "res" / "train_log.csv").exists()
+    run = json.loads((tmp_path / "res" / "run.json").read_text())
+    assert run["train_settings"]["train"]["iterations"] == 30 and run["evaluate_settings"] == settings
+    for lib in ("pipeline", "torch", "pycolmap", "opencv", "numpy"):
+        assert run["versions"][lib]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".res")]  # no temp folders left
 
 
