@@ -74,19 +74,24 @@ def read_transforms(path: Path) -> dict:
     return meta
 
 
-def resolve_image(root: Path, file_path: str, json_path: Path, index: int) -> Path:
-    """The image a frame's ``file_path`` names, refused if it leaves the dataset folder."""
-    if not isinstance(file_path, str) or not file_path:
-        raise PipelineError(STAGE, f"{json_path}: frame {index} has no file_path")
+def resolve_image(root: Path, file_path, json_path: Path, index: int) -> Path:
+    """The image a frame's ``file_path`` names; refused if it is absolute or leaves the dataset
+    folder, directly or through a symbolic link."""
+    if not isinstance(file_path, str) or not file_path.strip() or "\x00" in file_path:
+        raise PipelineError(STAGE, f"{json_path}: frame {index} has no usable file_path ({file_path!r})")
+    outside = PipelineError(STAGE, f"{json_path}: frame {index} file_path {file_path!r} points outside "
+                                   f"the dataset folder {root}; refused (paths must be relative and inside it)")
+    if Path(file_path).is_absolute():
+        raise outside
     root = root.resolve()
-    base = (root / file_path)
-    candidates = [base] + [base.with_name(base.name + ext) for ext in IMAGE_EXTENSIONS]
-    for cand in candidates:
-        if cand.is_file():
-            real = cand.resolve()
-            if not real.is_relative_to(root):
-                raise PipelineError(STAGE, f"{json_path}: frame {index} file_path {file_path!r} "
-                                           f"points outside the dataset folder {root}; refused")
+    for candidate in [file_path] + [file_path + ext for ext in IMAGE_EXTENSIONS]:
+        try:
+            real = (root / candidate).resolve()
+        except (OSError, RuntimeError):  # e.g. a symlink loop
+            continue
+        if not real.is_relative_to(root):
+            raise outside
+        if real.is_file():
             return real
     raise PipelineError(STAGE, f"{json_path}: frame {index}: image {file_path!r} not found "
                                f"under {root} (tried with extensions {', '.join(IMAGE_EXTENSIONS[:3])})")
@@ -98,8 +103,12 @@ def load_image(path: Path, background: str) -> np.ndarray:
         img = iio.imread(path)
     except Exception as exc:  # imageio raises many types for broken files
         raise PipelineError(STAGE, f"cannot read image {path}: {exc}") from None
-    scale = 65535.0 if img.dtype == np.uint16 else 255.0
-    img = img.astype(np.float32) / scale
+    if np.issubdtype(img.dtype, np.floating):  # e.g. a float TIFF: already in [0, 1]
+        img = img.astype(np.float32)
+        if not np.all(np.isfinite(img)):
+            raise PipelineError(STAGE, f"image {path} holds NaN or infinite values")
+    else:
+        img = img.astype(np.float32) / (65535.0 if img.dtype == np.uint16 else 255.0)
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, axis=-1)
     if img.shape[-1] == 4:
@@ -109,25 +118,37 @@ def load_image(path: Path, background: str) -> np.ndarray:
     return np.ascontiguousarray(img[..., :3])
 
 
-def frame_intrinsics(meta: dict, frame: dict, width: int, height: int) -> np.ndarray:
+def _number(value, what: str, where: str, low: float = 0.0, high: float = math.inf) -> float:
+    """``value`` as a float in (low, high), or a PipelineError saying which key of which frame."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+            or not low < value < high:
+        raise PipelineError(STAGE, f"{where}: {what} must be a number in ({low:g}, {high:g}), got {value!r}")
+    return float(value)
+
+
+def frame_intrinsics(meta: dict, frame: dict, width: int, height: int, where: str = "") -> np.ndarray:
     """K of one frame at the stored image size, from per-frame keys, fl_x/…, or camera_angle_x."""
     def get(key):
         return frame.get(key, meta.get(key))
 
-    fx, fy = get("fl_x"), get("fl_y")
-    if fx is None:
-        if get("camera_angle_x") is None:
-            raise PipelineError(STAGE, "the JSON has neither fl_x nor camera_angle_x")
-        fx = focal_from_fov(width, float(get("camera_angle_x")))
-    if fy is None:
-        fy = focal_from_fov(height, float(get("camera_angle_y"))) if get("camera_angle_y") is not None else fx
+    if get("fl_x") is not None:
+        fx = _number(get("fl_x"), "fl_x", where)
+    elif get("camera_angle_x") is not None:
+        fx = focal_from_fov(width, _number(get("camera_angle_x"), "camera_angle_x", where, 0.0, math.pi))
+    else:
+        raise PipelineError(STAGE, f"{where}: the JSON has neither fl_x nor camera_angle_x")
+    if get("fl_y") is not None:
+        fy = _number(get("fl_y"), "fl_y", where)
+    elif get("camera_angle_y") is not None:
+        fy = focal_from_fov(height, _number(get("camera_angle_y"), "camera_angle_y", where, 0.0, math.pi))
+    else:
+        fy = fx
     # Intrinsics written for another resolution (w, h keys) scale to the image actually stored.
-    w_ref, h_ref = get("w"), get("h")
-    sx = width / float(w_ref) if w_ref else 1.0
-    sy = height / float(h_ref) if h_ref else 1.0
-    cx = float(get("cx")) * sx if get("cx") is not None else width / 2.0
-    cy = float(get("cy")) * sy if get("cy") is not None else height / 2.0
-    return intrinsics_matrix(float(fx) * sx, float(fy) * sy, cx, cy)
+    sx = width / _number(get("w"), "w", where) if get("w") is not None else 1.0
+    sy = height / _number(get("h"), "h", where) if get("h") is not None else 1.0
+    cx = _number(get("cx"), "cx", where, -math.inf) * sx if get("cx") is not None else width / 2.0
+    cy = _number(get("cy"), "cy", where, -math.inf) * sy if get("cy") is not None else height / 2.0
+    return intrinsics_matrix(fx * sx, fy * sy, cx, cy)
 
 
 def check_pose(matrix, json_path: Path, index: int) -> np.ndarray:
@@ -170,7 +191,7 @@ def load_split(root: str | Path, split: str, downscale: int = 1, background: str
         elif img.shape[:2] != size:
             raise PipelineError(STAGE, f"{json_path}: frame {i} ({path.name}) is {img.shape[1]}×{img.shape[0]}, "
                                        f"the first frame {size[1]}×{size[0]}: all images must share one size")
-        K = frame_intrinsics(meta, frame, img.shape[1], img.shape[0])
+        K = frame_intrinsics(meta, frame, img.shape[1], img.shape[0], f"{json_path}: frame {i}")
         if downscale > 1:
             h, w = img.shape[0] // downscale, img.shape[1] // downscale
             K = K.copy()
@@ -181,11 +202,17 @@ def load_split(root: str | Path, split: str, downscale: int = 1, background: str
         poses.append(check_pose(frame["transform_matrix"], json_path, i))
         Ks.append(K)
         names.append(frame["file_path"])
-    near = float(meta.get("near", near))
-    far = float(meta.get("far", far))
+    near = _number(meta["near"], "near", str(json_path), -math.inf) if "near" in meta else float(near)
+    far = _number(meta["far"], "far", str(json_path), -math.inf) if "far" in meta else float(far)
     if not (math.isfinite(near) and math.isfinite(far) and 0 <= near < far):
         raise PipelineError(STAGE, f"{json_path}: near/far must satisfy 0 <= near < far, got {near}, {far}")
-    aabb = np.asarray(meta.get("aabb", DEFAULT_AABB), dtype=np.float32)
+    try:
+        aabb = np.asarray(meta.get("aabb", DEFAULT_AABB), dtype=np.float32)
+    except (TypeError, ValueError):
+        aabb = np.zeros(0)
+    if aabb.shape != (2, 3) or not np.all(np.isfinite(aabb)) or not np.all(aabb[0] < aabb[1]):
+        raise PipelineError(STAGE, f"{json_path}: aabb must be [[xmin, ymin, zmin], [xmax, ymax, zmax]] "
+                                   "with min < max")
     return Split(
         images=torch.from_numpy(np.stack(images)),
         c2w=torch.from_numpy(np.stack(poses).astype(np.float32)),
