@@ -18,7 +18,6 @@ import imageio.v3 as iio
 import numpy as np
 import torch
 from matplotlib import colormaps
-from tqdm import tqdm
 
 from pipeline import PipelineError, __version__
 from pipeline.cameras import orbit_poses
@@ -26,6 +25,7 @@ from pipeline.dataset import load_split
 from pipeline.io import atomic_dir, write_json
 from pipeline.metrics import psnr, ssim
 from pipeline.models import model_from_state
+from pipeline.progress import bar
 from pipeline.provenance import versions
 from pipeline.render import render_image
 from pipeline.train import load_state, pick_device
@@ -68,7 +68,7 @@ def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, 
         (tmp / "renders").mkdir()
         (tmp / "depth").mkdir()
         per_view, render_seconds = [], []
-        for i in tqdm(indices, desc="evaluate", disable=not progress, dynamic_ncols=True):
+        for i in bar(indices, desc="evaluate", disable=not progress):
             t0 = time.perf_counter()
             out = render_image(model, split.height, split.width, split.K[i], split.c2w[i],
                                split.near, split.far, **render)
@@ -125,7 +125,7 @@ def write_orbit_video(path: Path, model, split, cfg: dict, render: dict) -> None
     poses = orbit_poses(cfg["video_frames"], radius, cfg["video_elevation_deg"])
     K = split.K[0]
     frames = []
-    for c2w in tqdm(poses, desc="video", leave=False, dynamic_ncols=True):
+    for c2w in bar(poses, desc="video", leave=False):
         out = render_image(model, split.height, split.width, K, torch.from_numpy(c2w).float(),
                            split.near, split.far, **render)
         frames.append(to_uint8(out["rgb"].numpy()))

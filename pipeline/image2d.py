@@ -18,13 +18,13 @@ import imageio.v3 as iio
 import numpy as np
 import torch
 from torch import nn
-from tqdm import tqdm
 
 from pipeline import PipelineError
 from pipeline.encoding import encoded_size, positional_encoding
 from pipeline.io import atomic_file, write_json
 from pipeline.metrics import mse_to_psnr
 from pipeline.models.nerf import make_activation, siren_init_
+from pipeline.progress import bar
 
 STAGE = "fit_image"
 
@@ -108,7 +108,7 @@ def fit_image(source: str, out_dir: str | Path, settings: dict, variant: str, *,
     optimizer = torch.optim.Adam(model.parameters(), lr=v["lr"])
     iterations, batch = cfg["iterations"], min(cfg["batch"], coords.shape[0])
     rows, seconds = [], 0.0
-    for step in tqdm(range(iterations), desc=f"fit {variant}", disable=not progress, dynamic_ncols=True):
+    for step in bar(range(iterations), desc=f"fit {variant}", disable=not progress):
         t0 = time.perf_counter()
         for group in optimizer.param_groups:
             group["lr"] = v["lr"] * (v["lr_final"] / v["lr"]) ** (step / max(iterations, 1))

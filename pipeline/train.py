@@ -18,13 +18,13 @@ import time
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
 from pipeline import PipelineError
 from pipeline.dataset import Split, load_split
 from pipeline.io import atomic_file
 from pipeline.metrics import mse_to_psnr
 from pipeline.models import RadianceModel, build_model, model_from_state
+from pipeline.progress import bar as progress_bar
 from pipeline.rays import rays_from_pixels
 
 STAGE = "train"
@@ -182,8 +182,7 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
 
     total = cfg["iterations"]
     budget = cfg["time_budget_s"]
-    bar = tqdm(range(start, total), initial=start, total=total, desc="train", disable=not progress,
-               dynamic_ncols=True)
+    bar = progress_bar(range(start, total), initial=start, total=total, desc="train", disable=not progress)
     step = start
     t_last = time.perf_counter()
     for step in bar:
