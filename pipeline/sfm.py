@@ -56,7 +56,7 @@ MIN_PAIR_INLIERS = 15       # a verified pair needs this many inliers (COLMAP's 
 # most similar frames, using at most LOOP_MAX_FEATURES features each. The vocabulary built from
 # the capture has up to VOCAB_WORDS words clustered from up to VOCAB_MAX_DESCRIPTORS descriptors
 # (a few seconds on 2 cores; COLMAP's pretrained trees have 32K-1M words for large collections).
-LOOP_PERIOD = 5
+LOOP_PERIOD = 10          # COLMAP's default period
 LOOP_NUM_IMAGES = 10
 LOOP_MAX_FEATURES = 1024
 VOCAB_WORDS = 1024
@@ -398,7 +398,11 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
                 err = errors.get(name)
                 entry.update(points3D=reg_points[name], reprojection_error_px=None if err is None else round(err, 4))
             else:
-                entry["status"] = "not registered"
+                entry["status"] = "not registered: " + (
+                    f"too few features ({entry['features']})" if entry["features"] < FEW_FEATURES
+                    else "no verified match with any other frame" if entry["verified_pairs"] == 0
+                    else "matched, but in a smaller separate model" if len(model_sizes) > 1
+                    else "matched, but its pose could not be estimated")
             per_image.append(entry)
         dropped = [n for n in names if n not in registered]
 

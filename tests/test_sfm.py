@@ -213,7 +213,8 @@ def test_partial_registration_continues_and_lists_the_dropped_frames(two_scene_r
     assert report["dropped"] == dropped and report["registered_ratio"] == pytest.approx(20 / 32, abs=1e-4)
     on_disk = json.loads((root / "colmap" / "sfm.json").read_text())
     assert [e["name"] for e in on_disk["images"] if not e["registered"]] == dropped
-    assert all(e["status"] == "not registered" for e in on_disk["images"] if not e["registered"])
+    assert all(e["status"] == "not registered: matched, but in a smaller separate model"
+               for e in on_disk["images"] if not e["registered"])
     assert sorted(p.name for p in (root / "und").iterdir()) == [f"A_{i:03d}.png" for i in range(20)]
     # Photo names survive into the dataset; the dropped ones are listed there too.
     out = transforms.colmap_to_transforms(root / "colmap", root / "und", tmp_path, default_settings()["transforms"])

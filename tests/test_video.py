@@ -254,4 +254,5 @@ def test_4k_video_is_streamed_not_held(tmp_path, subprocess_env):
     assert done.returncode == 0, done.stderr
     peak_mib = int(done.stdout.strip().splitlines()[-1]) / 1024
     assert len(list((tmp_path / "images").iterdir())) == 60
+    print(f"\n4K extraction peak RSS: {peak_mib:.0f} MiB")
     assert peak_mib < 1024, f"peak RSS {peak_mib:.0f} MiB"      # holding the 60 frames alone would be 1.4 GiB
