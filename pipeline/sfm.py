@@ -265,7 +265,7 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
     ``threads``: CPU threads for COLMAP (-1: all cores).
     """
     import pycolmap
-    from tqdm import tqdm
+    from pipeline.progress import bar as progress_bar
 
     images_dir, out_dir, undistorted_dir = Path(images_dir), Path(out_dir), Path(undistorted_dir)
     if not images_dir.is_dir():
@@ -325,11 +325,12 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
                 options = pycolmap.IncrementalPipelineOptions()
                 options.random_seed = settings["seed"]
                 options.num_threads = threads
-                bar = tqdm(total=len(names), desc=f"{STAGE}: registered", unit="frame", disable=not progress)
+                registering = progress_bar(total=len(names), desc=f"{STAGE}: registered", unit="frame",
+                                           disable=not progress)
                 models = pycolmap.incremental_mapping(db_path, images_dir, models_dir, options=options,
-                                                      initial_image_pair_callback=lambda: bar.update(2),
-                                                      next_image_callback=lambda: bar.update(1))
-                bar.close()
+                                                      initial_image_pair_callback=lambda: registering.update(2),
+                                                      next_image_callback=lambda: registering.update(1))
+                registering.close()
             else:
                 options = pycolmap.GlobalPipelineOptions()
                 options.random_seed = settings["seed"]
@@ -381,7 +382,7 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
                     # OpenCV releases the GIL: threads overlap PNG decoding, remapping and encoding.
                     workers = threads if threads > 0 else (os.cpu_count() or 1)
                     with ThreadPoolExecutor(max_workers=workers) as pool:
-                        for _ in tqdm(pool.map(undistort, sorted(registered)), total=len(registered),
+                        for _ in progress_bar(pool.map(undistort, sorted(registered)), total=len(registered),
                                       desc=f"{STAGE}: undistort", disable=not progress):
                             pass
 

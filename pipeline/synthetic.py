@@ -289,7 +289,7 @@ def write_demo(video: str | Path, truth_path: str | Path, settings: dict, progre
 
     Both files are written atomically; returns the ground truth written to ``truth_path``.
     """
-    from tqdm import tqdm
+    from pipeline.progress import bar as progress_bar
 
     from pipeline.io import atomic_file, write_json
 
@@ -303,8 +303,8 @@ def write_demo(video: str | Path, truth_path: str | Path, settings: dict, progre
     # The temporary name hides the extension ffmpeg picks the container from: name it.
     container = {".mov": "mov"}.get(video.suffix.lower(), "mp4")
     with atomic_file(video) as tmp:
-        write_video(tqdm(views, total=settings["frames"], desc="demo_video: render", disable=not progress),
-                    tmp, settings["width"], settings["height"], settings["fps"], settings["crf"],
+        views = progress_bar(views, total=settings["frames"], desc=f"{STAGE}: render", disable=not progress)
+        write_video(views, tmp, settings["width"], settings["height"], settings["fps"], settings["crf"],
                     extra_output_params=["-f", container])
     write_json(truth_path, truth)
     return truth

@@ -130,7 +130,7 @@ def extract_video_frames(video: str | Path, out_dir: str | Path, report_path: st
     ``settings`` is the ``frames`` config section (target, max_side, blur_ratio,
     blur_neighbours, min_frames).
     """
-    from tqdm import tqdm
+    from pipeline.progress import bar as progress_bar
 
     video, out_dir = Path(video), Path(out_dir)
     t0 = time.perf_counter()
@@ -154,7 +154,7 @@ def extract_video_frames(video: str | Path, out_dir: str | Path, report_path: st
         window_best[w] = best
 
     with atomic_dir(out_dir) as tmp:
-        bar = tqdm(total=total, desc=f"{STAGE}: decode", unit="frame", disable=not progress)
+        decoding = progress_bar(total=total, desc=f"{STAGE}: decode", unit="frame", disable=not progress)
         index = 0
         while True:
             ok, frame = cap.read()
@@ -181,8 +181,8 @@ def extract_video_frames(video: str | Path, out_dir: str | Path, report_path: st
             if best is None or sharp > best["raw_sharpness"]:  # ties keep the earlier frame
                 best = {**cand, "image": small, "raw_sharpness": sharp}
             index += 1
-            bar.update(1)
-        bar.close()
+            decoding.update(1)
+        decoding.close()
         cap.release()
         if best is not None:
             close_window(tmp)
@@ -252,7 +252,7 @@ def _natural_key(name: str):
 def extract_photo_frames(photos: str | Path, out_dir: str | Path, report_path: str | Path,
                          settings: dict, progress: bool = True) -> dict:
     """Copy the photos of ``photos`` (EXIF-upright, resized) as PNGs named by their stems."""
-    from tqdm import tqdm
+    from pipeline.progress import bar as progress_bar
 
     photos, out_dir = Path(photos), Path(out_dir)
     t0 = time.perf_counter()
@@ -273,7 +273,7 @@ def extract_photo_frames(photos: str | Path, out_dir: str | Path, report_path: s
     entries = []
     sizes: dict[tuple[int, int], list[str]] = {}
     with atomic_dir(out_dir) as tmp:
-        for i, p in enumerate(tqdm(usable, desc=f"{STAGE}: photos", disable=not progress)):
+        for i, p in enumerate(progress_bar(usable, desc=f"{STAGE}: photos", disable=not progress)):
             image = cv2.imread(str(p), cv2.IMREAD_COLOR)  # applies the EXIF orientation
             if image is None:
                 entries.append({"index": i, "source": p.name, "kept": False, "reason": "unreadable image"})

@@ -121,7 +121,8 @@ def converted(tmp_path_factory):
     # true one (shifted to the look-at point) turned about z. Recover that turn.
     T = np.array(out["train"]["normalization"]["transform"])
     _, yaw, shift = umeyama(pts @ T[:3, :3].T + T[:3, 3], pts_true - synthetic.LOOK_AT, with_scale=False)
-    return {"yaw": yaw, "shift": shift, "root": root, "truth": truth, "colmap": colmap, "S": S, "K": K, "points": pts, "rec": rec,
+    return {"yaw": yaw, "shift": shift, "root": root, "truth": truth, "colmap": colmap, "S": S, "K": K,
+            "points": pts, "rec": rec,
             "out": out, "settings": settings, "pts_true": pts_true}
 
 

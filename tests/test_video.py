@@ -231,7 +231,8 @@ def test_cli_runs_the_stage(blurry_video, tmp_path, subprocess_env):
     assert len(list((tmp_path / "images").iterdir())) == 9
     bad = subprocess.run(cmd[:5] + [str(tmp_path / "nope.mp4")] + cmd[6:], env=subprocess_env,
                          capture_output=True, text=True, timeout=120)
-    assert bad.returncode == 1 and bad.stderr.startswith("error: [extract_frames] video") and "Traceback" not in bad.stderr
+    assert bad.returncode == 1 and bad.stderr.startswith("error: [extract_frames] video")
+    assert "Traceback" not in bad.stderr
 
 
 @pytest.mark.slow
