@@ -73,4 +73,10 @@ def main(argv: list[str] | None = None) -> int:
     except PipelineError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    except OSError as exc:
+        # Disk full, permissions, a path that is a file: one line, not a traceback from deep down.
+        where = f" {exc.filename}" if exc.filename else ""
+        print(f"error: [{stage}] cannot access{where}: {exc.strerror or exc}. Check that the folder "
+              "exists, is writable and the disk has space.", file=sys.stderr)
+        return 1
     return 0

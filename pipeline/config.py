@@ -49,6 +49,20 @@ def validate(config: dict, source: str = "config") -> None:
         )
 
 
+def parse_scalar(raw: str):
+    """A command-line value as YAML would read it, plus what YAML 1.1 leaves as text: ``1e-3``."""
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError:
+        return raw
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
+
+
 def _resolve_ref(node: dict, schema: dict) -> dict:
     while isinstance(node, dict) and "$ref" in node:
         target = schema
@@ -88,10 +102,7 @@ def coerce_strings(config: dict, schema: dict | None = None) -> dict:
         if isinstance(value, str):
             allowed = _allowed_types(node)
             if allowed and "string" not in allowed:
-                try:
-                    return yaml.safe_load(value)
-                except yaml.YAMLError:
-                    return value
+                return parse_scalar(value)
         return value
 
     return walk(config, schema)
@@ -106,7 +117,7 @@ def parse_override(item: str) -> dict:
     if "=" not in item:
         raise PipelineError("config", f"--set expects KEY=VALUE, got {item!r}")
     key, raw = item.split("=", 1)
-    value: Any = yaml.safe_load(raw) if raw else None
+    value: Any = parse_scalar(raw) if raw else None
     for part in reversed(key.split(".")):
         value = {part: value}
     return value

@@ -194,9 +194,9 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
                     background=background)
         loss = model.loss(out, target)
         if not torch.isfinite(loss):
-            last = f"{ckpt_path} (iteration {state_step})" if (state_step := _saved_step(ckpt_path)) else "none"
-            raise PipelineError(STAGE, f"the loss became {loss.item()} at iteration {step}; "
-                                       f"last good checkpoint: {last}. Lower train.lr or check the data.")
+            raise PipelineError(STAGE, f"the loss became {loss.item()} at iteration {step + 1}; "
+                                       f"last good checkpoint: {_last_good(ckpt_path)}. "
+                                       "Lower train.lr or check the data; nothing was saved from this run.")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -214,6 +214,7 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
                 on_log(done, seconds, model)
                 t_last = time.perf_counter()  # the callback's time is not training time
         if done % cfg["checkpoint_every"] == 0 and done < total:
+            check_finite(model, done, ckpt_path)
             save_state(ckpt_path, state_dict(done))
             t_last = time.perf_counter()  # checkpoint I/O is not training time
         if budget is not None and seconds >= budget:
@@ -221,6 +222,7 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
             break
     bar.close()
     final_step = step + 1 if total > start else start
+    check_finite(model, final_step, ckpt_path)
     final = state_dict(final_step)
     write_log(out_dir / "train_log.csv", rows)
     weights = {k: final[k] for k in ("model_name", "model_spec", "model", "step", "seconds", "near", "far",
@@ -232,10 +234,17 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
     return {"iterations": final_step, "train_seconds": seconds, "model": model.name}
 
 
-def _saved_step(path: Path) -> int | None:
-    if not path.exists():
-        return None
-    return int(load_state(path)["step"])
+def _last_good(path: Path) -> str:
+    return f"{path} (iteration {int(load_state(path)['step'])})" if path.exists() else "none"
+
+
+def check_finite(model: torch.nn.Module, step: int, ckpt_path: Path) -> None:
+    """Refuse to save weights holding NaN or inf (they would poison every resume)."""
+    bad = [name for name, p in model.named_parameters() if not torch.isfinite(p).all()]
+    if bad:
+        raise PipelineError(STAGE, f"weights {', '.join(bad[:3])} became NaN or infinite by iteration {step}; "
+                                   f"not saving them. Last good checkpoint: {_last_good(ckpt_path)}. "
+                                   "Lower train.lr.")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -46,3 +46,9 @@ def test_snakemake_style_string_values_are_coerced_by_the_schema():
     coerce_strings(config)
     assert config == {"train": {"iterations": 301, "time_budget_s": None}, "lego_source": "123",
                       "evaluate": {"ssim": False}, "scenes": {"lego": {"train": {"lr": 0.1}}}}
+
+
+def test_exponent_notation_is_a_number_on_the_command_line():
+    assert resolve(overrides=["train.lr=1e-3"])["train"]["lr"] == 1e-3
+    from pipeline.config import coerce_strings
+    assert coerce_strings({"train": {"lr": "5e-4"}})["train"]["lr"] == 5e-4
