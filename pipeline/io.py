@@ -82,6 +82,18 @@ def write_json(path: str | os.PathLike, obj) -> None:
         tmp.write_text(json.dumps(obj, indent=2, allow_nan=False) + "\n")
 
 
+def write_json_files(items: list[tuple[str | os.PathLike, object]]) -> None:
+    """Write several JSON files as one: all are serialised to temporaries first, then renamed in
+    order, so the last one's presence means every one is complete (put the one later stages
+    look for last)."""
+    with contextlib.ExitStack() as stack:
+        # ExitStack leaves contexts in reverse order of entry: enter the last item first, so
+        # the renames happen in the order given.
+        for path, obj in reversed(items):
+            tmp = stack.enter_context(atomic_file(path))
+            tmp.write_text(json.dumps(obj, indent=2, allow_nan=False) + "\n")
+
+
 def write_text(path: str | os.PathLike, text: str) -> None:
     with atomic_file(path) as tmp:
         tmp.write_text(text)

@@ -33,7 +33,7 @@ import numpy as np
 
 from pipeline import PipelineError
 from pipeline.cameras import fov_from_focal, w2c_opencv_to_c2w_opengl
-from pipeline.io import write_json
+from pipeline.io import write_json_files
 
 STAGE = "to_transforms"
 SPLITS = ("train", "val", "test")
@@ -228,8 +228,8 @@ def colmap_to_transforms(colmap_dir: str | Path, undistorted_dir: str | Path, ou
         out[split]["frames"].append(frame)
         if split == "test":
             out["val"]["frames"].append(frame)
-    for name in SPLITS:
-        write_json(out_dir / f"transforms_{name}.json", out[name])
+    # One unit, train last: later stages look for transforms_train.json.
+    write_json_files([(out_dir / f"transforms_{name}.json", out[name]) for name in ("val", "test", "train")])
     print(f"[{STAGE}] {len(out['train']['frames'])} train / {len(out['test']['frames'])} test views, "
           f"near {near:.3f}, far {far:.3f}, scale {s:.4f} -> {out_dir}/transforms_*.json")
     return out

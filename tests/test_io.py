@@ -43,3 +43,14 @@ def test_outputs_get_ordinary_permissions_and_stale_temporaries_are_cleared(tmp_
     assert stat.S_IMODE((tmp_path / "res").stat().st_mode) == 0o755
     assert stat.S_IMODE((tmp_path / "m.json").stat().st_mode) == 0o644
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json", "res"]
+
+
+def test_json_files_written_as_one_are_renamed_in_order(tmp_path):
+    from pipeline.io import write_json_files
+    items = [(tmp_path / f"{n}.json", {"n": n}) for n in ("val", "test", "train")]
+    write_json_files(items)
+    times = [(tmp_path / f"{n}.json").stat().st_ctime_ns for n in ("val", "test", "train")]  # rename sets ctime
+    assert times == sorted(times)
+    with pytest.raises(ValueError):  # a value JSON cannot hold: nothing at all is written
+        write_json_files([(tmp_path / "a.json", {"x": 1}), (tmp_path / "b.json", {"x": float("nan")})])
+    assert not (tmp_path / "a.json").exists() and not list(tmp_path.glob(".*.tmp"))
