@@ -80,3 +80,15 @@ def test_missing_or_malformed_json_is_a_clear_error(tmp_path):
     (tmp_path / "transforms_train.json").write_text("{not json")
     with pytest.raises(PipelineError, match="not valid JSON"):
         load_split(tmp_path, "train")
+
+
+def test_float_images_load_as_is_and_nan_pixels_are_refused(tmp_path):
+    img = np.full((4, 4, 3), 0.25, np.float32)
+    iio.imwrite(tmp_path / "a.tiff", img)
+    img[1, 2, 0] = np.nan
+    iio.imwrite(tmp_path / "b.tiff", img)
+    _write(tmp_path, [{"file_path": "a.tiff", "transform_matrix": np.eye(4).tolist()}])
+    assert torch.allclose(load_split(tmp_path, "train").images, torch.full((1, 4, 4, 3), 0.25))
+    _write(tmp_path, [{"file_path": "b.tiff", "transform_matrix": np.eye(4).tolist()}])
+    with pytest.raises(PipelineError, match="NaN"):
+        load_split(tmp_path, "train")
