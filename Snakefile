@@ -12,6 +12,9 @@ from pipeline.config import coerce_strings
 
 min_version("9.0")
 
+# `snakemake --report report.zip`: the scenes' own report pages, training logs and experiment plots.
+report: "workflow/report/workflow.rst"
+
 configfile: os.path.join(workflow.basedir, "workflow", "config.yaml")
 coerce_strings(config)  # --config "train={iterations: 300}" passes nested values as strings
 validate(config, os.path.join(workflow.basedir, "workflow", "schemas", "config.schema.yaml"))

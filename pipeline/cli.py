@@ -20,7 +20,7 @@ STAGES: dict[str, tuple[str, str]] = {
     "sfm": ("pipeline.sfm", "frames -> COLMAP sparse model (pycolmap): intrinsics and poses"),
     "to_transforms": ("pipeline.transforms", "COLMAP model -> Lego-style transforms_{train,val,test}.json"),
     "train": ("pipeline.train", "Lego-style dataset -> trained radiance field (checkpoint + log)"),
-    "evaluate": ("pipeline.evaluate", "checkpoint -> PSNR/SSIM on test views, renders, depth, orbit video"),
+    "evaluate": ("pipeline.evaluate", "checkpoint -> PSNR/SSIM on test views, renders, depth, orbit video, report.html"),
     "fit_image": ("pipeline.image2d", "fit a 2D image with an MLP on encoded pixel coordinates (one variant)"),
     "report": ("pipeline.experiments", "tables and plots of the 2D-fit variants or the NeRF ablation"),
 }
@@ -54,6 +54,15 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def stage_parser(stage: str) -> tuple[argparse.ArgumentParser, object]:
+    """The argument parser of one stage and its module (imported now)."""
+    module_name, text = STAGES[stage]
+    module = importlib.import_module(module_name)
+    sub = argparse.ArgumentParser(prog=f"python -m pipeline {stage}", description=text)
+    module.add_arguments(sub)
+    return sub, module
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = _parser()
@@ -63,10 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     stage = argv[0]
     if stage not in STAGES:
         parser.parse_args(argv[:1])  # prints the choices and exits 2
-    module_name, text = STAGES[stage]
-    module = importlib.import_module(module_name)
-    sub = argparse.ArgumentParser(prog=f"python -m pipeline {stage}", description=text)
-    module.add_arguments(sub)
+    sub, module = stage_parser(stage)
     args = sub.parse_args(argv[1:])
     try:
         module.run(args)

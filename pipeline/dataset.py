@@ -5,12 +5,36 @@ A dataset folder holds ``transforms_{train,val,test}.json``. Each JSON has eithe
 (the nerfstudio / instant-ngp form; frames may override them), and ``frames`` with a relative
 ``file_path`` (with or without extension) and a 4×4 OpenGL camera-to-world ``transform_matrix``.
 Optional top-level ``near``, ``far`` and ``aabb`` (written for captures) bound the scene.
+
+A folder with just one ``transforms.json`` (what nerfstudio's ``ns-process-data`` and
+instant-ngp's ``colmap2nerf.py`` write) loads too:
+
+* Splits: nerfstudio's ``train_filenames`` / ``val_filenames`` / ``test_filenames`` lists when
+  the JSON has them; otherwise the frames are sorted by ``file_path`` (as nerfstudio does) and
+  every ``TEST_EVERY``-th (8th, from the first) is a test view, the rest train. That is
+  nerfstudio's ``interval`` eval mode and the usual "LLFF hold 8"; nerfstudio's default
+  ``fraction`` mode (90 % train) picks nearly the same share. ``val`` holds the test views.
+* Cameras: per-frame intrinsics override the top-level ones; ``camera_model`` PINHOLE /
+  SIMPLE_PINHOLE (or none, with zero distortion) load as they are; OPENCV, SIMPLE_RADIAL and
+  RADIAL frames (``k1, k2, k3, p1, p2``) are undistorted on loading to a pinhole camera with
+  the same K; fisheye and other models are refused with a message. ``applied_transform``,
+  ``applied_scale``, ``ply_file_path`` and instant-ngp's ``aabb_scale``/``scale``/``offset``
+  describe the JSON's world for those tools and do not change the poses read here.
+* Bounds: such a capture is not scaled like Lego (nerfstudio keeps COLMAP's arbitrary scale).
+  When the JSON has none of ``near``/``far``/``aabb``, all its cameras (every split together,
+  so train and test stay in one world) are normalised as ``to_transforms`` does: centred on
+  the point nearest all optical axes (or their mean position), mean camera up rotated to +z,
+  scaled to a mean distance of ``SCENE_RADIUS`` (4, like Lego's cameras). The scene box is then
+  the cube of half-side ``SCENE_RADIUS / 2`` around the centre, and near/far bound every ray
+  through it: near = nearest camera distance - half-diagonal (at least 2 % of the radius),
+  far = farthest camera distance + half-diagonal. A background beyond the box is not modelled.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +50,13 @@ STAGE = "load dataset"
 # Lego (Blender) scenes fit in this box; used when a dataset gives no aabb.
 DEFAULT_AABB = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
+SINGLE_JSON = "transforms.json"   # nerfstudio / instant-ngp: one file for all frames
+TEST_EVERY = 8                    # ... of which every 8th (sorted by file_path) is a test view
+SCENE_RADIUS = 4.0                # ... normalised to this mean camera distance when unbounded
+PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
+# Brown-Conrady models: k1, k2 (k3) radial, p1, p2 tangential; undistorted on loading.
+UNDISTORTED_MODELS = ("OPENCV", "SIMPLE_RADIAL", "RADIAL")
+DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 
 
 @dataclass
@@ -167,23 +198,189 @@ def check_pose(matrix, json_path: Path, index: int) -> np.ndarray:
     return m
 
 
+def dataset_json(root: str | Path, split: str) -> Path:
+    """The JSON a split is read from: ``transforms_{split}.json``, else ``transforms.json``."""
+    root = Path(root)
+    per_split = root / f"transforms_{split}.json"
+    if not per_split.exists() and (root / SINGLE_JSON).exists():
+        return root / SINGLE_JSON
+    return per_split
+
+
+def _norm_path(file_path) -> str:
+    return os.path.normpath(str(file_path)).replace("\\", "/") if isinstance(file_path, str) else ""
+
+
+def _single_split(meta: dict, json_path: Path, split: str) -> list[int]:
+    """Indices (into ``meta["frames"]``, sorted by file_path) of one split of a single-file dataset."""
+    frames = meta["frames"]
+    order = sorted(range(len(frames)), key=lambda i: _norm_path(frames[i].get("file_path")
+                                                                 if isinstance(frames[i], dict) else None))
+    lists = {s: meta.get(f"{s}_filenames") for s in ("train", "val", "test")}
+    if any(v is not None for v in lists.values()):
+        wanted = lists[split] if lists[split] is not None else (lists["test"] if split == "val" else None)
+        if not isinstance(wanted, list):
+            raise PipelineError(STAGE, f"{json_path} lists files for some splits (train_filenames, ...) but "
+                                       f"has no {split}_filenames list: add it, or remove all the lists")
+        names = {_norm_path(x) for x in wanted}
+        picked = [i for i in order if _norm_path(frames[i].get("file_path")) in names]
+        if len(picked) != len(names):
+            found = {_norm_path(frames[i].get("file_path")) for i in picked}
+            missing = sorted(names - found)
+            raise PipelineError(STAGE, f"{json_path}: {split}_filenames names {len(missing)} files that are not "
+                                       f"frames of the JSON (e.g. {missing[0]!r})")
+        return picked
+    if split in ("val", "test"):
+        return [i for k, i in enumerate(order) if k % TEST_EVERY == 0]
+    return [i for k, i in enumerate(order) if k % TEST_EVERY != 0]
+
+
+def _frame_poses(meta: dict, json_path: Path, indices) -> np.ndarray:
+    poses = []
+    for i in indices:
+        frame = meta["frames"][i]
+        if not isinstance(frame, dict) or "transform_matrix" not in frame:
+            raise PipelineError(STAGE, f"{json_path}: frame {i} lacks transform_matrix")
+        poses.append(check_pose(frame["transform_matrix"], json_path, i))
+    return np.stack(poses)
+
+
+def _derived_bounds(c2w_all: np.ndarray) -> dict:
+    """Normalisation and bounds of a capture whose JSON gives none (see the module docstring)."""
+    from pipeline.transforms import normalization
+
+    if len(c2w_all) < 2:
+        raise PipelineError(STAGE, "a single camera cannot bound a scene: the dataset needs near, far and "
+                                   "aabb in its JSON, or more frames")
+    norm = normalization(c2w_all, "focus", SCENE_RADIUS)
+    dist = np.linalg.norm(c2w_all[:, :3, 3] - norm["center"], axis=1) * norm["scale"]
+    half = SCENE_RADIUS / 2.0
+    reach = half * math.sqrt(3.0)  # centre to a corner of the box
+    return {"transform": norm["transform"], "scale": norm["scale"],
+            "near": max(float(dist.min()) - reach, 0.02 * SCENE_RADIUS),
+            "far": float(dist.max()) + reach,
+            "aabb": np.array([[-half] * 3, [half] * 3], dtype=np.float32),
+            "center_method": norm["center_method"]}
+
+
+@dataclass
+class SplitCameras:
+    """What a split's JSON says, before any image is read: frames, poses and bounds.
+
+    ``near``/``far``/``aabb`` are None where neither the JSON nor a derivation gives them.
+    ``normalization`` is set when the loader normalised an unbounded single-file dataset.
+    """
+
+    json_path: Path
+    meta: dict
+    frames: list[dict]
+    indices: list[int]
+    c2w: np.ndarray
+    near: float | None
+    far: float | None
+    aabb: np.ndarray | None
+    normalization: dict | None = None
+
+
+def read_split(root: str | Path, split: str) -> SplitCameras:
+    """Frames, OpenGL c2w poses and bounds of one split (images are not read)."""
+    from pipeline.transforms import apply_to_poses
+
+    root = Path(root)
+    json_path = dataset_json(root, split)
+    meta = read_transforms(json_path)
+    single = json_path.name == SINGLE_JSON
+    indices = _single_split(meta, json_path, split) if single else list(range(len(meta["frames"])))
+    if not indices:
+        raise PipelineError(STAGE, f"{json_path}: the {split} split has no frames "
+                                   f"({len(meta['frames'])} frames in all; every {TEST_EVERY}th is a test view)")
+    c2w = _frame_poses(meta, json_path, indices)
+    near = _number(meta["near"], "near", str(json_path), -math.inf) if "near" in meta else None
+    far = _number(meta["far"], "far", str(json_path), -math.inf) if "far" in meta else None
+    aabb = None
+    if "aabb" in meta:
+        try:
+            aabb = np.asarray(meta["aabb"], dtype=np.float32)
+        except (TypeError, ValueError):
+            aabb = np.zeros(0)
+        if aabb.shape != (2, 3) or not np.all(np.isfinite(aabb)) or not np.all(aabb[0] < aabb[1]):
+            raise PipelineError(STAGE, f"{json_path}: aabb must be [[xmin, ymin, zmin], [xmax, ymax, zmax]] "
+                                       "with min < max")
+    normalization = None
+    if single and near is None and far is None and aabb is None:
+        normalization = _derived_bounds(_frame_poses(meta, json_path, range(len(meta["frames"]))))
+        c2w = apply_to_poses(normalization["transform"], normalization["scale"], c2w)
+        near, far, aabb = normalization["near"], normalization["far"], normalization["aabb"]
+    frames = [meta["frames"][i] for i in indices]
+    return SplitCameras(json_path, meta, frames, indices, c2w, near, far, aabb, normalization)
+
+
+def camera_model(meta: dict, frame: dict, where: str) -> tuple[str, np.ndarray | None]:
+    """The frame's camera model and, when its images need undistorting, OpenCV's
+    distortion coefficients ``[k1, k2, p1, p2, k3]``; refuses models it cannot undistort."""
+    def get(key):
+        return frame.get(key, meta.get(key))
+
+    coeffs = {}
+    for key in DISTORTION_KEYS:
+        value = get(key)
+        coeffs[key] = 0.0 if value is None else _number(value, key, where, -math.inf)
+    model = get("camera_model")
+    distorted = any(v != 0.0 for v in coeffs.values())
+    if model is None:
+        # instant-ngp's colmap2nerf writes k1, k2, p1, p2 without a model: OpenCV's.
+        model = "OPENCV" if distorted else "PINHOLE"
+    if not isinstance(model, str):
+        raise PipelineError(STAGE, f"{where}: camera_model must be a string, got {model!r}")
+    if model in PINHOLE_MODELS or (model in UNDISTORTED_MODELS and not distorted):
+        if distorted:
+            raise PipelineError(STAGE, f"{where}: camera_model {model} has no distortion, yet the JSON gives "
+                                       f"{', '.join(k for k, v in coeffs.items() if v)}; fix the JSON")
+        return model, None
+    if model in UNDISTORTED_MODELS:
+        if coeffs["k4"] != 0.0:
+            raise PipelineError(STAGE, f"{where}: k4 is not part of camera_model {model}; "
+                                       "undistort the images first or fix the JSON")
+        return model, np.array([coeffs["k1"], coeffs["k2"], coeffs["p1"], coeffs["p2"], coeffs["k3"]])
+    raise PipelineError(STAGE, f"{where}: camera_model {model} is not supported: this loader undistorts "
+                               f"{', '.join(UNDISTORTED_MODELS)} and reads {', '.join(PINHOLE_MODELS)}. "
+                               "Undistort the images to a pinhole camera first (COLMAP image_undistorter, or "
+                               "ns-process-data with a perspective camera type) and set camera_model PINHOLE")
+
+
+def undistort(img: np.ndarray, K: np.ndarray, coeffs: np.ndarray, cache: dict) -> np.ndarray:
+    """``img`` (H, W, C) seen through K and OpenCV distortion ``coeffs`` -> the pinhole image with
+    the same K (border pixels repeated where the pinhole view reaches beyond the frame)."""
+    h, w = img.shape[:2]
+    key = (h, w, K.tobytes(), coeffs.tobytes())
+    if key not in cache:
+        # OpenCV puts pixel centres at integers, COLMAP/nerfstudio K at +0.5: shift by half a pixel.
+        K_cv = K.copy()
+        K_cv[0, 2] -= 0.5
+        K_cv[1, 2] -= 0.5
+        cache[key] = cv2.initUndistortRectifyMap(K_cv, coeffs, None, K_cv, (w, h), cv2.CV_32FC1)
+    map_x, map_y = cache[key]
+    return cv2.remap(img, map_x, map_y, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE).clip(0.0, 1.0)
+
+
 def load_split(root: str | Path, split: str, downscale: int = 1, background: str = "white",
                near: float = 2.0, far: float = 6.0) -> Split:
-    """Load ``root/transforms_{split}.json`` and its images.
+    """Load ``root/transforms_{split}.json`` (or the split of ``root/transforms.json``) and its images.
 
     Args:
         downscale: load images at 1/downscale of their size (area interpolation), K scaled too.
         background: ``white`` or ``black``, for compositing RGBA images.
-        near, far: used when the JSON carries no ``near``/``far``.
+        near, far: used when the JSON carries no ``near``/``far`` (and the loader derives none).
     """
     root = Path(root)
-    json_path = root / f"transforms_{split}.json"
-    meta = read_transforms(json_path)
-    images, poses, Ks, names = [], [], [], []
+    cams = read_split(root, split)
+    json_path, meta = cams.json_path, cams.meta
+    images, Ks, names = [], [], []
     size = None
-    for i, frame in enumerate(meta["frames"]):
-        if not isinstance(frame, dict) or "transform_matrix" not in frame:
-            raise PipelineError(STAGE, f"{json_path}: frame {i} lacks transform_matrix")
+    maps: dict = {}
+    for i, frame in zip(cams.indices, cams.frames):
+        where = f"{json_path}: frame {i}"
+        model, coeffs = camera_model(meta, frame, where)
         path = resolve_image(root, frame.get("file_path"), json_path, i)
         img = load_image(path, background)
         if size is None:
@@ -191,7 +388,9 @@ def load_split(root: str | Path, split: str, downscale: int = 1, background: str
         elif img.shape[:2] != size:
             raise PipelineError(STAGE, f"{json_path}: frame {i} ({path.name}) is {img.shape[1]}×{img.shape[0]}, "
                                        f"the first frame {size[1]}×{size[0]}: all images must share one size")
-        K = frame_intrinsics(meta, frame, img.shape[1], img.shape[0], f"{json_path}: frame {i}")
+        K = frame_intrinsics(meta, frame, img.shape[1], img.shape[0], where)
+        if coeffs is not None:
+            img = undistort(img, K, coeffs, maps)
         if downscale > 1:
             h, w = img.shape[0] // downscale, img.shape[1] // downscale
             K = K.copy()
@@ -199,23 +398,16 @@ def load_split(root: str | Path, split: str, downscale: int = 1, background: str
             K[1] *= h / img.shape[0]
             img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
         images.append(img)
-        poses.append(check_pose(frame["transform_matrix"], json_path, i))
         Ks.append(K)
         names.append(frame["file_path"])
-    near = _number(meta["near"], "near", str(json_path), -math.inf) if "near" in meta else float(near)
-    far = _number(meta["far"], "far", str(json_path), -math.inf) if "far" in meta else float(far)
+    near = cams.near if cams.near is not None else float(near)
+    far = cams.far if cams.far is not None else float(far)
     if not (math.isfinite(near) and math.isfinite(far) and 0 <= near < far):
         raise PipelineError(STAGE, f"{json_path}: near/far must satisfy 0 <= near < far, got {near}, {far}")
-    try:
-        aabb = np.asarray(meta.get("aabb", DEFAULT_AABB), dtype=np.float32)
-    except (TypeError, ValueError):
-        aabb = np.zeros(0)
-    if aabb.shape != (2, 3) or not np.all(np.isfinite(aabb)) or not np.all(aabb[0] < aabb[1]):
-        raise PipelineError(STAGE, f"{json_path}: aabb must be [[xmin, ymin, zmin], [xmax, ymax, zmax]] "
-                                   "with min < max")
+    aabb = cams.aabb if cams.aabb is not None else np.asarray(DEFAULT_AABB, dtype=np.float32)
     return Split(
         images=torch.from_numpy(np.stack(images)),
-        c2w=torch.from_numpy(np.stack(poses).astype(np.float32)),
+        c2w=torch.from_numpy(cams.c2w.astype(np.float32)),
         K=torch.from_numpy(np.stack(Ks).astype(np.float32)),
-        names=names, near=near, far=far, aabb=torch.from_numpy(aabb),
+        names=names, near=near, far=far, aabb=torch.from_numpy(np.asarray(aabb, dtype=np.float32)),
     )

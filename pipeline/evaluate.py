@@ -2,8 +2,10 @@
 
 Writes ``results/<scene>/`` as one unit (built in a temporary folder, then renamed):
 ``metrics.json``, ``renders/<view>.png`` (prediction | ground truth), ``depth/<view>.png``,
-``video.mp4`` (an orbit of novel views), a copy of ``train_log.csv`` and ``run.json`` (the
-versions and full settings the result was made with).
+``video.mp4`` (an orbit of novel views), a copy of ``train_log.csv``, ``run.json`` (the
+versions and full settings the result was made with) and ``report.html`` (one page with all
+of it, plus the cameras and, for captures, the frame selection and SfM statistics; see
+:mod:`pipeline.report`).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from pipeline.models import model_from_state
 from pipeline.progress import bar
 from pipeline.provenance import versions
 from pipeline.render import render_image
+from pipeline.report import write_report
 from pipeline.train import load_state, pick_device
 
 STAGE = "evaluate"
@@ -50,8 +53,14 @@ def view_name(file_path: str) -> str:
 
 
 def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, settings: dict,
-             *, train_log: str | Path | None = None, progress: bool = True) -> dict:
-    """Render the test split's every ``evaluate.every``-th view; write ``out_dir`` atomically."""
+             *, train_log: str | Path | None = None, progress: bool = True,
+             frames_json: str | Path | None = None, sfm_json: str | Path | None = None,
+             points_ply: str | Path | None = None, benchmarks_dir: str | Path | None = None) -> dict:
+    """Render the test split's every ``evaluate.every``-th view; write ``out_dir`` atomically.
+
+    ``frames_json``, ``sfm_json``, ``points_ply`` (a capture's extract_frames and sfm outputs)
+    and ``benchmarks_dir`` (Snakemake's benchmark files of the scene) only feed the report.
+    """
     cfg = settings["evaluate"]
     device = pick_device(settings["device"])
     state = load_state(Path(model_path))
@@ -115,6 +124,10 @@ def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, 
             "evaluate_settings": settings,
             "model_spec": state["model_spec"],
         })
+        # Written inside the same temporary folder, so the page and what it shows appear together.
+        write_report(tmp, metrics, tmp / "train_log.csv" if (tmp / "train_log.csv").exists() else None,
+                     data_dir=data_dir, frames_json=frames_json, sfm_json=sfm_json, points_ply=points_ply,
+                     benchmarks_dir=benchmarks_dir, title=Path(out_dir).name)
     return metrics
 
 
@@ -143,6 +156,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="Lego-style dataset folder (transforms_test.json)")
     parser.add_argument("--out", required=True, help="results folder to write (replaced as a whole)")
     parser.add_argument("--train-log", default=None, help="train_log.csv to copy beside the metrics")
+    report = parser.add_argument_group("report (optional inputs of report.html)")
+    report.add_argument("--frames-json", default=None, help="a capture's frames.json (extract_frames)")
+    report.add_argument("--sfm-json", default=None, help="a capture's colmap/sfm.json (sfm)")
+    report.add_argument("--points-ply", default=None, help="a capture's sparse points, colmap/points3D.ply")
+    report.add_argument("--benchmarks", default=None, help="folder of the scene's Snakemake benchmark files")
     parser.add_argument("--no-progress", action="store_true")
     add_config_arguments(parser)
 
@@ -152,6 +170,8 @@ def run(args: argparse.Namespace) -> None:
     if not Path(args.model).exists():
         raise PipelineError(STAGE, f"{args.model} does not exist: run the train stage first")
     metrics = evaluate(args.model, args.data, args.out, settings_from_args(args),
-                       train_log=args.train_log, progress=not args.no_progress)
+                       train_log=args.train_log, progress=not args.no_progress,
+                       frames_json=args.frames_json, sfm_json=args.sfm_json, points_ply=args.points_ply,
+                       benchmarks_dir=args.benchmarks)
     print(f"[evaluate] PSNR {metrics['psnr']:.2f} dB, SSIM {metrics['ssim']}, "
           f"{metrics['num_views']} views -> {args.out}")

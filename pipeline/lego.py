@@ -34,6 +34,7 @@ from pathlib import Path, PurePosixPath
 
 from pipeline import PipelineError, __version__
 from pipeline.io import atomic_dir, write_json
+from pipeline.progress import bar as progress_bar
 
 STAGE = "prepare_lego"
 
@@ -192,8 +193,6 @@ def _unreachable(url: str, why: str) -> PipelineError:
 
 def _download(url: str, dest: Path) -> str:
     """Stream ``url`` into ``dest`` with a progress bar; return the sha256 of what arrived."""
-    from tqdm import tqdm
-
     request = urllib.request.Request(url, headers={"User-Agent": f"video2nerf/{__version__}"})
     try:
         response = urllib.request.urlopen(request, timeout=DOWNLOAD_TIMEOUT_S)
@@ -210,7 +209,7 @@ def _download(url: str, dest: Path) -> str:
         length = response.headers.get("Content-Length")
         total = int(length) if length and length.isdigit() else None
         name = posixpath.basename(urllib.request.urlparse(url).path) or url
-        with open(dest, "wb") as f, tqdm(
+        with open(dest, "wb") as f, progress_bar(
             total=total, unit="B", unit_scale=True, unit_divisor=1024, desc=f"download {name}"
         ) as bar:
             while True:
@@ -427,7 +426,7 @@ def _copy_split(dataset: Path, dst: Path, split: str, resolution: int | None) ->
     frames = _load_split_json(json_path)
     size = None  # (width, height) shared by the split's images
     first = None
-    for i, frame in enumerate(frames):
+    for i, frame in enumerate(progress_bar(frames, desc=f"{STAGE}: {split}", unit="image")):
         rel = _image_path(dataset, json_path, i, frame["file_path"])
         src = dataset / rel
         where = f"{json_path}: frame {i}: image {src}"

@@ -18,7 +18,8 @@ Phases (each timed in ``sfm.json``):
    from outside the frame repeat the border, and their fraction is reported). Only
    registered frames are written.
 
-Outputs: ``<out>/{database.db, sparse/0/{cameras,images,points3D}.bin, points3D.ply, sfm.json}``
+Outputs: ``<out>/{database.db, sparse/0/{cameras,images,points3D}.{bin,txt}, points3D.ply, sfm.json}``
+(the model in COLMAP's binary and text formats; the sparse points as a binary PLY with colours)
 and the undistorted frames in ``--undistorted``. When too few frames register, the stage fails
 with a diagnosis chosen from the numbers (features per frame, verified pairs) and leaves no
 output behind.
@@ -361,6 +362,9 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
             sparse = tmp / "sparse" / "0"
             sparse.mkdir(parents=True)
             rec.write_binary(sparse)
+            # The same model as text (cameras.txt, images.txt, points3D.txt, ...): what COLMAP's
+            # GUI, instant-ngp's colmap2nerf.py and most other tools read; readers prefer the .bin.
+            rec.write_text(sparse)
             rec.export_PLY(tmp / "points3D.ply")
 
         camera = next(iter(rec.cameras.values()))

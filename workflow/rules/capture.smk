@@ -36,6 +36,8 @@ rule demo_video:
     resources:
         mem_mb=1000,
         runtime=15,
+    conda:
+        "../envs/pipeline.yaml"
     shell:
         "python -m pipeline demo_video --out {output.video:q} --truth {output.truth:q}"
         " --config-json {params.cfg:q} 2>&1 | tee {log:q}"
@@ -57,6 +59,8 @@ rule extract_frames:
     resources:
         mem_mb=1500,
         runtime=30,
+    conda:
+        "../envs/pipeline.yaml"
     shell:
         "python -m pipeline extract_frames --source {input.source:q} --out {output.images:q}"
         " --report {output.report:q} --config-json {params.cfg:q} 2>&1 | tee {log:q}"
@@ -79,6 +83,8 @@ rule sfm:
     resources:
         mem_mb=4000,
         runtime=60,
+    conda:
+        "../envs/pipeline.yaml"
     shell:
         "python -m pipeline sfm --images {input.images:q} --frames-json {input.report:q}"
         " --out {output.colmap:q} --undistorted {output.undistorted:q} --threads {threads}"
@@ -103,6 +109,8 @@ rule to_transforms:
     resources:
         mem_mb=2000,
         runtime=10,
+    conda:
+        "../envs/pipeline.yaml"
     shell:
         "python -m pipeline to_transforms --colmap {input.colmap:q} --undistorted {input.undistorted:q}"
         " --out data/{wildcards.scene} --config-json {params.cfg:q} 2>&1 | tee {log:q}"

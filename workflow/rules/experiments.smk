@@ -44,6 +44,8 @@ rule fit_image:
     resources:
         mem_mb=2000,
         runtime=30,
+    conda:
+        "../envs/pipeline.yaml"
     shell:
         "python -m pipeline fit_image --image {params.source:q} --variant {wildcards.variant:q}"
         " --out results/image2d/runs/{wildcards.name}/{wildcards.variant}"
@@ -55,11 +57,20 @@ rule image2d_report:
         lambda w: expand("results/image2d/runs/{name}/{variant}/metrics.json", name=w.name,
                          variant=config["image2d"]["variants"]),
     output:
-        directory("results/image2d/{name}"),
+        report(directory("results/image2d/{name}"), patterns=["{plot}.png"], caption="../report/experiments.rst",
+               category="Experiments", subcategory="2D image fits", labels={"image": "{name}", "plot": "{plot}"}),
     params:
         runs=lambda w, input: [a for m in input for a in ("--run", str(Path(m).parent))],
     log:
         "results/logs/image2d/{name}/report.log",
+    benchmark:
+        "results/benchmarks/image2d/{name}/report.tsv"
+    threads: 1
+    resources:
+        mem_mb=1000,
+        runtime=10,
+    conda:
+        "../envs/pipeline.yaml"
     shell:
         "python -m pipeline report --kind image2d --out {output:q} {params.runs:q} 2>&1 | tee {log:q}"
 
@@ -72,7 +83,7 @@ def ablation_json(scene, variant, keys):
 
 rule ablation_train:
     input:
-        "data/{scene}/transforms_train.json",
+        lambda w: dataset_file(w, "train"),
     output:
         model="results/ablation/runs/{scene}/{variant}/model.pt",
         log="results/ablation/runs/{scene}/{variant}/train_log.csv",
@@ -86,6 +97,8 @@ rule ablation_train:
     resources:
         mem_mb=4000,
         runtime=60,
+    conda:
+        "../envs/pipeline.yaml"
     shell:
         "python -m pipeline train --data data/{wildcards.scene}"
         " --out results/ablation/runs/{wildcards.scene}/{wildcards.variant}"
@@ -95,17 +108,21 @@ rule ablation_train:
 rule ablation_evaluate:
     input:
         model="results/ablation/runs/{scene}/{variant}/model.pt",
-        test="data/{scene}/transforms_test.json",
+        test=lambda w: dataset_file(w, "test"),
     output:
         directory("results/ablation/runs/{scene}/{variant}/eval"),
     params:
         settings=lambda w: ablation_json(w.scene, w.variant, EVALUATE_KEYS),
     log:
         "results/logs/ablation/{scene}/{variant}/evaluate.log",
+    benchmark:
+        "results/benchmarks/ablation/{scene}/{variant}/evaluate.tsv"
     threads: 2
     resources:
         mem_mb=4000,
         runtime=30,
+    conda:
+        "../envs/pipeline.yaml"
     shell:
         "python -m pipeline evaluate --model {input.model:q} --data data/{wildcards.scene}"
         " --out {output:q} --config-json {params.settings:q} 2>&1 | tee {log:q}"
@@ -116,11 +133,20 @@ rule ablation_report:
         lambda w: expand("results/ablation/runs/{scene}/{variant}/eval", scene=w.scene,
                          variant=scene_config(config, w.scene)["ablation"]["variants"]),
     output:
-        directory("results/ablation/{scene}"),
+        report(directory("results/ablation/{scene}"), patterns=["{plot}.png"], caption="../report/experiments.rst",
+               category="Experiments", subcategory="NeRF ablation", labels={"scene": "{scene}", "plot": "{plot}"}),
     params:
         runs=lambda w, input: [a for e in input for a in
                                ("--run", f"{Path(e).parent.name}={Path(e).parent},{e}")],
     log:
         "results/logs/ablation/{scene}/report.log",
+    benchmark:
+        "results/benchmarks/ablation/{scene}/report.tsv"
+    threads: 1
+    resources:
+        mem_mb=1000,
+        runtime=10,
+    conda:
+        "../envs/pipeline.yaml"
     shell:
         "python -m pipeline report --kind ablation --out {output:q} {params.runs:q} 2>&1 | tee {log:q}"

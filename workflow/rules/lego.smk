@@ -19,6 +19,8 @@ rule prepare_lego:
     resources:
         mem_mb=2000,
         runtime=30,
+    conda:
+        "../envs/pipeline.yaml"
     shell:
         "python -m pipeline prepare_lego --source {params.source:q} --out data/lego"
         " --resolution {params.resolution} {params.sha256:q} 2>&1 | tee {log:q}"

@@ -1,13 +1,15 @@
 # Training and evaluation: the same two rules for Lego and for captures. A scene is any
-# folder data/<scene>/ holding a Lego-style dataset (transforms_{train,test}.json).
+# folder data/<scene>/ holding a Lego-style dataset (transforms_{train,test}.json) or one
+# nerfstudio / instant-ngp transforms.json (see scene_kind in common.smk).
 
 
 rule train:
     input:
-        "data/{scene}/transforms_train.json",
+        lambda w: dataset_file(w, "train"),
     output:
         model="results/train/{scene}/model.pt",
-        log="results/train/{scene}/train_log.csv",
+        log=report("results/train/{scene}/train_log.csv", caption="../report/train_log.rst",
+                   category="Training", labels={"scene": "{scene}", "file": "train_log.csv"}),
     params:
         settings=lambda w: settings_json(w.scene, TRAIN_KEYS),
     log:
@@ -18,6 +20,8 @@ rule train:
     resources:
         mem_mb=4000,
         runtime=60,
+    conda:
+        "../envs/pipeline.yaml"
     shell:
         "python -m pipeline train --data data/{wildcards.scene} --out results/train/{wildcards.scene}"
         " --config-json {params.settings:q} 2>&1 | tee {log:q}"
@@ -25,13 +29,17 @@ rule train:
 
 rule evaluate:
     input:
+        unpack(capture_report_inputs),
         model="results/train/{scene}/model.pt",
         train_log="results/train/{scene}/train_log.csv",
-        test="data/{scene}/transforms_test.json",
+        test=lambda w: dataset_file(w, "test"),
     output:
-        directory("results/{scene}"),
+        # `snakemake --report report.zip` shows the scene's own report.html (with all it links).
+        report(directory("results/{scene}"), htmlindex="report.html", caption="../report/evaluate.rst",
+               category="Scenes", labels={"scene": "{scene}"}),
     params:
         settings=lambda w: settings_json(w.scene, EVALUATE_KEYS),
+        capture=lambda w, input: capture_report_args(input),
     log:
         "results/logs/{scene}/evaluate.log",
     benchmark:
@@ -40,7 +48,10 @@ rule evaluate:
     resources:
         mem_mb=4000,
         runtime=30,
+    conda:
+        "../envs/pipeline.yaml"
     shell:
         "python -m pipeline evaluate --model {input.model:q} --data data/{wildcards.scene}"
         " --out {output:q} --train-log {input.train_log:q} --config-json {params.settings:q}"
+        " {params.capture:q} --benchmarks results/benchmarks/{wildcards.scene}"
         " 2>&1 | tee {log:q}"

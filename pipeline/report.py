@@ -1,0 +1,545 @@
+"""The per-scene report: ``results/<scene>/report.html``, written by the evaluate stage.
+
+One self-contained page that opens offline: plots are embedded as base64 PNGs; the renders,
+depth maps, the orbit video and the raw files (metrics.json, train_log.csv, run.json) are
+linked by relative paths inside the same results folder. Sections:
+
+* metrics: mean and per-view PSNR/SSIM;
+* training: PSNR and loss against seconds (``train_log.csv``);
+* cameras: a 3D plot of the train/test cameras (and, for captures, the sparse SfM points);
+* capture (captures only): frame selection (``frames.json``) and SfM statistics (``sfm.json``);
+* stages: time and peak memory of each stage from Snakemake's ``benchmark:`` files;
+* renders: prediction | ground truth with the depth map, per view;
+* video: the orbit of novel views.
+
+Everything optional is skipped when its file is absent, so ``python -m pipeline evaluate``
+without Snakemake still writes a report (without the capture and stage sections).
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import datetime as _dt
+import html
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import PipelineError
+from pipeline.io import write_text
+
+STAGE = "report"
+REPORT_NAME = "report.html"
+POSTER_NAME = "video_poster.png"
+# Stage order of the pipeline, for the benchmark table (others follow alphabetically).
+STAGE_ORDER = ["demo_video", "prepare_lego", "extract_frames", "sfm", "to_transforms", "train", "evaluate"]
+MAX_POINTS = 5000          # sparse points drawn in the camera plot (a fixed subsample beyond this)
+THUMB_PX = 128             # renders are shown about this tall (small ones enlarged, pixelated)
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+# ----------------------------------------------------------------------------- readers
+
+def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """Vertices of a PLY file: positions (N, 3) float64 and colours (N, 3) uint8 or None.
+
+    Reads ASCII and binary (little/big endian) files whose ``vertex`` element has scalar
+    properties (what COLMAP's ``export_PLY`` and most point-cloud tools write); other
+    elements after the vertices are ignored.
+    """
+    path = Path(path)
+    data = path.read_bytes()
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        raise PipelineError(STAGE, f"{path} is not a PLY file (no 'ply' ... 'end_header' header)")
+    body_start = data.index(b"\n", end) + 1
+    header = data[:end].decode("ascii", "replace").splitlines()
+    fmt, count, props, in_vertex, seen_vertex = None, 0, [], False, False
+    for line in header:
+        words = line.split()
+        if not words:
+            continue
+        if words[0] == "format":
+            fmt = words[1]
+        elif words[0] == "element":
+            in_vertex = words[1] == "vertex"
+            if in_vertex:
+                count, seen_vertex = int(words[2]), True
+            elif not seen_vertex:
+                raise PipelineError(STAGE, f"{path}: element {words[1]} before the vertices is not supported")
+        elif words[0] == "property" and in_vertex:
+            if words[1] == "list" or words[1] not in _PLY_TYPES:
+                raise PipelineError(STAGE, f"{path}: vertex property {' '.join(words[1:])} is not supported")
+            props.append((words[2], _PLY_TYPES[words[1]]))
+    names = [n for n, _ in props]
+    if fmt is None or not {"x", "y", "z"} <= set(names):
+        raise PipelineError(STAGE, f"{path}: the header names no format or no x, y, z vertex properties")
+    if fmt == "ascii":
+        rows = data[body_start:].decode("ascii").split("\n")[:count]
+        table = np.array([[float(v) for v in r.split()[:len(props)]] for r in rows if r.strip()])
+        if len(table) != count:
+            raise PipelineError(STAGE, f"{path}: {len(table)} vertex rows, the header says {count}")
+        columns = {n: table[:, k] for k, n in enumerate(names)}
+    elif fmt in ("binary_little_endian", "binary_big_endian"):
+        order = "<" if fmt == "binary_little_endian" else ">"
+        dtype = np.dtype([(n, order + t) for n, t in props])
+        if len(data) - body_start < dtype.itemsize * count:
+            raise PipelineError(STAGE, f"{path} is truncated: {count} vertices announced")
+        columns = np.frombuffer(data, dtype=dtype, count=count, offset=body_start)
+    else:
+        raise PipelineError(STAGE, f"{path}: unknown PLY format {fmt!r}")
+    xyz = np.stack([np.asarray(columns[a], dtype=np.float64) for a in ("x", "y", "z")], axis=1)
+    rgb = None
+    if {"red", "green", "blue"} <= set(names):
+        rgb = np.stack([np.asarray(columns[c]) for c in ("red", "green", "blue")], axis=1).astype(np.uint8)
+    return xyz, rgb
+
+
+def read_train_log(path: Path) -> dict[str, np.ndarray]:
+    """train_log.csv as columns of floats."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return {}
+    return {key: np.array([float(r[key]) for r in rows]) for key in rows[0]}
+
+
+def read_benchmarks(folder: Path) -> list[dict]:
+    """One row per ``<stage>.tsv`` (Snakemake's benchmark: wall seconds, peak memory, CPU time).
+
+    A benchmark file of several repeats gives their mean.
+    """
+    rows = []
+    for tsv in sorted(folder.glob("*.tsv")):
+        with open(tsv, newline="") as f:
+            records = list(csv.DictReader(f, delimiter="\t"))
+        if not records:
+            continue
+
+        def mean(key):
+            values = [float(r[key]) for r in records if r.get(key) not in (None, "", "NA", "-")]
+            return float(np.mean(values)) if values else None
+
+        rows.append({"stage": tsv.stem, "s": mean("s"), "max_rss_mb": mean("max_rss"),
+                     "cpu_time_s": mean("cpu_time"), "repeats": len(records)})
+    rank = {name: k for k, name in enumerate(STAGE_ORDER)}
+    return sorted(rows, key=lambda r: (rank.get(r["stage"], len(rank)), r["stage"]))
+
+
+def _read_json(path: Path, what: str) -> dict:
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise PipelineError(STAGE, f"cannot read the {what} {path}: {exc}; rerun the stage that wrote it "
+                                   "or leave it out") from None
+
+
+# ----------------------------------------------------------------------------- plots
+
+def _figure(width: float, height: float):
+    # Figure + Agg canvas directly: no pyplot, so no global backend or figure state is touched.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height), dpi=100)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _png_data_uri(fig) -> str:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=100)
+    return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode("ascii")
+
+
+def training_plot(log: dict[str, np.ndarray]) -> str:
+    """PSNR and loss against training seconds, side by side (a data: URI)."""
+    fig = _figure(10, 3.4)
+    left, right = fig.subplots(1, 2)
+    left.plot(log["seconds"], log["train_psnr"], color="tab:blue")
+    left.set(xlabel="training seconds", ylabel="train-batch PSNR (dB)", title="PSNR")
+    right.plot(log["seconds"], log["loss"], color="tab:red")
+    right.set(xlabel="training seconds", ylabel="MSE loss", title="loss")
+    if np.all(log["loss"] > 0):
+        right.set_yscale("log")
+    for ax in (left, right):
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _png_data_uri(fig)
+
+
+def _frustum_lines(c2w: np.ndarray, K: np.ndarray, width: int, height: int, size: float) -> list[np.ndarray]:
+    """Line segments (each (2, 3)) of a camera pyramid of depth ``size`` (OpenGL: looks down -z)."""
+    corners = []
+    for u, v in ((0, 0), (width, 0), (width, height), (0, height)):
+        d = np.array([(u - K[0, 2]) / K[0, 0], -(v - K[1, 2]) / K[1, 1], -1.0]) * size
+        corners.append(c2w[:3, :3] @ d + c2w[:3, 3])
+    o = c2w[:3, 3]
+    lines = [np.stack([o, c]) for c in corners]
+    lines += [np.stack([corners[k], corners[(k + 1) % 4]]) for k in range(4)]
+    return lines
+
+
+def camera_plot(cameras: dict[str, tuple[np.ndarray, np.ndarray]], width: int, height: int,
+                points: np.ndarray | None = None, colours: np.ndarray | None = None) -> str:
+    """3D plot of camera pyramids per split (``{split: (c2w (N, 4, 4), K (3, 3))}``) and points."""
+    import mpl_toolkits.mplot3d  # noqa: F401  (registers the 3d projection)
+
+    fig = _figure(7.5, 6.5)
+    ax = fig.add_subplot(projection="3d")
+    centres = np.concatenate([c2w[:, :3, 3] for c2w, _ in cameras.values()])
+    extent = float(np.ptp(centres, axis=0).max()) or 1.0
+    palette = {"train": "tab:blue", "test": "tab:orange", "val": "tab:green"}
+    for split, (c2w, K) in cameras.items():
+        colour = palette.get(split, "tab:purple")
+        for pose in c2w:
+            for seg in _frustum_lines(pose, K, width, height, 0.06 * extent):
+                ax.plot(seg[:, 0], seg[:, 1], seg[:, 2], color=colour, linewidth=0.7)
+        ax.scatter(c2w[:, 0, 3], c2w[:, 1, 3], c2w[:, 2, 3], color=colour, s=6, label=f"{split} ({len(c2w)})")
+    shown = centres
+    if points is not None and len(points):
+        keep = np.arange(len(points))
+        if len(points) > MAX_POINTS:
+            keep = np.sort(np.random.default_rng(0).choice(len(points), MAX_POINTS, replace=False))
+        pts = points[keep]
+        # Far outliers (a few badly triangulated points) would shrink the plot to a dot.
+        lo, hi = np.percentile(pts, [1, 99], axis=0)
+        inside = np.all((pts >= lo - 0.1 * (hi - lo)) & (pts <= hi + 0.1 * (hi - lo)), axis=1)
+        pts = pts[inside]
+        c = colours[keep][inside] / 255.0 if colours is not None else "0.4"
+        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], c=c, s=1.5, depthshade=False,
+                   label=f"sparse points ({len(points)})")
+        shown = np.concatenate([shown, pts])
+    mid = (shown.min(0) + shown.max(0)) / 2
+    half = float(np.ptp(shown, axis=0).max()) / 2 * 1.05 or 1.0
+    ax.set(xlim=(mid[0] - half, mid[0] + half), ylim=(mid[1] - half, mid[1] + half),
+           zlim=(mid[2] - half, mid[2] + half), xlabel="x", ylabel="y", zlabel="z")
+    ax.set_box_aspect((1, 1, 1))
+    ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    return _png_data_uri(fig)
+
+
+def sharpness_plot(frames: list[dict]) -> str | None:
+    """Sharpness of every candidate video frame against time, kept frames marked."""
+    rows = [f for f in frames if "sharpness" in f and "time_s" in f]
+    if not rows:
+        return None
+    fig = _figure(10, 2.8)
+    ax = fig.add_subplot()
+    t = np.array([f["time_s"] for f in rows])
+    s = np.array([f["sharpness"] for f in rows])
+    kept = np.array([bool(f.get("kept")) for f in rows])
+    ax.plot(t, s, color="0.7", linewidth=0.8, label="all decoded frames")
+    ax.scatter(t[kept], s[kept], color="tab:green", s=10, zorder=3, label="kept")
+    blurry = np.array(["blurry" in str(f.get("reason", "")) for f in rows])
+    if blurry.any():
+        ax.scatter(t[blurry], s[blurry], color="tab:red", marker="x", s=18, zorder=3, label="dropped: blurry")
+    ax.set(xlabel="video time (s)", ylabel="sharpness (Laplacian variance)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _png_data_uri(fig)
+
+
+# ----------------------------------------------------------------------------- HTML pieces
+
+def _e(value) -> str:
+    return html.escape(str(value), quote=True)
+
+
+def _fmt(value, digits: int = 3) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            return str(value)
+        return f"{value:.{digits}f}" if abs(value) < 1e5 else f"{value:.4g}"
+    if isinstance(value, (list, tuple)):
+        return ", ".join(_fmt(v, digits) for v in value)
+    if isinstance(value, dict):
+        return ", ".join(f"{k}: {_fmt(v, digits)}" for k, v in value.items())
+    return str(value)
+
+
+def _table(header: list[str], rows: list[list], cls: str = "") -> str:
+    head = "".join(f"<th>{_e(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{_e(_fmt(c))}</td>" for c in row) + "</tr>" for row in rows)
+    return f'<table class="{cls}"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
+
+
+def _kv_table(pairs: list[tuple[str, object]]) -> str:
+    body = "".join(f"<tr><th>{_e(k)}</th><td>{_e(_fmt(v))}</td></tr>" for k, v in pairs)
+    return f'<table class="kv"><tbody>{body}</tbody></table>'
+
+
+def _section(sid: str, title: str, content: str) -> str:
+    return f'<section id="{sid}">\n<h2>{_e(title)}</h2>\n{content}\n</section>'
+
+
+CSS = """
+body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; margin: 2rem auto; max-width: 1180px;
+       padding: 0 1rem; color: #222; line-height: 1.4; }
+h1 { margin-bottom: 0.2rem; } h2 { border-bottom: 1px solid #ddd; padding-bottom: 0.2rem; margin-top: 2rem; }
+.sub { color: #666; margin-top: 0; }
+table { border-collapse: collapse; margin: 0.5rem 0; font-size: 0.9rem; }
+th, td { border: 1px solid #ddd; padding: 0.2rem 0.6rem; text-align: left; vertical-align: top; }
+thead th { background: #f3f3f3; } table.kv th { background: #f7f7f7; font-weight: 600; }
+td { font-variant-numeric: tabular-nums; }
+.headline { font-size: 1.25rem; margin: 0.5rem 0; } .headline b { font-size: 1.6rem; }
+.cols { display: flex; flex-wrap: wrap; gap: 2rem; align-items: flex-start; }
+.scroll { max-height: 22rem; overflow-y: auto; display: inline-block; }
+img.plot { max-width: 100%; }
+.grid { display: flex; flex-wrap: wrap; gap: 1rem; }
+figure { margin: 0; border: 1px solid #e3e3e3; padding: 0.4rem; background: #fafafa; }
+figure img { image-rendering: pixelated; display: inline-block; }
+figcaption { font-size: 0.8rem; color: #444; margin-top: 0.2rem; }
+video { max-width: 100%; background: #000; image-rendering: pixelated; }
+.note { color: #666; font-size: 0.85rem; }
+"""
+
+
+# ----------------------------------------------------------------------------- sections
+
+def _every(k: int) -> str:
+    if k == 1:
+        return "all of them"
+    suffix = "th" if 10 <= k % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(k % 10, "th")
+    return f"every {k}{suffix}"
+
+
+def _display_height(h: int, small: int) -> int:
+    """Shown height of an ``h``-pixel image: small ones enlarged by a whole factor (crisp
+    pixels), large ones shrunk to fit the page."""
+    return h * math.ceil(small / h) if h < small else min(h, 2 * small)
+
+
+def _metrics_section(metrics: dict) -> str:
+    ssim = metrics.get("ssim")
+    headline = (f'<p class="headline">PSNR <b>{metrics["psnr"]:.2f} dB</b>'
+                + (f" &nbsp; SSIM <b>{ssim:.4f}</b>" if ssim is not None else "")
+                + f' &nbsp; on {metrics["num_views"]} of {metrics["test_views_total"]} test views'
+                  f' ({_every(metrics["every"])})</p>')
+    has_ssim = any("ssim" in r for r in metrics["per_view"])
+    rows = [[r["view"], r["psnr"]] + ([r.get("ssim")] if has_ssim else []) for r in metrics["per_view"]]
+    rows.append(["mean", metrics["psnr"]] + ([ssim] if has_ssim else []))
+    per_view = _table(["view", "PSNR (dB)"] + (["SSIM"] if has_ssim else []), rows, "metrics")
+    h, w = metrics["image_size"]
+    facts = _kv_table([
+        ("model", metrics.get("model")), ("iterations", metrics.get("iterations")),
+        ("training time (s)", metrics.get("train_seconds")), ("image size", f"{w}×{h}"),
+        ("render time per view (s)", metrics.get("render_seconds_per_view")),
+        ("samples per ray", metrics.get("samples_per_ray")), ("SSIM", metrics.get("ssim_settings")),
+        ("LPIPS", "not computed (its network weights come from the internet)"),
+    ])
+    links = ('<p class="note">Raw files: <a href="metrics.json">metrics.json</a> · '
+             '<a href="run.json">run.json</a> (versions and settings)</p>')
+    return _section("metrics", "Metrics", headline + f'<div class="cols"><div class="scroll">{per_view}</div>'
+                                          f"<div>{facts}{links}</div></div>")
+
+
+def _training_section(log_path: Path | None, linked: bool) -> str:
+    if log_path is None or not log_path.exists():
+        return _section("training", "Training", '<p class="note">No training log was given.</p>')
+    log = read_train_log(log_path)
+    if not log or len(log.get("seconds", [])) == 0:
+        return _section("training", "Training", '<p class="note">The training log is empty.</p>')
+    last = {k: float(v[-1]) for k, v in log.items()}
+    text = (f'<p>{int(last["iteration"])} iterations in {last["seconds"]:.1f} s; last logged train-batch PSNR '
+            f'{last["train_psnr"]:.2f} dB, loss {last["loss"]:.5f}.'
+            + (' <a href="train_log.csv">train_log.csv</a>' if log_path.name == "train_log.csv" and linked else "")
+            + "</p>")
+    return _section("training", "Training", text + f'<img class="plot" alt="training curves" '
+                                                   f'src="{training_plot(log)}">')
+
+
+def _camera_section(data_dir: Path | None, image_size: list[int], points_ply: Path | None) -> str:
+    if data_dir is None:
+        return ""
+    from pipeline.dataset import frame_intrinsics, read_split
+
+    h, w = image_size
+    cameras, meta = {}, None
+    for split in ("train", "test"):
+        try:
+            cams = read_split(data_dir, split)
+        except PipelineError:
+            continue
+        meta = cams.meta
+        K = frame_intrinsics(cams.meta, cams.frames[0], w, h)
+        cameras[split] = (cams.c2w, K)
+    if not cameras:
+        return _section("cameras", "Cameras", f'<p class="note">No cameras could be read from {_e(data_dir)}.</p>')
+    points = colours = None
+    note = "The dataset's cameras (no sparse points: a synthetic or prepared dataset)."
+    if points_ply is not None and Path(points_ply).exists():
+        points, colours = read_ply(points_ply)
+        transform = (meta or {}).get("normalization", {}).get("transform")
+        if transform is not None:  # the points live in COLMAP's world; the cameras were normalised
+            T = np.asarray(transform, dtype=np.float64)
+            points = points @ T[:3, :3].T + T[:3, 3]
+        note = (f"Recovered camera poses (COLMAP, normalised as in the transforms JSON) and "
+                f"{len(points)} sparse points, coloured as seen.")
+    plot = camera_plot(cameras, w, h, points, colours)
+    counts = ", ".join(f"{len(c2w)} {split}" for split, (c2w, _) in cameras.items())
+    return _section("cameras", "Cameras", f"<p>{_e(note)} {counts} views.</p>"
+                                          f'<img class="plot" alt="camera poses" src="{plot}">')
+
+
+def _capture_section(frames_json: Path | None, sfm_json: Path | None) -> str:
+    parts = []
+    if frames_json is not None and Path(frames_json).exists():
+        rep = _read_json(frames_json, "frame report")
+        src, summary = rep.get("source", {}), rep.get("summary", {})
+        pairs = [(f"source {k}", v) for k, v in src.items()] + [(k.replace("_", " "), v) for k, v in summary.items()]
+        frames = rep.get("frames", [])
+        reasons: dict[str, int] = {}
+        for f in frames:
+            if not f.get("kept"):
+                reasons[f.get("reason", "?")] = reasons.get(f.get("reason", "?"), 0) + 1
+        pairs += [(f"not kept: {r}", n) for r, n in reasons.items()]
+        plot = sharpness_plot(frames)
+        parts.append("<h3>Frame selection</h3>" + _kv_table(pairs)
+                     + (f'<img class="plot" alt="frame sharpness" src="{plot}">' if plot else ""))
+    if sfm_json is not None and Path(sfm_json).exists():
+        sfm = _read_json(sfm_json, "SfM report")
+        cam, und, match = sfm.get("camera", {}), sfm.get("undistorted_camera", {}), sfm.get("matching", {})
+        params = ", ".join(f"{n}={p:.4g}" for n, p in zip(str(cam.get("params_info", "")).split(", "),
+                                                          cam.get("params", [])))
+        dropped = sfm.get("dropped", [])
+        pairs = [
+            ("registered frames", f'{sfm.get("registered")} of {sfm.get("total")} '
+                                  f'({100 * sfm.get("registered_ratio", 0):.1f} %)'),
+            ("sparse points", sfm.get("points3D")),
+            ("mean reprojection error (px)", sfm.get("mean_reprojection_error_px")),
+            ("mean track length", sfm.get("mean_track_length")),
+            ("models (registered frames each)", sfm.get("models")),
+            ("matcher", match.get("method")), ("loop detection", match.get("loop_detection")),
+            ("verified pairs", match.get("verified_pairs")), ("median inliers per pair", match.get("median_inliers")),
+            ("camera", f'{cam.get("model")} {cam.get("width")}×{cam.get("height")}: {params}'),
+            ("undistorted to", f'{und.get("camera_model")}, border pixels {100 * und.get("border_fraction", 0):.2f} %'),
+            ("phase timings (s)", sfm.get("timings_s")),
+            ("not registered", ", ".join(dropped[:20]) + (f" … ({len(dropped)} in all)" if len(dropped) > 20 else "")
+             if dropped else "none"),
+        ]
+        parts.append("<h3>Structure from motion (COLMAP)</h3>" + _kv_table(pairs))
+    if not parts:
+        return ""
+    return _section("capture", "Capture", "\n".join(parts))
+
+
+def _benchmark_section(folder: Path | None, current: str = "evaluate") -> str:
+    if folder is None or not Path(folder).is_dir():
+        return ""
+    # The running stage's own benchmark is written after it ends: any file there is stale.
+    rows = [r for r in read_benchmarks(Path(folder)) if r["stage"] != current]
+    if not rows:
+        return ""
+    table = _table(["stage", "wall time (s)", "peak memory (MB)", "CPU time (s)"],
+                   [[r["stage"], r["s"], r["max_rss_mb"], r["cpu_time_s"]] for r in rows], "benchmarks")
+    return _section("stages", "Stages", table + f'<p class="note">From Snakemake\'s benchmark files in '
+                                                f'{_e(folder)} (the {current} stage writes its own after this '
+                                                f'page).</p>')
+
+
+def _renders_section(out_dir: Path, metrics: dict) -> str:
+    h, w = metrics["image_size"]
+    scale = _display_height(h, THUMB_PX) / h
+    cards = []
+    for row in metrics["per_view"]:
+        view = row["view"]
+        caption = f'{view}: PSNR {row["psnr"]:.2f} dB' + (f', SSIM {row["ssim"]:.3f}' if "ssim" in row else "")
+        imgs = []
+        if (out_dir / "renders" / f"{view}.png").exists():
+            imgs.append(f'<img src="renders/{_e(view)}.png" alt="{_e(view)} prediction and ground truth" '
+                        f'width="{round(2 * w * scale)}" height="{round(h * scale)}">')
+        if (out_dir / "depth" / f"{view}.png").exists():
+            imgs.append(f'<img src="depth/{_e(view)}.png" alt="{_e(view)} depth" '
+                        f'width="{round(w * scale)}" height="{round(h * scale)}">')
+        cards.append(f"<figure>{' '.join(imgs)}<figcaption>{_e(caption)}</figcaption></figure>")
+    legend = '<p class="note">Each view: prediction | ground truth, then depth (near: warm, far: cool; empty: white).</p>'
+    return _section("renders", "Test renders", legend + f'<div class="grid">{"".join(cards)}</div>')
+
+
+def _write_poster(video: Path, poster: Path) -> bool:
+    """The video's first frame as a PNG (shown before playing, or where H.264 does not play)."""
+    import imageio.v3 as iio
+
+    try:
+        frame = iio.imread(video, index=0, plugin="FFMPEG")
+    except Exception:  # a poster is a convenience: without one the <video> tag still works
+        return False
+    iio.imwrite(poster, frame)
+    return True
+
+
+def _video_section(out_dir: Path, metrics: dict) -> str:
+    video = out_dir / "video.mp4"
+    if not video.exists():
+        return _section("video", "Orbit video", '<p class="note">No video was rendered (evaluate.video_frames: 0).</p>')
+    h, w = metrics["image_size"]
+    scale = _display_height(h, 2 * THUMB_PX) / h
+    poster = f' poster="{POSTER_NAME}"' if _write_poster(video, out_dir / POSTER_NAME) else ""
+    return _section("video", "Orbit video",
+                    f'<video controls loop muted playsinline width="{round(w * scale)}" height="{round(h * scale)}"{poster} '
+                    f'src="video.mp4">Your browser cannot play <a href="video.mp4">video.mp4</a>.</video>'
+                    '<p class="note">Novel views on a circle around the scene (<a href="video.mp4">video.mp4</a>).</p>')
+
+
+# ----------------------------------------------------------------------------- the page
+
+def write_report(out_dir: str | Path, metrics: dict, train_log: str | Path | None = None, *,
+                 data_dir: str | Path | None = None, frames_json: str | Path | None = None,
+                 sfm_json: str | Path | None = None, points_ply: str | Path | None = None,
+                 benchmarks_dir: str | Path | None = None, title: str | None = None) -> Path:
+    """Write ``out_dir/report.html`` for a finished evaluation; returns its path.
+
+    ``out_dir`` already holds what the page links to (renders/, depth/, video.mp4, metrics.json,
+    run.json, train_log.csv). ``train_log``: the log to plot (normally ``out_dir/train_log.csv``);
+    ``data_dir``: the dataset, for the cameras; ``frames_json``/``sfm_json``/``points_ply``: the
+    capture stages' reports and sparse points; ``benchmarks_dir``: Snakemake's benchmark files
+    of the scene. Each is optional.
+    """
+    out_dir = Path(out_dir)
+    title = title or out_dir.name.lstrip(".").split(".")[0]
+    path_or_none = lambda p: Path(p) if p is not None else None  # noqa: E731
+    log_path = path_or_none(train_log)
+    if log_path is not None and (out_dir / log_path.name).exists():
+        log_path = out_dir / log_path.name  # link the copy beside the page
+    body = [
+        _metrics_section(metrics),
+        _training_section(log_path, log_path is not None and log_path.parent == out_dir),
+        _camera_section(path_or_none(data_dir), metrics["image_size"], path_or_none(points_ply)),
+        _capture_section(path_or_none(frames_json), path_or_none(sfm_json)),
+        _benchmark_section(path_or_none(benchmarks_dir)),
+        _renders_section(out_dir, metrics),
+        _video_section(out_dir, metrics),
+    ]
+    stamp = _dt.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
+    page = f"""<!DOCTYPE html>
+<html lang="en">
+<head>
+<meta charset="utf-8">
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<title>{_e(title)}: video2nerf report</title>
+<style>{CSS}</style>
+</head>
+<body>
+<h1>{_e(title)}</h1>
+<p class="sub">video2nerf {_e(metrics.get("pipeline_version", ""))} · torch {_e(metrics.get("torch_version", ""))} · written {_e(stamp)}</p>
+{"".join(part + chr(10) for part in body if part)}
+</body>
+</html>
+"""
+    path = out_dir / REPORT_NAME
+    write_text(path, page)
+    return path

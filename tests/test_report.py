@@ -1,0 +1,207 @@
+"""results/<scene>/report.html: written by the evaluate stage, self-contained, every link resolving.
+
+Real stages throughout: a tiny NeRF trained and evaluated on Lego, and a synthetic capture
+taken through extract_frames -> sfm -> to_transforms (which also checks the COLMAP text model
+and the PLY of sparse points that sfm writes).
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.evaluate import evaluate
+from pipeline.report import read_benchmarks, read_ply
+from pipeline.train import train
+from tests.capture_fixtures import default_settings, write_orbit_video
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+# What Snakemake's `benchmark:` writes (header and one row, as in a real run).
+BENCHMARK_HEADER = "s\th:m:s\tmax_rss\tmax_vms\tmax_uss\tmax_pss\tio_in\tio_out\tmean_load\tcpu_time\n"
+
+
+class Page(HTMLParser):
+    """The parts of a report the tests look at: links, section ids and titles, table cells."""
+
+    def __init__(self, text: str):
+        super().__init__()
+        self.links: list[tuple[str, str, str]] = []   # (tag, attribute, value)
+        self.sections: list[str] = []
+        self.titles: list[str] = []
+        self.cells: list[str] = []
+        self._capture: str | None = None
+        self.feed(text)
+
+    def handle_starttag(self, tag, attrs):
+        for name, value in attrs:
+            if name in ("src", "href", "poster") and value is not None:
+                self.links.append((tag, name, value))
+        if tag == "section":
+            self.sections.append(dict(attrs)["id"])
+        if tag in ("h2", "h3", "td", "th"):
+            self._capture = tag
+            self._text = ""
+
+    def handle_data(self, data):
+        if self._capture:
+            self._text += data
+
+    def handle_endtag(self, tag):
+        if tag == self._capture:
+            (self.titles if tag in ("h2", "h3") else self.cells).append(self._text.strip())
+            self._capture = None
+
+
+def check_links(report: Path) -> Page:
+    """Every src/href/poster of the page is an embedded PNG or a file inside the results folder."""
+    page = Page(report.read_text())
+    assert page.links, "the report links nothing"
+    for tag, attr, value in page.links:
+        if value.startswith("data:"):
+            assert value.startswith("data:image/png;base64,"), value[:40]
+            assert base64.b64decode(value.split(",", 1)[1]).startswith(PNG_MAGIC)
+            continue
+        assert "://" not in value and not value.startswith("/"), f"{tag} {attr}={value} is not a relative path"
+        target = (report.parent / value).resolve()
+        assert target.is_relative_to(report.parent.resolve()), value
+        assert target.is_file(), f"<{tag} {attr}={value!r}> points at a missing file"
+    return page
+
+
+@pytest.fixture(scope="module")
+def lego_result(lego_dir, tmp_path_factory):
+    from pipeline.config import resolve
+    from tests.conftest import TINY, make_lego_subset
+
+    root = tmp_path_factory.mktemp("lego_report")
+    data = make_lego_subset(lego_dir, root / "data", {"train": 6, "val": 1, "test": 3})
+    settings = resolve(overrides=TINY + ["downscale=8", "train.iterations=12", "train.log_every=3",
+                                         "evaluate.video_frames=3"])
+    train(data, root / "train", settings, progress=False)
+    bench = root / "benchmarks"
+    bench.mkdir()
+    (bench / "train.tsv").write_text(BENCHMARK_HEADER + "12.50\t0:00:12\t850.25\t2000\t800\t810\t0\t1\t95\t11.9\n")
+    (bench / "prepare_lego.tsv").write_text(BENCHMARK_HEADER + "1.00\t0:00:01\t90.5\t300\t80\t85\t0\t2\t50\t0.5\n")
+    (bench / "evaluate.tsv").write_text(BENCHMARK_HEADER + "99\t0:01:39\t1\t1\t1\t1\t0\t0\t1\t1\n")  # stale
+    metrics = evaluate(root / "train" / "model.pt", data, root / "results" / "lego", settings,
+                       train_log=root / "train" / "train_log.csv", benchmarks_dir=bench, progress=False)
+    return root / "results" / "lego", metrics
+
+
+def test_lego_report_has_every_section_and_only_working_links(lego_result):
+    out, metrics = lego_result
+    page = check_links(out / "report.html")
+    assert page.sections == ["metrics", "training", "cameras", "stages", "renders", "video"]
+    assert "capture" not in page.sections                   # Lego: no frames.json / sfm.json
+    linked = {v for _, _, v in page.links if not v.startswith("data:")}
+    views = metrics["views"]
+    assert {f"renders/{v}.png" for v in views} | {f"depth/{v}.png" for v in views} <= linked
+    assert {"video.mp4", "video_poster.png", "train_log.csv", "metrics.json", "run.json"} <= linked
+    # The per-view table carries the numbers of metrics.json, and their mean.
+    for row in metrics["per_view"]:
+        i = page.cells.index(row["view"])
+        assert page.cells[i + 1] == f"{row['psnr']:.3f}" and page.cells[i + 2] == f"{row['ssim']:.3f}"
+    assert page.cells[page.cells.index("mean") + 1] == f"{metrics['psnr']:.3f}"
+    # Stage benchmarks: pipeline order, the evaluate stage's own (stale) file left out.
+    stages = [c for c in page.cells if c in ("prepare_lego", "train", "evaluate")]
+    assert stages == ["prepare_lego", "train"]
+    assert page.cells[page.cells.index("train") + 1:page.cells.index("train") + 3] == ["12.500", "850.250"]
+    assert "Lego" not in page.titles and "lego" in (out / "report.html").read_text().split("<h1>")[1][:20]
+
+
+def test_report_page_is_written_inside_the_atomic_results_folder(lego_result):
+    out, _ = lego_result
+    assert (out / "report.html").stat().st_size > 10_000            # plots embedded, not linked
+    assert not list(out.parent.glob(".lego.*"))                      # no temporary left beside it
+
+
+def test_benchmark_reader_averages_repeats(tmp_path):
+    (tmp_path / "sfm.tsv").write_text(BENCHMARK_HEADER + "2\t0:00:02\t100\t1\t1\t1\t0\t0\t1\t1\n"
+                                                         "4\t0:00:04\t300\t1\t1\t1\t0\t0\t1\t3\n")
+    (tmp_path / "zeta.tsv").write_text(BENCHMARK_HEADER + "1\t0:00:01\tNA\t1\t1\t1\t0\t0\t1\t1\n")
+    rows = read_benchmarks(tmp_path)
+    assert [r["stage"] for r in rows] == ["sfm", "zeta"]             # known stages first
+    assert rows[0]["s"] == 3.0 and rows[0]["max_rss_mb"] == 200.0 and rows[0]["repeats"] == 2
+    assert rows[1]["max_rss_mb"] is None
+
+
+# ----------------------------------------------------------------------------- a capture
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    """A synthetic video through the real capture stages (24 frames over a 120° arc)."""
+    from pipeline.sfm import run_sfm
+    from pipeline.transforms import colmap_to_transforms
+    from pipeline.video import extract_frames
+
+    scene = tmp_path_factory.mktemp("capture") / "clip"
+    scene.mkdir()
+    s = default_settings()
+    write_orbit_video(scene / "video.mp4", 24, 320, 192, arc_deg=120.0)
+    extract_frames(scene / "video.mp4", scene / "images", scene / "frames.json",
+                   dict(s["frames"], min_frames=10), progress=False)
+    run_sfm(scene / "images", scene / "colmap", scene / "images_undistorted", s["sfm"], scene / "frames.json",
+            progress=False, threads=2)
+    colmap_to_transforms(scene / "colmap", scene / "images_undistorted", scene, s["transforms"])
+    return scene
+
+
+def test_sfm_writes_the_model_as_colmap_text_and_the_points_as_ply(capture):
+    import pycolmap
+
+    sparse = capture / "colmap" / "sparse" / "0"
+    for name in ("cameras", "images", "points3D"):
+        assert (sparse / f"{name}.txt").stat().st_size > 0 and (sparse / f"{name}.bin").exists()
+    text_only = capture.parent / "text_model"
+    text_only.mkdir()
+    for p in sparse.glob("*.txt"):
+        (text_only / p.name).write_bytes(p.read_bytes())
+    binary, text = pycolmap.Reconstruction(str(sparse)), pycolmap.Reconstruction(str(text_only))
+    assert text.num_reg_images() == binary.num_reg_images() and text.num_points3D() == binary.num_points3D()
+    cam_b, cam_t = next(iter(binary.cameras.values())), next(iter(text.cameras.values()))
+    assert cam_t.model.name == cam_b.model.name and np.allclose(cam_t.params, cam_b.params)
+
+    xyz, rgb = read_ply(capture / "colmap" / "points3D.ply")
+    sfm = json.loads((capture / "colmap" / "sfm.json").read_text())
+    assert xyz.shape == (sfm["points3D"], 3) and rgb.shape == (sfm["points3D"], 3) and rgb.dtype == np.uint8
+    truth = np.array([p.xyz for p in binary.points3D.values()])
+    nearest = np.linalg.norm(xyz[:, None] - truth[None], axis=2).min(axis=1)
+    assert np.all(nearest <= 1e-6 * (1 + np.linalg.norm(xyz, axis=1)))   # the same points, as float32
+
+
+def test_ply_reader_reads_ascii_and_refuses_lists(tmp_path):
+    path = tmp_path / "a.ply"
+    path.write_text("ply\nformat ascii 1.0\nelement vertex 2\nproperty double x\nproperty double y\n"
+                    "property double z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+                    "0 1 2\n3.5 4 5\n3 0 1 1\n")
+    xyz, rgb = read_ply(path)
+    assert xyz.tolist() == [[0, 1, 2], [3.5, 4, 5]] and rgb is None
+    from pipeline import PipelineError
+    path.write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty list uchar float x\nend_header\n1 0\n")
+    with pytest.raises(PipelineError, match="not supported"):
+        read_ply(path)
+
+
+def test_capture_report_shows_frames_sfm_and_sparse_points(capture, tiny_settings, tmp_path):
+    settings = tiny_settings("downscale=4", "train.iterations=6", "train.log_every=2",
+                             "evaluate.video_frames=2", "background=black")
+    train(capture, tmp_path / "train", settings, progress=False)
+    out = tmp_path / "results" / "clip"
+    evaluate(tmp_path / "train" / "model.pt", capture, out, settings, train_log=tmp_path / "train" / "train_log.csv",
+             frames_json=capture / "frames.json", sfm_json=capture / "colmap" / "sfm.json",
+             points_ply=capture / "colmap" / "points3D.ply", progress=False)
+    page = check_links(out / "report.html")
+    assert page.sections == ["metrics", "training", "cameras", "capture", "renders", "video"]
+    assert {"Frame selection", "Structure from motion (COLMAP)"} <= set(page.titles)
+    sfm = json.loads((capture / "colmap" / "sfm.json").read_text())
+    cells = page.cells
+    assert cells[cells.index("registered frames") + 1].startswith(f"{sfm['registered']} of {sfm['total']}")
+    assert cells[cells.index("sparse points") + 1] == str(sfm["points3D"])
+    assert cells[cells.index("kept") + 1] == str(json.loads((capture / "frames.json").read_text())["summary"]["kept"])
+    assert f"{sfm['points3D']} sparse points" in (out / "report.html").read_text()
