@@ -47,23 +47,23 @@ nerf:
 # (pipeline/models/tensorf.py). Samples per ray follow from step_ratio and the grid, not from
 # train.samples / evaluate.samples. Steps below count iterations from 1.
 tensorf:
-  init_voxels: 2097152   # grid points at the start (128^3), spread over the scene box by its aspect
+  init_voxels: 32768     # grid points at the start (32^3), spread over the scene box by its aspect
   final_voxels: 8000000  # ... grown log-evenly to this (200^3) at the upsample_steps
-  upsample_steps: [300, 600, 900, 1200]  # iterations after which the grids are resampled finer
-  mask_steps: [200, 1000]  # iterations after which the occupancy mask is rebuilt (the first also shrinks the box)
-  shrink: true           # at the first mask update, crop box and grids to the occupied region
+  upsample_steps: [100, 200, 350, 500, 700]  # iterations after which the grids are resampled finer
+  mask_steps: [40, 100, 200, 400, 700, 1200]  # iterations after which the occupancy mask is rebuilt
+  shrink: true           # at each mask update, crop box and grids to the occupied region
   density_rank: 16       # components per plane/line pair of the density grid
-  app_rank: 48           # components per plane/line pair of the appearance grid
+  app_rank: 16           # components per plane/line pair of the appearance grid
   app_dim: 27            # appearance features after the linear basis (input of the MLP)
   feat_pe: 2             # positional-encoding octaves of the appearance features
   view_pe: 2             # positional-encoding octaves of the view direction
-  mlp_width: 128         # width of the two hidden layers of the colour MLP
+  mlp_width: 64          # width of the two hidden layers of the colour MLP
   density_shift: -10.0   # sigma = softplus(feature + shift) * scale: starts nearly empty ...
   density_scale: 25.0    # ... and reaches opaque within a few voxels once features grow
-  step_ratio: 0.5        # sample spacing in voxel sides of the current grid
+  step_ratio: 1.0        # sample spacing in voxel sides of the current grid
   early_stop: 1.0e-3     # stop a ray once its transmittance is below this
-  weight_threshold: 1.0e-4  # colour only samples whose compositing weight exceeds this
-  mask_threshold: 1.0e-4 # a grid point is occupied if its alpha over one step exceeds this (then dilated by 1)
+  weight_threshold: 1.0e-3  # colour only samples whose compositing weight exceeds this
+  mask_threshold: 1.0e-2 # a grid point is occupied if its alpha over one step exceeds min(this, mean alpha); then dilated by 1
   grid_lr: 0.02          # Adam rate of the grids at step 0 (decays like train.lr -> train.lr_final)
   network_lr: 1.0e-3     # Adam rate of the basis and MLP at step 0 (same decay)
   l1_weight: 8.0e-5      # L1 sparsity weight on the density factors before the first mask ...

@@ -10,10 +10,11 @@ import torch
 
 from pipeline.models.base import RadianceModel
 from pipeline.models.nerf import Nerf, NerfModel
+from pipeline.models.tensorf import TensoRF
 
-MODELS: dict[str, type[RadianceModel]] = {Nerf.name: Nerf}
+MODELS: dict[str, type[RadianceModel]] = {Nerf.name: Nerf, TensoRF.name: TensoRF}
 
-__all__ = ["MODELS", "Nerf", "NerfModel", "RadianceModel", "build_model", "model_from_state"]
+__all__ = ["MODELS", "Nerf", "NerfModel", "RadianceModel", "TensoRF", "build_model", "model_from_state"]
 
 
 def build_model(settings: dict, aabb: torch.Tensor) -> RadianceModel:

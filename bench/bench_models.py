@@ -1,0 +1,229 @@
+"""Side by side: the classic NeRF and the fast TensoRF on Lego under the same wall-clock budget.
+
+    python bench/bench_models.py                      # 600 s each (~25 min in all)
+    python bench/bench_models.py --budget 120         # a quick look
+
+Each model trains with its config defaults (``model=<name>``, plus ``--set`` overrides) and
+``train.time_budget_s`` = the budget. At fixed training times (log-spaced, evaluation time
+excluded from the budget) the model is evaluated on the same fixed pixels of the same fixed
+test views: ``--pixels`` random pixels (seed 0) of every ``--every``-th test view, PSNR per view
+from those pixels, averaged over the views (``--pixels 0``: whole images, slow for NeRF).
+
+Writes ``bench/out/models.csv`` (model, seconds, iteration, psnr), ``bench/out/models.png``
+(PSNR against seconds, log x) and ``bench/out/models.json`` (the times to reach ``--target``
+dB and their ratio; if the classic model never gets there, the ratio is a lower bound).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # no spinning threads on a shared CPU
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from pipeline import config  # noqa: E402
+from pipeline.dataset import load_split  # noqa: E402
+from pipeline.metrics import mse_to_psnr  # noqa: E402
+from pipeline.rays import rays_from_pixels  # noqa: E402
+from pipeline.train import train  # noqa: E402
+
+DEFAULT_DATA = ROOT.parent / "shared" / "data" / "nerf_synthetic" / "lego"
+
+
+class FixedViews:
+    """The evaluation set: fixed pixels of fixed test views, rays ready on the CPU."""
+
+    def __init__(self, data: Path, every: int, pixels: int, settings: dict):
+        split = load_split(data, "test", settings["downscale"], settings["background"],
+                           settings["near"], settings["far"])
+        self.near, self.far = split.near, split.far
+        self.background = 1.0 if settings["background"] == "white" else 0.0
+        gen = torch.Generator().manual_seed(0)
+        self.views = []
+        h, w = split.height, split.width
+        for i in range(0, len(split), every):
+            if pixels > 0:
+                idx = torch.randperm(h * w, generator=gen)[:pixels]
+            else:
+                idx = torch.arange(h * w)
+            v, u = (idx // w).float() + 0.5, (idx % w).float() + 0.5
+            o, d = rays_from_pixels(u, v, split.K[i], split.c2w[i])
+            self.views.append((o, d, split.images[i].reshape(-1, 3)[idx]))
+
+    @torch.no_grad()
+    def psnr(self, model, num_samples: int, chunk: int = 4096) -> float:
+        device = next(model.parameters()).device
+        scores = []
+        for o, d, target in self.views:
+            preds = []
+            for j in range(0, o.shape[0], chunk):
+                oo, dd = o[j:j + chunk].to(device), d[j:j + chunk].to(device)
+                n = torch.full((oo.shape[0],), self.near, device=device)
+                f = torch.full((oo.shape[0],), self.far, device=device)
+                preds.append(model(oo, dd, n, f, num_samples=num_samples, perturb=False,
+                                   background=self.background)["rgb"].cpu())
+            scores.append(mse_to_psnr(torch.mean((torch.cat(preds) - target) ** 2).item()))
+        return float(np.mean(scores))
+
+
+def time_points(budget: float, first: float = 5.0, factor: float = 1.25) -> list[float]:
+    """Log-spaced evaluation times from ``first`` up to the budget (which is always included).
+
+    >>> [round(t, 1) for t in time_points(10.0, 5.0, 1.5)]
+    [5.0, 7.5, 10.0]
+    """
+    points, t = [], first
+    while t < budget * 0.999:
+        points.append(t)
+        t *= factor
+    return points + [budget]
+
+
+def time_to_reach(rows: list[dict], target: float) -> float | None:
+    """First time a model's PSNR curve reaches ``target``, interpolated linearly in log-time
+    between the two evaluations that bracket it; None if it never does.
+
+    >>> round(time_to_reach([{"seconds": 10, "psnr": 20}, {"seconds": 40, "psnr": 30}], 25), 6)
+    20.0
+    """
+    prev = None
+    for row in rows:
+        if row["psnr"] >= target:
+            if prev is None:
+                return float(row["seconds"])
+            a, b = math.log(prev["seconds"]), math.log(row["seconds"])
+            frac = (target - prev["psnr"]) / (row["psnr"] - prev["psnr"])
+            return float(math.exp(a + frac * (b - a)))
+        prev = row
+    return None
+
+
+def run_model(name: str, args, views: FixedViews) -> list[dict]:
+    overrides = [f"model={name}", f"downscale={args.downscale}", f"train.time_budget_s={args.budget}",
+                 "train.log_every=1", "train.checkpoint_every=1000000"] + args.set.get(name, [])
+    settings = config.resolve(overrides=overrides)
+    points = time_points(args.budget, args.first)
+    rows: list[dict] = []
+    eval_seconds = [0.0]
+
+    def on_log(step: int, seconds: float, model) -> None:
+        if not points or seconds < points[0]:
+            return
+        while points and seconds >= points[0]:
+            points.pop(0)
+        t0 = time.perf_counter()
+        psnr = views.psnr(model, settings["evaluate"]["samples"])
+        eval_seconds[0] += time.perf_counter() - t0
+        rows.append({"model": name, "seconds": round(seconds, 2), "iteration": step, "psnr": round(psnr, 3)})
+        print(f"[bench] {name:8s} {seconds:7.1f} s  it {step:6d}  PSNR {psnr:6.2f} dB", flush=True)
+
+    out = args.out / f"run_{name}"
+    summary = train(args.data, out, settings, progress=False, on_log=on_log)
+    if points or not rows or rows[-1]["iteration"] != summary["iterations"]:
+        # The budget ran out between two evaluations (or iterations ended first): evaluate the end.
+        from pipeline.models import model_from_state
+        from pipeline.train import load_state
+        model = model_from_state(load_state(out / "model.pt"))
+        psnr = views.psnr(model, settings["evaluate"]["samples"])
+        rows.append({"model": name, "seconds": round(summary["train_seconds"], 2),
+                     "iteration": summary["iterations"], "psnr": round(psnr, 3)})
+        print(f"[bench] {name:8s} {summary['train_seconds']:7.1f} s  it {summary['iterations']:6d}  "
+              f"PSNR {psnr:6.2f} dB (end)", flush=True)
+    print(f"[bench] {name}: {summary['iterations']} iterations in {summary['train_seconds']:.0f} s "
+          f"of training; {eval_seconds[0]:.0f} s of evaluation not counted", flush=True)
+    return rows
+
+
+def plot(rows: list[dict], path: Path, target: float) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for name in dict.fromkeys(r["model"] for r in rows):
+        pts = [r for r in rows if r["model"] == name]
+        ax.plot([r["seconds"] for r in pts], [r["psnr"] for r in pts], marker="o", ms=3, label=name)
+    ax.axhline(target, color="grey", lw=0.8, ls="--")
+    ax.set_xscale("log")
+    ax.set_xlabel("training time (s, evaluation excluded)")
+    ax.set_ylabel("test PSNR (dB)")
+    ax.set_title("Lego 400×400, same CPU, same wall-clock budget")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def parse_sets(items: list[str]) -> dict[str, list[str]]:
+    """``["tensorf:train.batch_rays=2048"]`` -> ``{"tensorf": ["train.batch_rays=2048"]}``."""
+    out: dict[str, list[str]] = {}
+    for item in items:
+        name, _, kv = item.partition(":")
+        out.setdefault(name, []).append(kv)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", type=Path, default=DEFAULT_DATA, help="Lego-style dataset folder")
+    p.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
+    p.add_argument("--budget", type=float, default=600.0, help="training seconds per model")
+    p.add_argument("--models", default="tensorf,nerf", help="comma-separated model names")
+    p.add_argument("--every", type=int, default=25, help="evaluate every k-th test view (25: 8 views)")
+    p.add_argument("--pixels", type=int, default=4096, help="random pixels per view (0: all)")
+    p.add_argument("--first", type=float, default=5.0, help="first evaluation time (s)")
+    p.add_argument("--target", type=float, default=25.0, help="PSNR whose time to reach is compared")
+    p.add_argument("--downscale", type=int, default=1)
+    p.add_argument("--set", action="append", default=[], metavar="MODEL:KEY=VALUE",
+                   help="config override for one model, e.g. nerf:train.batch_rays=2048")
+    args = p.parse_args(argv)
+    args.set = parse_sets(args.set)
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    names = [n.strip() for n in args.models.split(",") if n.strip()]
+    views = FixedViews(args.data, args.every, args.pixels, config.resolve(overrides=[f"downscale={args.downscale}"]))
+    rows: list[dict] = []
+    for name in names:
+        rows += run_model(name, args, views)
+
+    with open(args.out / "models.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=["model", "seconds", "iteration", "psnr"])
+        writer.writeheader()
+        writer.writerows(rows)
+    plot(rows, args.out / "models.png", args.target)
+
+    reach = {n: time_to_reach([r for r in rows if r["model"] == n], args.target) for n in names}
+    summary = {"budget_s": args.budget, "target_psnr": args.target, "time_to_target_s": reach,
+               "final_psnr": {n: [r for r in rows if r["model"] == n][-1]["psnr"] for n in names},
+               "views": f"every {args.every}th test view, {args.pixels or 'all'} pixels each",
+               "torch_threads": torch.get_num_threads()}
+    if "nerf" in reach and "tensorf" in reach and reach["tensorf"]:
+        if reach["nerf"] is not None:
+            summary["ratio"] = reach["nerf"] / reach["tensorf"]
+            text = f"tensorf reaches {args.target} dB {summary['ratio']:.0f}x sooner"
+        else:
+            summary["ratio_lower_bound"] = args.budget / reach["tensorf"]
+            text = (f"nerf never reached {args.target} dB in {args.budget:.0f} s: tensorf is at least "
+                    f"{summary['ratio_lower_bound']:.0f}x sooner")
+        summary["verdict"] = text
+        print(f"[bench] {text}")
+    (args.out / "models.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"[bench] wrote {args.out / 'models.csv'}, {args.out / 'models.png'}, {args.out / 'models.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

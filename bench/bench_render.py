@@ -1,0 +1,82 @@
+"""Render time per view and peak memory of a trained model.
+
+    python bench/bench_render.py --model results/train/lego/model.pt          # 10 test views
+    python bench/bench_render.py --model run/model.pt --views 200 --threads 2
+
+Renders test views at full size exactly as ``evaluate`` does (``render_image``, the config's
+``evaluate.chunk``), and prints seconds per view (mean, min, max) and this process's peak
+resident memory. Training's peak memory: run the train stage under ``/usr/bin/time -v``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # no spinning threads on a shared CPU
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from pipeline import config  # noqa: E402
+from pipeline.dataset import load_split  # noqa: E402
+from pipeline.metrics import psnr  # noqa: E402
+from pipeline.models import model_from_state  # noqa: E402
+from pipeline.render import render_image  # noqa: E402
+from pipeline.train import load_state, pick_device  # noqa: E402
+
+DEFAULT_DATA = ROOT.parent / "shared" / "data" / "nerf_synthetic" / "lego"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", type=Path, required=True, help="model.pt written by the train stage")
+    p.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    p.add_argument("--views", type=int, default=10, help="number of test views, evenly spread")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    p.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    settings = config.resolve(overrides=args.set)
+    device = pick_device(settings["device"])
+    state = load_state(args.model)
+    model = model_from_state(state).to(device).eval()
+    split = load_split(args.data, "test", settings["downscale"], settings["background"],
+                       settings["near"], settings["far"])
+    background = 1.0 if settings["background"] == "white" else 0.0
+    cfg = settings["evaluate"]
+    indices = np.linspace(0, len(split) - 1, min(args.views, len(split))).round().astype(int).tolist()
+    seconds, scores = [], []
+    for i in indices:
+        t0 = time.perf_counter()
+        out = render_image(model, split.height, split.width, split.K[i], split.c2w[i], split.near,
+                           split.far, num_samples=cfg["samples"], background=background,
+                           chunk=cfg["chunk"], device=device)
+        seconds.append(time.perf_counter() - t0)
+        scores.append(psnr(out["rgb"].numpy(), split.images[i].numpy()))
+    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    result = {"model": state["model_name"], "views": len(indices), "image_size": [split.height, split.width],
+              "seconds_per_view": float(np.mean(seconds)), "min_s": float(np.min(seconds)),
+              "max_s": float(np.max(seconds)), "psnr": float(np.mean(scores)), "peak_rss_mb": rss_mb,
+              "threads": torch.get_num_threads(), "device": str(device)}
+    print(f"[bench_render] {result['model']}: {result['seconds_per_view']:.2f} s/view "
+          f"(min {result['min_s']:.2f}, max {result['max_s']:.2f}) over {len(indices)} views of "
+          f"{split.width}x{split.height}, PSNR {result['psnr']:.2f} dB, peak RSS {rss_mb:.0f} MB, "
+          f"{result['threads']} threads on {device}")
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,236 @@
+"""The fast model (model: tensorf): it learns, its occupancy mask never hides the object,
+its grown checkpoints round-trip with weights_only=True, and it runs through train + evaluate."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+
+import pytest
+import torch
+
+from pipeline.cameras import focal_from_fov, orbit_poses
+from pipeline.evaluate import evaluate
+from pipeline.metrics import mse_to_psnr
+from pipeline.models import MODELS, TensoRF, model_from_state
+from pipeline.models.tensorf import packed_to_padded, ray_box, resolution_for
+from pipeline.rays import get_rays
+from pipeline.render import render_samples, transmittance
+from pipeline.sampling import stratified_samples
+from pipeline.train import load_state, train
+
+SMALL = dict(density_rank=4, app_rank=4, app_dim=8, feat_pe=0, view_pe=0, mlp_width=16,
+             march_block=32)
+BOX = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
+
+
+def camera_rays(num_views: int, size: int, radius: float = 3.0):
+    """Rays (R, 3) of ``num_views`` size×size cameras on an orbit looking at the origin."""
+    f = focal_from_fov(size, 0.8)
+    K = torch.tensor([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1.0]])
+    origins, dirs = [], []
+    for pose in orbit_poses(num_views, radius, 30.0):
+        o, d = get_rays(size, size, K, torch.from_numpy(pose).float())
+        origins.append(o.reshape(-1, 3))
+        dirs.append(d.reshape(-1, 3))
+    return torch.cat(origins), torch.cat(dirs)
+
+
+def sphere_images(origins, dirs, near=1.0, far=5.0):
+    """Ground truth by the classic compositing: a dense sphere (r 0.6) coloured by its normal."""
+    t = stratified_samples(torch.full((origins.shape[0],), near), torch.full((origins.shape[0],), far),
+                           256, perturb=False)
+    pts = origins[:, None] + t[..., None] * dirs[:, None]
+    r = pts.norm(dim=-1)
+    sigma = torch.where(r < 0.6, 40.0, 0.0)
+    rgb = 0.5 + 0.5 * pts / r.clamp(min=1e-6)[..., None]
+    return render_samples(sigma, rgb, t, dirs, background=1.0)["rgb"]
+
+
+def render(model, origins, dirs, near=1.0, far=5.0, chunk=2048):
+    with torch.no_grad():
+        parts = []
+        for i in range(0, origins.shape[0], chunk):
+            o, d = origins[i:i + chunk], dirs[i:i + chunk]
+            n = torch.full((o.shape[0],), near)
+            parts.append(model(o, d, n, n * 0 + far, num_samples=0, perturb=False, background=1.0)["rgb"])
+        return torch.cat(parts)
+
+
+def test_helpers_by_hand():
+    assert resolution_for(1000, torch.tensor([[0.0, 0, 0], [1.0, 2.0, 4.0]])) == [5, 10, 20]
+    t_in, t_out = ray_box(torch.tensor([[0.0, 0.0, 5.0], [3.0, 3.0, 5.0]]),
+                          torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]]), torch.tensor(BOX))
+    assert t_in[0] == 4.0 and t_out[0] == 6.0 and t_out[1] <= t_in[1]  # the second ray misses
+    col, longest = packed_to_padded(torch.tensor([1, 1, 1, 3]), 4)
+    assert col.tolist() == [0, 1, 2, 0] and longest == 3
+
+
+def test_the_field_overfits_a_small_synthetic_scene():
+    torch.manual_seed(0)
+    origins, dirs = camera_rays(6, 16)
+    target = sphere_images(origins, dirs)
+    model = TensoRF(aabb=BOX, resolution=[16, 16, 16], step_ratio=1.0,
+                    **{**SMALL, "density_rank": 8, "app_rank": 8})
+    before = mse_to_psnr(torch.mean((render(model, origins, dirs) - target) ** 2).item())
+    optimizer = torch.optim.Adam(model.param_groups(1.0))
+    for step in range(160):
+        idx = torch.randint(0, origins.shape[0], (256,))
+        n = torch.full((256,), 1.0)
+        out = model(origins[idx], dirs[idx], n, n + 4.0, num_samples=0, perturb=True, background=1.0)
+        loss = model.loss(out, target[idx])
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    after = mse_to_psnr(torch.mean((render(model, origins, dirs) - target) ** 2).item())
+    assert before < 14.0  # untrained: an empty white box, the sphere missing
+    assert after > 24.0 and after > before + 10.0, (before, after)
+
+
+def box_model(**kw) -> TensoRF:
+    """A field that is exactly a box |x| ≤ 0.4, |y| ≤ 0.3, |z| ≤ 0.5 of σ = softplus(10) ≈ 10
+    (α ≈ 0.2 per step: rays cross several samples before they turn opaque) in near-empty
+    space (σ ≈ 5e-5): one rank-1 plane·line pair, indicator × indicator."""
+    model = TensoRF(aabb=BOX, resolution=[41, 41, 41], density_scale=1.0, **{**SMALL, **kw})
+    axis = torch.linspace(-1.0, 1.0, 41)
+    ind = lambda half: (axis.abs() <= half + 1e-6).float()  # noqa: E731
+    with torch.no_grad():
+        for p in model.density.parameters():
+            p.zero_()
+        # Plane 0 spans (x, y), stored as (1, r, res_y, res_x); line 0 runs along z.
+        model.density.planes[0][0, 0] = 20.0 * ind(0.3)[:, None] * ind(0.4)[None, :]
+        model.density.lines[0][0, 0, :, 0] = ind(0.5)
+    return model
+
+
+def test_the_occupancy_mask_keeps_every_sample_of_a_known_object():
+    torch.manual_seed(0)
+    model = box_model()
+    half = torch.tensor([0.4, 0.3, 0.5])
+    assert not model.update_mask(shrink=False)
+    inside = (torch.rand(20000, 3) * 2 - 1) * half
+    assert model.occupied(inside).all()
+    far = torch.rand(20000, 3) * 2 - 1
+    far = far[((far.abs() - half) > 0.15).any(-1)]  # > 2 voxels outside the object
+    assert far.shape[0] > 10000 and not model.occupied(far).any()  # empty space is skipped
+    assert model.update_mask(shrink=True)  # the box shrinks ...
+    lo, hi = model.aabb
+    assert torch.all(lo <= -half) and torch.all(hi >= half)  # ... but still holds the object
+    assert torch.all(lo > -0.6) and torch.all(hi < 0.6)
+    assert model.occupied(inside).all()
+
+    # Every sample the exact, dense computation sees before its ray turns opaque survives the march.
+    origins, dirs = camera_rays(4, 24)
+    n = origins.shape[0]
+    t_in, t_out = ray_box(origins, dirs, model.aabb)
+    t0, t1 = torch.clamp(t_in, min=1.0), torch.clamp(t_out, max=5.0)
+    step_t = model.step_size() / dirs.norm(dim=-1)
+    offset = torch.full((n,), 0.5)
+    ray, k, _ = model.march(origins, dirs, t0, t1, step_t, offset)
+    kept = set(zip(ray.tolist(), k.tolist()))
+    steps = int(torch.ceil(((t1 - t0) / step_t).max()))
+    ks = torch.arange(steps)
+    t = t0[:, None] + (ks + 0.5) * step_t[:, None]
+    pts = origins[:, None] + t[..., None] * dirs[:, None]
+    live = (t < t1[:, None]) & (t_out > t_in)[:, None]
+    with torch.no_grad():
+        sigma = torch.where(live, model.sigma(pts.reshape(-1, 3)).reshape(n, steps), 0.0)
+    trans = transmittance(sigma, torch.full_like(sigma, model.step_size()))
+    must = live & ((pts.abs() <= half).all(-1)) & (trans > 10 * model.spec()["early_stop"])
+    rows, cols = torch.nonzero(must, as_tuple=True)
+    assert rows.numel() > 500
+    missing = [(r, c) for r, c in zip(rows.tolist(), cols.tolist()) if (r, c) not in kept]
+    assert not missing
+    # ... and the rays render as they do with the same box but no mask and no early stop.
+    exact = TensoRF(**{**model.spec(), "mask_resolution": None, "early_stop": 1e-9})
+    exact.load_state_dict({k: v for k, v in model.state_dict().items() if k != "occupancy"}, strict=False)
+    assert not exact.has_mask
+    error = (render(exact, origins, dirs) - render(model, origins, dirs)).abs().max().item()
+    assert error < 2e-3, error
+
+
+def roundtrip(model: TensoRF) -> TensoRF:
+    state = {"model_name": model.name, "model_spec": model.spec(), "model": model.state_dict()}
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    buffer.seek(0)
+    return model_from_state(torch.load(buffer, weights_only=True))
+
+
+def test_checkpoints_round_trip_after_growth_and_mask():
+    torch.manual_seed(0)
+    origins, dirs = camera_rays(4, 12)
+    target = sphere_images(origins, dirs)
+    model = TensoRF(aabb=BOX, resolution=[12, 12, 12], init_voxels=12 ** 3, final_voxels=20 ** 3,
+                    upsample_steps=[6], mask_steps=[4], **SMALL)
+    optimizer = torch.optim.Adam(model.param_groups(1.0))
+    for step in range(8):
+        idx = torch.randint(0, origins.shape[0], (256,))
+        n = torch.full((256,), 1.0)
+        out = model(origins[idx], dirs[idx], n, n + 4.0, num_samples=0, perturb=True, background=1.0)
+        loss = model.loss(out, target[idx])
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        model.after_step(step, optimizer)
+    spec = model.spec()
+    assert spec["resolution"] != [12, 12, 12] and spec["mask_resolution"] != [1, 1, 1]
+    assert model.has_mask and model.aabb.tolist() == spec["aabb"]
+    # The optimizer holds the grown tensors, not the ones they replaced.
+    held = {id(p) for g in optimizer.param_groups for p in g["params"]}
+    assert all(id(p) in held for p in model.parameters())
+
+    loaded = roundtrip(model)
+    assert loaded.spec() == spec
+    assert torch.equal(loaded.occupancy, model.occupancy)
+    assert torch.equal(render(loaded, origins, dirs), render(model, origins, dirs))
+    # A resumed optimizer state fits the rebuilt model's parameter groups.
+    resumed = torch.optim.Adam(loaded.param_groups(1.0))
+    resumed.load_state_dict(optimizer.state_dict())
+
+
+def test_registered_and_built_from_settings(tiny_settings):
+    settings = tiny_settings("model=tensorf")
+    assert MODELS["tensorf"] is TensoRF
+    model = TensoRF.from_settings(settings, torch.tensor(BOX))
+    assert model.spec()["aabb"] == BOX
+    assert math.prod(model.spec()["resolution"]) == pytest.approx(settings["tensorf"]["init_voxels"], rel=0.1)
+
+
+TINY_TENSORF = ["model=tensorf", "tensorf.init_voxels=4096", "tensorf.final_voxels=13824",
+                "tensorf.upsample_steps=[6]", "tensorf.mask_steps=[8, 16]", "tensorf.density_rank=4",
+                "tensorf.app_rank=4", "tensorf.app_dim=8", "tensorf.mlp_width=16", "train.batch_rays=256",
+                "train.log_every=5", "train.checkpoint_every=10"]
+
+
+def test_train_resume_and_evaluate_on_a_tiny_dataset(synthetic_dataset, tmp_path, tiny_settings):
+    settings = tiny_settings(*TINY_TENSORF, "train.iterations=20")
+    seen = []
+    summary = train(synthetic_dataset, tmp_path / "run", settings, progress=False,
+                    on_log=lambda step, seconds, model: seen.append((step, model.spec()["resolution"])))
+    assert summary["iterations"] == 20 and summary["model"] == "tensorf"
+    assert seen[0][1] == [16, 16, 16] and seen[-1][1] != [16, 16, 16]  # it grew (and shrank)
+    state = load_state(tmp_path / "run" / "model.pt")
+    assert state["model_name"] == "tensorf" and state["model_spec"]["mask_resolution"] != [1, 1, 1]
+
+    metrics = evaluate(tmp_path / "run" / "model.pt", synthetic_dataset, tmp_path / "res", settings,
+                       train_log=tmp_path / "run" / "train_log.csv", progress=False)
+    saved = json.loads((tmp_path / "res" / "metrics.json").read_text())
+    assert saved["model"] == "tensorf" and saved["num_views"] == 2
+    assert all(math.isfinite(v["psnr"]) for v in metrics["per_view"])
+
+
+def test_an_interrupted_run_resumes_a_grown_model(synthetic_dataset, tmp_path, tiny_settings, capsys):
+    def stop(step, seconds, model):
+        if step == 20:
+            raise KeyboardInterrupt
+
+    settings = tiny_settings(*TINY_TENSORF, "train.iterations=30")
+    with pytest.raises(KeyboardInterrupt):
+        train(synthetic_dataset, tmp_path / "run", settings, progress=False, on_log=stop)
+    saved = load_state(tmp_path / "run" / "checkpoints" / "last.pt")  # written at step 10
+    assert saved["step"] == 10 and saved["model_spec"]["resolution"] != [16, 16, 16]
+    summary = train(synthetic_dataset, tmp_path / "run", settings, progress=False)
+    assert "resuming from" in capsys.readouterr().out
+    assert summary["iterations"] == 30
