@@ -132,7 +132,7 @@ demo:
 image2d:
   size: 256              # the target is centre-cropped square and resized to size × size
   iterations: 10000
-  batch: 4096            # random pixels per step (the score is always on the whole image)
+  batch: 2048            # random pixels per step (the score is always on the whole image)
   log_every: 250
   defaults:              # every variant starts from these (the seed's baseline model) ...
     pe_freqs: 6          # L of the positional encoding (0: raw coordinates)
@@ -147,7 +147,7 @@ image2d:
   variants:              # ... and override what they change
     baseline: {}
     no_encoding: {pe_freqs: 0}
-    improved: {pe_freqs: 10, hidden: 3, width: 256, lr: 2.0e-3, lr_final: 1.0e-4}
+    improved: {pe_freqs: 10, hidden: 2, width: 256, lr: 2.0e-3, lr_final: 1.0e-4}
     siren: {pe_freqs: 0, activation: siren, hidden: 3, lr: 1.0e-4, lr_final: 1.0e-5}
     garf: {pe_freqs: 0, activation: garf, hidden: 3, lr: 1.0e-3, lr_final: 1.0e-4}
 
