@@ -11,6 +11,10 @@ from pathlib import Path
 from typing import Iterator
 
 
+# Temporaries of this module are named .<target>.<random>.partial (and only those are cleared).
+PARTIAL = ".partial"
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
@@ -19,7 +23,7 @@ def _umask() -> int:
 
 def _clear_stale(path: Path) -> None:
     """Remove temporaries a killed earlier write of ``path`` left behind (SIGKILL skips cleanup)."""
-    for stale in path.parent.glob(f".{glob_escape(path.name)}.*.tmp"):
+    for stale in path.parent.glob(f".{glob_escape(path.name)}.*{PARTIAL}"):
         if stale.is_dir() and not stale.is_symlink():
             shutil.rmtree(stale, ignore_errors=True)
         else:
@@ -32,7 +36,7 @@ def glob_escape(name: str) -> str:
 
 def _tmp_name(path: Path) -> Path:
     # Same folder as the target so that the final rename never crosses file systems.
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=PARTIAL, dir=path.parent)
     os.close(fd)
     # mkstemp makes 0600 files; outputs get the usual permissions (0666 less the umask).
     os.chmod(name, 0o666 & ~_umask())
@@ -60,7 +64,7 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     _clear_stale(path)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=PARTIAL, dir=path.parent))
     os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700 folders
     try:
         yield tmp

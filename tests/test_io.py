@@ -33,8 +33,9 @@ def test_atomic_dir_replaces_only_on_success(tmp_path):
 def test_outputs_get_ordinary_permissions_and_stale_temporaries_are_cleared(tmp_path):
     old = os.umask(0o022)
     try:
-        (tmp_path / ".res.abc.tmp").mkdir()  # what a SIGKILLed earlier write leaves
-        (tmp_path / ".m.json.xyz.tmp").write_text("{")
+        (tmp_path / ".res.abc.partial").mkdir()  # what a SIGKILLed earlier write leaves
+        (tmp_path / ".m.json.xyz.partial").write_text("{")
+        (tmp_path / ".res.download.tmp").write_text("")  # not ours: left alone
         with atomic_dir(tmp_path / "res") as tmp:
             (tmp / "x").write_text("1")
         write_json(tmp_path / "m.json", {"a": 1})
@@ -42,7 +43,7 @@ def test_outputs_get_ordinary_permissions_and_stale_temporaries_are_cleared(tmp_
         os.umask(old)
     assert stat.S_IMODE((tmp_path / "res").stat().st_mode) == 0o755
     assert stat.S_IMODE((tmp_path / "m.json").stat().st_mode) == 0o644
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json", "res"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".res.download.tmp", "m.json", "res"]
 
 
 def test_json_files_written_as_one_are_renamed_in_order(tmp_path):
@@ -53,4 +54,4 @@ def test_json_files_written_as_one_are_renamed_in_order(tmp_path):
     assert times == sorted(times)
     with pytest.raises(ValueError):  # a value JSON cannot hold: nothing at all is written
         write_json_files([(tmp_path / "a.json", {"x": 1}), (tmp_path / "b.json", {"x": float("nan")})])
-    assert not (tmp_path / "a.json").exists() and not list(tmp_path.glob(".*.tmp"))
+    assert not (tmp_path / "a.json").exists() and not list(tmp_path.glob(".*.partial"))

@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow
 
 
 def writing(p: Path) -> bool:
-    return p.name.startswith(".") and p.name.endswith(".tmp")
+    return p.name.startswith(".") and p.name.endswith((".partial", ".tmp"))
 
 
 def kill_while_writing(cmd: list[str], watch: Path, env: dict, timeout: float = 300) -> bool:
@@ -91,5 +91,5 @@ def test_killed_stage_leaves_no_trusted_output_and_reruns(work, subprocess_env, 
     rerun = subprocess.run(command(work), env=subprocess_env, capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr[-2000:]
     assert complete(work)
-    leftovers = [p for p in watch(work).rglob(".*.tmp")]
+    leftovers = [p for p in watch(work).rglob(".*") if writing(p)]
     assert not leftovers, leftovers
