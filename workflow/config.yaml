@@ -55,9 +55,10 @@ tensorf:
   density_rank: 16       # components per plane/line pair of the density grid
   app_rank: 16           # components per plane/line pair of the appearance grid
   app_dim: 27            # appearance features after the linear basis (input of the MLP)
-  feat_pe: 2             # positional-encoding octaves of the appearance features
+  feat_pe: 0             # positional-encoding octaves of the appearance features (0: the features as they are)
   view_pe: 2             # positional-encoding octaves of the view direction
   mlp_width: 64          # width of the two hidden layers of the colour MLP
+  decoder: mlp           # colour from features: mlp (TensoRF's MLP_Fea) | sh (9 SH coefficients per channel, app_dim 27, no network)
   density_shift: -10.0   # sigma = softplus(feature + shift) * scale: starts nearly empty ...
   density_scale: 25.0    # ... and reaches opaque within a few voxels once features grow
   step_ratio: 1.0        # sample spacing in voxel sides of the current grid
@@ -68,7 +69,7 @@ tensorf:
   network_lr: 1.0e-3     # Adam rate of the basis and MLP at step 0 (same decay)
   l1_weight: 8.0e-5      # L1 sparsity weight on the density factors before the first mask ...
   l1_weight_masked: 4.0e-5  # ... and after it
-  march_block: 128       # samples per ray marched at once in the gradient-free pass (memory vs. early stop)
+  march_block: 32        # samples per ray marched at once in the gradient-free pass (fewer: less work past a ray's end, more steps)
 
 evaluate:
   every: 8               # evaluate every k-th test view (1: all 200 Lego views)

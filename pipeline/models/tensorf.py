@@ -34,6 +34,8 @@ from pipeline.render import composite, compositing_weights, transmittance
 
 # Plane i spans axes PLANE_AXES[i]; its line runs along LINE_AXES[i] (the remaining axis).
 PLANE_AXES = ((0, 1), (0, 2), (1, 2))
+# Coarse step of the empty-space skip, in mask points (see TensoRF.skip_empty).
+SKIP = 4
 LINE_AXES = (2, 1, 0)
 
 
@@ -88,6 +90,23 @@ def packed_to_padded(ray: torch.Tensor, num_rays: int):
     first = torch.cumsum(counts, 0) - counts
     col = torch.arange(ray.shape[0], device=ray.device) - first[ray]
     return col, int(counts.max()) if ray.numel() else 0
+
+
+def dilate_mask(mask: torch.Tensor, radius: int) -> torch.Tensor:
+    """(X, Y, Z) bool -> the same, True within Chebyshev distance ``radius`` of a True point
+    (one max-pool per axis: separable, so cost grows with radius, not radius³).
+
+    >>> dilate_mask(torch.tensor([[[False, False, True, False]]]), 1).int().tolist()
+    [[[0, 1, 1, 1]]]
+    """
+    x = mask[None, None].float()
+    for axis in range(3):
+        kernel = [1, 1, 1]
+        kernel[axis] = 2 * radius + 1
+        pad = [0, 0, 0]
+        pad[axis] = radius
+        x = F.max_pool3d(x, kernel, stride=1, padding=pad)
+    return x[0, 0] > 0
 
 
 class VMGrid(nn.Module):
@@ -177,6 +196,32 @@ class AppearanceMLP(nn.Module):
         return torch.sigmoid(self.net(x))
 
 
+def sh_basis(d: torch.Tensor) -> torch.Tensor:
+    """Real spherical harmonics up to degree 2 of unit directions: (P, 3) -> (P, 9).
+
+    Y_00 = ½√(1/π); Y_1m = √(3/4π)·(−y, z, −x); Y_2m = ½√(15/π)·xy, −½√(15/π)·yz,
+    ¼√(5/π)·(3z² − 1), −½√(15/π)·xz, ¼√(15/π)·(x² − y²).
+
+    >>> [round(v, 4) for v in sh_basis(torch.tensor([[0.0, 0.0, 1.0]]))[0].tolist()]
+    [0.2821, -0.0, 0.4886, -0.0, 0.0, -0.0, 0.6308, -0.0, 0.0]
+    """
+    x, y, z = d.unbind(-1)
+    c0, c1 = 0.28209479177387814, 0.4886025119029199
+    c2, c3, c4 = 1.0925484305920792, 0.31539156525252005, 0.5462742152960396
+    return torch.stack([torch.full_like(x, c0), -c1 * y, c1 * z, -c1 * x, c2 * x * y, -c2 * y * z,
+                        c3 * (2 * z * z - x * x - y * y), -c2 * x * z, c4 * (x * x - y * y)], dim=-1)
+
+
+class AppearanceSH(nn.Module):
+    """Colour from 27 features read as 9 SH coefficients per channel (TensoRF's "SH" decoder,
+    no network): c = sigmoid(Σ_m k_{c,m} Y_m(d))."""
+
+    def forward(self, feat: torch.Tensor, viewdir: torch.Tensor) -> torch.Tensor:
+        """(P, 27) features and (P, 3) unit directions -> (P, 3) colours in [0, 1]."""
+        coeffs = feat.reshape(-1, 3, 9)
+        return torch.sigmoid(torch.einsum("pcm,pm->pc", coeffs, sh_basis(viewdir)))
+
+
 class TensoRF(RadianceModel):
     """The fast model (``model: tensorf``). All constructor arguments are plain values, and
     the ones that change during training (``aabb``, ``resolution``, ``mask_*``) describe the
@@ -196,7 +241,7 @@ class TensoRF(RadianceModel):
     def __init__(self, aabb: list, resolution: list[int], *, mask_aabb: list | None = None,
                  mask_resolution: list[int] | None = None, density_rank: int = 16,
                  app_rank: int = 48, app_dim: int = 27, feat_pe: int = 2, view_pe: int = 2,
-                 mlp_width: int = 128, density_shift: float = -10.0, density_scale: float = 25.0,
+                 mlp_width: int = 128, decoder: str = "mlp", density_shift: float = -10.0, density_scale: float = 25.0,
                  step_ratio: float = 0.5, early_stop: float = 1e-3, weight_threshold: float = 1e-4,
                  mask_threshold: float = 1e-4, init_voxels: int = 128 ** 3,
                  final_voxels: int = 200 ** 3, upsample_steps: list[int] | None = None,
@@ -210,7 +255,7 @@ class TensoRF(RadianceModel):
             aabb=[[float(v) for v in row] for row in aabb], resolution=[int(v) for v in resolution],
             mask_aabb=[[float(v) for v in row] for row in mask_aabb], mask_resolution=mask_resolution,
             density_rank=density_rank, app_rank=app_rank, app_dim=app_dim, feat_pe=feat_pe,
-            view_pe=view_pe, mlp_width=mlp_width, density_shift=density_shift,
+            view_pe=view_pe, mlp_width=mlp_width, decoder=decoder, density_shift=density_shift,
             density_scale=density_scale, step_ratio=step_ratio, early_stop=early_stop,
             weight_threshold=weight_threshold, mask_threshold=mask_threshold,
             init_voxels=init_voxels, final_voxels=final_voxels,
@@ -220,7 +265,12 @@ class TensoRF(RadianceModel):
         self.density = VMGrid([density_rank] * 3, resolution)
         self.appearance = VMGrid([app_rank] * 3, resolution)
         self.basis = nn.Linear(3 * app_rank, app_dim, bias=False)
-        self.decoder = AppearanceMLP(app_dim, feat_pe, view_pe, mlp_width)
+        if decoder == "sh":
+            if app_dim != 27:
+                raise ValueError(f"decoder 'sh' reads 27 features (3 colours × 9 SH coefficients), not app_dim {app_dim}")
+            self.decoder = AppearanceSH()
+        else:
+            self.decoder = AppearanceMLP(app_dim, feat_pe, view_pe, mlp_width)
         self.register_buffer("aabb", torch.tensor(self._spec["aabb"]), persistent=False)
         self.register_buffer("mask_aabb", torch.tensor(self._spec["mask_aabb"]), persistent=False)
         self.register_buffer("occupancy", torch.ones(mask_resolution, dtype=torch.bool))
@@ -258,28 +308,63 @@ class TensoRF(RadianceModel):
         """World points (P, 3) -> grid coordinates in [−1, 1] (outside the box: beyond)."""
         return (x - self.aabb[0]) * (2.0 / (self.aabb[1] - self.aabb[0])) - 1.0
 
+    def mask_frame(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(lo, scale): world point x lies at mask grid coordinates (x − lo) · scale (3,)."""
+        top = torch.tensor(self.occupancy.shape, device=self.mask_aabb.device, dtype=torch.float32) - 1
+        return self.mask_aabb[0], top / (self.mask_aabb[1] - self.mask_aabb[0])
+
+    def padded_mask(self, dilate: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+        """The occupancy (dilated by ``dilate`` points, Chebyshev) with one empty point of
+        padding on every side, flattened, and its strides (3,): a point a rounding error
+        outside the mask reads "empty", unclamped. Cached until the mask changes."""
+        key = (self.occupancy.data_ptr(), self.occupancy._version, self.occupancy.shape, dilate)
+        cache = getattr(self, "_padded", {})
+        if key not in cache:
+            occ = dilate_mask(self.occupancy, dilate) if dilate else self.occupancy
+            padded = F.pad(occ, (1, 1, 1, 1, 1, 1))
+            n = padded.shape
+            strides = torch.tensor([n[1] * n[2], n[2], 1], dtype=torch.float64 if padded.numel() >= (1 << 24)
+                                   else torch.float32, device=padded.device)
+            cache = {k: v for k, v in cache.items() if k[:3] == key[:3]}  # drop stale masks
+            cache[key] = (padded.reshape(-1), strides)
+            self._padded = cache
+        return cache[key]
+
+    def lookup(self, g: torch.Tensor, clamp: bool = True, dilate: int = 0) -> torch.Tensor:
+        """(..., 3) mask grid coordinates -> (...) bool occupancy of the nearest mask point
+        (the mask is defined at grid points, align_corners style). ``clamp``: points outside
+        read the nearest edge; without, they must lie within one point of the mask."""
+        flat_mask, strides = self.padded_mask(dilate)
+        if clamp:
+            top = torch.tensor(self.occupancy.shape, device=g.device, dtype=g.dtype) - 1
+            g = torch.minimum(g.clamp(min=0.0), top)
+        # +1: the padding. A float flat index is exact below 2^24 points (else float64 strides).
+        flat = torch.matmul((g + 1.0).round_().to(strides.dtype), strides)
+        return flat_mask[flat.long()]
+
     def occupied(self, x: torch.Tensor) -> torch.Tensor:
         """(..., 3) world points inside the box -> (...) bool: in an occupied mask cell."""
         if not self.has_mask:
             return torch.ones(x.shape[:-1], dtype=torch.bool, device=x.device)
-        mlo, mhi = self.mask_aabb[0], self.mask_aabb[1]
-        n = self.occupancy.shape
-        top = torch.tensor(n, device=x.device, dtype=x.dtype) - 1
-        # Nearest mask point (the mask is defined at grid points, align_corners style).
-        g = ((x - mlo) * (top / (mhi - mlo))).clamp_(min=0.0)
-        idx = torch.minimum(g, top).round_().to(torch.int32)
-        flat = (idx[..., 0] * n[1] + idx[..., 1]) * n[2] + idx[..., 2]
-        return self.occupancy.reshape(-1)[flat.long()]
+        lo, scale = self.mask_frame()
+        return self.lookup((x - lo) * scale)
 
     def sigma(self, x: torch.Tensor) -> torch.Tensor:
         """(P, 3) world points -> (P,) density per world unit: softplus(f + shift) · scale."""
-        f = self.density.summed(self.normalize(x))
+        return self.sigma_norm(self.normalize(x))
+
+    def sigma_norm(self, xn: torch.Tensor) -> torch.Tensor:
+        """:meth:`sigma` of points already in grid coordinates ([−1, 1] over the box)."""
+        f = self.density.summed(xn)
         return F.softplus(f + self._spec["density_shift"]) * self._spec["density_scale"]
 
     def rgb(self, x: torch.Tensor, viewdir: torch.Tensor) -> torch.Tensor:
         """(P, 3) world points and unit view directions -> (P, 3) colours."""
-        feat = self.basis(self.appearance.features(self.normalize(x)))
-        return self.decoder(feat, viewdir)
+        return self.rgb_norm(self.normalize(x), viewdir)
+
+    def rgb_norm(self, xn: torch.Tensor, viewdir: torch.Tensor) -> torch.Tensor:
+        """:meth:`rgb` of points already in grid coordinates."""
+        return self.decoder(self.basis(self.appearance.features(xn)), viewdir)
 
     def keep_rays(self, origins: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
         """(R,) bool: rays that cross the current box; the others render the background only
@@ -289,7 +374,7 @@ class TensoRF(RadianceModel):
 
     # --- rendering ---------------------------------------------------------------------------
     @torch.no_grad()
-    def march(self, origins, dirs, t0, t1, step_t, offset):
+    def march(self, origins, dirs, t0, t1, step_t, offset, rays_norm=None):
         """Gradient-free pass: which samples can contribute to each ray.
 
         Samples sit at t_k = t0 + (k + offset)·step_t, k = 0, 1, …, while t_k < t1. A sample is
@@ -299,45 +384,106 @@ class TensoRF(RadianceModel):
 
         Args:
             origins, dirs: (R, 3); t0, t1, step_t, offset: (R,).
+            rays_norm: (R, 6) origins and directions in grid coordinates (computed if None).
 
         Returns:
             ray (P,), k (P,) and sigma (P,) of the kept samples, sorted by ray then k.
         """
-        device = origins.device
+        device, R = origins.device, origins.shape[0]
         eps, block = self._spec["early_stop"], self._spec["march_block"]
         step_world = self.step_size()
-        n_steps = torch.ceil((t1 - t0) / step_t).clamp(min=0).long()
-        total = int(n_steps.max()) if n_steps.numel() else 0
-        alive = torch.nonzero(n_steps > 0).squeeze(1)
-        trans = torch.ones(origins.shape[0], device=device)
-        rays, ks, sigmas = [], [], []
+        n_steps = torch.ceil((t1 - t0) / step_t).clamp(min=0)
+        # Per-ray state in one (R, 11) table, gathered once per segment for the live rays:
+        # t0 + offset·step, step, t1, steps, transmittance, origin and direction in mask units.
+        if self.has_mask:
+            lo, scale = self.mask_frame()
+            o_grid, d_grid = (origins - lo) * scale, dirs * scale  # samples lie inside the mask's box
+        else:
+            o_grid = d_grid = torch.zeros_like(origins)
+        first = torch.zeros_like(n_steps)
+        if self.has_mask:
+            first, n_steps = self.skip_empty(o_grid, d_grid, t0, t1, step_t, offset, n_steps)
+        # March k = first + j, j = 0, 1, …: count j, the samples left after the empty prefix.
+        n_left = (n_steps - first).clamp(min=0)
+        total = int(n_left.max()) if n_left.numel() else 0
+        alive = torch.nonzero(n_left > 0).squeeze(1)
+        state = torch.cat([(t0 + (first + offset) * step_t)[:, None], step_t[:, None], t1[:, None],
+                           n_left[:, None], torch.ones(R, 1, device=device), o_grid, d_grid], dim=1)
+        if rays_norm is None:
+            rays_norm = self.rays_in_grid(origins, dirs)
+        # Results go into dense (R, total) arrays, so that nonzero() returns them sorted.
+        keep_all = torch.zeros(R, total, dtype=torch.bool, device=device)
+        sigma_all = torch.zeros(R, total, device=device)
         for start in range(0, total, block):
             if alive.numel() == 0:
                 break
-            k = torch.arange(start, min(start + block, total), device=device)
-            a_t0, a_step, a_off = t0[alive, None], step_t[alive, None], offset[alive, None]
-            t = a_t0 + (k + a_off) * a_step  # (A, K)
-            pts = origins[alive, None] + t[..., None] * dirs[alive, None]
-            valid = (k < n_steps[alive, None]) & self.occupied(pts)
+            stop = min(start + block, total)
+            live = state[alive]  # (A, 11)
+            k = torch.arange(start, stop, device=device, dtype=t0.dtype)
+            t = torch.addcmul(live[:, :1], k, live[:, 1:2])  # (A, K)
+            valid = t < live[:, 2:3]
+            if self.has_mask:
+                # Clipped at t1 (the box's exit, inside the mask's box): no lookup falls outside.
+                t_in_box = torch.minimum(t, live[:, 2:3])
+                g = torch.addcmul(live[:, None, 5:8], t_in_box[..., None], live[:, None, 8:11])
+                valid &= self.lookup(g, clamp=False)
+            r_idx, k_idx = torch.nonzero(valid, as_tuple=True)
             sigma = torch.zeros(t.shape, device=device)
-            if valid.any():
-                sigma[valid] = self.sigma(pts[valid])
+            if r_idx.numel():
+                ray = rays_norm[alive[r_idx]]
+                sigma[r_idx, k_idx] = self.sigma_norm(torch.addcmul(ray[:, :3], t[r_idx, k_idx, None], ray[:, 3:]))
             deltas = torch.full_like(sigma, step_world)
-            t_before = trans[alive, None] * transmittance(sigma, deltas)
-            keep = valid & (t_before > eps)
-            r_idx, k_idx = torch.nonzero(keep, as_tuple=True)
-            rays.append(alive[r_idx])
-            ks.append(k[k_idx])
-            sigmas.append(sigma[r_idx, k_idx])
-            trans[alive] = trans[alive] * torch.exp(-(sigma * deltas).sum(-1))
-            go_on = (trans[alive] > eps) & (n_steps[alive] > start + block)
-            alive = alive[go_on]
-        if not rays:
-            empty = torch.zeros(0, dtype=torch.long, device=device)
-            return empty, empty, torch.zeros(0, device=device)
-        ray, k, sigma = torch.cat(rays), torch.cat(ks), torch.cat(sigmas)
-        order = torch.argsort(ray * (total + 1) + k)
-        return ray[order], k[order], sigma[order]
+            t_start = live[:, 4:5]
+            keep_all[alive, start:stop] = valid & (t_start * transmittance(sigma, deltas) > eps)
+            sigma_all[alive, start:stop] = sigma
+            t_end = t_start[:, 0] * torch.exp(-(sigma * deltas).sum(-1))
+            state[alive, 4] = t_end
+            alive = alive[(t_end > eps) & (live[:, 3] > stop)]
+        ray, j = torch.nonzero(keep_all, as_tuple=True)
+        return ray, first.long()[ray] + j, sigma_all[ray, j]
+
+    @torch.no_grad()
+    def skip_empty(self, o_grid, d_grid, t0, t1, step_t, offset, n_steps):
+        """Empty-space skipping: the first and last fine sample worth marching, per ray.
+
+        Coarse samples every c = SKIP mask points along the ray read the mask dilated by c: an
+        occupied fine sample lies within c/2 (+1 for rounding) ≤ c points of its nearest coarse
+        sample, so every one is seen, and the march can start one coarse step before the first
+        occupied coarse sample and stop one after the last.
+
+        Args:
+            o_grid, d_grid: (R, 3) rays in mask units; t0, t1, step_t, offset, n_steps: (R,).
+
+        Returns:
+            first (R,): index k of the first fine sample to march; n_steps (R,): one past the
+            last (0 for a ray that meets nothing).
+        """
+        some = torch.nonzero(n_steps > 0).squeeze(1)  # rays that cross the box at all
+        first = torch.zeros_like(n_steps)
+        n_out = torch.zeros_like(n_steps)
+        o_grid, d_grid, t0, t1, step_t, offset = (v[some] for v in (o_grid, d_grid, t0, t1, step_t, offset))
+        n_steps = n_steps[some]
+        dt = SKIP / d_grid.norm(dim=-1).clamp(min=1e-9)  # (R,) coarse spacing in t
+        n_coarse = int(torch.ceil(((t1 - t0) / dt).clamp(min=0)).max()) + 1 if t0.numel() else 1
+        j = torch.arange(n_coarse, device=t0.device, dtype=t0.dtype)
+        tc = torch.minimum(torch.addcmul(t0[:, None], j, dt[:, None]), t1[:, None])  # (R, C)
+        g = torch.addcmul(o_grid[:, None], tc[..., None], d_grid[:, None])
+        occ = self.lookup(g, clamp=False, dilate=SKIP)
+        hit = occ.any(dim=1)
+        j_first = torch.argmax(occ.to(torch.uint8), dim=1).to(t0.dtype)
+        j_last = (n_coarse - 1) - torch.argmax(occ.flip(1).to(torch.uint8), dim=1).to(t0.dtype)
+        t_from = t0 + (j_first - 1.0) * dt
+        t_to = t0 + (j_last + 1.0) * dt
+        last = torch.ceil((t_to - t0) / step_t - offset) + 1
+        n_steps = torch.where(hit, torch.minimum(n_steps, last), torch.zeros_like(n_steps))
+        first[some] = torch.minimum(torch.floor((t_from - t0) / step_t - offset).clamp(min=0), n_steps)
+        n_out[some] = n_steps
+        return first, n_out
+
+    def rays_in_grid(self, origins: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+        """(R, 3) world rays -> (R, 6) origins and directions in grid coordinates, where a
+        sample o + t·d of the world lies at o' + t·d' ([−1, 1] over the box)."""
+        return torch.cat([self.normalize(origins), dirs * (2.0 / (self.aabb[1] - self.aabb[0]))], dim=1)
 
     def forward(self, origins, dirs, near, far, *, num_samples=None, perturb=False, background=None):
         """Render rays (see :class:`RadianceModel`); ``num_samples`` is unused (step-based).
@@ -352,18 +498,20 @@ class TensoRF(RadianceModel):
         step_world = self.step_size()
         step_t = step_world / norm
         offset = torch.rand(R, device=device) if perturb else torch.full((R,), 0.5, device=device)
-        ray, k, sigma_nograd = self.march(origins, dirs, t0, t1, step_t, offset)
+        rays_norm = self.rays_in_grid(origins, dirs)
+        ray, k, sigma_nograd = self.march(origins, dirs, t0, t1, step_t, offset, rays_norm)
 
         col, M = packed_to_padded(ray, R)
         M = max(M, 1)
         t = t0[ray] + (k + offset[ray]) * step_t[ray]
-        pts = origins[ray] + t[:, None] * dirs[ray]
-        sigma = self.sigma(pts) if torch.is_grad_enabled() else sigma_nograd
+        r = rays_norm[ray]
+        xn = torch.addcmul(r[:, :3], t[:, None], r[:, 3:])  # samples in grid coordinates
+        sigma = self.sigma_norm(xn) if torch.is_grad_enabled() else sigma_nograd
 
         # Padded (R, M) layout for the shared compositing functions: a padding slot has σ = 0,
         # so it neither absorbs nor shows colour; each kept sample stands for one step of length δ.
         sigma_pad = torch.zeros(R, M, device=device).index_put((ray, col), sigma)
-        deltas = torch.zeros(R, M, device=device).index_put((ray, col), torch.full_like(t, step_world))
+        deltas = torch.full((R, M), step_world, device=device)
         t_pad = torch.zeros(R, M, device=device).index_put((ray, col), t)
         weights = compositing_weights(sigma_pad, deltas)
 
@@ -371,8 +519,9 @@ class TensoRF(RadianceModel):
         show = weights.detach()[ray, col] > self._spec["weight_threshold"]
         rgb = torch.zeros(R, M, 3, device=device)
         if show.any():
-            viewdir = dirs[ray[show]] / norm[ray[show], None]
-            rgb = rgb.index_put((ray[show], col[show]), self.rgb(pts[show], viewdir))
+            shown = ray[show]
+            viewdir = dirs[shown] / norm[shown, None]
+            rgb = rgb.index_put((shown, col[show]), self.rgb_norm(xn[show], viewdir))
         out = composite(weights, rgb, t_pad, background)
         # Work done for this batch, for logs and benchmarks (not part of the model's state).
         self.last_counts = (int(ray.shape[0]), int(show.sum()), R)
@@ -440,7 +589,7 @@ class TensoRF(RadianceModel):
         alpha = torch.cat([1.0 - torch.exp(-self.sigma(grid[i:i + chunk]) * step)
                            for i in range(0, grid.shape[0], chunk)]).reshape(res)
         occ = alpha > min(self._spec["mask_threshold"], float(alpha.mean()))
-        occ = F.max_pool3d(occ[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0
+        occ = dilate_mask(occ, 1)
         if not occ.any():
             return False  # nothing learnt yet: keep the old mask rather than empty the scene
         self.occupancy = occ

@@ -82,6 +82,7 @@ $defs:
           feat_pe: {type: integer, minimum: 0, maximum: 16}
           view_pe: {type: integer, minimum: 0, maximum: 16}
           mlp_width: {type: integer, minimum: 1, maximum: 4096}
+          decoder: {type: string, enum: [mlp, sh]}
           density_shift: {type: number, minimum: -100, maximum: 100}
           density_scale: {$ref: "#/$defs/positive_number"}
           step_ratio: {type: number, exclusiveMinimum: 0, maximum: 10}
