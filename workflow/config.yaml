@@ -13,21 +13,23 @@ resolution: 400          # side of the prepared Lego images (800 = official; 400
 # --- shared by training and evaluation --------------------------------------------------
 seed: 0
 device: auto             # auto (CUDA when present) | cpu | cuda
-model: nerf              # nerf: the classic MLP of the seed | tensorf: the fast grid model
-downscale: 4             # load images at 1/downscale of their stored size (train and evaluate)
+model: tensorf           # tensorf: the fast grid model (default) | nerf: the classic MLP of the seed
+downscale: 1             # load images at 1/downscale of their stored size (train and evaluate)
 background: white        # white: composite RGBA onto white and render onto white | black
 near: 2.0                # ray range when the dataset JSON carries no near/far (Blender scenes: 2, 6)
 far: 6.0
 
+# Training defaults suit the fast model: a 10-minute budget ends training. For model: nerf on
+# a CPU use e.g. downscale: 4, train: {batch_rays: 1024, iterations: 2000, time_budget_s: null}.
 train:
-  iterations: 2000
-  batch_rays: 1024       # rays per step, drawn at random across all training images
+  iterations: 100000     # an upper bound; the time budget below ends training first on a CPU
+  batch_rays: 4096       # rays per step, drawn at random across all training images
   lr: 5.0e-4             # Adam learning rate at step 0 ...
   lr_final: 5.0e-5       # ... decayed exponentially to this at the last step
   samples: 64            # stratified samples per ray
   checkpoint_every: 250  # steps between resumable checkpoints
   log_every: 25          # steps between rows of train_log.csv
-  time_budget_s: null    # stop early after this many seconds of training (null: no limit)
+  time_budget_s: 600     # stop after this many seconds of training (null: no limit); the lr schedule follows it
 
 # The classic NeRF of the seed (model: nerf).
 nerf:
@@ -72,7 +74,7 @@ tensorf:
   march_block: 32        # samples per ray marched at once in the gradient-free pass (fewer: less work past a ray's end, more steps)
 
 evaluate:
-  every: 8               # evaluate every k-th test view (1: all 200 Lego views)
+  every: 1               # evaluate every k-th test view (1: all 200 Lego views)
   chunk: 4096            # rays per forward pass when rendering
   samples: 64            # samples per ray when rendering (deterministic bin midpoints)
   ssim: true             # SSIM with the mip-NeRF settings (11×11 Gaussian, sigma 1.5)
@@ -159,10 +161,18 @@ ablation:
   downscale: 8           # Lego 400 -> 50×50
   evaluate_every: 8      # every 8th test view
   variants:
-    baseline: {model: nerf}
-    view_dependence: {model: nerf, nerf: {view_dependence: true}}
-    hierarchical: {model: nerf, train: {samples: 32}, evaluate: {samples: 32}, nerf: {fine_samples: 64}}
-    siren: {model: nerf, nerf: {activation: siren, pe_freqs: 0}, train: {lr: 2.0e-4, lr_final: 2.0e-5}}
-    garf: {model: nerf, nerf: {activation: garf, pe_freqs: 0}}
+    baseline: {model: nerf, train: {batch_rays: 1024}}
+    view_dependence: {model: nerf, train: {batch_rays: 1024}, nerf: {view_dependence: true}}
+    hierarchical: {model: nerf, train: {batch_rays: 1024, samples: 32}, evaluate: {samples: 32}, nerf: {fine_samples: 64}}
+    siren: {model: nerf, nerf: {activation: siren, pe_freqs: 0}, train: {batch_rays: 1024, lr: 2.0e-4, lr_final: 2.0e-5}}
+    garf: {model: nerf, train: {batch_rays: 1024}, nerf: {activation: garf, pe_freqs: 0}}
+    fast: {model: tensorf}
 
-scenes: {}
+# Per-scene overrides. The demo capture (84 training views of 640×360) trains at quarter size
+# for 5 minutes with smaller batches and renders a shorter video, so `snakemake` on the
+# embedded default ends within 15 minutes on 2 cores.
+scenes:
+  demo:
+    downscale: 4
+    train: {time_budget_s: 300, batch_rays: 2048}
+    evaluate: {video_frames: 24}
