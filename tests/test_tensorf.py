@@ -67,12 +67,13 @@ def test_helpers_by_hand():
     assert col.tolist() == [0, 1, 2, 0] and longest == 3
 
 
-def test_the_field_overfits_a_small_synthetic_scene():
+@pytest.mark.parametrize("decoder", ["mlp", "sh"])
+def test_the_field_overfits_a_small_synthetic_scene(decoder):
     torch.manual_seed(0)
     origins, dirs = camera_rays(6, 16)
     target = sphere_images(origins, dirs)
-    model = TensoRF(aabb=BOX, resolution=[16, 16, 16], step_ratio=1.0,
-                    **{**SMALL, "density_rank": 8, "app_rank": 8})
+    model = TensoRF(aabb=BOX, resolution=[16, 16, 16], step_ratio=1.0, decoder=decoder,
+                    **{**SMALL, "density_rank": 8, "app_rank": 8, "app_dim": 27})
     before = mse_to_psnr(torch.mean((render(model, origins, dirs) - target) ** 2).item())
     optimizer = torch.optim.Adam(model.param_groups(1.0))
     for step in range(160):

@@ -170,6 +170,17 @@ class VMGrid(nn.Module):
             self.planes[i] = nn.Parameter(plane.contiguous())
             self.lines[i] = nn.Parameter(vec.contiguous())
 
+    @torch.no_grad()
+    def dense(self) -> torch.Tensor:
+        """The summed field at every grid point: (Z, Y, X), f[z, y, x] = Σ_i Σ_c P_i,c · L_i,c.
+
+        Each product of a bilinear plane and a linear line is trilinear inside a grid cell, so
+        trilinear interpolation of this volume reproduces :meth:`summed` exactly (to rounding).
+        """
+        (p0, p1, p2), (l0, l1, l2) = [p[0] for p in self.planes], [q[0, :, :, 0] for q in self.lines]
+        return (torch.einsum("ryx,rz->zyx", p0, l0) + torch.einsum("rzx,ry->zyx", p1, l1)
+                + torch.einsum("rzy,rx->zyx", p2, l2))
+
     def l1(self) -> torch.Tensor:
         """Mean absolute value of the factors (TensoRF's sparsity prior on density)."""
         return sum(p.abs().mean() + q.abs().mean() for p, q in zip(self.planes, self.lines))
@@ -355,8 +366,24 @@ class TensoRF(RadianceModel):
 
     def sigma_norm(self, xn: torch.Tensor) -> torch.Tensor:
         """:meth:`sigma` of points already in grid coordinates ([−1, 1] over the box)."""
-        f = self.density.summed(xn)
+        if not self.training and not torch.is_grad_enabled():
+            # Rendering a fixed model: one trilinear read of the summed density volume instead
+            # of six factor reads (same values; ~6x less work per sample, measured).
+            vol = self.density_volume()
+            f = F.grid_sample(vol, xn.reshape(1, -1, 1, 1, 3), mode="bilinear", align_corners=True).reshape(-1)
+        else:
+            f = self.density.summed(xn)
         return F.softplus(f + self._spec["density_shift"]) * self._spec["density_scale"]
+
+    def density_volume(self) -> torch.Tensor:
+        """(1, 1, Z, Y, X) summed density features at the grid points, cached until the density
+        factors change (they change every training step: only used in eval mode)."""
+        key = tuple((p.data_ptr(), p._version) for p in self.density.parameters())
+        cache = getattr(self, "_volume", None)
+        if cache is None or cache[0] != key:
+            cache = (key, self.density.dense()[None, None].contiguous())
+            self._volume = cache
+        return cache[1]
 
     def rgb(self, x: torch.Tensor, viewdir: torch.Tensor) -> torch.Tensor:
         """(P, 3) world points and unit view directions -> (P, 3) colours."""
