@@ -222,7 +222,9 @@ def test_partial_registration_continues_and_lists_the_dropped_frames(two_scene_r
     assert names == [f"A_{i:03d}.png" for i in range(20)] and out["train"]["source"]["dropped"] == dropped
     # Stricter than the registered fraction: the same input fails, naming the numbers.
     strict = {**default_settings()["sfm"], "min_registered_ratio": 0.9}
-    with pytest.raises(PipelineError, match=r"\[sfm\] COLMAP registered 20 of the 32 frames .*models \[20, 12"):
+    # (Which smaller models the rerun finds varies with COLMAP's thread timing: the 12 B photos
+    # come back as a second model in some runs and not in others, so only the largest is named.)
+    with pytest.raises(PipelineError, match=r"\[sfm\] COLMAP registered 20 of the 32 frames .*models \[20"):
         sfm.run_sfm(root / "images", tmp_path / "colmap", tmp_path / "und", strict, root / "frames.json",
                     progress=False)
     assert not (tmp_path / "colmap").exists()
