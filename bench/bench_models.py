@@ -78,7 +78,7 @@ class FixedViews:
         return float(np.mean(scores))
 
 
-def time_points(budget: float, first: float = 5.0, factor: float = 1.25) -> list[float]:
+def time_points(budget: float, first: float = 5.0, factor: float = 1.4) -> list[float]:
     """Log-spaced evaluation times from ``first`` up to the budget (which is always included).
 
     >>> [round(t, 1) for t in time_points(10.0, 5.0, 1.5)]
@@ -190,7 +190,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="MODEL:KEY=VALUE",
                    help="config override for one model, e.g. nerf:train.batch_rays=2048")
     args = p.parse_args(argv)
-    args.set = parse_sets(args.set)
+    # The classic model keeps the seed's batch of 1024 rays (the config's 4096 suit the fast
+    # model; at 4096 the 8x256 MLP manages a step every ~8 s here); --set nerf:... overrides.
+    args.set = parse_sets(["nerf:train.batch_rays=1024"] + args.set)
     args.out.mkdir(parents=True, exist_ok=True)
 
     names = [n.strip() for n in args.models.split(",") if n.strip()]
@@ -210,6 +212,18 @@ def main(argv: list[str] | None = None) -> int:
                "final_psnr": {n: [r for r in rows if r["model"] == n][-1]["psnr"] for n in names},
                "views": f"every {args.every}th test view, {args.pixels or 'all'} pixels each",
                "torch_threads": torch.get_num_threads()}
+    if "nerf" in reach and "tensorf" in reach:
+        # A second, always measurable comparison: how long each took to reach the PSNR the
+        # classic model ends with.
+        classic_best = max(r["psnr"] for r in rows if r["model"] == "nerf")
+        t_classic = time_to_reach([r for r in rows if r["model"] == "nerf"], classic_best)
+        t_fast = time_to_reach([r for r in rows if r["model"] == "tensorf"], classic_best)
+        summary["classic_best_psnr"] = classic_best
+        summary["time_to_classic_best_s"] = {"nerf": t_classic, "tensorf": t_fast}
+        if t_fast:
+            summary["ratio_at_classic_best"] = t_classic / t_fast
+            print(f"[bench] to reach nerf's best {classic_best:.2f} dB: nerf {t_classic:.0f} s, "
+                  f"tensorf {t_fast:.1f} s ({t_classic / t_fast:.0f}x sooner)")
     if "nerf" in reach and "tensorf" in reach and reach["tensorf"]:
         if reach["nerf"] is not None:
             summary["ratio"] = reach["nerf"] / reach["tensorf"]

@@ -186,6 +186,8 @@ def test_checkpoints_round_trip_after_growth_and_mask():
     assert loaded.spec() == spec
     assert torch.equal(loaded.occupancy, model.occupancy)
     assert torch.equal(render(loaded, origins, dirs), render(model, origins, dirs))
+    # Eval mode reads density from one precomputed trilinear volume: the same field.
+    assert torch.allclose(render(loaded.eval(), origins, dirs), render(model, origins, dirs), atol=1e-5)
     # A resumed optimizer state fits the rebuilt model's parameter groups.
     resumed = torch.optim.Adam(loaded.param_groups(1.0))
     resumed.load_state_dict(optimizer.state_dict())
