@@ -110,7 +110,7 @@ def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, 
             "iterations": int(state["step"]),
             "train_seconds": float(state["seconds"]),
             "render_seconds_per_view": float(np.mean(render_seconds)),
-            "samples_per_ray": cfg["samples"],
+            **model.sampling(cfg["samples"]),
             "ssim_settings": "11x11 Gaussian window, sigma 1.5 (mip-NeRF)",
             "lpips": None,  # needs network weights from the internet; not computed
             "pipeline_version": __version__,

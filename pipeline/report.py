@@ -338,7 +338,8 @@ def _metrics_section(metrics: dict) -> str:
         ("model", metrics.get("model")), ("iterations", metrics.get("iterations")),
         ("training time (s)", metrics.get("train_seconds")), ("image size", f"{w}×{h}"),
         ("render time per view (s)", metrics.get("render_seconds_per_view")),
-        ("samples per ray", metrics.get("samples_per_ray")), ("SSIM", metrics.get("ssim_settings")),
+        ("samples per ray", metrics.get("samples_per_ray") if metrics.get("samples_per_ray") is not None
+         else f'steps of {metrics.get("step_size", 0):.4g} through the occupied grid'), ("SSIM", metrics.get("ssim_settings")),
         ("LPIPS", "not computed (its network weights come from the internet)"),
     ])
     links = ('<p class="note">Raw files: <a href="metrics.json">metrics.json</a> · '

@@ -182,10 +182,17 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
 
     total = cfg["iterations"]
     budget = cfg["time_budget_s"]
-    bar = progress_bar(range(start, total), initial=start, total=total, desc="train", disable=not progress)
+    # Under a time budget the bar counts training seconds, so its ETA is the budget's end (an
+    # iteration bar would show the hours that `iterations`, an upper bound, would take).
+    by_time = budget is not None
+    bar = progress_bar(total=float(budget) if by_time else total,
+                       initial=min(seconds, budget) if by_time else start, desc="train",
+                       disable=not progress,
+                       bar_format=("{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s of the time budget"
+                                   " [{elapsed}<{remaining}{postfix}]") if by_time else None)
     step = start
     t_last = time.perf_counter()
-    for step in bar:
+    for step in range(start, total):
         lr = learning_rate(training_progress(step, total, seconds, budget), cfg["lr"], cfg["lr_final"])
         for group in optimizer.param_groups:
             group["lr"] = lr * group.get("lr_scale", 1.0)
@@ -206,10 +213,11 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
         seconds += now - t_last
         t_last = now
         done = step + 1
+        bar.update(min(seconds, budget) - bar.n if by_time else 1)
         if done % cfg["log_every"] == 0 or done == total:
             mse = torch.mean((out["rgb"].detach() - target) ** 2).item()
             rows.append([done, round(seconds, 3), loss.item(), mse_to_psnr(mse), lr])
-            bar.set_postfix(loss=f"{loss.item():.4f}", psnr=f"{mse_to_psnr(mse):.2f}")
+            bar.set_postfix(it=done, loss=f"{loss.item():.4f}", psnr=f"{mse_to_psnr(mse):.2f}")
             if on_log is not None:
                 on_log(done, seconds, model)
                 t_last = time.perf_counter()  # the callback's time is not training time
@@ -218,7 +226,7 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
             save_state(ckpt_path, state_dict(done))
             t_last = time.perf_counter()  # checkpoint I/O is not training time
         if budget is not None and seconds >= budget:
-            print(f"[train] time budget of {budget} s reached at iteration {done}")
+            bar.write(f"[train] time budget of {budget} s reached at iteration {done}")
             break
     bar.close()
     final_step = step + 1 if total > start else start

@@ -221,6 +221,8 @@ def test_train_resume_and_evaluate_on_a_tiny_dataset(synthetic_dataset, tmp_path
                        train_log=tmp_path / "run" / "train_log.csv", progress=False)
     saved = json.loads((tmp_path / "res" / "metrics.json").read_text())
     assert saved["model"] == "tensorf" and saved["num_views"] == 2
+    # The metrics say how it sampled: fixed steps through the grid, not evaluate.samples per ray.
+    assert saved["samples_per_ray"] is None and saved["step_size"] > 0
     assert all(math.isfinite(v["psnr"]) for v in metrics["per_view"])
 
 

@@ -89,6 +89,7 @@ def test_evaluate_writes_metrics_renders_depth_and_video(synthetic_dataset, tmp_
     for key in ("psnr", "ssim", "num_views", "views", "per_view", "train_seconds", "iterations"):
         assert key in saved
     assert saved["num_views"] == 2 and saved["views"] == ["r_0", "r_1"] and saved["iterations"] == 30
+    assert saved["samples_per_ray"] == settings["evaluate"]["samples"]
     assert all(torch.isfinite(torch.tensor(v["psnr"])) for v in saved["per_view"])
     import imageio.v3 as iio
     side = iio.imread(tmp_path / "res" / "renders" / "r_0.png")

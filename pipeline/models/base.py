@@ -39,6 +39,11 @@ class RadianceModel(nn.Module):
         """
         raise NotImplementedError
 
+    def sampling(self, num_samples: int) -> dict:
+        """How this model places samples along a ray, for the metrics file: by default the
+        fixed ``num_samples`` the renderer asks for."""
+        return {"samples_per_ray": num_samples}
+
     def param_groups(self, lr: float) -> list[dict]:
         """Optimizer parameter groups; models with grids give them their own learning rates."""
         return [{"params": [p for p in self.parameters() if p.requires_grad], "lr": lr}]

@@ -153,6 +153,10 @@ class Nerf(RadianceModel):
     def spec(self) -> dict:
         return dict(self._spec)
 
+    def sampling(self, num_samples: int) -> dict:
+        fine = self._spec["fine_samples"]
+        return {"samples_per_ray": num_samples + fine, "coarse_samples": num_samples, "fine_samples": fine}
+
     def query(self, points: torch.Tensor, dirs: torch.Tensor | None = None,
               field: NerfModel | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(..., 3) world points [and (..., 3) view directions] -> density (...), colour (..., 3)."""

@@ -304,6 +304,11 @@ class TensoRF(RadianceModel):
         return [{"params": grids, "lr": self._spec["grid_lr"], "lr_scale": self._spec["grid_lr"] / lr},
                 {"params": nets, "lr": self._spec["network_lr"], "lr_scale": self._spec["network_lr"] / lr}]
 
+    def sampling(self, num_samples: int) -> dict:
+        """Steps of a fixed length through the occupied grid, not ``num_samples`` per ray."""
+        return {"samples_per_ray": None, "step_size": self.step_size(),
+                "grid_resolution": list(self._spec["resolution"]), "early_stop": self._spec["early_stop"]}
+
     @property
     def has_mask(self) -> bool:
         return self.occupancy.numel() > 1
