@@ -8,7 +8,7 @@ import os
 
 from snakemake.utils import min_version, validate
 
-from pipeline.config import coerce_strings
+from pipeline.config import check_config_files, coerce_strings
 
 min_version("9.0")
 
@@ -16,6 +16,7 @@ min_version("9.0")
 report: "workflow/report/workflow.rst"
 
 configfile: os.path.join(workflow.basedir, "workflow", "config.yaml")
+check_config_files(workflow.configfiles)  # a key given twice in a file is an error, not lost
 coerce_strings(config)  # --config "train={iterations: 300}" passes nested values as strings
 validate(config, os.path.join(workflow.basedir, "workflow", "schemas", "config.schema.yaml"))
 

@@ -108,8 +108,48 @@ def coerce_strings(config: dict, schema: dict | None = None) -> dict:
     return walk(config, schema)
 
 
+class _StrictLoader(yaml.SafeLoader):
+    """YAML's safe loader, refusing a key given twice in one mapping: plain YAML keeps the last
+    and silently drops the first (a second ``train:`` block would discard the first one)."""
+
+
+def _mapping_without_duplicates(loader: _StrictLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
+    seen: dict = {}
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=True)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"key {key!r} appears twice (first on line {seen[key] + 1}); YAML would keep "
+                            "only the last, silently dropping the first: merge the two", key_node.start_mark)
+        seen[key] = key_node.start_mark.line
+    return loader.construct_mapping(node, deep=deep)
+
+
+_StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _mapping_without_duplicates)
+
+
+def load_yaml(path: str | Path) -> Any:
+    """The YAML document in ``path`` (None if empty); a duplicate key or bad syntax is a
+    :class:`PipelineError` naming the file and line."""
+    path = Path(path)
+    try:
+        with open(path, encoding="utf-8") as fh:  # a stream, so that YAML's marks name the file
+            return yaml.load(fh, Loader=_StrictLoader)
+    except OSError as exc:
+        raise PipelineError("config", f"cannot read config file {path}: {exc}") from exc
+    except yaml.YAMLError as exc:
+        raise PipelineError("config", f"{path}: {exc}") from None
+
+
+def check_config_files(paths) -> None:
+    """Fail early on a config file that Snakemake's own (lenient) YAML loading would accept with
+    a key silently lost; called from the Snakefile for every --configfile."""
+    for path in paths:
+        load_yaml(path)
+
+
 def load_defaults() -> dict:
-    return yaml.safe_load(DEFAULT_CONFIG.read_text())
+    return load_yaml(DEFAULT_CONFIG)
 
 
 def parse_override(item: str) -> dict:
@@ -138,11 +178,7 @@ def resolve(config_file: str | None = None, config_json: str | None = None,
     """
     config = load_defaults()
     if config_file:
-        path = Path(config_file)
-        try:
-            config = deep_merge(config, yaml.safe_load(path.read_text()) or {})
-        except (OSError, yaml.YAMLError) as exc:
-            raise PipelineError("config", f"cannot read config file {path}: {exc}") from exc
+        config = deep_merge(config, load_yaml(config_file) or {})
     if config_json:
         try:
             config = deep_merge(config, json.loads(config_json))

@@ -73,14 +73,14 @@ def image2d_report(runs: list[Path], out_dir: Path) -> dict:
         plt.close(fig)
         fig, axes = plt.subplots(1, len(runs) + 1, figsize=(2.6 * (len(runs) + 1), 2.9))
         axes[0].imshow(target)
-        axes[0].set_title("target")
+        axes[0].set_title(f"target\n{target.shape[1]}×{target.shape[0]}", fontsize=9)
         for ax, run, m in zip(axes[1:], runs, metrics):
             ax.imshow(iio.imread(run / "reconstruction.png"))
             ax.set_title(f"{m['variant']}\n{m['psnr']:.2f} dB", fontsize=9)
         for ax in axes:
             ax.axis("off")
         fig.tight_layout()
-        fig.savefig(tmp / "reconstructions.png", dpi=120)
+        fig.savefig(tmp / "reconstructions.png", dpi=120, bbox_inches="tight")  # keeps the two-line titles
         plt.close(fig)
         iio.imwrite(tmp / "target.png", (np.clip(target, 0, 1) * 255 + 0.5).astype(np.uint8))
         for run, m in zip(runs, metrics):
@@ -125,7 +125,7 @@ def ablation_report(runs: list[tuple[str, Path, Path]], out_dir: Path) -> dict:
             ax.set_title(f"{variant}: {summary[variant]['psnr']:.2f} dB (prediction | truth)", fontsize=8)
             ax.axis("off")
         fig.tight_layout()
-        fig.savefig(tmp / "renders.png", dpi=120)
+        fig.savefig(tmp / "renders.png", dpi=120, bbox_inches="tight")
         plt.close(fig)
         write_json(tmp / "metrics.json", {"variants": summary})
     return summary

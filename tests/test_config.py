@@ -52,3 +52,12 @@ def test_exponent_notation_is_a_number_on_the_command_line():
     assert resolve(overrides=["train.lr=1e-3"])["train"]["lr"] == 1e-3
     from pipeline.config import coerce_strings
     assert coerce_strings({"train": {"lr": "5e-4"}})["train"]["lr"] == 5e-4
+
+
+def test_a_key_given_twice_in_a_config_file_is_refused_naming_it(tmp_path):
+    path = tmp_path / "mine.yaml"
+    path.write_text("seed: 1\nablation:\n  time_budget_s: 60\nseed: 2\n")
+    with pytest.raises(PipelineError, match=r"mine\.yaml.*'seed' appears twice \(first on line 1\)"):
+        resolve(config_file=str(path))
+    path.write_text("seed: 1\ntrain:\n  iterations: 7\n")  # the same keys at different levels are fine
+    assert resolve(config_file=str(path))["train"]["iterations"] == 7

@@ -94,3 +94,9 @@ def test_unknown_config_key_fails_before_any_job(lego_run):
     assert proc.returncode != 0 and "no_such_key" in proc.stdout + proc.stderr
     proc = snakemake(work, env, "results/lego", "-n", "--config", "train={'batch_rays': 0}", check=False)
     assert proc.returncode != 0 and "batch_rays" in proc.stdout + proc.stderr
+    # A key given twice in a config file would silently lose its first block: refused, by line.
+    twice = work / "twice.yaml"
+    twice.write_text("train:\n  iterations: 5\nevaluate:\n  every: 2\ntrain:\n  batch_rays: 64\n")
+    proc = snakemake(work, env, "results/lego", "-n", "--configfile", str(twice), check=False)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode != 0 and "'train' appears twice" in out and "line 1" in out and "twice.yaml" in out

@@ -157,15 +157,18 @@ image2d:
 # NeRF ablation: `snakemake results/ablation/<scene>` trains each variant (settings merged
 # over the scene's) for the same wall-clock budget at a reduced resolution, then tabulates.
 ablation:
-  time_budget_s: 180     # training seconds per variant
+  time_budget_s: 240     # training seconds per variant
   downscale: 8           # Lego 400 -> 50×50
   evaluate_every: 8      # every 8th test view
+  # The classic variants draw 256 rays × 32 samples per step: at ~30 µs per sample (forward +
+  # backward, 2 cores) that is ~4 steps a second, ~1,000 steps in the budget; the seed's 1024
+  # × 64 would leave ~130 steps, too few for any variant to get past the white background.
   variants:
-    baseline: {model: nerf, train: {batch_rays: 1024}}
-    view_dependence: {model: nerf, train: {batch_rays: 1024}, nerf: {view_dependence: true}}
-    hierarchical: {model: nerf, train: {batch_rays: 1024, samples: 32}, evaluate: {samples: 32}, nerf: {fine_samples: 64}}
-    siren: {model: nerf, nerf: {activation: siren, pe_freqs: 0}, train: {batch_rays: 1024, lr: 2.0e-4, lr_final: 2.0e-5}}
-    garf: {model: nerf, train: {batch_rays: 1024}, nerf: {activation: garf, pe_freqs: 0}}
+    baseline: {model: nerf, train: {batch_rays: 256, samples: 32}, evaluate: {samples: 32}}
+    view_dependence: {model: nerf, train: {batch_rays: 256, samples: 32}, evaluate: {samples: 32}, nerf: {view_dependence: true}}
+    hierarchical: {model: nerf, train: {batch_rays: 256, samples: 32}, evaluate: {samples: 32}, nerf: {fine_samples: 32}}
+    siren: {model: nerf, train: {batch_rays: 256, samples: 32, lr: 2.0e-4, lr_final: 2.0e-5}, evaluate: {samples: 32}, nerf: {activation: siren, pe_freqs: 0}}
+    garf: {model: nerf, train: {batch_rays: 256, samples: 32}, evaluate: {samples: 32}, nerf: {activation: garf, pe_freqs: 0}}
     fast: {model: tensorf}
 
 # Per-scene overrides. The demo capture (84 training views of 640×360) trains at quarter size
