@@ -68,8 +68,10 @@ def video_path_run(tmp_path_factory):
     settings = default_settings()
     frames = video.extract_frames(root / "video.mp4", root / "images", root / "frames.json",
                                   {**settings["frames"], "target": 40, "max_side": MAX_SIDE}, progress=False)
+    # One thread: COLMAP's multi-threaded bundle adjustment is not repeatable run to run (the
+    # pixel error below ranged 0.40-1.03 px over four runs with two); one thread is.
     report = sfm.run_sfm(root / "images", root / "colmap", root / "images_undistorted", settings["sfm"],
-                         root / "frames.json", progress=False)
+                         root / "frames.json", progress=False, threads=1)
     out = transforms.colmap_to_transforms(root / "colmap", root / "images_undistorted", root,
                                           settings["transforms"])
     accuracy = pose_accuracy(root, root / "frames.json", truth, MAX_SIDE / VIDEO_W)
@@ -182,7 +184,7 @@ def two_scene_run(tmp_path_factory):
     video.extract_frames(root / "photos", root / "images", root / "frames.json",
                          {**settings["frames"], "min_frames": 5}, progress=False)
     report = sfm.run_sfm(root / "images", root / "colmap", root / "und", settings["sfm"], root / "frames.json",
-                         progress=False)
+                         progress=False, threads=1)  # repeatable: which small model comes back varies with threads
     return root, report
 
 
