@@ -67,6 +67,23 @@ def test_helpers_by_hand():
     assert col.tolist() == [0, 1, 2, 0] and longest == 3
 
 
+def fit(model: TensoRF, origins, dirs, target, steps: int, grow: bool = False) -> torch.optim.Optimizer:
+    """``steps`` Adam steps on random batches of 256 of the rays (with ``grow``, the model's own
+    grid growth and mask updates after each); returns the optimizer."""
+    optimizer = torch.optim.Adam(model.param_groups(1.0))
+    for step in range(steps):
+        idx = torch.randint(0, origins.shape[0], (256,))
+        n = torch.full((256,), 1.0)
+        out = model(origins[idx], dirs[idx], n, n + 4.0, num_samples=0, perturb=True, background=1.0)
+        loss = model.loss(out, target[idx])
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        if grow:
+            model.after_step(step, optimizer)
+    return optimizer
+
+
 @pytest.mark.parametrize("decoder", ["mlp", "sh"])
 def test_the_field_overfits_a_small_synthetic_scene(decoder):
     torch.manual_seed(0)
@@ -75,15 +92,7 @@ def test_the_field_overfits_a_small_synthetic_scene(decoder):
     model = TensoRF(aabb=BOX, resolution=[16, 16, 16], step_ratio=1.0, decoder=decoder,
                     **{**SMALL, "density_rank": 8, "app_rank": 8, "app_dim": 27})
     before = mse_to_psnr(torch.mean((render(model, origins, dirs) - target) ** 2).item())
-    optimizer = torch.optim.Adam(model.param_groups(1.0))
-    for step in range(160):
-        idx = torch.randint(0, origins.shape[0], (256,))
-        n = torch.full((256,), 1.0)
-        out = model(origins[idx], dirs[idx], n, n + 4.0, num_samples=0, perturb=True, background=1.0)
-        loss = model.loss(out, target[idx])
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
+    fit(model, origins, dirs, target, steps=160)
     after = mse_to_psnr(torch.mean((render(model, origins, dirs) - target) ** 2).item())
     assert before < 14.0  # untrained: an empty white box, the sphere missing
     assert after > 24.0 and after > before + 10.0, (before, after)
@@ -165,16 +174,7 @@ def test_checkpoints_round_trip_after_growth_and_mask():
     target = sphere_images(origins, dirs)
     model = TensoRF(aabb=BOX, resolution=[12, 12, 12], init_voxels=12 ** 3, final_voxels=20 ** 3,
                     upsample_steps=[6], mask_steps=[4], **SMALL)
-    optimizer = torch.optim.Adam(model.param_groups(1.0))
-    for step in range(8):
-        idx = torch.randint(0, origins.shape[0], (256,))
-        n = torch.full((256,), 1.0)
-        out = model(origins[idx], dirs[idx], n, n + 4.0, num_samples=0, perturb=True, background=1.0)
-        loss = model.loss(out, target[idx])
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        model.after_step(step, optimizer)
+    optimizer = fit(model, origins, dirs, target, steps=8, grow=True)
     spec = model.spec()
     assert spec["resolution"] != [12, 12, 12] and spec["mask_resolution"] != [1, 1, 1]
     assert model.has_mask and model.aabb.tolist() == spec["aabb"]
