@@ -225,7 +225,7 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
             check_finite(model, done, ckpt_path)
             save_state(ckpt_path, state_dict(done))
             t_last = time.perf_counter()  # checkpoint I/O is not training time
-        if budget is not None and seconds >= budget:
+        if by_time and seconds >= budget:
             bar.write(f"[train] time budget of {budget} s reached at iteration {done}")
             break
     bar.close()
