@@ -4,7 +4,8 @@
 
 Renders a ``--frames``-frame orbit video at ``--width``×``--height`` (not timed), then times
 the three stages with the default config (frames.target = the frame count, so every frame
-is kept) and checks the recovered cameras against the ground truth. Prints a table and writes
+is kept) and checks the recovered cameras against the ground truth. Prints a table (with what
+the ``auto`` sfm settings became and the attempts sfm made) and writes
 ``bench/out/bench_capture.json``. Goal on the 2-core machine: the three stages in <= 90 s.
 """
 
@@ -46,18 +47,18 @@ def main() -> int:
     truth = write_orbit_video(work / "video.mp4", args.frames, args.width, args.height)
     render_s = time.perf_counter() - t0
 
-    timings = {}
-    t = time.perf_counter()
+    timings, cpu = {}, {}
+    t, c = time.perf_counter(), time.process_time()
     frames = video.extract_frames(work / "video.mp4", work / "images", work / "frames.json",
                                   {**settings["frames"], "target": args.frames}, progress=False)
-    timings["extract_frames"] = time.perf_counter() - t
-    t = time.perf_counter()
+    timings["extract_frames"], cpu["extract_frames"] = time.perf_counter() - t, time.process_time() - c
+    t, c = time.perf_counter(), time.process_time()
     report = sfm.run_sfm(work / "images", work / "colmap", work / "images_undistorted", settings["sfm"],
                          work / "frames.json", progress=False)
-    timings["sfm"] = time.perf_counter() - t
-    t = time.perf_counter()
+    timings["sfm"], cpu["sfm"] = time.perf_counter() - t, time.process_time() - c
+    t, c = time.perf_counter(), time.process_time()
     transforms.colmap_to_transforms(work / "colmap", work / "images_undistorted", work, settings["transforms"])
-    timings["to_transforms"] = time.perf_counter() - t
+    timings["to_transforms"], cpu["to_transforms"] = time.perf_counter() - t, time.process_time() - c
     total = sum(timings.values())
 
     size = frames["summary"]["size"]
@@ -66,8 +67,13 @@ def main() -> int:
         "video": {"frames": args.frames, "width": args.width, "height": args.height, "render_s": round(render_s, 2)},
         "frames_written": frames["summary"]["kept"], "frame_size": size,
         "seconds": {k: round(v, 2) for k, v in timings.items()}, "total_s": round(total, 2),
+        # CPU time of all threads: on a machine shared with other jobs it says more than the wall time.
+        "cpu_seconds": {k: round(v, 2) for k, v in cpu.items()},
         "goal_s": GOAL_S, "within_goal": total <= GOAL_S,
         "sfm_phases_s": report["timings_s"],
+        "sfm_auto": {k: {"value": v["value"], "why": v["why"]} for k, v in report["auto"].items()},
+        "sfm_attempts": [a["summary"] for a in report["attempts"]],
+        "sfm_threads": report["threads"], "sfm_repeatable": report["repeatable"],
         "registered": report["registered"], "points3D": report["points3D"],
         "mean_reprojection_error_px": report["mean_reprojection_error_px"],
         "matching": {k: v for k, v in report["matching"].items() if k != "note"},
@@ -84,9 +90,13 @@ def main() -> int:
     print(f"\ncapture benchmark: {args.frames}-frame video {args.width}x{args.height} "
           f"(rendered in {render_s:.1f} s, not counted)")
     for name, sec in timings.items():
-        print(f"  {name:<15} {sec:7.2f} s")
+        print(f"  {name:<15} {sec:7.2f} s   (CPU {cpu[name]:7.2f} s)")
     for name, sec in report["timings_s"].items():
         print(f"    sfm: {name:<24} {sec:7.2f} s")
+    for key, value in report["auto"].items():
+        print(f"    sfm: {key}: auto -> {value['value']} ({value['why']})")
+    for summary in (a["summary"] for a in report["attempts"]):
+        print(f"    sfm: attempt {summary}")
     print(f"  {'total':<15} {total:7.2f} s   (goal <= {GOAL_S:.0f} s: {'met' if total <= GOAL_S else 'MISSED'}; "
           f"1-min load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs)")
     print(f"  registered {report['registered']}/{report['total']}, median rotation error "

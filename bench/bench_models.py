@@ -1,10 +1,12 @@
-"""Side by side: the classic NeRF and the fast TensoRF on Lego under the same wall-clock budget.
+"""Side by side: the classic NeRF and the fast TensoRF on Lego, PSNR against training time.
 
     python bench/bench_models.py                      # 600 s each (~25 min in all)
     python bench/bench_models.py --budget 120         # a quick look
+    python bench/bench_models.py --budget tensorf=120 --budget nerf=1500   # a budget per model
 
 Each model trains with its config defaults (``model=<name>``, plus ``--set`` overrides) and
-``train.time_budget_s`` = the budget. At fixed training times (log-spaced, evaluation time
+``train.time_budget_s`` = its budget (a benchmark measures time, so here, unlike in the
+pipeline, the clock ends training). Run it alone on the machine: other load slows both models. At fixed training times (log-spaced, evaluation time
 excluded from the budget) the model is evaluated on the same fixed pixels of the same fixed
 test views: ``--pixels`` random pixels (seed 0) of every ``--every``-th test view, PSNR per view
 from those pixels, averaged over the views (``--pixels 0``: whole images, slow for NeRF).
@@ -25,15 +27,13 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # no spinning threads on a shared CPU
-
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from pipeline import config  # noqa: E402
+from pipeline import config  # noqa: E402  (after the path is set)
 from pipeline.dataset import load_split  # noqa: E402
 from pipeline.metrics import mse_to_psnr  # noqa: E402
 from pipeline.rays import rays_from_pixels  # noqa: E402
@@ -111,10 +111,13 @@ def time_to_reach(rows: list[dict], target: float) -> float | None:
 
 
 def run_model(name: str, args, views: FixedViews) -> list[dict]:
-    overrides = [f"model={name}", f"downscale={args.downscale}", f"train.time_budget_s={args.budget}",
-                 "train.log_every=1", "train.checkpoint_every=1000000"] + args.set.get(name, [])
+    budget = args.budget[name]
+    # The step count only has to be out of the budget's reach: the clock ends this run.
+    overrides = [f"model={name}", f"downscale={args.downscale}", f"train.time_budget_s={budget}",
+                 "train.iterations=10000000", "train.log_every=1", "train.checkpoint_every=1000000"
+                 ] + args.set.get(name, [])
     settings = config.resolve(overrides=overrides)
-    points = time_points(args.budget, args.first)
+    points = time_points(budget, args.first)
     rows: list[dict] = []
     eval_seconds = [0.0]
 
@@ -159,12 +162,26 @@ def plot(rows: list[dict], path: Path, target: float) -> None:
     ax.set_xscale("log")
     ax.set_xlabel("training time (s, evaluation excluded)")
     ax.set_ylabel("test PSNR (dB)")
-    ax.set_title("Lego 400×400, same CPU, same wall-clock budget")
+    ax.set_title("Lego 400×400, same CPU")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def parse_budgets(items: list[str], names: list[str]) -> dict[str, float]:
+    """``["600"]`` -> every model 600 s; ``["600", "nerf=1500"]`` -> nerf 1500 s, the rest 600 s.
+
+    >>> parse_budgets(["120", "nerf=1500"], ["tensorf", "nerf"])
+    {'tensorf': 120.0, 'nerf': 1500.0}
+    """
+    budgets = dict.fromkeys(names, 600.0)
+    for item in items:
+        name, sep, value = item.rpartition("=")
+        for n in ([name] if sep else names):
+            budgets[n] = float(value)
+    return budgets
 
 
 def parse_sets(items: list[str]) -> dict[str, list[str]]:
@@ -180,7 +197,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, default=DEFAULT_DATA, help="Lego-style dataset folder")
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
-    p.add_argument("--budget", type=float, default=600.0, help="training seconds per model")
+    p.add_argument("--budget", action="append", default=[], metavar="[MODEL=]SECONDS",
+                   help="training seconds of every model, or of one (repeatable; default 600)")
     p.add_argument("--models", default="tensorf,nerf", help="comma-separated model names")
     p.add_argument("--every", type=int, default=25, help="evaluate every k-th test view (25: 8 views)")
     p.add_argument("--pixels", type=int, default=4096, help="random pixels per view (0: all)")
@@ -196,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
 
     names = [n.strip() for n in args.models.split(",") if n.strip()]
+    args.budget = parse_budgets(args.budget, names)
     views = FixedViews(args.data, args.every, args.pixels, config.resolve(overrides=[f"downscale={args.downscale}"]))
     rows: list[dict] = []
     for name in names:
@@ -229,8 +248,8 @@ def main(argv: list[str] | None = None) -> int:
             summary["ratio"] = reach["nerf"] / reach["tensorf"]
             text = f"tensorf reaches {args.target} dB {summary['ratio']:.0f}x sooner"
         else:
-            summary["ratio_lower_bound"] = args.budget / reach["tensorf"]
-            text = (f"nerf never reached {args.target} dB in {args.budget:.0f} s: tensorf is at least "
+            summary["ratio_lower_bound"] = args.budget["nerf"] / reach["tensorf"]
+            text = (f"nerf never reached {args.target} dB in {args.budget['nerf']:.0f} s: tensorf is at least "
                     f"{summary['ratio_lower_bound']:.0f}x sooner")
         summary["verdict"] = text
         print(f"[bench] {text}")

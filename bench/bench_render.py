@@ -2,10 +2,15 @@
 
     python bench/bench_render.py --model results/train/lego/model.pt          # 10 test views
     python bench/bench_render.py --model run/model.pt --views 200 --threads 2
+    python bench/bench_render.py --model results/train/kitchen/model.pt --data data/kitchen
 
 Renders test views at full size exactly as ``evaluate`` does (``render_image``, the config's
-``evaluate.chunk``), and prints seconds per view (mean, min, max) and this process's peak
-resident memory. Training's peak memory: run the train stage under ``/usr/bin/time -v``.
+``evaluate.chunk``), and prints seconds per view (mean, min, max), this process's peak
+resident memory and, for models that count their work (``last_counts``, the fast model), the
+samples per pixel: density samples the march kept and samples that got a colour. Those two
+numbers are what a view costs, whatever the machine: an unbounded capture has something in
+every pixel, so its pixels cost more than Lego's, whose background rays end empty.
+Training's peak memory: run the train stage under ``/usr/bin/time -v``.
 """
 
 from __future__ import annotations
@@ -36,6 +41,21 @@ from pipeline.train import load_state, pick_device  # noqa: E402
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "nerf_synthetic" / "lego"
 
 
+class Counted(torch.nn.Module):
+    """The model, adding up its ``last_counts`` (density samples, coloured samples, rays) per call."""
+
+    def __init__(self, model: torch.nn.Module):
+        super().__init__()
+        self.model = model
+        self.counts = [0, 0, 0]
+
+    def forward(self, *args, **kwargs):
+        out = self.model(*args, **kwargs)
+        for i, c in enumerate(getattr(self.model, "last_counts", (0, 0, 0))):
+            self.counts[i] += c
+        return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", type=Path, required=True, help="model.pt written by the train stage")
@@ -50,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     settings = config.resolve(overrides=args.set)
     device = pick_device(settings["device"])
     state = load_state(args.model)
-    model = model_from_state(state).to(device).eval()
+    model = Counted(model_from_state(state).to(device).eval())
     split = load_split(args.data, "test", settings["downscale"], settings["background"],
                        settings["near"], settings["far"])
     background = 1.0 if settings["background"] == "white" else 0.0
@@ -65,14 +85,19 @@ def main(argv: list[str] | None = None) -> int:
         seconds.append(time.perf_counter() - t0)
         scores.append(psnr(out["rgb"].numpy(), split.images[i].numpy()))
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rays = max(model.counts[2], 1)
     result = {"model": state["model_name"], "views": len(indices), "image_size": [split.height, split.width],
               "seconds_per_view": float(np.mean(seconds)), "min_s": float(np.min(seconds)),
               "max_s": float(np.max(seconds)), "psnr": float(np.mean(scores)), "peak_rss_mb": rss_mb,
+              "density_samples_per_pixel": model.counts[0] / rays, "colour_samples_per_pixel": model.counts[1] / rays,
+              "unbounded": bool(state["model_spec"].get("unbounded", False)),
               "threads": torch.get_num_threads(), "device": str(device)}
     print(f"[bench_render] {result['model']}: {result['seconds_per_view']:.2f} s/view "
           f"(min {result['min_s']:.2f}, max {result['max_s']:.2f}) over {len(indices)} views of "
           f"{split.width}x{split.height}, PSNR {result['psnr']:.2f} dB, peak RSS {rss_mb:.0f} MB, "
-          f"{result['threads']} threads on {device}")
+          f"{result['threads']} threads on {device}; per pixel {result['density_samples_per_pixel']:.1f} "
+          f"density / {result['colour_samples_per_pixel']:.1f} colour samples"
+          f"{' (unbounded)' if result['unbounded'] else ''}")
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
     return 0

@@ -190,15 +190,36 @@ def resolve(config_file: str | None = None, config_json: str | None = None,
     return scene_config(config, scene) if scene else scene_config(config, "")
 
 
+# Keys of a model's config section that the trainer reads, not the model's constructor.
+TRAINER_KEYS = ("iterations",)
+
+
+def model_settings(settings: dict) -> dict:
+    """The chosen model's own section (``settings[settings["model"]]``), constructor arguments only."""
+    return {k: v for k, v in settings[settings["model"]].items() if k not in TRAINER_KEYS}
+
+
+def training_steps(settings: dict) -> int:
+    """How many steps training runs: ``train.iterations``, or when that is null the chosen model's
+    own ``iterations`` (each model has a step count suited to it in workflow/config.yaml).
+
+    >>> training_steps({"model": "tensorf", "train": {"iterations": None}, "tensorf": {"iterations": 40}})
+    40
+    >>> training_steps({"model": "tensorf", "train": {"iterations": 7}, "tensorf": {"iterations": 40}})
+    7
+    """
+    steps = settings["train"]["iterations"]
+    return int(settings[settings["model"]]["iterations"] if steps is None else steps)
+
+
 def variant_settings(settings: dict, variant: str) -> dict:
     """Settings of one NeRF ablation variant: the scene's settings, the ablation's shared budget
-    (time, resolution, views) and then the variant's own overrides."""
+    (steps, an optional time cap, resolution, views) and then the variant's own overrides."""
     ablation = settings["ablation"]
     if variant not in ablation["variants"]:
         raise PipelineError("config", f"no ablation variant {variant!r} (ablation.variants has "
                                       f"{', '.join(ablation['variants'])})")
     shared = {"downscale": ablation["downscale"],
-              # the budget ends training; iterations only has to be out of reach
-              "train": {"time_budget_s": ablation["time_budget_s"], "iterations": 10_000_000},
+              "train": {"iterations": ablation["iterations"], "time_budget_s": ablation["time_budget_s"]},
               "evaluate": {"every": ablation["evaluate_every"], "video_frames": 0}}
     return deep_merge(deep_merge(settings, shared), ablation["variants"][variant])

@@ -27,7 +27,12 @@ instant-ngp's ``colmap2nerf.py`` write) loads too:
   scaled to a mean distance of ``SCENE_RADIUS`` (4, like Lego's cameras). The scene box is then
   the cube of half-side ``SCENE_RADIUS / 2`` around the centre, and near/far bound every ray
   through it: near = nearest camera distance - half-diagonal (at least 2 % of the radius),
-  far = farthest camera distance + half-diagonal. A background beyond the box is not modelled.
+  far = farthest camera distance + half-diagonal.
+
+Unbounded or not (``Split.unbounded``, read by the fast model's ``unbounded: auto``): a dataset
+with RGBA images is bounded (its background is known); otherwise the JSON's ``unbounded`` key
+says (``to_transforms`` writes ``true`` for captures: background in every pixel), and without
+one a single-file dataset the loader had to normalise is unbounded, anything else bounded.
 """
 
 from __future__ import annotations
@@ -70,6 +75,8 @@ class Split:
         names: N file paths as written in the JSON.
         near, far: ray bounds.
         aabb: (2, 3) scene box, min and max corner.
+        unbounded: the images show background everywhere, beyond any box (see the module
+            docstring): a model should cover all of space.
     """
 
     images: torch.Tensor
@@ -79,6 +86,7 @@ class Split:
     near: float
     far: float
     aabb: torch.Tensor
+    unbounded: bool = False
 
     @property
     def height(self) -> int:
@@ -130,6 +138,11 @@ def resolve_image(root: Path, file_path, json_path: Path, index: int) -> Path:
 
 def load_image(path: Path, background: str) -> np.ndarray:
     """(H, W, 3) float32 in [0, 1]; an alpha channel is composited onto the background."""
+    return read_image(path, background)[0]
+
+
+def read_image(path: Path, background: str) -> tuple[np.ndarray, bool]:
+    """:func:`load_image`, and whether the file had an alpha channel."""
     try:
         img = iio.imread(path)
     except Exception as exc:  # imageio raises many types for broken files
@@ -142,11 +155,12 @@ def load_image(path: Path, background: str) -> np.ndarray:
         img = img.astype(np.float32) / (65535.0 if img.dtype == np.uint16 else 255.0)
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, axis=-1)
-    if img.shape[-1] == 4:
+    has_alpha = img.shape[-1] == 4
+    if has_alpha:
         bg = 1.0 if background == "white" else 0.0
         rgb, alpha = img[..., :3], img[..., 3:]
         img = rgb * alpha + bg * (1.0 - alpha)
-    return np.ascontiguousarray(img[..., :3])
+    return np.ascontiguousarray(img[..., :3]), has_alpha
 
 
 def _number(value, what: str, where: str, low: float = 0.0, high: float = math.inf) -> float:
@@ -378,11 +392,13 @@ def load_split(root: str | Path, split: str, downscale: int = 1, background: str
     images, Ks, names = [], [], []
     size = None
     maps: dict = {}
+    any_alpha = False
     for i, frame in zip(cams.indices, cams.frames):
         where = f"{json_path}: frame {i}"
         model, coeffs = camera_model(meta, frame, where)
         path = resolve_image(root, frame.get("file_path"), json_path, i)
-        img = load_image(path, background)
+        img, has_alpha = read_image(path, background)
+        any_alpha |= has_alpha
         if size is None:
             size = img.shape[:2]
         elif img.shape[:2] != size:
@@ -410,4 +426,16 @@ def load_split(root: str | Path, split: str, downscale: int = 1, background: str
         c2w=torch.from_numpy(cams.c2w.astype(np.float32)),
         K=torch.from_numpy(np.stack(Ks).astype(np.float32)),
         names=names, near=near, far=far, aabb=torch.from_numpy(np.asarray(aabb, dtype=np.float32)),
+        unbounded=is_unbounded(meta, json_path, any_alpha, cams.normalization is not None),
     )
+
+
+def is_unbounded(meta: dict, json_path: Path, has_alpha: bool, normalised: bool) -> bool:
+    """Whether a split's scene is unbounded (see the module docstring): never with RGBA images;
+    else the JSON's ``unbounded`` key; else whether the loader normalised the cameras."""
+    flag = meta.get("unbounded")
+    if flag is not None and not isinstance(flag, bool):
+        raise PipelineError(STAGE, f"{json_path}: unbounded must be true or false, got {flag!r}")
+    if has_alpha:
+        return False
+    return normalised if flag is None else flag

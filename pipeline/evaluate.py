@@ -21,16 +21,16 @@ import numpy as np
 import torch
 from matplotlib import colormaps
 
-from pipeline import PipelineError, __version__
+from pipeline import PipelineError, __version__, appearance
 from pipeline.cameras import orbit_poses
 from pipeline.dataset import load_split
 from pipeline.io import atomic_dir, write_json
 from pipeline.metrics import psnr, ssim
 from pipeline.models import model_from_state
 from pipeline.progress import bar
-from pipeline.provenance import versions
+from pipeline.provenance import runtime, versions
 from pipeline.render import render_image
-from pipeline.report import write_report
+from pipeline.report import StageClock, write_report
 from pipeline.train import load_state, pick_device
 
 STAGE = "evaluate"
@@ -55,12 +55,14 @@ def view_name(file_path: str) -> str:
 def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, settings: dict,
              *, train_log: str | Path | None = None, progress: bool = True,
              frames_json: str | Path | None = None, sfm_json: str | Path | None = None,
-             points_ply: str | Path | None = None, benchmarks_dir: str | Path | None = None) -> dict:
+             points_ply: str | Path | None = None, benchmarks: list[str | Path] | None = None) -> dict:
     """Render the test split's every ``evaluate.every``-th view; write ``out_dir`` atomically.
 
     ``frames_json``, ``sfm_json``, ``points_ply`` (a capture's extract_frames and sfm outputs)
-    and ``benchmarks_dir`` (Snakemake's benchmark files of the scene) only feed the report.
+    and ``benchmarks`` (Snakemake's benchmark files of the stages before this one) only feed the
+    report, which adds this stage's own time and peak memory as measured here.
     """
+    clock = StageClock(STAGE)  # Snakemake writes this stage's benchmark file only after it ends
     cfg = settings["evaluate"]
     device = pick_device(settings["device"])
     state = load_state(Path(model_path))
@@ -87,6 +89,8 @@ def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, 
             row = {"view": name, "psnr": psnr(pred, gt)}
             if cfg["ssim"]:
                 row["ssim"] = ssim(pred, gt)
+            if appearance.has_codes(model):  # per-image codes: also score a fitted code (pipeline/appearance.py)
+                row.update(appearance.appearance_scores(model, pred, split, i, render, cfg["ssim"]))
             per_view.append(row)
             iio.imwrite(tmp / "renders" / f"{name}.png", to_uint8(np.concatenate([pred, gt], axis=1)))
             iio.imwrite(tmp / "depth" / f"{name}.png",
@@ -111,6 +115,7 @@ def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, 
             "train_seconds": float(state["seconds"]),
             "render_seconds_per_view": float(np.mean(render_seconds)),
             **model.sampling(cfg["samples"]),
+            "appearance": appearance.summary(per_view),  # None without per-image codes
             "ssim_settings": "11x11 Gaussian window, sigma 1.5 (mip-NeRF)",
             "lpips": None,  # needs network weights from the internet; not computed
             "pipeline_version": __version__,
@@ -123,11 +128,14 @@ def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, 
             "train_settings": json.loads(state["settings"]) if "settings" in state else None,
             "evaluate_settings": settings,
             "model_spec": state["model_spec"],
+            # threads, device, CUDA/cuDNN: what else decides the weights' last bits (provenance.py)
+            "train_runtime": state.get("runtime"),
+            "evaluate_runtime": runtime(device),
         })
         # Written inside the same temporary folder, so the page and what it shows appear together.
         write_report(tmp, metrics, tmp / "train_log.csv" if (tmp / "train_log.csv").exists() else None,
                      data_dir=data_dir, frames_json=frames_json, sfm_json=sfm_json, points_ply=points_ply,
-                     benchmarks_dir=benchmarks_dir, title=Path(out_dir).name)
+                     benchmarks=benchmarks, current_stage=clock.row(), title=Path(out_dir).name)
     return metrics
 
 
@@ -160,7 +168,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     report.add_argument("--frames-json", default=None, help="a capture's frames.json (extract_frames)")
     report.add_argument("--sfm-json", default=None, help="a capture's colmap/sfm.json (sfm)")
     report.add_argument("--points-ply", default=None, help="a capture's sparse points, colmap/points3D.ply")
-    report.add_argument("--benchmarks", default=None, help="folder of the scene's Snakemake benchmark files")
+    report.add_argument("--benchmark", dest="benchmarks", action="append", default=[], metavar="TSV",
+                        help="a Snakemake benchmark file of an earlier stage of the scene (repeatable)")
     parser.add_argument("--no-progress", action="store_true")
     add_config_arguments(parser)
 
@@ -172,6 +181,6 @@ def run(args: argparse.Namespace) -> None:
     metrics = evaluate(args.model, args.data, args.out, settings_from_args(args),
                        train_log=args.train_log, progress=not args.no_progress,
                        frames_json=args.frames_json, sfm_json=args.sfm_json, points_ply=args.points_ply,
-                       benchmarks_dir=args.benchmarks)
+                       benchmarks=args.benchmarks)
     print(f"[evaluate] PSNR {metrics['psnr']:.2f} dB, SSIM {metrics['ssim']}, "
           f"{metrics['num_views']} views -> {args.out}")

@@ -104,19 +104,17 @@ def ablation_report(runs: list[tuple[str, Path, Path]], out_dir: Path) -> dict:
         curves.append((variant, log))
     size = runs and summary[runs[0][0]]["image_size"]
     views = runs and summary[runs[0][0]]["num_views"]
+    steps = sorted({s["iterations"] for s in summary.values()})
+    steps_text = f"{steps[0]:,} steps each" if len(steps) == 1 else "steps as listed"
     with atomic_dir(out_dir) as tmp:
         write_table(tmp, ["variant", "model", "test_psnr_db", "test_ssim", "iterations", "train_seconds",
                           "render_s_per_view"], rows,
-                    f"NeRF ablation: same training budget, {size[1]}×{size[0]} images, {views} test views")
-        fig, ax = plt.subplots(figsize=(7, 4.5))
-        for variant, log in curves:
-            ax.plot([r["seconds"] for r in log], [r["train_psnr"] for r in log], label=variant)
-        ax.set(xlabel="training seconds", ylabel="train-batch PSNR (dB)", title="PSNR against time")
-        ax.grid(alpha=0.3)
-        ax.legend()
-        fig.tight_layout()
-        fig.savefig(tmp / "psnr_vs_time.png", dpi=120)
-        plt.close(fig)
+                    f"NeRF ablation: {steps_text}, {size[1]}×{size[0]} images, {views} test views")
+        # The same curves against seconds (what each variant costs) and against steps (what it
+        # learns per step, the same on any machine).
+        for axis, name, label in (("seconds", "psnr_vs_time.png", "training seconds"),
+                                  ("iteration", "psnr_vs_steps.png", "training step")):
+            plot_curves(curves, axis, label, tmp / name)
         first = sorted((Path(runs[0][2]) / "renders").glob("*.png"))[0].name
         strip = [iio.imread(Path(e) / "renders" / first) for _, _, e in runs]
         fig, axes = plt.subplots(len(strip), 1, figsize=(4, 2.1 * len(strip)))
@@ -129,6 +127,19 @@ def ablation_report(runs: list[tuple[str, Path, Path]], out_dir: Path) -> dict:
         plt.close(fig)
         write_json(tmp / "metrics.json", {"variants": summary})
     return summary
+
+
+def plot_curves(curves: list[tuple[str, list[dict]]], axis: str, label: str, path: Path) -> None:
+    """Train-batch PSNR of every variant against the train_log.csv column ``axis``."""
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for variant, log in curves:
+        ax.plot([r[axis] for r in log], [r["train_psnr"] for r in log], label=variant)
+    ax.set(xlabel=label, ylabel="train-batch PSNR (dB)", title=f"PSNR against {label}")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -25,6 +25,7 @@ from pipeline.io import atomic_file, write_json
 from pipeline.metrics import mse_to_psnr
 from pipeline.models.nerf import make_activation, siren_init_
 from pipeline.progress import bar
+from pipeline.train import pick_device
 
 STAGE = "fit_image"
 
@@ -100,11 +101,12 @@ def fit_image(source: str, out_dir: str | Path, settings: dict, variant: str, *,
         raise PipelineError(STAGE, f"no variant {variant!r} in image2d.variants ({', '.join(cfg['variants'])})")
     v = {**cfg["defaults"], **cfg["variants"][variant]}
     out_dir = Path(out_dir)
+    device = pick_device(settings["device"])
     torch.manual_seed(settings["seed"])
-    target = torch.from_numpy(load_target(source, cfg["size"]))
-    coords, colours = pixel_grid(cfg["size"]), target.reshape(-1, 3)
+    target = torch.from_numpy(load_target(source, cfg["size"])).to(device)
+    coords, colours = pixel_grid(cfg["size"]).to(device), target.reshape(-1, 3)
     model = ImageMLP(v["pe_freqs"], v["include_input"], v["hidden"], v["width"], v["activation"],
-                     v["siren_w0"], v["garf_sigma"])
+                     v["siren_w0"], v["garf_sigma"]).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=v["lr"])
     iterations, batch = cfg["iterations"], min(cfg["batch"], coords.shape[0])
     rows, seconds = [], 0.0
@@ -112,18 +114,21 @@ def fit_image(source: str, out_dir: str | Path, settings: dict, variant: str, *,
         t0 = time.perf_counter()
         for group in optimizer.param_groups:
             group["lr"] = v["lr"] * (v["lr_final"] / v["lr"]) ** (step / max(iterations, 1))
-        idx = torch.randint(0, coords.shape[0], (batch,))
+        # drawn by the CPU generator on every device, so a seed picks the same pixels on all
+        idx = torch.randint(0, coords.shape[0], (batch,)).to(device)
         loss = torch.mean((model(coords[idx]) - colours[idx]) ** 2)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)  # GPU work is asynchronous: count it in this step
         seconds += time.perf_counter() - t0
         done = step + 1
         if done % cfg["log_every"] == 0 or done == iterations:
             full = torch.mean((predict(model, coords, cfg["size"]) - target) ** 2).item()
             rows.append([done, round(seconds, 3), loss.item(), mse_to_psnr(full)])
-    image = predict(model, coords, cfg["size"]).numpy()
-    metrics = {"variant": variant, "source": source, "psnr": mse_to_psnr(float(np.mean((image - target.numpy()) ** 2))),
+    image = predict(model, coords, cfg["size"]).cpu().numpy()
+    metrics = {"variant": variant, "source": source, "psnr": mse_to_psnr(float(np.mean((image - target.cpu().numpy()) ** 2))),
                "iterations": iterations, "train_seconds": seconds, "settings": v,
                "parameters": sum(p.numel() for p in model.parameters())}
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -140,12 +145,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image", required=True, help="image file, or skimage:<name> (e.g. skimage:astronaut)")
     parser.add_argument("--variant", required=True, help="a key of image2d.variants")
     parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="CPU threads for torch (the workflow passes its rule's threads; default: torch's own)")
     parser.add_argument("--no-progress", action="store_true")
     add_config_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> None:
     from pipeline.cli import settings_from_args
+    if args.threads:
+        torch.set_num_threads(args.threads)  # several fits at once must not each take every core
     m = fit_image(args.image, args.out, settings_from_args(args), args.variant, progress=not args.no_progress)
     print(f"[fit_image] {m['variant']}: PSNR {m['psnr']:.2f} dB after {m['iterations']} iterations "
           f"in {m['train_seconds']:.1f} s")

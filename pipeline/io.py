@@ -1,18 +1,37 @@
-"""Atomic file and folder writes: a crashed stage leaves nothing a later stage would trust."""
+"""Atomic file and folder writes: a crashed stage leaves nothing a later stage would trust.
+
+A write goes to a temporary beside the target (``.<target>.<random>.partial``), which is
+flushed to disk (``fsync``) and then renamed onto the target; the folder holding it is flushed
+after the rename, so after a power cut the target is either the old one or the whole new one.
+
+Test hook: with ``VIDEO2NERF_PAUSE_BEFORE_RENAME=GLOB`` in the environment, a write whose
+target's name matches GLOB (``fnmatch``; ``*`` matches every write) stops just before its final
+rename: it writes the temporary's path into the marker ``.<target>.paused`` beside the target
+and sleeps ``PAUSE_SECONDS``, so a test can SIGKILL it exactly there (tests/test_kill_each_stage.py).
+"""
 
 from __future__ import annotations
 
 import contextlib
+import fnmatch
 import json
 import os
+import re
 import shutil
 import tempfile
+import time
 from pathlib import Path
 from typing import Iterator
 
 
-# Temporaries of this module are named .<target>.<random>.partial (and only those are cleared).
+# Temporaries of this module are named .<target>.<random>.partial, and a folder being replaced
+# is parked in .<target>.<random>.old until the new one is in place; only those are cleared.
 PARTIAL = ".partial"
+OLD = ".old"
+PAUSE_ENV = "VIDEO2NERF_PAUSE_BEFORE_RENAME"
+PAUSE_SECONDS = 600.0
+# The one entry of a parked .old folder (the replaced target, renamed to this).
+_PARKED = "x"
 
 
 def _umask() -> int:
@@ -21,17 +40,36 @@ def _umask() -> int:
     return mask
 
 
+def _ours(path: Path, suffix: str) -> re.Pattern:
+    """The names of this module's ``suffix`` temporaries of ``path``: tempfile's random part
+    has no dot, so res.json's temporaries are not taken for res's.
+
+    >>> bool(_ours(Path("out/res"), PARTIAL).fullmatch(".res.k3x9_q2a.partial"))
+    True
+    >>> bool(_ours(Path("out/res"), PARTIAL).fullmatch(".res.json.k3x9_q2a.partial"))
+    False
+    """
+    return re.compile(rf"\.{re.escape(path.name)}\.[^./]+{re.escape(suffix)}")
+
+
 def _clear_stale(path: Path) -> None:
-    """Remove temporaries a killed earlier write of ``path`` left behind (SIGKILL skips cleanup)."""
-    for stale in path.parent.glob(f".{glob_escape(path.name)}.*{PARTIAL}"):
-        if stale.is_dir() and not stale.is_symlink():
+    """Remove what a killed earlier write of ``path`` left behind (SIGKILL skips cleanup):
+    its temporaries, and folders parked for replacement (a crash between atomic_dir's two
+    renames), but only parked folders that hold nothing but the parked target."""
+    partial, old = _ours(path, PARTIAL), _ours(path, OLD)
+    for stale in path.parent.iterdir():
+        if partial.fullmatch(stale.name):
+            _remove(stale)
+        elif (old.fullmatch(stale.name) and stale.is_dir() and not stale.is_symlink()
+              and {p.name for p in stale.iterdir()} <= {_PARKED}):
             shutil.rmtree(stale, ignore_errors=True)
-        else:
-            stale.unlink(missing_ok=True)
 
 
-def glob_escape(name: str) -> str:
-    return "".join(f"[{c}]" if c in "*?[" else c for c in name)
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        path.unlink(missing_ok=True)
 
 
 def _tmp_name(path: Path) -> Path:
@@ -43,6 +81,41 @@ def _tmp_name(path: Path) -> Path:
     return Path(name)
 
 
+def fsync_path(path: str | os.PathLike) -> None:
+    """Flush a file's data, or a folder's entries, to disk. A folder on a file system that
+    cannot sync folders (EINVAL on some network mounts) is skipped; files always sync."""
+    is_dir = os.path.isdir(path)
+    fd = os.open(path, os.O_RDONLY | (getattr(os, "O_DIRECTORY", 0) if is_dir else 0))
+    try:
+        os.fsync(fd)
+    except OSError:
+        if not is_dir:
+            raise
+    finally:
+        os.close(fd)
+
+
+def fsync_tree(root: Path) -> None:
+    """fsync every file and folder under ``root`` (files first, then the folders naming them)."""
+    for folder, dirs, files in os.walk(root, topdown=False):
+        for name in files:
+            if not os.path.islink(os.path.join(folder, name)):
+                fsync_path(os.path.join(folder, name))
+        fsync_path(folder)
+
+
+def _pause_before_rename(path: Path, tmp: Path) -> None:
+    """The test hook of the module docstring: no-op unless PAUSE_ENV matches ``path``'s name."""
+    pattern = os.environ.get(PAUSE_ENV)
+    if not pattern or not fnmatch.fnmatchcase(path.name, pattern):
+        return
+    marker = path.parent / f".{path.name}.paused"
+    staging = marker.with_name(marker.name + ".tmp")
+    staging.write_text(f"{tmp}\n")
+    os.replace(staging, marker)  # whole when seen: a test reads it after the kill
+    time.sleep(PAUSE_SECONDS)
+
+
 @contextlib.contextmanager
 def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block succeeds."""
@@ -52,15 +125,24 @@ def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
     tmp = _tmp_name(path)
     try:
         yield tmp
+        fsync_path(tmp)  # the data is on disk before the name points at it
+        _pause_before_rename(path, tmp)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    fsync_path(path.parent)  # ... and the rename itself survives a power cut
 
 
 @contextlib.contextmanager
 def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield an empty temporary folder beside ``path``; it replaces ``path`` only on success."""
+    """Yield an empty temporary folder beside ``path``; it replaces ``path`` only on success.
+
+    Replacing an existing folder takes two renames (POSIX cannot swap folders in one): the old
+    one is parked in ``.<name>.<random>.old``, then the new one moved in. A crash between the
+    two leaves no ``path`` (so Snakemake reruns the stage) and the parked folder, which the
+    next write of ``path`` clears.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     _clear_stale(path)
@@ -68,13 +150,17 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700 folders
     try:
         yield tmp
+        fsync_tree(tmp)
+        _pause_before_rename(path, tmp)
         if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
-            os.replace(path, old / "x")
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=OLD, dir=path.parent))
+            os.replace(path, old / _PARKED)
             os.replace(tmp, path)
+            fsync_path(path.parent)  # the new folder is in place on disk before the old one goes
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, path)
+            fsync_path(path.parent)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -5,6 +5,7 @@ The output is the release's own layout and nothing else::
     out_dir/transforms_{train,val,test}.json   copied byte for byte
     out_dir/{train,val,test}/*.png             the RGBA images those JSONs reference
     out_dir/prepare.json                       where it came from, sizes, frames per split
+    out_dir/checksums.sha256                   SHA-256 of every file above (``sha256sum -c`` reads it)
 
 Depth and normal maps (``test/r_*_depth_*.png`` in the release) and any other file the JSONs
 do not reference are skipped. Images can be downscaled to a square ``resolution`` with area
@@ -46,6 +47,7 @@ a download is verified only when the config gives ``lego_sha256``.
 """
 
 SPLITS = ("train", "val", "test")
+CHECKSUMS = "checksums.sha256"
 DOWNLOAD_TIMEOUT_S = 30
 _CHUNK = 1 << 20
 _CONFIG_HINT = (
@@ -145,6 +147,7 @@ def prepare_lego(
                 "splits": splits,
             }
             write_json(tmp / "prepare.json", summary)
+            write_checksums(tmp, CHECKSUMS)
         return summary
     finally:
         for p in scratch:
@@ -156,6 +159,37 @@ def prepare_lego(
 
 # ---------------------------------------------------------------------------------------------
 # Sources
+
+
+def write_checksums(folder: Path, name: str) -> None:
+    """``folder/name``: one ``<sha256>  <relative path>`` line per file under ``folder``, sorted
+    by path (the format of ``sha256sum``). The workflow's train and evaluate rules take it as
+    input, so they rerun when an image changes even if the JSONs do not."""
+    files = sorted(p for p in folder.rglob("*") if p.is_file() and p.name != name)
+    lines = [f"{_sha256_file(p)}  {p.relative_to(folder).as_posix()}\n" for p in files]
+    (folder / name).write_text("".join(lines))
+
+
+def source_fingerprint(source: str) -> str | None:
+    """A digest of what a local ``source`` holds now: the path, size and modification time of
+    the archive or of every file under the folder (no contents are read, so it is cheap enough
+    for every DAG build). None for a URL (``lego_sha256`` pins what it serves) or a missing
+    path (prepare_lego then says it does not exist). prepare_lego's rule passes it as a param:
+    a file changed or added anywhere in the source reruns the rule."""
+    if re.match(r"^[a-zA-Z][a-zA-Z0-9+.-]*://", source):
+        return None
+    path = Path(source).expanduser()
+    if path.is_dir():
+        files = sorted(p for p in path.rglob("*") if p.is_file())
+    elif path.is_file():
+        files = [path]
+    else:
+        return None
+    h = hashlib.sha256()
+    for f in files:
+        st = f.stat()
+        h.update(f"{f.relative_to(path) if f != path else f.name}\t{st.st_size}\t{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()
 
 
 def _normalise_sha256(sha256: str | None) -> str | None:

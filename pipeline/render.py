@@ -8,22 +8,30 @@ from __future__ import annotations
 
 import torch
 
-# Length given to the last interval of each ray, as in the original NeRF code: whatever the
-# ray has not absorbed by its last sample is absorbed there.
-LAST_DELTA = 1e10
 
+def sample_deltas(t: torch.Tensor, far: torch.Tensor | float,
+                  dirs: torch.Tensor | None = None) -> torch.Tensor:
+    """Interval lengths δ_i = t_{i+1} − t_i, the last one far − t_N, in world units if ``dirs`` given.
 
-def sample_deltas(t: torch.Tensor, dirs: torch.Tensor | None = None) -> torch.Tensor:
-    """Interval lengths δ_i = t_{i+1} − t_i (last one LAST_DELTA), in world units if ``dirs`` given.
+    Sample i stands for the segment from t_i to the next sample, and the last for the rest of
+    the ray up to ``far``. The original NeRF code gives the last interval 1e10 instead, which
+    only works with a density that can be exactly 0 (its ReLU): with a softplus density every
+    ray would turn opaque at its last sample, and the background would never show.
 
     Args:
-        t: (R, N) sorted ray parameters.
+        t: (R, N) sorted ray parameters (depth along the optical axis for unit-depth directions).
+        far: (R,) or scalar end of each ray, in the same units as t.
         dirs: (R, 3) ray directions; δ is scaled by their norm so that density is per world unit.
 
     Returns:
-        (R, N) interval lengths.
+        (R, N) interval lengths, all ≥ 0.
+
+    >>> sample_deltas(torch.tensor([[2.5, 3.5, 5.0]]), 6.0)
+    tensor([[1.0000, 1.5000, 1.0000]])
     """
-    deltas = torch.cat([t[:, 1:] - t[:, :-1], torch.full_like(t[:, :1], LAST_DELTA)], dim=-1)
+    far = torch.as_tensor(far, dtype=t.dtype, device=t.device).reshape(-1, 1)  # (R, 1) or (1, 1)
+    last = (far - t[:, -1:]).clamp(min=0.0).expand(t.shape[0], 1)
+    deltas = torch.cat([t[:, 1:] - t[:, :-1], last], dim=-1)
     if dirs is not None:
         deltas = deltas * dirs.norm(dim=-1, keepdim=True)
     return deltas
@@ -89,10 +97,20 @@ def composite(weights: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor,
 
 
 def render_samples(sigma: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, dirs: torch.Tensor,
+                   far: torch.Tensor | float,
                    background: torch.Tensor | float | None = None) -> dict[str, torch.Tensor]:
     """Densities (R, N) and colours (R, N, 3) at parameters t (R, N) of rays with directions (R, 3)
-    -> pixels: ``rgb`` (R, 3), ``depth`` (R,), ``acc`` (R,) and the ``weights`` (R, N)."""
-    weights = compositing_weights(sigma, sample_deltas(t, dirs))
+    that end at ``far`` ((R,) or scalar) -> pixels: ``rgb`` (R, 3), ``depth`` (R,), ``acc`` (R,)
+    and the ``weights`` (R, N).
+
+    An empty field (σ = 0) shows exactly the background:
+
+    >>> out = render_samples(torch.zeros(1, 4), torch.rand(1, 4, 3), torch.tensor([[2.5, 3.5, 4.5, 5.5]]),
+    ...                      torch.tensor([[0.0, 0.0, -1.0]]), 6.0, background=1.0)
+    >>> out["rgb"], out["acc"]
+    (tensor([[1., 1., 1.]]), tensor([0.]))
+    """
+    weights = compositing_weights(sigma, sample_deltas(t, far, dirs))
     out = composite(weights, rgb, t, background)
     out["weights"] = weights
     return out

@@ -8,7 +8,8 @@ linked by relative paths inside the same results folder. Sections:
 * training: PSNR and loss against seconds (``train_log.csv``);
 * cameras: a 3D plot of the train/test cameras (and, for captures, the sparse SfM points);
 * capture (captures only): frame selection (``frames.json``) and SfM statistics (``sfm.json``);
-* stages: time and peak memory of each stage from Snakemake's ``benchmark:`` files;
+* stages: time and peak memory of each stage from Snakemake's ``benchmark:`` files, and of
+  the evaluate stage itself as measured inside it;
 * renders: prediction | ground truth with the depth map, per view;
 * video: the orbit of novel views.
 
@@ -25,6 +26,9 @@ import html
 import io
 import json
 import math
+import resource
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -111,13 +115,12 @@ def read_train_log(path: Path) -> dict[str, np.ndarray]:
     return {key: np.array([float(r[key]) for r in rows]) for key in rows[0]}
 
 
-def read_benchmarks(folder: Path) -> list[dict]:
-    """One row per ``<stage>.tsv`` (Snakemake's benchmark: wall seconds, peak memory, CPU time).
-
-    A benchmark file of several repeats gives their mean.
-    """
+def read_benchmarks(files) -> list[dict]:
+    """One row per benchmark file ``<stage>.tsv`` (Snakemake's ``benchmark:``: wall seconds, peak
+    memory, CPU time), in pipeline order; a file of several repeats gives their mean. Only the
+    files named are read: the workflow names those of the stages that made this result."""
     rows = []
-    for tsv in sorted(folder.glob("*.tsv")):
+    for tsv in sorted(Path(f) for f in files):
         with open(tsv, newline="") as f:
             records = list(csv.DictReader(f, delimiter="\t"))
         if not records:
@@ -429,6 +432,9 @@ def _capture_section(frames_json: Path | None, sfm_json: Path | None) -> str:
             ("camera", f'{cam.get("model")} {cam.get("width")}×{cam.get("height")}: {params}'),
             ("undistorted to", f'{und.get("camera_model")}, border pixels {100 * und.get("border_fraction", 0):.2f} %'),
             ("phase timings (s)", sfm.get("timings_s")),
+            ("auto settings", {k: v.get("value") for k, v in sfm.get("auto", {}).items()} or None),
+            ("attempts", " | ".join(a.get("summary", "") for a in sfm.get("attempts", [])) or None),
+            ("repeatable (threads)", f'{_fmt(sfm.get("repeatable"))} ({sfm.get("threads")})' if "threads" in sfm else None),
             ("not registered", ", ".join(dropped[:20]) + (f" … ({len(dropped)} in all)" if len(dropped) > 20 else "")
              if dropped else "none"),
         ]
@@ -438,18 +444,35 @@ def _capture_section(frames_json: Path | None, sfm_json: Path | None) -> str:
     return _section("capture", "Capture", "\n".join(parts))
 
 
-def _benchmark_section(folder: Path | None, current: str = "evaluate") -> str:
-    if folder is None or not Path(folder).is_dir():
+class StageClock:
+    """Wall time, CPU time and peak memory of the running stage, measured in its own process:
+    Snakemake writes a job's benchmark file only after the job ends, too late for its page."""
+
+    def __init__(self, stage: str):
+        self.stage = stage
+        self.wall, self.cpu = time.perf_counter(), time.process_time()
+
+    def row(self) -> dict:
+        """A row like :func:`read_benchmarks`' for the stage so far (peak memory of the whole
+        process; ``ru_maxrss`` is KiB on Linux, bytes on macOS)."""
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / (2 ** 20 if sys.platform == "darwin" else 2 ** 10)
+        return {"stage": self.stage, "s": time.perf_counter() - self.wall, "max_rss_mb": peak,
+                "cpu_time_s": time.process_time() - self.cpu, "repeats": 1}
+
+
+def _benchmark_section(files, current: dict | None) -> str:
+    """The stages table: the earlier stages' benchmark files, then the running stage's own row.
+    Without benchmark files (a run without Snakemake) there is no table."""
+    if not files:
         return ""
-    # The running stage's own benchmark is written after it ends: any file there is stale.
-    rows = [r for r in read_benchmarks(Path(folder)) if r["stage"] != current]
-    if not rows:
-        return ""
+    rows = [r for r in read_benchmarks(files) if current is None or r["stage"] != current["stage"]]
+    notes = [f"From Snakemake's benchmark files of the runs that made this result ({_e(Path(files[0]).parent)}/)."]
+    if current is not None:
+        rows.append(current)
+        notes.append(f"{_e(current['stage'])}: measured inside the stage, up to writing this page.")
     table = _table(["stage", "wall time (s)", "peak memory (MB)", "CPU time (s)"],
                    [[r["stage"], r["s"], r["max_rss_mb"], r["cpu_time_s"]] for r in rows], "benchmarks")
-    return _section("stages", "Stages", table + f'<p class="note">From Snakemake\'s benchmark files in '
-                                                f'{_e(folder)} (the {current} stage writes its own after this '
-                                                f'page).</p>')
+    return _section("stages", "Stages", table + f'<p class="note">{" ".join(notes)}</p>')
 
 
 def _renders_section(out_dir: Path, metrics: dict) -> str:
@@ -501,14 +524,15 @@ def _video_section(out_dir: Path, metrics: dict) -> str:
 def write_report(out_dir: str | Path, metrics: dict, train_log: str | Path | None = None, *,
                  data_dir: str | Path | None = None, frames_json: str | Path | None = None,
                  sfm_json: str | Path | None = None, points_ply: str | Path | None = None,
-                 benchmarks_dir: str | Path | None = None, title: str | None = None) -> Path:
+                 benchmarks=None, current_stage: dict | None = None, title: str | None = None) -> Path:
     """Write ``out_dir/report.html`` for a finished evaluation; returns its path.
 
     ``out_dir`` already holds what the page links to (renders/, depth/, video.mp4, metrics.json,
     run.json, train_log.csv). ``train_log``: the log to plot (normally ``out_dir/train_log.csv``);
     ``data_dir``: the dataset, for the cameras; ``frames_json``/``sfm_json``/``points_ply``: the
-    capture stages' reports and sparse points; ``benchmarks_dir``: Snakemake's benchmark files
-    of the scene. Each is optional.
+    capture stages' reports and sparse points; ``benchmarks``: Snakemake's benchmark files of
+    the earlier stages; ``current_stage``: the running stage's own row (:class:`StageClock`).
+    Each is optional.
     """
     out_dir = Path(out_dir)
     title = title or out_dir.name.lstrip(".").split(".")[0]
@@ -521,7 +545,7 @@ def write_report(out_dir: str | Path, metrics: dict, train_log: str | Path | Non
         _training_section(log_path, log_path is not None and log_path.parent == out_dir),
         _camera_section(path_or_none(data_dir), metrics["image_size"], path_or_none(points_ply)),
         _capture_section(path_or_none(frames_json), path_or_none(sfm_json)),
-        _benchmark_section(path_or_none(benchmarks_dir)),
+        _benchmark_section(benchmarks, current_stage),
         _renders_section(out_dir, metrics),
         _video_section(out_dir, metrics),
     ]

@@ -1,34 +1,50 @@
 """Stage ``sfm``: frames -> COLMAP sparse model (pycolmap 4): one shared camera's intrinsics, poses.
 
-Phases (each timed in ``sfm.json``):
+The stage adapts to the capture, then tries a short, fixed ladder of alternatives before it
+gives up. Phases (each timed in ``sfm.json``):
 
-1. SIFT features, one camera shared by all frames (``CameraMode.SINGLE``) of model
-   ``sfm.camera_model``; CPU or GPU as available.
-2. Matching. ``sfm.matcher: auto`` matches video frames sequentially (each frame with the
-   next ``sequential_overlap`` frames, plus 2, 4, 8, ... ahead with ``quadratic_overlap``)
-   with loop detection, and photos exhaustively (their order means nothing). Loop detection
-   retrieves earlier views a path returns to (closing an orbit) with a vocabulary tree;
-   COLMAP downloads its pretrained trees from the internet, impossible offline, so unless
-   ``sfm.vocab_tree_path`` names a local file a small tree is built from the capture's own
-   descriptors. ``sfm.loop_detection: false`` leaves just the overlap; ``sfm.json`` says which.
-3. Mapping: incremental (seeded) or global (GLOMAP). When the frames split into several
-   models, the one with most registered frames is kept.
-4. Undistortion to a pinhole camera with the same focal length, principal point and image
-   size (so the pixel grid, and the K in the JSON, stay those of the frames; pixels that map
-   from outside the frame repeat the border, and their fraction is reported). Only
-   registered frames are written.
+1. Settings. ``auto`` values are resolved from the frames: ``sfm.first_octave: auto`` probes
+   a few frames at full size and upsamples the first SIFT octave (-1, as stock COLMAP does)
+   when they yield fewer than half of ``sfm.max_num_features``; ``sfm.matcher: auto`` matches
+   photos, and videos of up to ``EXHAUSTIVE_MAX_FRAMES`` frames, exhaustively (every pair: on
+   few frames as cheap as sequential matching, measured by ``bench/bench_matching.py``),
+   longer videos sequentially with loop detection.
+2. Attempts. Each attempt extracts SIFT features (one camera shared by all frames,
+   ``CameraMode.SINGLE``), matches and maps; features are extracted once per SIFT setting and
+   matches are added to the same database, so a later attempt redoes only what it changes.
+   The first attempt uses the resolved settings; while the best model so far registers fewer
+   than ``sfm.good_ratio`` of the frames (or its camera is implausible), the next one adds one
+   change (:data:`LADDER`): the SIMPLE_RADIAL camera, relaxed initial-pair thresholds, more
+   pairs (exhaustive), finer features (upsampled or more), the global mapper. At most
+   ``sfm.attempts`` attempts: the stage is bounded by a count, not by the clock, so its result
+   does not depend on the machine's speed. The best model is kept (a plausible camera first,
+   then most frames registered, then the lower reprojection error); every attempt is listed in
+   ``sfm.json``.
+3. Loop detection (sequential matching) retrieves earlier views a path returns to with a
+   vocabulary tree; COLMAP downloads its pretrained trees from the internet, impossible
+   offline, so unless ``sfm.vocab_tree_path`` names a local file a small tree is built from the
+   capture's own descriptors.
+4. Undistortion of the kept model to a pinhole camera with the same focal length, principal
+   point and image size (so the pixel grid, and the K in the JSON, stay those of the frames;
+   pixels that map from outside the frame repeat the border, and their fraction is reported).
+   Only registered frames are written.
+
+``sfm.threads``: COLMAP's CPU threads (-1: all cores). Multi-threaded bundle adjustment and
+matching are not repeatable run to run; with 1 thread (and the CPU) they are, and ``sfm.json``
+says ``"repeatable": true``.
 
 Outputs: ``<out>/{database.db, sparse/0/{cameras,images,points3D}.{bin,txt}, points3D.ply, sfm.json}``
-(the model in COLMAP's binary and text formats; the sparse points as a binary PLY with colours)
-and the undistorted frames in ``--undistorted``. When too few frames register, the stage fails
-with a diagnosis chosen from the numbers (features per frame, verified pairs) and leaves no
-output behind.
+(the kept attempt's database and model in COLMAP's binary and text formats; the sparse points
+as a binary PLY with colours) and the undistorted frames in ``--undistorted``. When every
+attempt falls short, the stage fails with a diagnosis chosen from the numbers (features per
+frame, verified pairs), naming the attempts made, and leaves no output behind.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import shutil
@@ -63,6 +79,45 @@ LOOP_MAX_FEATURES = 1024
 VOCAB_WORDS = 1024
 VOCAB_MAX_DESCRIPTORS = 40_000
 
+# `auto` settings. first_octave: PROBE_FRAMES evenly spaced frames are extracted at full size
+# (first octave 0); below UPSAMPLE_BELOW x max_num_features median features (1,229 of 4,096) the
+# first octave is upsampled (-1). Measured at full size: the kitchen photos (779x520) give 920 and
+# register 12/25 (24/25 upsampled); a 854x480 walk-around video 1,067, 6/29 (27/29 upsampled);
+# the synthetic 960x540 orbit of bench/bench_capture.py 1,474, 100/100 without upsampling.
+PROBE_FRAMES = 8
+UPSAMPLE_BELOW = 0.3
+# matcher: exhaustive up to this many video frames, sequential + loop detection above: the
+# crossover of bench/bench_matching.py on the 2-core machine (640x360 frames, upsampled SIFT:
+# exhaustive took 0.82x the time of sequential + loop detection at 30 frames, 1.23x at 40,
+# 2.4x at 60; the vocabulary tree and retrieval are a fixed cost of the sequential matcher).
+EXHAUSTIVE_MAX_FRAMES = 35
+# The ladder's "more pairs" step is exhaustive up to this many frames (some 4x the time of
+# sequential matching), else it doubles the sequential overlap and adds the quadratic one
+# (exhaustive on 150 frames is 11,175 pairs).
+EXHAUSTIVE_LADDER_MAX_FRAMES = 2 * EXHAUSTIVE_MAX_FRAMES
+
+# A model whose camera has these is not accepted: focal lengths that disagree (real sensors
+# have square pixels), or COLMAP's own bounds (focal 0.1-10x the longer side, |distortion| <= 1).
+MAX_FOCAL_ASPECT = 1.2
+BOGUS_FOCAL_RATIO = (0.1, 10.0)
+BOGUS_EXTRA_PARAM = 1.0
+
+# Incremental mapping of long captures (more than LONG_CAPTURE frames), where bundle adjustment
+# dominates: a global adjustment each time the model grows by 30 % (COLMAP: 10 %), at most 20
+# iterations each (10 for the local ones). On the colosseum (150 frames) the same 150 frames
+# register with the same reprojection error (0.411 px) in 915 s instead of 1,391 s on the busy
+# 2-core machine. Shorter captures keep COLMAP's defaults: capped iterations left the camera of
+# the 24-frame forward_ground capture unconverged (fx 457, fy 204 px; 281/274 uncapped).
+LONG_CAPTURE = 100
+MAPPER_SPEED = {"ba_global_frames_ratio": 1.3, "ba_global_points_ratio": 1.3, "ba_global_max_num_iterations": 20,
+                "ba_local_max_num_iterations": 10}
+
+# Relaxed initial pair and registration (COLMAP's defaults: 100 inliers, 16 deg triangulation
+# angle, forward motion <= 0.95, 30 inliers to register a frame): for wide baselines between
+# few frames, and for a camera moving forward (its parallax is small near the direction of motion).
+RELAXED_MAPPER = {"init_min_num_inliers": 50, "init_min_tri_angle": 8.0, "init_max_forward_motion": 0.99,
+                  "abs_pose_min_num_inliers": 15}
+
 
 # ----------------------------------------------------------------------------- helpers
 
@@ -94,19 +149,53 @@ def undistortion_maps(camera) -> tuple[np.ndarray, np.ndarray, float]:
     return src[..., 0].astype(np.float32), src[..., 1].astype(np.float32), float(outside.mean())
 
 
-def choose_matcher(setting: str, source_kind: str | None) -> str:
-    """``auto``: sequential for video frames (their order is time), exhaustive otherwise."""
+def choose_matcher(setting: str, source_kind: str | None, n_frames: int = 0) -> tuple[str, str]:
+    """(matcher, why). ``auto``: exhaustive for photos (their order means nothing) and for short
+    videos (cheap on few frames, and it links frames far apart in time); sequential with loop
+    detection for videos longer than EXHAUSTIVE_MAX_FRAMES."""
     if setting != "auto":
-        return setting
-    return "sequential" if source_kind == "video" else "exhaustive"
+        return setting, "as configured"
+    if source_kind != "video":
+        return "exhaustive", "photos: their order means nothing"
+    if n_frames <= EXHAUSTIVE_MAX_FRAMES:
+        return "exhaustive", (f"{n_frames} video frames <= {EXHAUSTIVE_MAX_FRAMES}: every pair costs no more "
+                              "than sequential matching (bench/bench_matching.py)")
+    return "sequential", f"{n_frames} video frames > {EXHAUSTIVE_MAX_FRAMES}: consecutive frames and loop closures"
+
+
+def choose_first_octave(setting, probe_median: float | None, max_num_features: int) -> tuple[int, str]:
+    """(first_octave, why). ``auto``: -1 (SIFT on the frames upsampled 2x, COLMAP's stock
+    setting) when the frames at full size give fewer than UPSAMPLE_BELOW x max_num_features
+    features (``probe_median``: median over a few frames), else 0 (about 3x cheaper)."""
+    if setting != "auto":
+        return int(setting), "as configured"
+    wanted = UPSAMPLE_BELOW * max_num_features
+    if probe_median is not None and probe_median < wanted:
+        return -1, (f"{probe_median:.0f} median features at full size < {wanted:.0f}: small or plain frames, "
+                    "first octave upsampled")
+    return 0, f"{probe_median:.0f} median features at full size >= {wanted:.0f}: enough without upsampling"
+
+
+def camera_problem(camera) -> str | None:
+    """Why a reconstructed camera cannot be right, or None: focal lengths that disagree
+    (forward motion or a flat scene leave them unconstrained) or COLMAP's bogus bounds."""
+    fx, fy = float(camera.focal_length_x), float(camera.focal_length_y)
+    if max(fx, fy) > MAX_FOCAL_ASPECT * min(fx, fy):
+        return f"its focal lengths disagree (fx {fx:.0f} px, fy {fy:.0f} px)"
+    if camera.has_bogus_params(BOGUS_FOCAL_RATIO[0], BOGUS_FOCAL_RATIO[1], BOGUS_EXTRA_PARAM):
+        return (f"its parameters are implausible ({camera.model.name} "
+                + ", ".join(f"{p:.3g}" for p in camera.params) + ")")
+    return None
 
 
 def diagnose(n_images: int, n_registered: int, features: list[int], verified_pairs: list[int],
-             contrast: list[float] | None = None, sharp: list[float] | None = None) -> tuple[str, str]:
+             contrast: list[float] | None = None, sharp: list[float] | None = None,
+             tried: frozenset[str] = frozenset()) -> tuple[str, str]:
     """(what went wrong, what to try), chosen from the numbers of a failed reconstruction.
 
     ``features``/``verified_pairs``: per frame, SIFT features and verified image pairs;
-    ``contrast``/``sharp``: per frame grey std and Laplacian variance (from frames.json).
+    ``contrast``/``sharp``: per frame grey std and Laplacian variance (from frames.json);
+    ``tried``: what the ladder already did ("upsampled", "exhaustive", "global"), not suggested again.
     """
     med_features = float(np.median(features)) if features else 0.0
     connected = float(np.mean([p > 0 for p in verified_pairs])) if verified_pairs else 0.0
@@ -124,19 +213,21 @@ def diagnose(n_images: int, n_registered: int, features: list[int], verified_pai
                     "move the camera more slowly, add light (a shorter exposure blurs less) and keep the "
                     "subject in focus")
         return (f"too few features (median {med_features:.0f} SIFT features per frame)",
-                "film a textured subject in even light; avoid blank or shiny surfaces; or lower "
-                "sfm.first_octave to -1 to find finer detail")
+                "film a textured subject in even light; avoid blank or shiny surfaces"
+                + ("" if "upsampled" in tried else "; or lower sfm.first_octave to -1 to find finer detail"))
     if connected < 0.5:
         blur = (f" or motion blur (median sharpness {med_sharp:.1f})"
                 if med_sharp is not None and med_sharp < BLURRY else "")
         return (f"too little overlap between frames{blur}: {connected:.0%} of the frames share a verified "
                 f"match with any other frame, although they have features (median {med_features:.0f})",
                 "extract more frames (raise frames.target), move more slowly so that consecutive views "
-                "overlap, or set sfm.matcher: exhaustive")
+                "overlap" + ("" if "exhaustive" in tried else ", or set sfm.matcher: exhaustive"))
+    others = [s for s, t in (("sfm.mapper: global", "global"), ("sfm.matcher: exhaustive", "exhaustive"))
+              if t not in tried]
     return (f"the frames match ({connected:.0%} have a verified pair) but COLMAP could not chain them into "
             f"one model: too little parallax (turning on the spot) or repeated texture",
-            "walk around the subject instead of panning from one place, add frames from in between, or "
-            "try sfm.mapper: global or sfm.matcher: exhaustive")
+            "walk around the subject instead of panning from one place, add frames from in between"
+            + (", or try " + " or ".join(others) if others else ""))
 
 
 def build_vocab_tree(db_path: Path, out_path: Path, threads: int = -1) -> dict | None:
@@ -247,26 +338,447 @@ def _pick_largest(models: dict) -> tuple[object | None, list[int]]:
 
 @contextlib.contextmanager
 def _phase(seconds: dict[str, float], name: str):
-    """Time one phase into ``seconds[name]``, with a progress line before and after."""
+    """Time one phase, adding to ``seconds[name]``, with a progress line before and after."""
     print(f"[{STAGE}] {name} ...", flush=True)
     t0 = time.perf_counter()
     yield
-    seconds[name] = round(time.perf_counter() - t0, 3)
-    print(f"[{STAGE}] {name}: {seconds[name]:.1f} s", flush=True)
+    spent = time.perf_counter() - t0
+    seconds[name] = round(seconds.get(name, 0.0) + spent, 3)
+    print(f"[{STAGE}] {name}: {spent:.1f} s", flush=True)
+
+
+# ----------------------------------------------------------------------------- the attempts
+
+@dataclasses.dataclass(frozen=True)
+class Attempt:
+    """The settings of one try at a model; ``change`` says what differs from the one before."""
+    change: str
+    first_octave: int
+    max_num_features: int
+    matcher: str              # sequential | exhaustive
+    overlap: int
+    quadratic: bool
+    camera_model: str
+    mapper: str               # incremental | global
+    relaxed: bool = False     # RELAXED_MAPPER thresholds (incremental)
+
+    @property
+    def features_key(self) -> tuple[int, int]:
+        """Attempts with the same key share one database (their features)."""
+        return self.first_octave, self.max_num_features
+
+    def describe(self) -> str:
+        pairs = (f"sequential (overlap {self.overlap}{', quadratic' if self.quadratic else ''})"
+                 if self.matcher == "sequential" else "exhaustive")
+        return (f"first_octave {self.first_octave}, {self.max_num_features} features, {pairs}, "
+                f"{self.camera_model}, {self.mapper}{' (relaxed thresholds)' if self.relaxed else ''}")
+
+    def as_dict(self) -> dict:
+        return {k: v for k, v in dataclasses.asdict(self).items() if k != "change"}
+
+
+# Each ladder step: (the previous attempt, the frame count, the previous outcome) -> the next
+# attempt, or None when the change does not apply (already made, or it cannot change anything).
+
+def _simpler_camera(a: Attempt, n_frames: int, last: Outcome) -> Attempt | None:
+    if a.camera_model in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
+        return None
+    return dataclasses.replace(a, camera_model="SIMPLE_RADIAL",
+                               change="SIMPLE_RADIAL camera (one focal length, one distortion term)")
+
+
+def _relaxed_thresholds(a: Attempt, n_frames: int, last: Outcome) -> Attempt | None:
+    if a.relaxed or a.mapper != "incremental":
+        return None
+    return dataclasses.replace(a, relaxed=True, change="relaxed initial-pair and registration thresholds")
+
+
+def _more_pairs(a: Attempt, n_frames: int, last: Outcome) -> Attempt | None:
+    if a.matcher == "exhaustive":
+        return None
+    if n_frames <= EXHAUSTIVE_LADDER_MAX_FRAMES:
+        return dataclasses.replace(a, matcher="exhaustive", change="exhaustive matching (every pair)")
+    return dataclasses.replace(a, overlap=2 * a.overlap, quadratic=True,
+                               change=f"wider sequential matching (overlap {2 * a.overlap}, quadratic)")
+
+
+def _finer_features(a: Attempt, n_frames: int, last: Outcome) -> Attempt | None:
+    if a.first_octave > -1:
+        return dataclasses.replace(a, first_octave=-1, change="upsampled SIFT (first_octave -1)")
+    # More features only help when the extraction was cut off at the cap.
+    capped = np.median(list(last.features.values()) or [0]) >= 0.9 * a.max_num_features
+    if capped and a.max_num_features < 16384:
+        return dataclasses.replace(a, max_num_features=2 * a.max_num_features,
+                                   change=f"more SIFT features ({2 * a.max_num_features})")
+    return None
+
+
+def _global_mapper(a: Attempt, n_frames: int, last: Outcome) -> Attempt | None:
+    if a.mapper == "global":
+        return None
+    return dataclasses.replace(a, mapper="global", relaxed=False, change="global mapper (GLOMAP)")
+
+
+# Cheapest first: the first two only map again, the third adds pairs, the fourth extracts again.
+LADDER = (_simpler_camera, _relaxed_thresholds, _more_pairs, _finer_features, _global_mapper)
+
+
+@dataclasses.dataclass
+class Outcome:
+    """What one attempt gave: the largest model (or None), its sizes and statistics."""
+    attempt: Attempt
+    rec: object | None
+    models: list[int]
+    registered: set[str]
+    seconds: dict[str, float]
+    features: dict[str, int]
+    pairs_per_image: dict[str, int]
+    pair_inliers: list[int]
+    matching: dict
+    database: Path
+    problem: str | None = None          # why its camera cannot be right (camera_problem)
+    error: float = float("inf")         # mean reprojection error (px) of the model
+    camera: dict | None = None          # its camera model and parameters
+
+    def rank(self) -> tuple:
+        """Better models rank higher: a plausible camera, more frames, a lower reprojection error."""
+        return self.problem is None and bool(self.models), len(self.registered), -self.error
+
+
+class Workspace:
+    """The databases of one run, one per SIFT setting: features are extracted once per setting
+    and matches only added, so an attempt that changes only the mapping reuses both."""
+
+    def __init__(self, root: Path, images_dir: Path, names: list[str], settings: dict, threads: int, device):
+        self.root, self.images_dir, self.names = root, images_dir, names
+        self.settings, self.threads, self.device = settings, threads, device
+        self.matched: dict[tuple, set] = {}       # features_key -> pairings matched so far
+        self.matching: dict[tuple, dict] = {}     # features_key -> what the matching did (sfm.json)
+
+    def folder(self, attempt: Attempt) -> Path:
+        fo, n = attempt.features_key
+        return self.root / f"features_o{fo}_n{n}"
+
+    def database(self, attempt: Attempt, seconds: dict) -> Path:
+        """The attempt's database with its features and matches, made or completed as needed."""
+        folder = self.folder(attempt)
+        db_path = folder / "database.db"
+        if attempt.features_key not in self.matched:
+            folder.mkdir(parents=True)
+            with _phase(seconds, "features"):
+                extract_features(db_path, self.images_dir, self.names, attempt, self.threads, self.device)
+            self.matched[attempt.features_key] = set()
+        self._match(attempt, db_path, seconds)
+        set_camera_model(db_path, attempt.camera_model)
+        return db_path
+
+    def _match(self, attempt: Attempt, db_path: Path, seconds: dict) -> None:
+        import pycolmap
+
+        done = self.matched[attempt.features_key]
+        pairing_key = ("exhaustive",) if attempt.matcher == "exhaustive" else \
+            ("sequential", attempt.overlap, attempt.quadratic)
+        if pairing_key in done or ("exhaustive",) in done:
+            return                                # COLMAP skips pairs already matched anyway
+        options = pycolmap.FeatureMatchingOptions()
+        options.num_threads = self.threads
+        info = {"method": attempt.matcher}
+        with _phase(seconds, f"matching ({attempt.matcher})"):
+            if attempt.matcher == "sequential":
+                pairing = pycolmap.SequentialPairingOptions(overlap=attempt.overlap,
+                                                            quadratic_overlap=attempt.quadratic)
+                info.update(_configure_loop_detection(pairing, self.settings, db_path, db_path.parent, self.threads))
+                info.update(overlap=attempt.overlap, quadratic=attempt.quadratic)
+                pycolmap.match_sequential(db_path, matching_options=options, pairing_options=pairing,
+                                          device=self.device)
+            else:
+                pycolmap.match_exhaustive(db_path, matching_options=options, device=self.device)
+        done.add(pairing_key)
+        self.matching[attempt.features_key] = info
+
+
+def extract_features(db_path: Path, images_dir: Path, names: list[str], attempt: Attempt, threads: int,
+                     device) -> None:
+    """SIFT features of ``names`` into a new database, one camera shared by all frames."""
+    import pycolmap
+
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.sift.max_num_features = attempt.max_num_features
+    extraction.sift.first_octave = attempt.first_octave
+    extraction.num_threads = threads
+    pycolmap.extract_features(
+        db_path, images_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+        reader_options=pycolmap.ImageReaderOptions(camera_model=attempt.camera_model),
+        extraction_options=extraction, device=device)
+
+
+def set_camera_model(db_path: Path, model: str) -> None:
+    """Start the database's camera(s) afresh as ``model`` (same size and initial focal length),
+    so that the next mapping estimates that model; the features and matches stay."""
+    import pycolmap
+
+    db = pycolmap.Database.open(db_path)
+    try:
+        for cam in db.read_all_cameras():
+            if cam.model.name == model:
+                continue
+            fresh = pycolmap.Camera.create_from_model_name(cam.camera_id, model, cam.mean_focal_length(),
+                                                           cam.width, cam.height)
+            fresh.has_prior_focal_length = cam.has_prior_focal_length
+            db.update_camera(fresh)
+    finally:
+        db.close()
+
+
+def probe_features(tmp: Path, images_dir: Path, names: list[str], max_num_features: int, threads: int,
+                   device) -> float:
+    """Median SIFT features at full size (first octave 0) of PROBE_FRAMES evenly spaced frames."""
+    import pycolmap
+
+    picked = [names[i] for i in np.unique(np.linspace(0, len(names) - 1, PROBE_FRAMES).round().astype(int))]
+    db_path = tmp / "probe.db"
+    probe = Attempt("probe", 0, max_num_features, "exhaustive", 0, False, "SIMPLE_PINHOLE", "incremental")
+    extract_features(db_path, images_dir, picked, probe, threads, device)
+    db = pycolmap.Database.open(db_path)
+    try:
+        counts = [db.num_keypoints_for_image(im.image_id) for im in db.read_all_images()]
+    finally:
+        db.close()
+    db_path.unlink()
+    return float(np.median(counts)) if counts else 0.0
+
+
+def map_frames(db_path: Path, images_dir: Path, models_dir: Path, attempt: Attempt, seed: int, threads: int,
+               n_frames: int, progress: bool) -> dict:
+    """COLMAP's incremental (seeded) or global mapper on the database; ``{index: Reconstruction}``."""
+    import pycolmap
+    from pipeline.progress import bar as progress_bar
+
+    if attempt.mapper == "global":
+        options = pycolmap.GlobalPipelineOptions()
+        options.random_seed = seed
+        options.num_threads = threads
+        return pycolmap.global_mapping(db_path, images_dir, models_dir, options=options)
+    options = pycolmap.IncrementalPipelineOptions()
+    options.random_seed = seed
+    options.num_threads = threads
+    if n_frames > LONG_CAPTURE:
+        for key, value in MAPPER_SPEED.items():
+            setattr(options, key, value)
+    if attempt.relaxed:
+        for key, value in RELAXED_MAPPER.items():
+            setattr(options.mapper, key, value)
+    registering = progress_bar(total=n_frames, desc=f"{STAGE}: registered", unit="frame", disable=not progress)
+    try:
+        return pycolmap.incremental_mapping(db_path, images_dir, models_dir, options=options,
+                                            initial_image_pair_callback=lambda: registering.update(2),
+                                            next_image_callback=lambda: registering.update(1))
+    finally:
+        registering.close()
+
+
+def try_attempt(attempt: Attempt, workspace: Workspace, seconds: dict, seed: int, progress: bool) -> Outcome:
+    """Run one attempt (extracting and matching only what its database lacks); time it into
+    the attempt's own seconds and the stage's ``seconds``."""
+    import pycolmap
+
+    own: dict[str, float] = {}
+    db_path = workspace.database(attempt, own)
+    db = pycolmap.Database.open(db_path)
+    try:
+        ids = {im.image_id: im.name for im in db.read_all_images()}
+        features = {name: int(db.num_keypoints_for_image(i)) for i, name in ids.items()}
+        pairs_per_image, pair_inliers = _match_stats(db, ids)
+    finally:
+        db.close()
+    models_dir = workspace.root / "models"
+    models_dir.mkdir()
+    with _phase(own, f"mapping ({attempt.mapper})"):
+        models = map_frames(db_path, workspace.images_dir, models_dir, attempt, seed, workspace.threads,
+                            len(workspace.names), progress)
+    shutil.rmtree(models_dir)
+    rec, sizes = _pick_largest(models)
+    registered = {im.name for im in rec.images.values() if im.has_pose} if rec is not None else set()
+    for name, s in own.items():
+        seconds[name] = round(seconds.get(name, 0.0) + s, 3)
+    outcome = Outcome(attempt, rec, sizes, registered, own, features, pairs_per_image, pair_inliers,
+                      dict(workspace.matching.get(attempt.features_key, {})), db_path)
+    if rec is not None:
+        cam = next(iter(rec.cameras.values()))
+        outcome.problem = camera_problem(cam)
+        outcome.error = float(rec.compute_mean_reprojection_error())
+        outcome.camera = {"model": cam.model.name, "params": [round(float(p), 6) for p in cam.params]}
+    return outcome
+
+
+def attempt_record(i: int, outcome: Outcome, total: int, kept: bool) -> dict:
+    """One attempt as sfm.json lists it."""
+    a = outcome.attempt
+    spent = sum(outcome.seconds.values())
+    summary = (f"{i}. {a.change}: {len(outcome.registered)}/{total} in {spent:.0f} s"
+               + (f", models {outcome.models}" if len(outcome.models) > 1 else "")
+               + (f"; rejected: {outcome.problem}" if outcome.problem else ""))
+    return {"attempt": i, "change": a.change, "settings": a.as_dict(), "seconds": outcome.seconds,
+            "registered": len(outcome.registered), "total": total, "models": outcome.models,
+            "mean_reprojection_error_px": round(outcome.error, 4) if np.isfinite(outcome.error) else None,
+            "camera": outcome.camera, "camera_problem": outcome.problem, "kept": kept, "summary": summary}
+
+
+def next_attempt(previous: Attempt, steps: list, n_frames: int, last: Outcome) -> Attempt | None:
+    """The next ladder step that applies, added to ``previous`` (steps taken are popped)."""
+    while steps:
+        attempt = steps.pop(0)(previous, n_frames, last)
+        if attempt is not None:
+            return attempt
+    return None
+
+
+def good_enough(outcome: Outcome, n_frames: int, good_ratio: float) -> bool:
+    return outcome.problem is None and len(outcome.registered) >= good_ratio * n_frames
+
+
+def run_ladder(first: Attempt, workspace: Workspace, seconds: dict, settings: dict,
+               progress: bool) -> tuple[Outcome, list[Outcome]]:
+    """Try ``first``, then one ladder step more each time, until an outcome is good enough or
+    ``sfm.attempts`` are spent; returns (the best outcome, all of them in order)."""
+    n = len(workspace.names)
+    steps, tried = list(LADDER), []
+    attempt, best = first, None
+    while attempt is not None:
+        print(f"[{STAGE}] attempt {len(tried) + 1}: {attempt.change} ({attempt.describe()})", flush=True)
+        outcome = try_attempt(attempt, workspace, seconds, settings["seed"], progress)
+        tried.append(outcome)
+        print(f"[{STAGE}] attempt {len(tried)}: registered {len(outcome.registered)}/{n}, models {outcome.models}"
+              + (f"; rejected: {outcome.problem}" if outcome.problem else ""), flush=True)
+        if best is None or outcome.rank() > best.rank():
+            if best is not None:
+                best.rec = None                   # keep only the best model in memory
+            best = outcome
+        else:
+            outcome.rec = None
+        if good_enough(best, n, settings["good_ratio"]) or len(tried) >= settings["attempts"]:
+            break
+        attempt = next_attempt(attempt, steps, n, outcome)
+    return best, tried
 
 
 # ----------------------------------------------------------------------------- the stage
 
+def _first_attempt(settings: dict, tmp: Path, images_dir: Path, names: list[str], source_kind: str | None,
+                   threads: int, device) -> tuple[Attempt, dict]:
+    """The resolved settings of attempt 1 and what each ``auto`` became (for sfm.json)."""
+    matcher, matcher_why = choose_matcher(settings["matcher"], source_kind, len(names))
+    probe = None
+    if settings["first_octave"] == "auto":
+        probe = probe_features(tmp, images_dir, names, settings["max_num_features"], threads, device)
+    first_octave, octave_why = choose_first_octave(settings["first_octave"], probe, settings["max_num_features"])
+    first = Attempt("as configured", first_octave, settings["max_num_features"], matcher,
+                    settings["sequential_overlap"], settings["quadratic_overlap"], settings["camera_model"],
+                    settings["mapper"])
+    resolved = {"first_octave": {"setting": settings["first_octave"], "value": first_octave, "why": octave_why},
+                "matcher": {"setting": settings["matcher"], "value": matcher, "why": matcher_why}}
+    if probe is not None:
+        resolved["first_octave"]["probe_median_features"] = probe
+    return first, resolved
+
+
+def _failure(images_dir: Path, names: list[str], best: Outcome, tried: list[Outcome], settings: dict,
+             by_file: dict) -> PipelineError:
+    """The error when no attempt is good enough: the numbers, a diagnosis, the attempts."""
+    last = tried[-1]                              # the widest settings: its statistics say most
+    done = frozenset(t for o in tried for t, hit in (("upsampled", o.attempt.first_octave < 0),
+                                                   ("exhaustive", o.attempt.matcher == "exhaustive"),
+                                                   ("global", o.attempt.mapper == "global")) if hit)
+    what, todo = diagnose(
+        len(names), len(best.registered), [last.features.get(n, 0) for n in names],
+        [last.pairs_per_image.get(n, 0) for n in names],
+        [by_file[n]["contrast"] for n in names if n in by_file and "contrast" in by_file[n]] or None,
+        [by_file[n]["sharpness"] for n in names if n in by_file and "sharpness" in by_file[n]] or None, done)
+    ratio = len(best.registered) / len(names)
+    camera = (f" but {best.problem}, so its poses cannot be trusted"
+              if best.problem and ratio >= settings["min_registered_ratio"] else "")
+    listing = "; ".join(attempt_record(i, o, len(names), False)["summary"] for i, o in enumerate(tried, 1))
+    return PipelineError(
+        STAGE, f"COLMAP registered {len(best.registered)} of the {len(names)} frames in {images_dir} "
+               f"({ratio:.0%}; sfm.min_registered_ratio is {settings['min_registered_ratio']:.0%}){camera}. "
+               f"Likely cause: {what}. What to try: {todo}. "
+               f"(median features per frame {np.median(list(last.features.values()) or [0]):.0f}, "
+               f"verified pairs {len(last.pair_inliers)}, median inliers per pair "
+               f"{np.median(last.pair_inliers) if last.pair_inliers else 0:.0f}, models {best.models}.) "
+               f"Tried {len(tried)} attempt{'s' if len(tried) > 1 else ''} (sfm.attempts is {settings['attempts']}): "
+               f"{listing}")
+
+
+def write_model(rec, tmp: Path, seconds: dict) -> None:
+    with _phase(seconds, "writing model"):
+        sparse = tmp / "sparse" / "0"
+        sparse.mkdir(parents=True)
+        rec.write_binary(sparse)
+        # The same model as text (cameras.txt, images.txt, points3D.txt, ...): what COLMAP's
+        # GUI, instant-ngp's colmap2nerf.py and most other tools read; readers prefer the .bin.
+        rec.write_text(sparse)
+        rec.export_PLY(tmp / "points3D.ply")
+
+
+def undistort_frames(camera, images_dir: Path, undistorted_dir: Path, registered: set[str], threads: int,
+                     seconds: dict, progress: bool) -> float:
+    """Write the registered frames undistorted to a pinhole camera; returns the border fraction."""
+    from pipeline.progress import bar as progress_bar
+
+    with _phase(seconds, "undistortion"):
+        blank = 0.0
+        with atomic_dir(undistorted_dir) as und:
+            if camera.model.name in PINHOLE_MODELS:
+                for name in sorted(registered):
+                    shutil.copyfile(images_dir / name, und / name)
+                return blank
+            map_x, map_y, blank = undistortion_maps(camera)
+
+            def undistort(name: str) -> None:
+                image = cv2.imread(str(images_dir / name), cv2.IMREAD_UNCHANGED)
+                flat = cv2.remap(image, map_x, map_y, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+                cv2.imwrite(str(und / name), flat, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+
+            # OpenCV releases the GIL: threads overlap PNG decoding, remapping and encoding.
+            workers = threads if threads > 0 else (os.cpu_count() or 1)
+            with ThreadPoolExecutor(max_workers=workers) as pool:
+                for _ in progress_bar(pool.map(undistort, sorted(registered)), total=len(registered),
+                                      desc=f"{STAGE}: undistort", disable=not progress):
+                    pass
+    return blank
+
+
+def image_entries(rec, names: list[str], best: Outcome) -> list[dict]:
+    """Per frame: features, verified pairs, and either its points and error or why it is missing."""
+    registered = best.registered
+    errors = {im.name: _image_reprojection_error(rec, im) for im in rec.images.values() if im.has_pose}
+    points = {im.name: int(im.num_points3D) for im in rec.images.values() if im.has_pose}
+    entries = []
+    for name in names:
+        entry = {"name": name, "registered": name in registered, "features": best.features.get(name, 0),
+                 "verified_pairs": best.pairs_per_image.get(name, 0)}
+        if name in registered:
+            err = errors.get(name)
+            entry.update(points3D=points[name], reprojection_error_px=None if err is None else round(err, 4))
+        else:
+            entry["status"] = "not registered: " + (
+                f"too few features ({entry['features']})" if entry["features"] < FEW_FEATURES
+                else "no verified match with any other frame" if entry["verified_pairs"] == 0
+                else "matched, but in a smaller separate model" if len(best.models) > 1
+                else "matched, but its pose could not be estimated")
+        entries.append(entry)
+    return entries
+
+
 def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | Path, settings: dict,
-            frames_report: str | Path | None = None, progress: bool = True, threads: int = -1) -> dict:
+            frames_report: str | Path | None = None, progress: bool = True, threads: int | None = None) -> dict:
     """COLMAP on the frames of ``images_dir``; returns the report also written as ``sfm.json``.
 
     ``settings`` is the ``sfm`` config section. ``frames_report`` (frames.json of
     extract_frames) tells video from photos, and gives contrast/sharpness for the diagnosis.
-    ``threads``: CPU threads for COLMAP (-1: all cores).
+    ``threads``: CPU threads for COLMAP; None: ``sfm.threads`` (-1: all cores).
     """
     import pycolmap
-    from pipeline.progress import bar as progress_bar
 
     images_dir, out_dir, undistorted_dir = Path(images_dir), Path(out_dir), Path(undistorted_dir)
     if not images_dir.is_dir():
@@ -280,159 +792,65 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
     by_file = {f["file"]: f for f in report_in.get("frames", []) if f.get("file")}
     if not settings["verbose"]:
         pycolmap.logging.minloglevel = 2  # COLMAP's INFO/WARNING lines; errors still show
+    threads = settings["threads"] if threads is None else threads
+    repeatable = threads == 1
+    # One CPU thread is repeatable; a GPU's SIFT and matching need not be.
+    device = pycolmap.Device.cpu if repeatable else pycolmap.Device.auto
     pycolmap.set_random_seed(settings["seed"])
     seconds: dict[str, float] = {}
+    cpu0 = time.process_time()     # all threads: on a busy machine the wall time says less
 
     with atomic_dir(out_dir) as tmp:
-        db_path = tmp / "database.db"
+        with _phase(seconds, "settings (auto)"):
+            first, resolved = _first_attempt(settings, tmp, images_dir, names, source_kind, threads, device)
+        workspace = Workspace(tmp / "work", images_dir, names, settings, threads, device)
+        best, tried = run_ladder(first, workspace, seconds, settings, progress)
+        ratio = len(best.registered) / len(names)
+        if best.rec is None or best.problem or ratio < settings["min_registered_ratio"]:
+            raise _failure(images_dir, names, best, tried, settings, by_file)
 
-        with _phase(seconds, "features"):
-            extraction = pycolmap.FeatureExtractionOptions()
-            extraction.sift.max_num_features = settings["max_num_features"]
-            extraction.sift.first_octave = settings["first_octave"]
-            extraction.num_threads = threads
-            pycolmap.extract_features(
-                db_path, images_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
-                reader_options=pycolmap.ImageReaderOptions(camera_model=settings["camera_model"]),
-                extraction_options=extraction, device=pycolmap.Device.auto)
-
-        matcher = choose_matcher(settings["matcher"], source_kind)
-        matching = {"method": matcher}
-        match_options = pycolmap.FeatureMatchingOptions()
-        match_options.num_threads = threads
-        with _phase(seconds, f"matching ({matcher})"):
-            if matcher == "sequential":
-                pairing = pycolmap.SequentialPairingOptions(
-                    overlap=settings["sequential_overlap"], quadratic_overlap=settings["quadratic_overlap"])
-                matching.update(_configure_loop_detection(pairing, settings, db_path, tmp, threads))
-                matching.update(overlap=settings["sequential_overlap"], quadratic=settings["quadratic_overlap"])
-                pycolmap.match_sequential(db_path, matching_options=match_options, pairing_options=pairing,
-                                          device=pycolmap.Device.auto)
-            else:
-                pycolmap.match_exhaustive(db_path, matching_options=match_options, device=pycolmap.Device.auto)
-
-        db = pycolmap.Database.open(db_path)
-        try:
-            ids = {im.image_id: im.name for im in db.read_all_images()}
-            features = {name: int(db.num_keypoints_for_image(i)) for i, name in ids.items()}
-            pairs_per_image, pair_inliers = _match_stats(db, ids)
-        finally:
-            db.close()
-
-        models_dir = tmp / "models"
-        models_dir.mkdir()
-        with _phase(seconds, f"mapping ({settings['mapper']})"):
-            if settings["mapper"] == "incremental":
-                options = pycolmap.IncrementalPipelineOptions()
-                options.random_seed = settings["seed"]
-                options.num_threads = threads
-                registering = progress_bar(total=len(names), desc=f"{STAGE}: registered", unit="frame",
-                                           disable=not progress)
-                models = pycolmap.incremental_mapping(db_path, images_dir, models_dir, options=options,
-                                                      initial_image_pair_callback=lambda: registering.update(2),
-                                                      next_image_callback=lambda: registering.update(1))
-                registering.close()
-            else:
-                options = pycolmap.GlobalPipelineOptions()
-                options.random_seed = settings["seed"]
-                options.num_threads = threads
-                models = pycolmap.global_mapping(db_path, images_dir, models_dir, options=options)
-        rec, model_sizes = _pick_largest(models)
-        shutil.rmtree(models_dir)
-
-        registered = set()
-        if rec is not None:
-            registered = {im.name for im in rec.images.values() if im.has_pose}
-        ratio = len(registered) / len(names)
-        if ratio < settings["min_registered_ratio"]:
-            what, todo = diagnose(
-                len(names), len(registered), [features.get(n, 0) for n in names],
-                [pairs_per_image.get(n, 0) for n in names],
-                [by_file[n]["contrast"] for n in names if n in by_file and "contrast" in by_file[n]] or None,
-                [by_file[n]["sharpness"] for n in names if n in by_file and "sharpness" in by_file[n]] or None)
-            raise PipelineError(
-                STAGE, f"COLMAP registered {len(registered)} of the {len(names)} frames in {images_dir} "
-                       f"({ratio:.0%}; sfm.min_registered_ratio is {settings['min_registered_ratio']:.0%}). "
-                       f"Likely cause: {what}. What to try: {todo}. "
-                       f"(median features per frame {np.median(list(features.values()) or [0]):.0f}, "
-                       f"verified pairs {len(pair_inliers)}, median inliers per pair "
-                       f"{np.median(pair_inliers) if pair_inliers else 0:.0f}, models {model_sizes})")
-
-        with _phase(seconds, "writing model"):
-            sparse = tmp / "sparse" / "0"
-            sparse.mkdir(parents=True)
-            rec.write_binary(sparse)
-            # The same model as text (cameras.txt, images.txt, points3D.txt, ...): what COLMAP's
-            # GUI, instant-ngp's colmap2nerf.py and most other tools read; readers prefer the .bin.
-            rec.write_text(sparse)
-            rec.export_PLY(tmp / "points3D.ply")
-
+        rec = best.rec
+        # The kept attempt's database (and vocabulary tree) are the ones the model came from.
+        for item in best.database.parent.iterdir():
+            item.rename(tmp / item.name)
+        shutil.rmtree(workspace.root)
+        write_model(rec, tmp, seconds)
         camera = next(iter(rec.cameras.values()))
-        pinhole = pinhole_intrinsics(camera)
-        with _phase(seconds, "undistortion"):
-            blank = 0.0
-            with atomic_dir(undistorted_dir) as und:
-                if camera.model.name in PINHOLE_MODELS:
-                    for name in sorted(registered):
-                        shutil.copyfile(images_dir / name, und / name)
-                else:
-                    map_x, map_y, blank = undistortion_maps(camera)
-
-                    def undistort(name: str) -> None:
-                        image = cv2.imread(str(images_dir / name), cv2.IMREAD_UNCHANGED)
-                        flat = cv2.remap(image, map_x, map_y, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
-                        cv2.imwrite(str(und / name), flat, [cv2.IMWRITE_PNG_COMPRESSION, 3])
-
-                    # OpenCV releases the GIL: threads overlap PNG decoding, remapping and encoding.
-                    workers = threads if threads > 0 else (os.cpu_count() or 1)
-                    with ThreadPoolExecutor(max_workers=workers) as pool:
-                        for _ in progress_bar(pool.map(undistort, sorted(registered)), total=len(registered),
-                                      desc=f"{STAGE}: undistort", disable=not progress):
-                            pass
-
-        per_image = []
-        errors = {}
-        for im in rec.images.values():
-            if im.has_pose:
-                errors[im.name] = _image_reprojection_error(rec, im)
-        reg_points = {im.name: int(im.num_points3D) for im in rec.images.values() if im.has_pose}
-        for name in names:
-            entry = {"name": name, "registered": name in registered, "features": features.get(name, 0),
-                     "verified_pairs": pairs_per_image.get(name, 0)}
-            if name in registered:
-                err = errors.get(name)
-                entry.update(points3D=reg_points[name], reprojection_error_px=None if err is None else round(err, 4))
-            else:
-                entry["status"] = "not registered: " + (
-                    f"too few features ({entry['features']})" if entry["features"] < FEW_FEATURES
-                    else "no verified match with any other frame" if entry["verified_pairs"] == 0
-                    else "matched, but in a smaller separate model" if len(model_sizes) > 1
-                    else "matched, but its pose could not be estimated")
-            per_image.append(entry)
-        dropped = [n for n in names if n not in registered]
-
+        blank = undistort_frames(camera, images_dir, undistorted_dir, best.registered, threads, seconds, progress)
+        dropped = [n for n in names if n not in best.registered]
         report = {
             "stage": STAGE,
             "images_dir": str(images_dir),
             "undistorted_dir": str(undistorted_dir),
             "source_kind": source_kind,
             "settings": dict(settings),
-            "registered": len(registered),
+            "auto": resolved,
+            "threads": threads,
+            "repeatable": repeatable,
+            "repeatable_note": ("one COLMAP thread on the CPU: the same frames and settings give the same poses"
+                                if repeatable else
+                                f"{'all cores' if threads < 0 else f'{threads} threads'}: multi-threaded "
+                                "matching and bundle adjustment vary slightly run to run (sfm.threads: 1 "
+                                "repeats exactly)"),
+            "registered": len(best.registered),
             "total": len(names),
             "registered_ratio": round(ratio, 4),
             "dropped": dropped,
-            "models": model_sizes,
+            "models": best.models,
             "points3D": int(rec.num_points3D()),
             "mean_reprojection_error_px": round(float(rec.compute_mean_reprojection_error()), 4),
             "mean_track_length": round(float(rec.compute_mean_track_length()), 3),
-            "matching": {**matching, "verified_pairs": len(pair_inliers),
-                         "median_inliers": float(np.median(pair_inliers)) if pair_inliers else 0.0},
+            "attempt_kept": tried.index(best) + 1,
+            "attempts": [attempt_record(i, o, len(names), o is best) for i, o in enumerate(tried, 1)],
+            "matching": {**best.matching, "verified_pairs": len(best.pair_inliers),
+                         "median_inliers": float(np.median(best.pair_inliers)) if best.pair_inliers else 0.0},
             "camera": {"model": camera.model.name, "width": int(camera.width), "height": int(camera.height),
                        "params": [float(p) for p in camera.params], "params_info": camera.params_info},
-            "undistorted_camera": {"camera_model": "PINHOLE", **pinhole,
+            "undistorted_camera": {"camera_model": "PINHOLE", **pinhole_intrinsics(camera),
                                    "border_fraction": round(blank, 5)},
             "timings_s": seconds,
-            "images": per_image,
+            "cpu_s": round(time.process_time() - cpu0, 1),
+            "images": image_entries(rec, names, best),
         }
         write_json(tmp / "sfm.json", report)
 
@@ -440,8 +858,9 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
         shown = ", ".join(dropped[:20]) + (f" ... ({len(dropped)} in all)" if len(dropped) > 20 else "")
         print(f"[{STAGE}] warning: {len(dropped)} of {len(names)} frames not registered, continuing without "
               f"them: {shown}")
-    print(f"[{STAGE}] registered {len(registered)}/{len(names)} frames, {report['points3D']} points, mean "
-          f"reprojection error {report['mean_reprojection_error_px']:.3f} px -> {out_dir}")
+    print(f"[{STAGE}] registered {len(best.registered)}/{len(names)} frames (attempt {report['attempt_kept']} of "
+          f"{len(tried)}), {report['points3D']} points, mean reprojection error "
+          f"{report['mean_reprojection_error_px']:.3f} px -> {out_dir}")
     return report
 
 
@@ -454,7 +873,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="COLMAP folder to write, e.g. data/<scene>/colmap")
     parser.add_argument("--undistorted", required=True,
                         help="folder for the undistorted frames, e.g. data/<scene>/images_undistorted")
-    parser.add_argument("--threads", type=int, default=-1, help="CPU threads for COLMAP (-1: all cores)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="CPU threads for COLMAP, overriding sfm.threads (-1: all cores; 1: repeatable)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config_arguments(parser)
 

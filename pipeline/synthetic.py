@@ -59,6 +59,30 @@ SPHERES = (
 )
 
 
+@dataclass(frozen=True)
+class Texture:
+    """The procedural texture: cells of ``cell_size + cell_step * (object % 3)`` world units,
+    each cell's colour times ``floor + detail * noise``. The defaults are the demo's rich
+    texture; large cells with little detail leave SIFT few corners (a bare real scene)."""
+    cell_size: float = 0.09
+    cell_step: float = 0.02
+    floor: float = 0.3
+    detail: float = 0.7
+
+
+@dataclass(frozen=True)
+class Scene:
+    """What is rendered: a textured ground (a disc of ``ground_radius``; inf: to the horizon),
+    the boxes and spheres on it, their texture. The default is the demo's still life."""
+    boxes: tuple[Box, ...] = BOXES
+    spheres: tuple[Sphere, ...] = SPHERES
+    ground_radius: float = DISC_RADIUS
+    texture: Texture = Texture()
+
+
+STILL_LIFE = Scene()
+
+
 # ----------------------------------------------------------------------------- cameras
 
 def look_at_c2w(eye: np.ndarray, target: np.ndarray = LOOK_AT, up: np.ndarray = WORLD_UP) -> np.ndarray:
@@ -129,7 +153,7 @@ def _value_noise(p: np.ndarray, seed: int) -> np.ndarray:
     return out
 
 
-def albedo(p: np.ndarray, obj: np.ndarray, seed: int) -> np.ndarray:
+def albedo(p: np.ndarray, obj: np.ndarray, seed: int, texture: Texture = Texture()) -> np.ndarray:
     """Solid texture colour (N, 3) in [0, 1] at world points p (N, 3) of objects ``obj`` (N,).
 
     Random-coloured cells (sharp corners for SIFT) modulated by two octaves of value
@@ -138,13 +162,13 @@ def albedo(p: np.ndarray, obj: np.ndarray, seed: int) -> np.ndarray:
     # Offset off the lattice: faces at z = 0 or x = const must not sit on a cell boundary,
     # where rounding would flip the cell colour pixel by pixel.
     p = p + np.array([0.0731, 0.0417, 0.0593])
-    cell_size = 0.09 + 0.02 * (obj % 3)
+    cell_size = texture.cell_size + texture.cell_step * (obj % 3)
     cells = np.floor(p / cell_size[:, None]).astype(np.int64)
     key = seed * 131 + obj * 7919
     colour = np.stack([_hash01(cells[:, 0], cells[:, 1], cells[:, 2], key * 3 + c) for c in range(3)], axis=1)
     colour = 0.1 + 0.85 * colour
     detail = 0.55 * _value_noise(p * 12.0, seed + 17) + 0.45 * _value_noise(p * 31.0, seed + 29)
-    return colour * (0.3 + 0.7 * detail)[:, None]
+    return colour * (texture.floor + texture.detail * detail)[:, None]
 
 
 # ----------------------------------------------------------------------------- ray casting
@@ -158,13 +182,13 @@ def _rowmul(a: np.ndarray, M: np.ndarray) -> np.ndarray:
 # Each intersector takes one ray origin o (3,) shared by all rays and unit directions d (N, 3),
 # and returns the hit distance t (N,), inf where missed, and the surface normal (N, 3).
 
-def _intersect_disc(o: np.ndarray, d: np.ndarray):
+def _intersect_disc(o: np.ndarray, d: np.ndarray, radius: float = DISC_RADIUS):
     with np.errstate(divide="ignore", invalid="ignore"):
         t = -o[2] / d[:, 2]
     hit = np.isfinite(t) & (t > 1e-6)
     t = np.where(hit, t, 0.0)
     x, y = o[0] + t * d[:, 0], o[1] + t * d[:, 1]
-    hit &= x * x + y * y <= DISC_RADIUS ** 2
+    hit &= x * x + y * y <= radius ** 2
     return np.where(hit, t, np.inf), np.broadcast_to(WORLD_UP, d.shape)
 
 
@@ -202,8 +226,9 @@ def _intersect_box(o: np.ndarray, d: np.ndarray, b: Box):
     return np.where(hit, t_near, np.inf), _rowmul(n_local, R.T)
 
 
-def render_view(c2w: np.ndarray, K: np.ndarray, width: int, height: int, seed: int = 0) -> np.ndarray:
-    """Render one view: uint8 RGB image (height, width, 3) of the scene from an OpenGL c2w."""
+def render_view(c2w: np.ndarray, K: np.ndarray, width: int, height: int, seed: int = 0,
+                scene: Scene = STILL_LIFE) -> np.ndarray:
+    """Render one view: uint8 RGB image (height, width, 3) of ``scene`` from an OpenGL c2w."""
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
     dirs_cv = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
     c2w_cv = c2w[:3, :3] * np.array([1.0, -1.0, -1.0])  # OpenGL -> OpenCV camera axes
@@ -214,9 +239,9 @@ def render_view(c2w: np.ndarray, K: np.ndarray, width: int, height: int, seed: i
     best_t = np.full(len(d), np.inf)
     normal = np.zeros_like(d)
     obj = np.full(len(d), -1, dtype=np.int64)
-    shapes = [_intersect_disc(o, d)]
-    shapes += [_intersect_sphere(o, d, s) for s in SPHERES]
-    shapes += [_intersect_box(o, d, b) for b in BOXES]
+    shapes = [_intersect_disc(o, d, scene.ground_radius)]
+    shapes += [_intersect_sphere(o, d, s) for s in scene.spheres]
+    shapes += [_intersect_box(o, d, b) for b in scene.boxes]
     for k, (t, n) in enumerate(shapes):
         closer = t < best_t
         best_t = np.where(closer, t, best_t)
@@ -227,20 +252,96 @@ def render_view(c2w: np.ndarray, K: np.ndarray, width: int, height: int, seed: i
     hit = obj >= 0
     p = o + best_t[hit, None] * d[hit]
     shade = AMBIENT + (1.0 - AMBIENT) * np.clip(_rowmul(normal[hit], LIGHT_DIR[:, None])[:, 0], 0.0, 1.0)
-    rgb[hit] = albedo(p, obj[hit], seed) * shade[:, None]
+    rgb[hit] = albedo(p, obj[hit], seed, scene.texture) * shade[:, None]
     return np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8).reshape(height, width, 3)
 
 
 def render_orbit(count: int, width: int, height: int, fov_x_deg: float = 50.0, radius: float = 4.0,
                  elevation_deg: float = 25.0, wobble_deg: float = 5.0, arc_deg: float = 360.0,
-                 seed: int = 0) -> tuple[dict, Iterator[np.ndarray]]:
-    """Ground truth of an orbit and a generator of its views (uint8 (H, W, 3) each), rendered lazily."""
+                 seed: int = 0, scene: Scene = STILL_LIFE, supersample: int = 1) -> tuple[dict, Iterator[np.ndarray]]:
+    """Ground truth of an orbit and a generator of its views (uint8 (H, W, 3) each), rendered lazily.
+
+    ``supersample`` > 1 renders each view that many times larger and area-averages it down, as
+    a camera's sensor (or a downscaled photo) does: detail finer than a pixel blends in."""
     K = intrinsics_for(width, height, fov_x_deg)
     c2ws = orbit_cameras(count, radius, elevation_deg, wobble_deg, arc_deg)
     truth = ground_truth(c2ws, K, width, height, orbit={
         "count": count, "radius": radius, "elevation_deg": elevation_deg, "wobble_deg": wobble_deg,
         "arc_deg": arc_deg, "fov_x_deg": fov_x_deg, "seed": seed, "look_at": LOOK_AT.tolist()})
-    return truth, (render_view(c, K, width, height, seed) for c in c2ws)
+    if supersample == 1:
+        return truth, (render_view(c, K, width, height, seed, scene) for c in c2ws)
+    return truth, (_downsampled(c, width, height, fov_x_deg, seed, scene, supersample) for c in c2ws)
+
+
+def _downsampled(c2w: np.ndarray, width: int, height: int, fov_x_deg: float, seed: int, scene: Scene,
+                 factor: int) -> np.ndarray:
+    """A view rendered ``factor`` times larger, area-averaged to (height, width, 3). With pixel
+    corners at 0, whole blocks of factor x factor pixels average into one: K scales exactly."""
+    import cv2
+
+    big = render_view(c2w, intrinsics_for(factor * width, factor * height, fov_x_deg), factor * width,
+                      factor * height, seed, scene)
+    return cv2.resize(big, (width, height), interpolation=cv2.INTER_AREA)
+
+
+# ----------------------------------------------------------------------------- failure modes
+# Three captures on which SfM with fixed, tuned-for-the-demo settings fails the way real
+# footage does (the sfm tests run each through the stage):
+#   low_res_sparse  small frames of a bare still life: few SIFT corners at full-size octaves
+#   wide_baseline   a few frames far apart around the still life (one a second, walking)
+#   forward_ground  a camera moving forward over a textured ground (a drone or a walk
+#                   down a street): little parallax near the direction of motion
+
+BARE_STILL_LIFE = Scene(texture=Texture(cell_size=0.3, cell_step=0.1, floor=0.5, detail=0.5))
+GROUND = Scene(boxes=(Box((3.0, 1.2, 0.3), (0.3, 0.3, 0.3), 30.0), Box((5.5, -1.0, 0.4), (0.4, 0.25, 0.4), -20.0),
+                      Box((8.0, 1.0, 0.25), (0.25, 0.5, 0.25), 10.0), Box((10.5, -1.6, 0.6), (0.4, 0.4, 0.6), 5.0),
+                      Box((12.0, 1.8, 0.5), (0.5, 0.3, 0.5), 40.0)),
+               spheres=(Sphere((6.5, 0.6, 0.3), 0.3),), ground_radius=20.0)
+
+
+def forward_cameras(count: int, length: float = 4.0, height: float = 1.2, pitch_deg: float = 20.0,
+                    sway: float = 0.1, yaw_deg: float = 8.0, nod_deg: float = 4.0) -> np.ndarray:
+    """``count`` OpenGL c2w (count, 4, 4) moving ``length`` along world +x at ``height`` above
+    the ground, looking forward and ``pitch_deg`` down. Like a drone or a walker the camera
+    sways sideways (±``sway``), turns (±``yaw_deg``) and nods (±``nod_deg``) a little, once
+    along the path."""
+    out = np.empty((count, 4, 4))
+    for i in range(count):
+        phase = 2.0 * math.pi * i / max(count - 1, 1)
+        eye = np.array([length * i / max(count - 1, 1), sway * math.sin(phase), height])
+        yaw, pitch = math.radians(yaw_deg * math.sin(phase)), math.radians(pitch_deg + nod_deg * math.cos(phase))
+        ahead = np.array([math.cos(pitch) * math.cos(yaw), math.cos(pitch) * math.sin(yaw), -math.sin(pitch)])
+        out[i] = look_at_c2w(eye, eye + ahead)
+    return out
+
+
+def render_forward(count: int, width: int, height: int, fov_x_deg: float = 60.0, length: float = 4.0,
+                   camera_height: float = 1.2, pitch_deg: float = 20.0, seed: int = 0,
+                   scene: Scene = GROUND) -> tuple[dict, Iterator[np.ndarray]]:
+    """Ground truth of a forward path over ``scene`` and a generator of its views."""
+    K = intrinsics_for(width, height, fov_x_deg)
+    c2ws = forward_cameras(count, length, camera_height, pitch_deg)
+    truth = ground_truth(c2ws, K, width, height, path={
+        "count": count, "length": length, "height": camera_height, "pitch_deg": pitch_deg,
+        "fov_x_deg": fov_x_deg, "seed": seed})
+    return truth, (render_view(c, K, width, height, seed, scene) for c in c2ws)
+
+
+# name -> (generator, its arguments): each a small capture that fails the old fixed settings.
+FAILURE_MODES = {
+    "low_res_sparse": (render_orbit, {"count": 32, "width": 320, "height": 180, "scene": BARE_STILL_LIFE,
+                                      "supersample": 2}),
+    "wide_baseline": (render_orbit, {"count": 14, "width": 480, "height": 270}),
+    "forward_ground": (render_forward, {"count": 24, "width": 320, "height": 180}),
+}
+
+
+def render_failure_mode(name: str) -> tuple[dict, Iterator[np.ndarray]]:
+    """Ground truth and views of one of :data:`FAILURE_MODES`."""
+    render, kwargs = FAILURE_MODES[name]
+    truth, views = render(**kwargs)
+    truth["failure_mode"] = name
+    return truth, views
 
 
 def ground_truth(c2ws: np.ndarray, K: np.ndarray, width: int, height: int, **extra) -> dict:

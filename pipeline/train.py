@@ -20,11 +20,13 @@ from pathlib import Path
 import torch
 
 from pipeline import PipelineError
+from pipeline.config import model_settings, training_steps
 from pipeline.dataset import Split, load_split
 from pipeline.io import atomic_file
 from pipeline.metrics import mse_to_psnr
 from pipeline.models import RadianceModel, build_model, model_from_state
 from pipeline.progress import bar as progress_bar
+from pipeline.provenance import runtime
 from pipeline.rays import rays_from_pixels
 
 STAGE = "train"
@@ -44,13 +46,15 @@ def pick_device(name: str) -> torch.device:
 
 def fingerprint(settings: dict) -> str:
     relevant = {k: settings.get(k) for k in TRAINING_KEYS}
-    relevant["model_settings"] = settings.get(settings["model"])
+    relevant["model_settings"] = model_settings(settings)
     relevant.pop("train", None)
     train = dict(settings["train"])
-    # How often we log or checkpoint, or a time budget, does not change the trained weights.
+    # How often we log or checkpoint, or a time budget, does not change the trained weights; the
+    # step count does (the learning rate decays over it), in whichever key it was given.
     for key in ("checkpoint_every", "log_every", "time_budget_s", "iterations"):
         train.pop(key, None)
     relevant["train"] = train
+    relevant["steps"] = training_steps(settings)
     return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -67,7 +71,11 @@ def training_progress(step: int, total: int, seconds: float, budget: float | Non
 
 
 class RaySampler:
-    """Random batches of rays drawn uniformly across all pixels of all training images."""
+    """Random batches of rays drawn uniformly across all pixels of all training images.
+
+    It draws from torch's global CPU generator, whose state the checkpoint carries (``rng``),
+    so a resumed run draws the same batches as an uninterrupted one.
+    """
 
     def __init__(self, split: Split, device: torch.device):
         self.split = split
@@ -100,6 +108,7 @@ class RaySampler:
         else:
             idx = self.index[torch.randint(0, self.index.shape[0], (batch,))]
         img, pix = idx // (self.h * self.w), idx % (self.h * self.w)
+        self.last_image = img  # (B,) training image of each ray, for per-image models
         v, u = (pix // self.w).float() + 0.5, (pix % self.w).float() + 0.5
         origins, dirs = rays_from_pixels(u, v, self.split.K[img], self.split.c2w[img])
         return origins.to(self.device), dirs.to(self.device), self.pixels[idx].to(self.device)
@@ -142,7 +151,7 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
     split = load_split(data_dir, "train", settings["downscale"], settings["background"],
                        settings["near"], settings["far"])
     torch.manual_seed(settings["seed"])
-    model: RadianceModel = build_model(settings, split.aabb).to(device)
+    model: RadianceModel = build_model(settings, split.aabb, scene=split).to(device)
     sampler = RaySampler(split, device)
     background = 1.0 if settings["background"] == "white" else 0.0
     near = torch.full((cfg["batch_rays"],), split.near, device=device)
@@ -154,7 +163,7 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
     resumed = None
     if ckpt_path.exists():
         state = load_state(ckpt_path)
-        if state.get("fingerprint") == fp and state["step"] <= cfg["iterations"]:
+        if state.get("fingerprint") == fp and state["step"] <= training_steps(settings):
             resumed = state
         else:
             print(f"[train] {ckpt_path} was made with other settings; starting over")
@@ -163,27 +172,31 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
         # fresh one from the settings.
         model = model_from_state(resumed).to(device)
     optimizer = torch.optim.Adam(model.param_groups(cfg["lr"]))
+    resumed_from = None
     if resumed is not None:
         optimizer.load_state_dict(resumed["optimizer"])
-        torch.set_rng_state(resumed["rng"])
+        restore_rng(resumed, device)
         start, seconds, rows = resumed["step"], resumed["seconds"], resumed["log"]
+        resumed_from = start
         print(f"[train] resuming from {ckpt_path} at iteration {start}")
+        warn_if_runtime_differs(resumed.get("runtime"), runtime(device))
     keep_rays = model.keep_rays
     sampler.restrict(keep_rays)
 
     def state_dict(step: int) -> dict:
         return {"model_name": model.name, "model_spec": model.spec(), "model": model.state_dict(),
-                "optimizer": optimizer.state_dict(), "rng": torch.get_rng_state(), "step": step,
+                "optimizer": optimizer.state_dict(), **rng_state(device), "step": step,
+                "runtime": runtime(device), "resumed_from": resumed_from,
                 "seconds": seconds, "log": rows, "fingerprint": fp,
                 "near": split.near, "far": split.far, "background": settings["background"],
                 "image_size": [split.height, split.width],
                 # the full resolved settings, as JSON text (plain data for weights_only loading)
                 "settings": json.dumps(settings, sort_keys=True)}
 
-    total = cfg["iterations"]
+    total = training_steps(settings)
     budget = cfg["time_budget_s"]
-    # Under a time budget the bar counts training seconds, so its ETA is the budget's end (an
-    # iteration bar would show the hours that `iterations`, an upper bound, would take).
+    # Under a time cap the bar counts training seconds, so its ETA is the cap's end (an
+    # iteration bar would show the hours that a large step count would take).
     by_time = budget is not None
     bar = progress_bar(total=float(budget) if by_time else total,
                        initial=min(seconds, budget) if by_time else start, desc="train",
@@ -197,8 +210,9 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
         for group in optimizer.param_groups:
             group["lr"] = lr * group.get("lr_scale", 1.0)
         origins, dirs, target = sampler.sample(cfg["batch_rays"])
+        extra = {"image_index": sampler.last_image.to(device)} if getattr(model, "per_image", False) else {}
         out = model(origins, dirs, near, far, num_samples=cfg["samples"], perturb=True,
-                    background=background)
+                    background=background, **extra)
         loss = model.loss(out, target)
         if not torch.isfinite(loss):
             raise PipelineError(STAGE, f"the loss became {loss.item()} at iteration {step + 1}; "
@@ -234,12 +248,40 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
     final = state_dict(final_step)
     write_log(out_dir / "train_log.csv", rows)
     weights = {k: final[k] for k in ("model_name", "model_spec", "model", "step", "seconds", "near", "far",
+                                     "runtime", "resumed_from",
                                      "background", "image_size", "fingerprint", "settings")}
     save_state(out_dir / "model.pt", weights)
     # The resumable state is for unfinished runs only: once model.pt exists it goes, so a
     # forced rerun (snakemake --forcerun train) trains afresh instead of "resuming" at the end.
     ckpt_path.unlink(missing_ok=True)
-    return {"iterations": final_step, "train_seconds": seconds, "model": model.name}
+    return {"iterations": final_step, "train_seconds": seconds, "model": model.name,
+            "resumed_from": resumed_from}
+
+
+def rng_state(device: torch.device) -> dict:
+    """The generators training draws from: the CPU one (ray batches; on a CPU also the model's
+    sample jitter) and, on CUDA, every GPU's (the jitter there). Byte tensors, weights_only-safe."""
+    cuda = torch.cuda.get_rng_state_all() if device.type == "cuda" else []
+    return {"rng": torch.get_rng_state(), "cuda_rng": cuda}
+
+
+def restore_rng(state: dict, device: torch.device) -> None:
+    """Put back what :func:`rng_state` saved (a checkpoint from a CPU run has no CUDA state:
+    :func:`warn_if_runtime_differs` says so as a device change)."""
+    torch.set_rng_state(state["rng"])
+    if device.type == "cuda":
+        for index, gpu_state in enumerate(state.get("cuda_rng", [])[:torch.cuda.device_count()]):
+            torch.cuda.set_rng_state(gpu_state, index)
+
+
+def warn_if_runtime_differs(saved: dict | None, now: dict) -> None:
+    """Say when the resumed part runs under other threads, device or torch than the first part
+    (it still resumes, but the weights will not equal an uninterrupted run's bit for bit)."""
+    keys = ("torch", "device", "threads", "cpu_capability", "cuda", "cudnn")
+    changed = [f"{k} {saved.get(k)} -> {now[k]}" for k in keys if saved is not None and saved.get(k) != now[k]]
+    if changed:
+        print(f"[train] note: resuming under another runtime ({', '.join(changed)}); the result can "
+              "differ from an uninterrupted run in the last bits")
 
 
 def _last_good(path: Path) -> str:
@@ -266,4 +308,5 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> None:
     from pipeline.cli import settings_from_args
     summary = train(args.data, args.out, settings_from_args(args), progress=not args.no_progress)
-    print(f"[train] {summary['iterations']} iterations in {summary['train_seconds']:.1f} s -> {args.out}")
+    resumed = f" (resumed from iteration {summary['resumed_from']})" if summary["resumed_from"] is not None else ""
+    print(f"[train] {summary['iterations']} iterations in {summary['train_seconds']:.1f} s{resumed} -> {args.out}")

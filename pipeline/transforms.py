@@ -11,7 +11,8 @@ from the centre on average. The applied similarity is stored, so it can be undon
 
 A camera-to-world pose maps as ``c2w_n = T @ c2w`` with its rotation columns divided by s.
 ``near``/``far`` come from the depths of the sparse points in the cameras that see them,
-``aabb`` from the spread of the normalised points (both robust percentiles, padded).
+``aabb`` from the spread of the normalised points (both robust percentiles, padded);
+``unbounded: true`` says the images show background beyond that box (see :mod:`pipeline.dataset`).
 
 Splits: every ``transforms.test_every``-th registered frame (name order, from the first) is a
 test view, the rest train; ``val`` holds the same views as ``test`` (too few frames to spare
@@ -210,6 +211,9 @@ def colmap_to_transforms(colmap_dir: str | Path, undistorted_dir: str | Path, ou
         "fl_x": cam["fl_x"], "fl_y": cam["fl_y"], "cx": cam["cx"], "cy": cam["cy"], "w": w, "h": h,
         "camera_model": "PINHOLE", "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
         "near": near, "far": far, "aabb": aabb,
+        # A capture shows background in every pixel, beyond any box: the fast model then covers
+        # all of space (tensorf.unbounded: auto); near/far/aabb bound the sparse points only.
+        "unbounded": True,
         "normalization": {
             "transform": T.tolist(), "scale": s,
             "center_colmap": norm["center"].tolist(), "center_method": norm["center_method"],

@@ -20,6 +20,7 @@ kept or why not). Both are written atomically; the report last.
 from __future__ import annotations
 
 import argparse
+import math
 import re
 import time
 from pathlib import Path
@@ -37,6 +38,12 @@ PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
 # Formats phones produce that OpenCV cannot read: named in the error so the user can convert.
 UNSUPPORTED_PHOTO_SUFFIXES = (".heic", ".heif", ".dng", ".raw", ".cr2", ".nef", ".arw")
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 3]
+
+# frames.min_frames: auto, the fewest frames the later stages can use: to_transforms holds out
+# every TEST_EVERY-th registered frame (transforms.test_every's default) as a test view, and a
+# radiance field needs MIN_TRAIN_VIEWS views or so to train on; SfM itself registers as few as 2.
+TEST_EVERY = 8
+MIN_TRAIN_VIEWS = 7
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -61,6 +68,22 @@ def find_capture(scene_dir: str | Path) -> Path:
     if photos.is_dir():
         return photos
     return scene_dir / "video.mp4"
+
+
+def minimum_frames(setting) -> tuple[int, str]:
+    """(the fewest frames accepted, why) for ``frames.min_frames`` (an integer, or ``auto``).
+
+    >>> minimum_frames("auto")[0]
+    8
+    """
+    if setting != "auto":
+        return int(setting), f"frames.min_frames is {setting}"
+    n = MIN_TRAIN_VIEWS
+    while n - math.ceil(n / TEST_EVERY) < MIN_TRAIN_VIEWS:
+        n += 1
+    return n, (f"the later stages need {n}: every {TEST_EVERY}th frame becomes a test view "
+               f"(transforms.test_every) and training needs {MIN_TRAIN_VIEWS} views or more "
+               "(frames.min_frames: auto)")
 
 
 def sharpness(gray: np.ndarray) -> float:
@@ -128,7 +151,7 @@ def extract_video_frames(video: str | Path, out_dir: str | Path, report_path: st
     """Extract sharp, evenly spaced frames of ``video`` into ``out_dir``; returns the report.
 
     ``settings`` is the ``frames`` config section (target, max_side, blur_ratio,
-    blur_neighbours, min_frames).
+    blur_neighbours, min_frames: an integer or ``auto``, see :func:`minimum_frames`).
     """
     from pipeline.progress import bar as progress_bar
 
@@ -217,12 +240,12 @@ def extract_video_frames(video: str | Path, out_dir: str | Path, report_path: st
                 cand.update(kept=False, reason="a sharper frame in the same window was kept")
 
         kept = len(kept_windows)
-        if kept < settings["min_frames"]:
+        least, reason = minimum_frames(settings["min_frames"])
+        if kept < least:
             why = (f"{video} is truncated: only {frames_read} of its {header_count} frames could be decoded"
                    if truncated else f"{video} has {frames_read} frames")
-            raise PipelineError(STAGE, f"{why}, giving {kept} usable frames; at least frames.min_frames = "
-                                       f"{settings['min_frames']} are needed. Record a longer clip (or re-copy "
-                                       "a damaged one), or lower frames.min_frames")
+            raise PipelineError(STAGE, f"{why}, giving {kept} usable frames; at least {least} are needed "
+                                       f"({reason}). Record a longer clip (or re-copy a damaged one)")
 
         report = {
             "stage": STAGE,
@@ -286,11 +309,12 @@ def extract_photo_frames(photos: str | Path, out_dir: str | Path, report_path: s
             entries.append({"index": i, "source": p.name, "file": name, "kept": True, "reason": "photo",
                             "sharpness": round(sharp, 3), "contrast": round(contrast, 3)})
         kept = sum(e["kept"] for e in entries)
-        if kept < settings["min_frames"]:
+        least, reason = minimum_frames(settings["min_frames"])
+        if kept < least:
             extra = (f"; {len(unsupported)} are in a format OpenCV cannot read ({', '.join(unsupported[:5])}): "
                      "convert them to JPEG" if unsupported else "")
-            raise PipelineError(STAGE, f"{photos} has {kept} readable photos{extra}; at least "
-                                       f"frames.min_frames = {settings['min_frames']} are needed")
+            raise PipelineError(STAGE, f"{photos} has {kept} readable photos{extra}; at least {least} are "
+                                       f"needed ({reason}): take more photos around the subject")
         if len(sizes) > 1:
             listing = "; ".join(f"{w}x{h}: {', '.join(n[:3])}{' ...' if len(n) > 3 else ''}"
                                 for (w, h), n in sizes.items())

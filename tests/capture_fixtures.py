@@ -28,6 +28,15 @@ def write_orbit_video(path: Path, count: int, width: int, height: int, fps: floa
     return truth
 
 
+def write_failure_mode_video(path: Path, name: str, fps: float = 1.0) -> dict:
+    """An H.264 video of one of synthetic.FAILURE_MODES (one frame a second, like a walk with
+    a photo taken every second); returns its ground truth."""
+    truth, views = synthetic.render_failure_mode(name)
+    synthetic.write_video(views, path, truth["w"], truth["h"], fps=fps)
+    truth["fps"] = fps
+    return truth
+
+
 def write_orbit_photos(folder: Path, count: int, width: int, height: int, prefix: str = "IMG_",
                        **orbit) -> dict:
     """The orbit's views as JPEG 'photos' named ``<prefix><i>.jpg``; returns the ground truth."""
@@ -61,7 +70,7 @@ def known_reconstruction(c2ws: np.ndarray, K: np.ndarray, width: int, height: in
 
 
 def frame_truth(dataset_dir: Path, frames_json: Path, truth: dict, split_names=("train", "test")):
-    """Pairs (transforms frame, ground-truth c2w) for every frame of the given splits."""
+    """Pairs (transforms frame, ground-truth c2w) for every frame of the given splits, in capture order."""
     report = json.loads(frames_json.read_text())
     source = {f["file"]: f["index"] for f in report["frames"] if f.get("kept")}
     pairs = []
@@ -69,8 +78,8 @@ def frame_truth(dataset_dir: Path, frames_json: Path, truth: dict, split_names=(
         meta = json.loads((dataset_dir / f"transforms_{split}.json").read_text())
         for fr in meta["frames"]:
             index = source[Path(fr["file_path"]).name]
-            pairs.append((np.array(fr["transform_matrix"]), np.array(truth["frames"][index]["transform_matrix"])))
-    return meta, pairs
+            pairs.append((index, np.array(fr["transform_matrix"]), np.array(truth["frames"][index]["transform_matrix"])))
+    return meta, [pair[1:] for pair in sorted(pairs, key=lambda pair: pair[0])]   # in capture order
 
 
 def pose_accuracy(dataset_dir: Path, frames_json: Path, truth: dict, frame_scale: float) -> dict:
@@ -87,6 +96,10 @@ def pose_accuracy(dataset_dir: Path, frames_json: Path, truth: dict, frame_scale
     aligned[:, :3, :3] = np.einsum("ij,njk->nik", R, est[:, :3, :3])
     aligned[:, :3, 3] = s * est[:, :3, 3] @ R.T + t
     rot_err = np.array([rotation_angle_deg(a[:3, :3], g[:3, :3]) for a, g in zip(aligned, gt)])
+    # Rotation between consecutive cameras: independent of the alignment, which is ill-posed
+    # about the axis of a nearly straight path.
+    rel_err = np.array([rotation_angle_deg(a0[:3, :3].T @ a1[:3, :3], g0[:3, :3].T @ g1[:3, :3])
+                        for a0, a1, g0, g1 in zip(est[:-1], est[1:], gt[:-1], gt[1:])])
     centre_err = np.linalg.norm(aligned[:, :3, 3] - gt[:, :3, 3], axis=1)
     f_true = truth["fl_x"] * frame_scale
     f_est = 0.5 * (meta["fl_x"] + meta["fl_y"])
@@ -97,10 +110,12 @@ def pose_accuracy(dataset_dir: Path, frames_json: Path, truth: dict, frame_scale
     points = rng.uniform([-1.0, -1.0, 0.0], [1.0, 1.0, 1.0], (200, 3))  # inside the still life
     pixel_err = np.concatenate([np.linalg.norm(project(points, g, K_true) - project(points, a, K_est), axis=1)
                                 for a, g in zip(aligned, gt)])
-    radius = truth["orbit"]["radius"]
+    # Centre errors relative to the capture's size: the orbit radius or the path length.
+    radius = truth["orbit"]["radius"] if "orbit" in truth else truth["path"]["length"]
     return {
         "n": len(pairs),
         "median_rotation_deg": float(np.median(rot_err)), "max_rotation_deg": float(rot_err.max()),
+        "median_relative_rotation_deg": float(np.median(rel_err)) if len(rel_err) else 0.0,
         "median_centre_err_rel": float(np.median(centre_err) / radius),
         "max_centre_err_rel": float(centre_err.max() / radius),
         "focal_err_rel": float(abs(f_est - f_true) / f_true),

@@ -17,8 +17,13 @@ LEGO_DIR = Path(os.environ.get("LEGO_DIR", REPO.parent / "shared" / "data" / "ne
 
 @pytest.fixture(scope="session")
 def lego_dir() -> Path:
+    """The Lego dataset; missing, its tests skip, except under CI (CI=true), where a missing
+    dataset is a broken set-up that must fail the run, not shrink it."""
     if not (LEGO_DIR / "transforms_train.json").exists():
-        pytest.skip(f"Lego data not found at {LEGO_DIR} (set LEGO_DIR)")
+        message = f"Lego data not found at {LEGO_DIR} (no transforms_train.json there; set LEGO_DIR)"
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"{message}. Under CI=true the Lego tests must run, not skip.", pytrace=False)
+        pytest.skip(message)
     return LEGO_DIR
 
 
@@ -81,6 +86,14 @@ def subprocess_env() -> dict:
 TINY = ["model=nerf", "nerf.depth=3", "nerf.width=32", "nerf.skip=2", "nerf.pe_freqs=4",
         "train.batch_rays=256", "train.samples=16", "evaluate.samples=16", "evaluate.video_frames=2",
         "evaluate.every=1", "downscale=1", "train.lr=0.005", "train.lr_final=0.001"]
+
+
+# A tiny fast model whose schedule grows the grids (after steps 6 and 30) and rebuilds the
+# occupancy mask (after 8, 16 and 40) within the first 60 steps: resume and reproducibility
+# tests then cross every kind of model-internal state change.
+TINY_TENSORF = ["model=tensorf", "tensorf.init_voxels=4096", "tensorf.final_voxels=13824",
+                "tensorf.upsample_steps=[6, 30]", "tensorf.mask_steps=[8, 16, 40]", "tensorf.density_rank=4",
+                "tensorf.app_rank=4", "tensorf.app_dim=8", "tensorf.mlp_width=16"]
 
 
 @pytest.fixture

@@ -79,6 +79,6 @@ def test_every_rule_runs_a_stage_whose_parser_takes_the_rules_arguments(tmp_path
     # evaluate passes the capture stages' reports for captures only.
     clip = next(c for c in by_rule["evaluate"] if "--data data/clip" in c)
     assert all(f in clip for f in ("--frames-json data/clip/frames.json", "--sfm-json data/clip/colmap/sfm.json",
-                                   "--points-ply data/clip/colmap/points3D.ply", "--benchmarks results/benchmarks/clip"))
+                                   "--points-ply data/clip/colmap/points3D.ply", "--benchmark results/benchmarks/clip/sfm.tsv"))
     lego = next(c for c in by_rule["evaluate"] if "--data data/lego" in c)
-    assert "--frames-json" not in lego and "--benchmarks results/benchmarks/lego" in lego
+    assert "--frames-json" not in lego and "--benchmark results/benchmarks/lego/train.tsv" in lego

@@ -61,3 +61,40 @@ def test_a_key_given_twice_in_a_config_file_is_refused_naming_it(tmp_path):
         resolve(config_file=str(path))
     path.write_text("seed: 1\ntrain:\n  iterations: 7\n")  # the same keys at different levels are fine
     assert resolve(config_file=str(path))["train"]["iterations"] == 7
+
+
+def test_training_ends_at_the_models_own_step_count_unless_train_iterations_says_otherwise():
+    from pipeline.config import training_steps
+    defaults = resolve()
+    assert defaults["train"]["iterations"] is None
+    assert training_steps(defaults) == defaults[defaults["model"]]["iterations"] > 0
+    nerf = resolve(overrides=["model=nerf", "nerf.iterations=123"])
+    assert training_steps(nerf) == 123
+    assert training_steps(resolve(overrides=["model=nerf", "train.iterations=9"])) == 9
+    assert training_steps(resolve(overrides=["train.iterations=0"])) == 0
+
+
+def test_no_default_depends_on_the_clock():
+    """Reproducible by default: no scene of the default config stops training on a time budget."""
+    config = load_defaults()
+    for scene in [""] + list(config.get("scenes", {})):
+        assert resolve(scene=scene or None)["train"]["time_budget_s"] is None, scene
+
+
+@pytest.mark.parametrize("override, key", [
+    ("scenes.mug.lego_source=x", "lego_source"),     # only prepare_lego reads it, for scene lego
+    ("scenes.demo.resolution=100", "resolution"),
+    ("scenes.mug.image2d.size=64", "image2d"),        # 2D fits are no scene
+    ("scenes.lego.demo.frames=10", "demo"),           # only demo_video reads it, for scene demo
+    ("scenes.lego.sfm.seed=1", "sfm"),                # Lego has no capture stages
+    ("scenes.mug.scenes.x.seed=1", "scenes"),
+])
+def test_a_scene_key_that_no_rule_reads_for_that_scene_is_refused_by_name(override, key):
+    with pytest.raises(PipelineError, match=rf"scenes\.\w+: '{key}' should not be valid"):
+        resolve(overrides=[override])
+
+
+def test_the_lego_source_keys_apply_under_scenes_lego():
+    settings = resolve(overrides=["scenes.lego.resolution=100", "scenes.lego.lego_source=/x",
+                                  "scenes.demo.demo.frames=10"], scene="lego")
+    assert settings["resolution"] == 100 and settings["lego_source"] == "/x"

@@ -55,12 +55,12 @@ def test_target_images_load_from_files_and_scikit_image(tmp_path):
         load_target(str(tmp_path / "a.png"), 64)
 
 
-def test_ablation_variants_share_the_budget_and_report(synthetic_dataset, tmp_path):
-    base = resolve(overrides=TINY + ["ablation.time_budget_s=2", "ablation.downscale=1", "ablation.evaluate_every=1"])
+def test_ablation_variants_train_the_same_steps_and_report(synthetic_dataset, tmp_path):
+    base = resolve(overrides=TINY + ["ablation.iterations=6", "ablation.downscale=1", "ablation.evaluate_every=1"])
     runs = []
     for variant in ("baseline", "view_dependence"):
         settings = variant_settings(base, variant)
-        assert settings["train"]["time_budget_s"] == 2 and settings["evaluate"]["video_frames"] == 0
+        assert settings["train"]["iterations"] == 6 and settings["evaluate"]["video_frames"] == 0
         train(synthetic_dataset, tmp_path / variant, settings, progress=False)
         evaluate(tmp_path / variant / "model.pt", synthetic_dataset, tmp_path / variant / "eval", settings,
                  progress=False)
@@ -68,11 +68,51 @@ def test_ablation_variants_share_the_budget_and_report(synthetic_dataset, tmp_pa
     assert variant_settings(base, "view_dependence")["nerf"]["view_dependence"] is True
     summary = ablation_report(runs, tmp_path / "report")
     assert set(summary) == {"baseline", "view_dependence"}
-    assert all(2.0 <= s["train_seconds"] < 4.0 for s in summary.values())  # the budget stopped both
-    for name in ("table.md", "table.csv", "psnr_vs_time.png", "renders.png"):
+    assert [s["iterations"] for s in summary.values()] == [6, 6]       # the step count ended both
+    assert all(s["train_seconds"] > 0 for s in summary.values())
+    table = (tmp_path / "report" / "table.md").read_text()
+    assert "6 steps each" in table and re.search(r"\| baseline \| nerf \| [\d.]+ \| [\d.]+ \| 6 \|", table)
+    for name in ("table.md", "table.csv", "psnr_vs_time.png", "psnr_vs_steps.png", "renders.png"):
         assert (tmp_path / "report" / name).stat().st_size > 0
     with pytest.raises(PipelineError, match="no ablation variant"):
         variant_settings(base, "nope")
+
+
+def test_every_default_ablation_variant_is_step_bounded():
+    """Reproducible by default: each variant ends at ablation.iterations steps, no clock involved."""
+    settings = resolve(scene="lego")
+    assert settings["ablation"]["time_budget_s"] is None
+    for variant in settings["ablation"]["variants"]:
+        train_cfg = variant_settings(settings, variant)["train"]
+        assert train_cfg["iterations"] == settings["ablation"]["iterations"] and train_cfg["time_budget_s"] is None
+
+
+def test_garf_gaussian_matches_autograd_and_is_exactly_zero_past_the_cutoff():
+    """The hand-written forward and backward of GARF's activation (one autograd Function, for
+    speed) against torch's own autograd of the same formula, and exact zeros (no subnormals,
+    which slow a CPU ~100x) where the exponent is below the cutoff."""
+    import torch
+
+    from pipeline.models.nerf import GAUSSIAN_CUTOFF, Gaussian
+    sigma = 0.1
+    torch.manual_seed(0)
+    x = (torch.randn(6, 5, dtype=torch.float64) * 0.3).requires_grad_()  # gradcheck: a Jacobian per element
+    assert torch.autograd.gradcheck(Gaussian(sigma), (x,))
+    x32 = (torch.randn(2048, 64) * 3.0).requires_grad_()     # most far outside ±σ, as in training
+    upstream = torch.randn(2048, 64)
+    y = Gaussian(sigma)(x32)
+    (y * upstream).sum().backward()
+    ref_x = x32.detach().clone().requires_grad_()
+    ref = torch.exp(-ref_x ** 2 / (2 * sigma ** 2))
+    (ref * upstream).sum().backward()
+    far = (-0.5 * (x32.detach() / sigma) ** 2) < GAUSSIAN_CUTOFF
+    assert far.float().mean() > 0.5
+    assert torch.equal(y.detach()[far], torch.zeros(int(far.sum()))) and torch.all(x32.grad[far] == 0)
+    # float32: the exponent's rounding (6e-8 relative) grows by |exponent| <= 60 through exp
+    assert torch.allclose(y.detach()[~far], ref.detach()[~far], rtol=1e-5, atol=0)
+    assert torch.allclose(x32.grad[~far], ref_x.grad[~far], rtol=2e-5, atol=1e-30)
+    tiny = torch.finfo(torch.float32).tiny
+    assert not torch.any((y.detach() > 0) & (y.detach() < tiny)) and not torch.any((x32.grad.abs() > 0) & (x32.grad.abs() < tiny))
 
 
 @pytest.mark.slow

@@ -1,5 +1,9 @@
-"""Kill each stage with SIGKILL while it writes: nothing it leaves may pass for a finished output,
-and a rerun completes. (Every stage writes a temporary name beside its output, then renames.)"""
+"""Kill each stage with SIGKILL at its final rename: nothing it leaves may pass for a finished
+output, and a rerun completes and clears what the kill left.
+
+The kill lands at the same place every run: the test-only hook of pipeline/io.py
+(VIDEO2NERF_PAUSE_BEFORE_RENAME) stops the stage just before it renames its finished output into
+place, with everything else done, and says so in a marker file; the test kills it there."""
 
 from __future__ import annotations
 
@@ -7,6 +11,7 @@ import json
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -14,35 +19,47 @@ import pytest
 from capture_fixtures import write_orbit_video
 
 from pipeline.dataset import load_split
+from pipeline.io import PAUSE_ENV
+from pipeline.train import load_state
 from tests.conftest import TINY, make_lego_subset
 
 pytestmark = pytest.mark.slow
 
 
-def writing(p: Path) -> bool:
-    return p.name.startswith(".") and p.name.endswith((".partial", ".tmp"))
-
-
-def kill_while_writing(cmd: list[str], watch: Path, env: dict, timeout: float = 300) -> bool:
-    """Run ``cmd``; SIGKILL it once a temporary (``.*.tmp``) appears in ``watch`` (for training:
-    once it has saved a resumable checkpoint, i.e. mid-run). True if it was killed."""
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + timeout
-    while proc.poll() is None and time.time() < deadline:
-        if watch.exists() and any(writing(p) or p.name == "last.pt" for p in watch.iterdir()):
-            time.sleep(0.05)
-            proc.send_signal(signal.SIGKILL)
-            proc.wait()
-            return True
-        time.sleep(0.01)
-    proc.wait()
-    return False
+def kill_at_rename(cmd: list[str], target: Path, env: dict, timeout: float = 300) -> Path:
+    """Run ``cmd`` with the pause hook set for ``target``; SIGKILL it while it waits to rename its
+    temporary onto ``target``. Returns that temporary (never renamed)."""
+    marker = target.parent / f".{target.name}.paused"
+    marker.unlink(missing_ok=True)
+    with tempfile.TemporaryFile("w+") as errors:
+        proc = subprocess.Popen(cmd, env={**env, PAUSE_ENV: target.name}, stdout=subprocess.DEVNULL,
+                                stderr=errors)
+        deadline = time.time() + timeout
+        while not marker.exists() and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        if not marker.exists():
+            errors.seek(0)
+            pytest.fail(f"{cmd[3]} never reached the rename of {target} (exit code {proc.returncode}): "
+                        f"{errors.read()[-2000:]}")
+    assert proc.returncode == -signal.SIGKILL  # killed there, not finished
+    tmp = Path(marker.read_text().strip())
+    marker.unlink()
+    return tmp
 
 
 @pytest.fixture(scope="module")
-def work(tmp_path_factory, lego_dir):
-    root = tmp_path_factory.mktemp("kill")
+def capture_work(tmp_path_factory) -> Path:
+    """A synthetic capture for the capture stages (no Lego needed)."""
+    root = tmp_path_factory.mktemp("kill_capture")
     write_orbit_video(root / "video.mp4", 30, 480, 270)
+    return root
+
+
+@pytest.fixture(scope="module")
+def lego_work(tmp_path_factory, lego_dir) -> Path:
+    root = tmp_path_factory.mktemp("kill_lego")
     make_lego_subset(lego_dir, root / "lego_src", {"train": 12, "val": 2, "test": 3})
     return root
 
@@ -52,44 +69,86 @@ def stage(name: str, *args: str, settings: list[str] = (), progress_flag: bool =
         a for s in settings for a in ("--set", s)]
 
 
-# (stage, command, folder its temporaries appear in, check that the finished outputs are whole)
-STAGES = [
-    ("prepare_lego", lambda w: [sys.executable, "-m", "pipeline", "prepare_lego", "--source", str(w / "lego_src"),
+TRAIN = TINY + ["train.iterations=60", "train.checkpoint_every=25", "train.log_every=10"]
+
+
+def checkpoint_step(w: Path) -> int:
+    return int(load_state(w / "run" / "checkpoints" / "last.pt")["step"])
+
+
+# stage: (work folder fixture, command, the output whose rename is killed, is a finished copy of
+# that output whole, are all the stage's outputs complete)
+STAGES = {
+    "prepare_lego": ("lego_work",
+                     lambda w: [sys.executable, "-m", "pipeline", "prepare_lego", "--source", str(w / "lego_src"),
                                 "--out", str(w / "lego"), "--resolution", "50"],
-     lambda w: w, lambda w: len(load_split(w / "lego", "train")) == 12),
-    ("extract_frames", lambda w: stage("extract_frames", "--source", str(w / "video.mp4"), "--out", str(w / "images"),
+                     "lego", lambda t: (t / "prepare.json").exists(),
+                     lambda w: len(load_split(w / "lego", "train")) == 12),
+    "extract_frames": ("capture_work",
+                       lambda w: stage("extract_frames", "--source", str(w / "video.mp4"), "--out", str(w / "images"),
                                        "--report", str(w / "frames.json"), settings=["frames.target=24"]),
-     lambda w: w, lambda w: len(json.loads((w / "frames.json").read_text())["frames"]) > 0
-     and len(list((w / "images").glob("*.png"))) >= 20),
-    ("sfm", lambda w: stage("sfm", "--images", str(w / "images"), "--frames-json", str(w / "frames.json"),
+                       "frames.json", lambda t: len(json.loads(t.read_text())["frames"]) > 0,
+                       lambda w: len(json.loads((w / "frames.json").read_text())["frames"]) > 0
+                       and len(list((w / "images").glob("*.png"))) >= 20),
+    "sfm": ("capture_work",
+            lambda w: stage("sfm", "--images", str(w / "images"), "--frames-json", str(w / "frames.json"),
                             "--out", str(w / "colmap"), "--undistorted", str(w / "und")),
-     lambda w: w, lambda w: json.loads((w / "colmap" / "sfm.json").read_text())["registered"] >= 20),
-    ("to_transforms", lambda w: stage("to_transforms", "--colmap", str(w / "colmap"), "--undistorted", str(w / "und"),
+            "colmap", lambda t: json.loads((t / "sfm.json").read_text())["registered"] >= 20,
+            lambda w: json.loads((w / "colmap" / "sfm.json").read_text())["registered"] >= 20
+            and len(list((w / "und").rglob("*.png"))) >= 20),
+    "to_transforms": ("capture_work",
+                      lambda w: stage("to_transforms", "--colmap", str(w / "colmap"), "--undistorted", str(w / "und"),
                                       "--out", str(w), progress_flag=False),
-     lambda w: w, lambda w: len(load_split(w, "train")) > 0 and len(load_split(w, "test")) > 0),
-    ("train", lambda w: stage("train", "--data", str(w / "lego"), "--out", str(w / "run"),
-                              settings=TINY + ["train.iterations=1000", "train.checkpoint_every=100"]),
-     lambda w: w / "run" / "checkpoints", lambda w: (w / "run" / "model.pt").exists()),
-    ("evaluate", lambda w: stage("evaluate", "--model", str(w / "run" / "model.pt"), "--data", str(w / "lego"),
+                      # written val, test, train: train, the one later stages look for, last
+                      "transforms_train.json", lambda t: len(json.loads(t.read_text())["frames"]) > 0,
+                      lambda w: len(load_split(w, "train")) > 0 and len(load_split(w, "test")) > 0),
+    "train": ("lego_work",
+              lambda w: stage("train", "--data", str(w / "lego"), "--out", str(w / "run"), settings=TRAIN),
+              "run/model.pt", lambda t: load_state(t)["step"] == 60,
+              lambda w: load_state(w / "run" / "model.pt")["step"] == 60),
+    "evaluate": ("lego_work",
+                 lambda w: stage("evaluate", "--model", str(w / "run" / "model.pt"), "--data", str(w / "lego"),
                                  "--out", str(w / "res"), settings=TINY),
-     lambda w: w, lambda w: "psnr" in json.loads((w / "res" / "metrics.json").read_text())),
-]
-OUTPUTS = {"prepare_lego": ["lego"], "extract_frames": ["images", "frames.json"], "sfm": ["colmap", "und"],
-           "to_transforms": ["transforms_train.json"], "train": ["run/model.pt", "run/train_log.csv"],
-           "evaluate": ["res"]}
+                 "res", lambda t: "psnr" in json.loads((t / "metrics.json").read_text()),
+                 lambda w: "psnr" in json.loads((w / "res" / "metrics.json").read_text())),
+}
 
 
-@pytest.mark.parametrize("name, command, watch, complete", STAGES, ids=[s[0] for s in STAGES])
-def test_killed_stage_leaves_no_trusted_output_and_reruns(work, subprocess_env, name, command, watch, complete):
-    killed = kill_while_writing(command(work), watch(work), subprocess_env)
-    print(f"{name}: {'killed while writing' if killed else 'finished before a temporary was seen'}")
-    if killed:
-        # Whatever a killed stage leaves is either absent or whole (the kill may land just after
-        # the final rename): never a partial output a later stage would trust.
-        left = [out for out in OUTPUTS[name] if (work / out).exists()]
-        assert not left or complete(work), f"{name} killed mid-write left partial {left}"
+def leftovers(target: Path) -> list[Path]:
+    """What a write of ``target`` leaves beside it: temporaries, parked folders, pause markers."""
+    return [p for p in target.parent.iterdir() if p.name.startswith(f".{target.name}.")]
+
+
+@pytest.mark.parametrize("name", list(STAGES))
+def test_killed_stage_leaves_no_trusted_output_and_reruns(request, subprocess_env, name):
+    fixture, command, output, whole, complete = STAGES[name]
+    work = request.getfixturevalue(fixture)
+    target = work / output
+    tmp = kill_at_rename(command(work), target, subprocess_env)
+    # Killed with its output finished but not yet renamed: the output is absent (Snakemake and
+    # the next stage see nothing), the temporary holds the whole thing.
+    assert not target.exists(), f"{name}: {target} exists although the kill came before its rename"
+    assert tmp.exists() and tmp.name.endswith(".partial") and whole(tmp)
+    if name == "train":
+        assert checkpoint_step(work) == 50  # killed after its last checkpoint: the rerun resumes
+
     rerun = subprocess.run(command(work), env=subprocess_env, capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr[-2000:]
     assert complete(work)
-    leftovers = [p for p in watch(work).rglob(".*") if writing(p)]
-    assert not leftovers, leftovers
+    assert not leftovers(target), leftovers(target)
+    if name == "train":
+        assert "resuming from" in rerun.stdout and "at iteration 50" in rerun.stdout, rerun.stdout[-2000:]
+
+
+def test_a_stage_killed_while_replacing_its_output_leaves_the_old_one_whole(lego_work, subprocess_env):
+    # evaluate run a second time (snakemake --forcerun evaluate) and killed as it replaces res/.
+    fixture, command, output, whole, complete = STAGES["evaluate"]
+    target = lego_work / output
+    assert complete(lego_work), "needs the evaluate stage's output from the test above"
+    before = (target / "metrics.json").read_text()
+    kill_at_rename(command(lego_work), target, subprocess_env)
+    assert (target / "metrics.json").read_text() == before and complete(lego_work)
+    assert leftovers(target)  # the new temporary, cleared by the next write
+    rerun = subprocess.run(command(lego_work), env=subprocess_env, capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    assert complete(lego_work) and not leftovers(target), leftovers(target)

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from pipeline import PipelineError
-from pipeline.lego import LEGO_URL, add_arguments, prepare_lego, run
+from pipeline.lego import LEGO_URL, add_arguments, prepare_lego, run, source_fingerprint
 
 COUNTS = {"train": 3, "val": 2, "test": 2}
 LEGO_DIR = Path(os.environ.get("LEGO_DIR", "/work/shared/data/nerf_synthetic/lego"))
@@ -59,15 +59,28 @@ def listing(root: Path) -> list[str]:
 
 
 def assert_dataset(out: Path, src: Path, size: int) -> None:
-    expected = {f"transforms_{s}.json" for s in COUNTS} | {"prepare.json"}
+    expected = {f"transforms_{s}.json" for s in COUNTS} | {"prepare.json", "checksums.sha256"}
     expected |= {f"{s}/r_{k}.png" for s, n in COUNTS.items() for k in range(n)}
     assert set(listing(out)) == expected  # no depth map, nothing else
+    assert_checksums(out)
     for s in COUNTS:
         name = f"transforms_{s}.json"
         assert (out / name).read_bytes() == (src / name).read_bytes()
         for k in range(COUNTS[s]):
             img = iio.imread(out / s / f"r_{k}.png")
             assert img.shape == (size, size, 4) and img.dtype == np.uint8
+
+
+def assert_checksums(out: Path) -> None:
+    """checksums.sha256 lists every other file of the dataset with its SHA-256, as sha256sum does."""
+    lines = (out / "checksums.sha256").read_text().splitlines()
+    listed = {}
+    for line in lines:
+        digest, name = line.split("  ", 1)
+        listed[name] = digest
+    assert sorted(listed) == [n for n in listing(out) if n != "checksums.sha256"]
+    for name, digest in listed.items():
+        assert hashlib.sha256((out / name).read_bytes()).hexdigest() == digest, name
 
 
 def no_temp_left(parent: Path) -> bool:
@@ -391,3 +404,24 @@ def test_real_lego_copy_downscaled(tmp_path):
             assert iio.imread(p).shape == (100, 100, 4)
         assert summary["splits"][split]["size"] == [100, 100]
     assert no_temp_left(tmp_path)
+
+
+def test_source_fingerprint_changes_with_any_file_in_the_folder_and_only_then(tmp_path):
+    """What prepare_lego's rule passes as a param: a folder's mtime alone misses a file changed
+    in a subfolder, this does not."""
+    src = make_dataset(tmp_path / "src")
+    first = source_fingerprint(str(src))
+    assert first == source_fingerprint(str(src))                          # nothing changed
+    image = src / "train" / "r_0.png"
+    before = os.stat(src).st_mtime_ns, os.stat(src / "train").st_mtime_ns
+    os.utime(image, ns=(time.time_ns(), time.time_ns() + 10**9))         # changed in place ...
+    assert (os.stat(src).st_mtime_ns, os.stat(src / "train").st_mtime_ns) == before  # ... folders unchanged
+    second = source_fingerprint(str(src))
+    assert second != first
+    (src / "val" / "extra.txt").write_text("x")                            # a file added deeper down
+    assert source_fingerprint(str(src)) not in (first, second)
+    archive = make_archive(tmp_path / "a", "zip")
+    digest = source_fingerprint(str(archive))
+    os.utime(archive, ns=(time.time_ns(), time.time_ns() + 2 * 10**9))
+    assert digest is not None and source_fingerprint(str(archive)) != digest
+    assert source_fingerprint(LEGO_URL) is None and source_fingerprint(str(tmp_path / "missing")) is None

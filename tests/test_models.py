@@ -24,17 +24,30 @@ def test_density_non_negative_and_colour_in_unit_range():
     assert torch.all(sigma >= 0) and torch.all((rgb >= 0) & (rgb <= 1))
 
 
+def pixels_through_one_point(model, point, dirs):
+    """Pixels of rays that reach ``point`` from different directions (R, 3), each ray with a
+    single sample, at that point: the pixel is α(point)·c(point), seen from each direction."""
+    origins = point - 3.0 * dirs
+    near, far = torch.full((len(dirs),), 2.0), torch.full((len(dirs),), 4.0)  # the sample: t = 3
+    return model(origins, dirs, near, far, num_samples=1, perturb=False, background=None)["rgb"]
+
+
 def test_position_only_output_does_not_depend_on_view_direction():
     torch.manual_seed(0)
-    model = Nerf(depth=4, width=32, pe_freqs=4)
-    origins = torch.zeros(2, 3)
-    dirs = torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]])
-    near, far = torch.full((2,), 2.0), torch.full((2,), 6.0)
-    out = model(origins, dirs, near, far, num_samples=16, perturb=False, background=1.0)
-    # the same point seen along another direction has the same density and colour
-    p = torch.tensor([[0.3, -0.2, 0.1]])
-    assert torch.equal(model.query(p)[0], model.query(p.clone())[0])
-    assert torch.allclose(out["rgb"][0], out["rgb"][1])
+    point = torch.tensor([[0.3, -0.2, 0.1]])
+    dirs = torch.nn.functional.normalize(torch.tensor([[1.0, 0.5, -1.0], [-0.7, 1.0, 0.4], [0.0, -1.0, 0.2]]), dim=-1)
+    for view_dependence in (False, True):
+        torch.manual_seed(0)
+        model = Nerf(depth=4, width=32, pe_freqs=4, view_dependence=view_dependence)
+        with torch.no_grad():  # dense enough that the pixel is mostly the point's colour
+            (model.field.sigma_head if view_dependence else model.field.head).bias[0] = 2.0
+        rgb = pixels_through_one_point(model, point, dirs)
+        assert rgb.min() > 0.1  # the point is seen
+        spread = (rgb - rgb[:1]).abs().max().item()
+        if view_dependence:
+            assert spread > 1e-3, spread  # the check can tell: a view-dependent colour changes
+        else:
+            assert spread < 1e-5, spread
 
 
 def test_checkpoint_round_trip_rebuilds_an_identical_model(tmp_path):
@@ -45,5 +58,6 @@ def test_checkpoint_round_trip_rebuilds_an_identical_model(tmp_path):
     torch.save(state, tmp_path / "m.pt")
     loaded = model_from_state(torch.load(tmp_path / "m.pt", weights_only=True))
     x = torch.randn(10, 3)
-    assert torch.equal(model.query(x)[0], loaded.query(x)[0])
+    for a, b in zip(model.query(x), loaded.query(x)):
+        assert torch.equal(a, b)
     assert "nerf" in MODELS

@@ -1,9 +1,9 @@
 import numpy as np
 import torch
 
-from pipeline.cameras import (c2w_opencv_to_opengl, focal_from_fov, intrinsics_matrix, look_at,
-                              project, w2c_opencv_to_c2w_opengl)
-from pipeline.rays import get_rays
+from pipeline.cameras import (c2w_opencv_to_opengl, c2w_opengl_to_opencv, focal_from_fov, intrinsics_matrix,
+                              look_at, project, w2c_opencv_to_c2w_opengl)
+from pipeline.rays import get_rays, rays_from_pixels
 
 
 def test_identity_camera_looks_down_minus_z_with_y_up():
@@ -43,18 +43,29 @@ def test_lego_cameras_look_at_the_object(lego_dir):
         assert torch.linalg.norm(centre_o + t * centre_d) < 0.5
 
 
-def test_opencv_opengl_conversions_round_trip():
-    rng = np.random.default_rng(1)
-    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
-    q *= np.sign(np.linalg.det(q))
-    w2c = np.eye(4)
-    w2c[:3, :3], w2c[:3, 3] = q, rng.normal(size=3)
-    c2w_gl = w2c_opencv_to_c2w_opengl(w2c[:3])
-    # the OpenCV camera's +z (forward) is the OpenGL camera's -z
-    c2w_cv = np.linalg.inv(w2c)
-    assert np.allclose(c2w_gl[:3, 2], -c2w_cv[:3, 2])
-    assert np.allclose(c2w_gl[:3, 3], c2w_cv[:3, 3])
-    assert np.allclose(c2w_opencv_to_opengl(c2w_opencv_to_opengl(c2w_gl)), c2w_gl)
+def test_a_known_colmap_pose_gives_its_known_opengl_camera():
+    # Worked by hand: a COLMAP camera at (0, −4, 0) looking along world +y (at the origin), its
+    # image "down" (OpenCV +y) along world −z. World-to-camera rows are the camera's axes in the
+    # world: x (right) = +x, y (down) = −z, z (forward) = +y; t = −R·C.
+    R = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
+    w2c = np.hstack([R, (-R @ [0.0, -4.0, 0.0])[:, None]])
+    assert np.allclose(w2c[:, 3], [0, 0, 4])  # the origin lies 4 units in front of the camera
+    # OpenGL camera-to-world columns: right = +x, up = +z, back = −y, centre (0, −4, 0).
+    expected = np.array([[1.0, 0, 0, 0], [0, 0, -1, -4], [0, 1, 0, 0], [0, 0, 0, 1]])
+    assert np.allclose(w2c_opencv_to_c2w_opengl(w2c), expected)
+    assert np.allclose(look_at([0.0, -4.0, 0.0], [0.0, 0.0, 0.0]), expected)
+    # ... and back: the OpenCV camera-to-world has columns right, down, forward.
+    cv = np.array([[1.0, 0, 0, 0], [0, 0, 1, -4], [0, -1, 0, 0], [0, 0, 0, 1]])
+    assert np.allclose(c2w_opencv_to_opengl(cv), expected) and np.allclose(c2w_opengl_to_opencv(expected), cv)
+    # Its rays: the centre pixel looks at the origin, the top row looks up (+z), the left column left (−x).
+    K = torch.tensor(intrinsics_matrix(10.0, 10.0, 5.0, 5.0), dtype=torch.float32)
+    c2w = torch.tensor(expected, dtype=torch.float32)
+    o, d = get_rays(10, 10, K, c2w)
+    o_c, d_c = rays_from_pixels(torch.tensor([5.0]), torch.tensor([5.0]), K, c2w)  # the principal point
+    assert torch.allclose(o_c + 4.0 * d_c, torch.zeros(1, 3), atol=1e-6)
+    assert torch.all(d[0, :, 2] > 0) and torch.all(d[-1, :, 2] < 0)
+    assert torch.all(d[:, 0, 0] < 0) and torch.all(d[:, -1, 0] > 0)
+    assert torch.allclose(d[..., 1], torch.ones(10, 10))  # unit depth along the forward axis +y
 
 
 def test_focal_from_fov_matches_lego():

@@ -2,7 +2,8 @@ import math
 
 import torch
 
-from pipeline.render import LAST_DELTA, composite, compositing_weights, render_samples, sample_deltas
+from pipeline.render import composite, compositing_weights, render_samples, sample_deltas
+from pipeline.sampling import stratified_samples
 
 
 def test_weights_by_hand():
@@ -29,23 +30,45 @@ def test_colour_depth_opacity_and_white_background():
     assert torch.allclose(black, torch.tensor([[w0, 0.0, w1]]), atol=1e-6)
 
 
-def test_last_interval_absorbs_the_rest_and_deltas_scale_with_direction_length():
-    t = torch.tensor([[1.0, 1.5, 2.5]])
-    d = sample_deltas(t, torch.tensor([[0.0, 3.0, 4.0]]))
-    assert torch.allclose(d[0, :2], torch.tensor([2.5, 5.0]))
-    assert d[0, 2] == LAST_DELTA * 5.0
-    # any density at the last sample makes the ray opaque
-    out = render_samples(torch.tensor([[0.0, 0.0, 1e-3]]), torch.ones(1, 3, 3) * 0.2, t,
-                         torch.tensor([[0.0, 0.0, -1.0]]), background=1.0)
-    assert math.isclose(out["acc"].item(), 1.0, rel_tol=1e-6)
-    assert torch.allclose(out["rgb"], torch.full((1, 3), 0.2))
+def test_the_last_interval_runs_to_far_in_world_units():
+    t = torch.tensor([[1.0, 1.5, 2.5], [1.0, 1.5, 2.5]])
+    # far per ray; the second ray's last sample lies at far, its last interval is empty
+    d = sample_deltas(t, torch.tensor([4.0, 2.5]), torch.tensor([[0.0, 3.0, 4.0], [0.0, 0.0, -1.0]]))
+    assert torch.allclose(d, torch.tensor([[2.5, 5.0, 7.5], [0.5, 1.0, 0.0]]))
+    # a scalar far works the same, and an interval never has negative length
+    assert torch.equal(sample_deltas(t, 4.0), torch.tensor([[0.5, 1.0, 1.5], [0.5, 1.0, 1.5]]))
+    assert torch.equal(sample_deltas(t, 2.0)[:, -1], torch.zeros(2))
 
 
-def test_empty_ray_shows_background_and_weights_never_exceed_one():
+def test_a_homogeneous_medium_absorbs_as_beer_lambert_says():
+    # Constant density σ from the first sample t_0 to far: acc = 1 − exp(−σ·|d|·(far − t_0)).
+    near, far, sigma = 2.0, 6.0, 0.3
+    t = stratified_samples(torch.full((1,), near), torch.full((1,), far), 16, perturb=False)
+    dirs = torch.tensor([[0.6, 0.0, -1.0]])
+    out = render_samples(torch.full((1, 16), sigma), torch.rand(1, 16, 3), t, dirs, far, background=1.0)
+    expected = 1 - math.exp(-sigma * dirs.norm().item() * (far - t[0, 0].item()))
+    assert math.isclose(out["acc"].item(), expected, rel_tol=1e-5)
+
+
+def test_a_ray_through_empty_space_shows_the_background():
+    t = stratified_samples(torch.full((3,), 2.0), torch.full((3,), 6.0), 32, perturb=False)
+    dirs = torch.tensor([[0.0, 0.0, -1.0], [0.3, -0.2, -1.0], [-0.4, 0.1, -1.0]])
+    rgb = torch.rand(3, 32, 3)
+    for background, expected in ((1.0, torch.ones(3, 3)), (None, torch.zeros(3, 3)),
+                                 (torch.tensor([0.2, 0.5, 0.9]), torch.tensor([0.2, 0.5, 0.9]).expand(3, 3))):
+        empty = render_samples(torch.zeros(3, 32), rgb, t, dirs, 6.0, background)
+        assert torch.equal(empty["rgb"], expected) and torch.equal(empty["acc"], torch.zeros(3))
+    # A softplus density is never 0: ~1e-3 per unit over 4 units must stay nearly transparent
+    # (with an unbounded last interval this ray was opaque at its last sample).
+    faint = render_samples(torch.full((3, 32), 1e-3), rgb, t, dirs, 6.0, background=1.0)
+    assert torch.all(faint["acc"] < 5e-3), faint["acc"]
+    assert torch.allclose(faint["rgb"], torch.ones(3, 3), atol=5e-3)
+
+
+def test_weights_never_exceed_one():
     torch.manual_seed(0)
     sigma = torch.rand(64, 32) * 5
     t = torch.sort(torch.rand(64, 32) * 4 + 2, dim=-1).values
-    out = render_samples(sigma, torch.rand(64, 32, 3), t, torch.randn(64, 3), background=1.0)
+    out = render_samples(sigma, torch.rand(64, 32, 3), t, torch.randn(64, 3), 6.0, background=1.0)
     assert torch.all(out["acc"] <= 1 + 1e-6) and torch.all(out["weights"] >= 0)
-    empty = render_samples(torch.zeros(1, 8), torch.rand(1, 8, 3), t[:1, :8], torch.ones(1, 3), 1.0)
-    assert torch.allclose(empty["rgb"], torch.ones(1, 3)) and empty["acc"].item() == 0
+    assert torch.allclose(out["acc"], out["weights"].sum(-1))

@@ -88,8 +88,10 @@ def lego_result(lego_dir, tmp_path_factory):
     (bench / "train.tsv").write_text(BENCHMARK_HEADER + "12.50\t0:00:12\t850.25\t2000\t800\t810\t0\t1\t95\t11.9\n")
     (bench / "prepare_lego.tsv").write_text(BENCHMARK_HEADER + "1.00\t0:00:01\t90.5\t300\t80\t85\t0\t2\t50\t0.5\n")
     (bench / "evaluate.tsv").write_text(BENCHMARK_HEADER + "99\t0:01:39\t1\t1\t1\t1\t0\t0\t1\t1\n")  # stale
+    (bench / "sfm.tsv").write_text(BENCHMARK_HEADER + "7\t0:00:07\t1\t1\t1\t1\t0\t0\t1\t1\n")  # not this scene's
     metrics = evaluate(root / "train" / "model.pt", data, root / "results" / "lego", settings,
-                       train_log=root / "train" / "train_log.csv", benchmarks_dir=bench, progress=False)
+                       train_log=root / "train" / "train_log.csv", progress=False,
+                       benchmarks=[bench / "train.tsv", bench / "prepare_lego.tsv"])
     return root / "results" / "lego", metrics
 
 
@@ -107,10 +109,13 @@ def test_lego_report_has_every_section_and_only_working_links(lego_result):
         i = page.cells.index(row["view"])
         assert page.cells[i + 1] == f"{row['psnr']:.3f}" and page.cells[i + 2] == f"{row['ssim']:.3f}"
     assert page.cells[page.cells.index("mean") + 1] == f"{metrics['psnr']:.3f}"
-    # Stage benchmarks: pipeline order, the evaluate stage's own (stale) file left out.
-    stages = [c for c in page.cells if c in ("prepare_lego", "train", "evaluate")]
-    assert stages == ["prepare_lego", "train"]
+    # Stage benchmarks: the files named, in pipeline order, then evaluate as measured inside it
+    # (its own file would be the previous run's; other files in the folder are not read).
+    stages = [c for c in page.cells if c in ("prepare_lego", "sfm", "train", "evaluate")]
+    assert stages == ["prepare_lego", "train", "evaluate"]
     assert page.cells[page.cells.index("train") + 1:page.cells.index("train") + 3] == ["12.500", "850.250"]
+    wall, rss, cpu = (float(c) for c in page.cells[page.cells.index("evaluate") + 1:page.cells.index("evaluate") + 4])
+    assert 0 < wall < 99 and rss > 50 and cpu > 0                       # this process's, not the stale 99 s / 1 MB
     assert "Lego" not in page.titles and "lego" in (out / "report.html").read_text().split("<h1>")[1][:20]
 
 
@@ -124,7 +129,7 @@ def test_benchmark_reader_averages_repeats(tmp_path):
     (tmp_path / "sfm.tsv").write_text(BENCHMARK_HEADER + "2\t0:00:02\t100\t1\t1\t1\t0\t0\t1\t1\n"
                                                          "4\t0:00:04\t300\t1\t1\t1\t0\t0\t1\t3\n")
     (tmp_path / "zeta.tsv").write_text(BENCHMARK_HEADER + "1\t0:00:01\tNA\t1\t1\t1\t0\t0\t1\t1\n")
-    rows = read_benchmarks(tmp_path)
+    rows = read_benchmarks([tmp_path / "zeta.tsv", tmp_path / "sfm.tsv"])
     assert [r["stage"] for r in rows] == ["sfm", "zeta"]             # known stages first
     assert rows[0]["s"] == 3.0 and rows[0]["max_rss_mb"] == 200.0 and rows[0]["repeats"] == 2
     assert rows[1]["max_rss_mb"] is None

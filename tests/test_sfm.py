@@ -14,18 +14,102 @@ import pytest
 
 from pipeline import PipelineError, sfm, synthetic, transforms, video
 from pipeline.dataset import load_split
-from capture_fixtures import default_settings, pose_accuracy, write_orbit_photos, write_orbit_video
+from capture_fixtures import (default_settings, pose_accuracy, write_failure_mode_video, write_orbit_photos,
+                              write_orbit_video)
 
 VIDEO_W, VIDEO_H, MAX_SIDE = 640, 360, 576      # frames are written at 576×324: K scales by 0.9
 
 
 # ----------------------------------------------------------------------------- fast unit tests
 
-def test_choose_matcher_follows_the_input_kind():
-    assert sfm.choose_matcher("auto", "video") == "sequential"
-    assert sfm.choose_matcher("auto", "photos") == "exhaustive"
-    assert sfm.choose_matcher("auto", None) == "exhaustive"
-    assert sfm.choose_matcher("exhaustive", "video") == "exhaustive"
+def test_choose_matcher_follows_the_input_kind_and_the_frame_count():
+    few, many = sfm.EXHAUSTIVE_MAX_FRAMES, sfm.EXHAUSTIVE_MAX_FRAMES + 1
+    assert sfm.choose_matcher("auto", "video", many)[0] == "sequential"
+    assert sfm.choose_matcher("auto", "video", few) == ("exhaustive", f"{few} video frames <= {few}: every pair "
+                                                        "costs no more than sequential matching (bench/bench_matching.py)")
+    assert sfm.choose_matcher("auto", "photos", 500)[0] == "exhaustive"
+    assert sfm.choose_matcher("auto", None, 500)[0] == "exhaustive"
+    assert sfm.choose_matcher("exhaustive", "video", many) == ("exhaustive", "as configured")
+    assert sfm.choose_matcher("sequential", "photos", 3) == ("sequential", "as configured")
+
+
+def test_first_octave_auto_upsamples_only_frames_with_few_features():
+    wanted = sfm.UPSAMPLE_BELOW * 4096
+    assert sfm.choose_first_octave("auto", wanted - 1, 4096)[0] == -1
+    assert sfm.choose_first_octave("auto", wanted, 4096)[0] == 0
+    assert sfm.choose_first_octave("auto", 920.0, 4096) == (
+        -1, f"920 median features at full size < {wanted:.0f}: small or plain frames, first octave upsampled")
+    assert sfm.choose_first_octave(0, 10.0, 4096) == (0, "as configured")
+    assert sfm.choose_first_octave(-1, 1e5, 4096) == (-1, "as configured")
+
+
+def test_a_camera_with_disagreeing_focal_lengths_or_wild_distortion_is_implausible():
+    cam = pycolmap.Camera.create_from_model_name(1, "OPENCV", 300.0, 320, 180)
+    assert sfm.camera_problem(cam) is None
+    cam.params = [566.2, 48.5, 160.0, 90.0, 0.0, 0.0, 0.0, 0.0]     # forward motion left fy free
+    assert sfm.camera_problem(cam) == "its focal lengths disagree (fx 566 px, fy 48 px)"
+    cam.params = [300.0, 310.0, 160.0, 90.0, -4.1, 103.5, 0.0, 0.0]
+    assert sfm.camera_problem(cam).startswith("its parameters are implausible (OPENCV 300, 310, 160, 90, -4.1, 104")
+    radial = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", 300.0, 320, 180)
+    radial.params = [300.0, 160.0, 90.0, -0.05]
+    assert sfm.camera_problem(radial) is None
+
+
+def _outcome(attempt, median_features=500):
+    return sfm.Outcome(attempt, None, [], set(), {}, {"a": median_features}, {}, [], {}, Path("db"))
+
+
+def _climb(first, n_frames, median_features=500, limit=6):
+    """The attempts the ladder makes when every one falls short."""
+    steps, attempts = list(sfm.LADDER), [first]
+    while len(attempts) < limit:
+        nxt = sfm.next_attempt(attempts[-1], steps, n_frames, _outcome(attempts[-1], median_features))
+        if nxt is None:
+            break
+        attempts.append(nxt)
+    return attempts
+
+
+def test_the_ladder_adds_one_change_at_a_time_cheapest_first():
+    first = sfm.Attempt("as configured", 0, 4096, "sequential", 10, False, "OPENCV", "incremental")
+    attempts = _climb(first, 30)
+    assert [a.change for a in attempts] == [
+        "as configured", "SIMPLE_RADIAL camera (one focal length, one distortion term)",
+        "relaxed initial-pair and registration thresholds", "exhaustive matching (every pair)",
+        "upsampled SIFT (first_octave -1)", "global mapper (GLOMAP)"]
+    last = attempts[-1]
+    assert (last.camera_model, last.matcher, last.first_octave, last.mapper) == ("SIMPLE_RADIAL", "exhaustive", -1, "global")
+    # Each attempt differs from the one before in exactly one setting (relaxed goes with incremental).
+    for a, b in zip(attempts, attempts[1:]):
+        changed = {k for k, v in a.as_dict().items() if b.as_dict()[k] != v} - {"relaxed"}
+        assert len(changed) <= 1 and (changed or a.relaxed != b.relaxed)
+    # Only the SIFT step needs new features: the others reuse the database.
+    assert [a.features_key for a in attempts] == [(0, 4096)] * 4 + [(-1, 4096)] * 2
+
+
+def test_the_ladder_skips_what_is_done_or_cannot_help():
+    # A long video: more pairs means a wider sequential window, not every pair.
+    first = sfm.Attempt("as configured", -1, 4096, "sequential", 10, False, "SIMPLE_RADIAL", "incremental")
+    attempts = _climb(first, 150, median_features=2000)
+    assert [a.change for a in attempts] == [
+        "as configured", "relaxed initial-pair and registration thresholds",
+        "wider sequential matching (overlap 20, quadratic)", "global mapper (GLOMAP)"]
+    # More features are tried only when the extraction hit the cap.
+    capped = _climb(first, 150, median_features=4096)
+    assert "more SIFT features (8192)" in [a.change for a in capped]
+    assert len(_climb(first, 150, limit=2)) == 2
+
+
+def test_diagnosis_does_not_suggest_what_the_ladder_tried():
+    few = ([40, 60, 50, 30], [0, 1, 0, 0])
+    assert "first_octave" in sfm.diagnose(4, 0, *few)[1]
+    assert "first_octave" not in sfm.diagnose(4, 0, *few, tried=frozenset({"upsampled"}))[1]
+    apart = ([900, 800, 1000, 700], [0, 0, 0, 1])
+    assert "exhaustive" in sfm.diagnose(4, 0, *apart)[1]
+    assert "exhaustive" not in sfm.diagnose(4, 0, *apart, tried=frozenset({"exhaustive"}))[1]
+    chained = ([900, 800, 1000, 700], [3, 2, 3, 2])
+    assert sfm.diagnose(4, 0, *chained, tried=frozenset({"exhaustive", "global"}))[1] == (
+        "walk around the subject instead of panning from one place, add frames from in between")
 
 
 @pytest.mark.parametrize("features, pairs, contrast, sharp, expect", [
@@ -62,7 +146,8 @@ def test_undistortion_maps_are_the_identity_without_distortion_and_invert_it_wit
 @pytest.fixture(scope="module")
 def video_path_run(tmp_path_factory):
     """synthetic mp4 -> extract_frames -> sfm -> to_transforms, with default settings but a
-    40-frame target and 576 px frames (so the test fits in seconds)."""
+    40-frame target and 576 px frames (so the test fits in seconds), and sequential matching
+    (`auto` would match 40 frames exhaustively) so that loop detection is covered."""
     root = tmp_path_factory.mktemp("capture")
     truth = write_orbit_video(root / "video.mp4", 48, VIDEO_W, VIDEO_H)
     settings = default_settings()
@@ -70,8 +155,8 @@ def video_path_run(tmp_path_factory):
                                   {**settings["frames"], "target": 40, "max_side": MAX_SIDE}, progress=False)
     # One thread: COLMAP's multi-threaded bundle adjustment is not repeatable run to run (the
     # pixel error below ranged 0.40-1.03 px over four runs with two); one thread is.
-    report = sfm.run_sfm(root / "images", root / "colmap", root / "images_undistorted", settings["sfm"],
-                         root / "frames.json", progress=False, threads=1)
+    report = sfm.run_sfm(root / "images", root / "colmap", root / "images_undistorted",
+                         {**settings["sfm"], "matcher": "sequential"}, root / "frames.json", progress=False, threads=1)
     out = transforms.colmap_to_transforms(root / "colmap", root / "images_undistorted", root,
                                           settings["transforms"])
     accuracy = pose_accuracy(root, root / "frames.json", truth, MAX_SIDE / VIDEO_W)
@@ -117,6 +202,9 @@ def test_sfm_writes_model_points_and_report(video_path_run):
     assert on_disk["registered"] == report["registered"] and on_disk["points3D"] > 1000
     assert 0 < on_disk["mean_reprojection_error_px"] < 1.0
     assert set(on_disk["timings_s"]) >= {"features", "matching (sequential)", "mapping (incremental)", "undistortion"}
+    assert on_disk["attempt_kept"] == 1 and len(on_disk["attempts"]) == 1      # the first attempt was good
+    assert on_disk["attempts"][0]["registered"] == on_disk["registered"] and on_disk["attempts"][0]["kept"]
+    assert on_disk["threads"] == 1 and on_disk["repeatable"] is True
     per_image = {e["name"]: e for e in on_disk["images"]}
     assert len(per_image) == 40 and all(e["features"] > 300 for e in per_image.values())
     assert all(e["reprojection_error_px"] < 1.5 for e in per_image.values() if e["registered"])
@@ -153,6 +241,81 @@ def test_video_path_dataset_loads_in_the_training_loader(video_path_run):
         np.testing.assert_allclose(T[:3, :3] @ c + T[:3, 3], np.array(fr["transform_matrix"])[:3, 3], atol=1e-9)
 
 
+# ----------------------------------------------------------------------------- failure modes of real captures
+
+# The stage before it adapted: SIFT at full size, sequential matching, the one attempt.
+FIXED_SETTINGS = {"first_octave": 0, "matcher": "sequential", "quadratic_overlap": False, "attempts": 1}
+GOOD = {"registered": 0.95, "relative_rotation_deg": 0.5, "centre_err": 0.02, "focal_err": 0.03}
+
+
+@pytest.fixture(scope="module", params=sorted(synthetic.FAILURE_MODES))
+def failure_mode(request, tmp_path_factory):
+    """One of synthetic.FAILURE_MODES as a one-frame-a-second video, through extract_frames."""
+    root = tmp_path_factory.mktemp(request.param)
+    truth = write_failure_mode_video(root / "video.mp4", request.param)
+    video.extract_frames(root / "video.mp4", root / "images", root / "frames.json", default_settings()["frames"],
+                         progress=False)
+    return request.param, root, truth
+
+
+def reconstruct(root: Path, truth: dict, sfm_settings: dict, out: str) -> tuple[dict | None, dict | None, str]:
+    """sfm (one thread: repeatable) and to_transforms on the capture; (sfm report, pose accuracy,
+    error message): the first two None when the stage fails."""
+    try:
+        report = sfm.run_sfm(root / "images", root / out, root / f"{out}_und", sfm_settings, root / "frames.json",
+                             progress=False, threads=1)
+    except PipelineError as err:
+        return None, None, str(err)
+    transforms.colmap_to_transforms(root / out, root / f"{out}_und", root / f"{out}_data",
+                                    default_settings()["transforms"])
+    return report, pose_accuracy(root / f"{out}_data", root / "frames.json", truth, 1.0), ""
+
+
+def shortfalls(report: dict | None, acc: dict | None) -> list[str]:
+    """What keeps a reconstruction from being usable (empty: it is good)."""
+    if report is None:
+        return ["the stage failed"]
+    found = []
+    if report["registered"] < GOOD["registered"] * report["total"]:
+        found.append(f"registered {report['registered']}/{report['total']}")
+    if acc["median_relative_rotation_deg"] > GOOD["relative_rotation_deg"]:
+        found.append(f"relative rotation error {acc['median_relative_rotation_deg']:.2f} deg")
+    if acc["median_centre_err_rel"] > GOOD["centre_err"]:
+        found.append(f"camera centres off by {acc['median_centre_err_rel']:.1%}")
+    if acc["focal_err_rel"] > GOOD["focal_err"]:
+        found.append(f"focal length off by {acc['focal_err_rel']:.1%}")
+    return found
+
+
+@pytest.mark.slow
+def test_failure_mode_defeats_the_fixed_settings(failure_mode):
+    """The synthetic capture really reproduces the failure: the stage as it was before it
+    adapted fails on it, or gives cameras that are wrong."""
+    name, root, truth = failure_mode
+    report, acc, error = reconstruct(root, truth, {**default_settings()["sfm"], **FIXED_SETTINGS}, "fixed")
+    found = shortfalls(report, acc)
+    print(f"\n{name}, fixed settings: {found} {error[:300]}")
+    assert found
+
+
+@pytest.mark.slow
+def test_failure_mode_registers_with_the_adaptive_stage(failure_mode):
+    name, root, truth = failure_mode
+    report, acc, error = reconstruct(root, truth, default_settings()["sfm"], "adaptive")
+    assert report is not None, error
+    print(f"\n{name}: " + "; ".join(a["summary"] for a in report["attempts"]), json.dumps(acc))
+    assert shortfalls(report, acc) == []
+    # What `auto` became, and every attempt with its settings, time and outcome, are in sfm.json.
+    assert report["auto"]["first_octave"]["value"] == -1 and report["auto"]["matcher"]["value"] == "exhaustive"
+    on_disk = json.loads((root / "adaptive" / "sfm.json").read_text())
+    attempts = on_disk["attempts"]
+    assert [a["attempt"] for a in attempts] == list(range(1, len(attempts) + 1))
+    assert [a["kept"] for a in attempts].count(True) == 1 and attempts[on_disk["attempt_kept"] - 1]["kept"]
+    assert all(set(a) >= {"change", "settings", "seconds", "registered", "models", "camera", "summary"}
+               for a in attempts)
+    assert on_disk["threads"] == 1 and on_disk["repeatable"] is True
+
+
 # ----------------------------------------------------------------------------- failures and partial results
 
 @pytest.mark.slow
@@ -167,6 +330,9 @@ def test_blank_video_fails_with_the_featureless_diagnosis(tmp_path):
                     tmp_path / "frames.json", progress=False)
     message = str(err.value)
     assert message.startswith("[sfm] COLMAP registered 0 of the 24 frames in ")
+    # The ladder ran before the diagnosis, which says what was tried and does not suggest it again.
+    assert "Tried 4 attempts (sfm.attempts is 6): 1. as configured: 0/24" in message
+    assert "4. global mapper (GLOMAP): 0/24" in message and "first_octave" not in message.split("Tried")[0]
     assert str(tmp_path / "images") in message
     assert "too few features: the frames are nearly blank" in message and "textured subject" in message
     assert not (tmp_path / "colmap").exists() and not (tmp_path / "und").exists()
@@ -181,10 +347,11 @@ def two_scene_run(tmp_path_factory):
     write_orbit_photos(root / "photos", 20, 320, 180, prefix="A_", arc_deg=120.0, seed=0)
     write_orbit_photos(root / "photos", 12, 320, 180, prefix="B_", arc_deg=80.0, seed=7)
     settings = default_settings()
-    video.extract_frames(root / "photos", root / "images", root / "frames.json",
-                         {**settings["frames"], "min_frames": 5}, progress=False)
-    report = sfm.run_sfm(root / "images", root / "colmap", root / "und", settings["sfm"], root / "frames.json",
-                         progress=False, threads=1)  # repeatable: which small model comes back varies with threads
+    video.extract_frames(root / "photos", root / "images", root / "frames.json", settings["frames"], progress=False)
+    # One attempt: no ladder step joins unrelated scenes. One thread: repeatable (which small
+    # model comes back varies with threads).
+    report = sfm.run_sfm(root / "images", root / "colmap", root / "und", {**settings["sfm"], "attempts": 1},
+                         root / "frames.json", progress=False, threads=1)
     return root, report
 
 
@@ -201,8 +368,10 @@ def test_several_models_keep_the_largest(two_scene_run):
 def test_global_mapper_also_keeps_the_largest_model(two_scene_run, tmp_path):
     root, _ = two_scene_run
     report = sfm.run_sfm(root / "images", tmp_path / "colmap", tmp_path / "und",
-                         {**default_settings()["sfm"], "mapper": "global"}, root / "frames.json", progress=False)
+                         {**default_settings()["sfm"], "mapper": "global", "attempts": 1, "threads": 2},
+                         root / "frames.json", progress=False)
     assert "mapping (global)" in report["timings_s"]
+    assert report["threads"] == 2 and report["repeatable"] is False     # sfm.threads, as no threads were passed
     assert report["registered"] == 20 and report["models"][0] == 20 and len(report["models"]) >= 2
     assert report["dropped"] == [f"B_{i:03d}.png" for i in range(12)]
     assert report["mean_reprojection_error_px"] < 1.0
@@ -223,13 +392,28 @@ def test_partial_registration_continues_and_lists_the_dropped_frames(two_scene_r
     names = sorted(Path(f["file_path"]).name for s in ("train", "test") for f in out[s]["frames"])
     assert names == [f"A_{i:03d}.png" for i in range(20)] and out["train"]["source"]["dropped"] == dropped
     # Stricter than the registered fraction: the same input fails, naming the numbers.
-    strict = {**default_settings()["sfm"], "min_registered_ratio": 0.9}
+    strict = {**default_settings()["sfm"], "min_registered_ratio": 0.9, "attempts": 1}
     # (Which smaller models the rerun finds varies with COLMAP's thread timing: the 12 B photos
     # come back as a second model in some runs and not in others, so only the largest is named.)
     with pytest.raises(PipelineError, match=r"\[sfm\] COLMAP registered 20 of the 32 frames .*models \[20"):
         sfm.run_sfm(root / "images", tmp_path / "colmap", tmp_path / "und", strict, root / "frames.json",
                     progress=False)
     assert not (tmp_path / "colmap").exists()
+
+
+@pytest.mark.slow
+def test_the_fewest_photos_accepted_are_enough_for_every_later_stage(tmp_path):
+    """frames.min_frames: auto accepts 8 photos; they register and split into the test view and
+    the 7 training views the minimum promises."""
+    write_orbit_photos(tmp_path / "photos", 8, 320, 180, arc_deg=90.0)
+    settings = default_settings()
+    video.extract_frames(tmp_path / "photos", tmp_path / "images", tmp_path / "frames.json", settings["frames"],
+                         progress=False)
+    report = sfm.run_sfm(tmp_path / "images", tmp_path / "colmap", tmp_path / "und", settings["sfm"],
+                         tmp_path / "frames.json", progress=False, threads=1)
+    assert report["registered"] == 8
+    transforms.colmap_to_transforms(tmp_path / "colmap", tmp_path / "und", tmp_path, settings["transforms"])
+    assert len(load_split(tmp_path, "test")) == 1 and len(load_split(tmp_path, "train")) == 7
 
 
 def test_missing_frames_folder_is_a_clear_error(tmp_path, subprocess_env):
@@ -271,7 +455,7 @@ def test_capture_rules_run_a_video_scene_end_to_end_and_leave_lego_to_its_rule(t
     write_orbit_video(tmp_path / "data" / "clip" / "VIDEO.MOV", 30, 400, 224, arc_deg=120.0)
     (tmp_path / "data" / "shots" / "photos").mkdir(parents=True)
     overrides = tmp_path / "overrides.yaml"
-    overrides.write_text("frames: {min_frames: 10}\nscenes: {clip: {transforms: {test_every: 4}}}\n")
+    overrides.write_text("frames: {min_frames: 10}\nsfm: {threads: 1}\nscenes: {clip: {transforms: {test_every: 4}}}\n")
 
     dry = run_snakemake(tmp_path, subprocess_env, "-n", "data/lego/transforms_train.json",
                         "data/shots/transforms_train.json")
@@ -292,6 +476,9 @@ def test_capture_rules_run_a_video_scene_end_to_end_and_leave_lego_to_its_rule(t
         assert (tmp_path / "results" / "logs" / "clip" / f"{rule}.log").stat().st_size > 0
         assert (tmp_path / "results" / "benchmarks" / "clip" / f"{rule}.tsv").exists()
     assert "[sfm] registered" in (tmp_path / "results" / "logs" / "clip" / "sfm.log").read_text()
+    # sfm.threads: 1 became the job's threads, COLMAP's, and a repeatable run.
+    report = json.loads((scene / "colmap" / "sfm.json").read_text())
+    assert report["threads"] == 1 and report["repeatable"] is True
     # Changing only the transforms settings reruns only to_transforms.
     overrides.write_text(overrides.read_text() + "transforms: {radius: 3.0}\n")
     again = run_snakemake(tmp_path, subprocess_env, "-n", "--configfile=" + str(overrides),

@@ -45,7 +45,7 @@ def sphere_images(origins, dirs, near=1.0, far=5.0):
     r = pts.norm(dim=-1)
     sigma = torch.where(r < 0.6, 40.0, 0.0)
     rgb = 0.5 + 0.5 * pts / r.clamp(min=1e-6)[..., None]
-    return render_samples(sigma, rgb, t, dirs, background=1.0)["rgb"]
+    return render_samples(sigma, rgb, t, dirs, far, background=1.0)["rgb"]
 
 
 def render(model, origins, dirs, near=1.0, far=5.0, chunk=2048):
@@ -137,8 +137,8 @@ def test_the_occupancy_mask_keeps_every_sample_of_a_known_object():
     t0, t1 = torch.clamp(t_in, min=1.0), torch.clamp(t_out, max=5.0)
     step_t = model.step_size() / dirs.norm(dim=-1)
     offset = torch.full((n,), 0.5)
-    ray, k, _ = model.march(origins, dirs, t0, t1, step_t, offset)
-    kept = set(zip(ray.tolist(), k.tolist()))
+    samples = model.march(origins, dirs, torch.full((n,), 1.0), torch.full((n,), 5.0), offset)
+    kept = set(zip(samples.ray.tolist(), samples.k.tolist()))
     steps = int(torch.ceil(((t1 - t0) / step_t).max()))
     ks = torch.arange(steps)
     t = t0[:, None] + (ks + 0.5) * step_t[:, None]
@@ -154,7 +154,7 @@ def test_the_occupancy_mask_keeps_every_sample_of_a_known_object():
     assert not missing
     # ... and the rays render as they do with the same box but no mask and no early stop.
     exact = TensoRF(**{**model.spec(), "mask_resolution": None, "early_stop": 1e-9})
-    exact.load_state_dict({k: v for k, v in model.state_dict().items() if k != "occupancy"}, strict=False)
+    exact.load_state_dict({k: v for k, v in model.state_dict().items() if k != "estimator.occupancy"}, strict=False)
     assert not exact.has_mask
     error = (render(exact, origins, dirs) - render(model, origins, dirs)).abs().max().item()
     assert error < 2e-3, error
@@ -184,13 +184,18 @@ def test_checkpoints_round_trip_after_growth_and_mask():
 
     loaded = roundtrip(model)
     assert loaded.spec() == spec
-    assert torch.equal(loaded.occupancy, model.occupancy)
+    assert torch.equal(loaded.estimator.occupancy, model.estimator.occupancy)
     assert torch.equal(render(loaded, origins, dirs), render(model, origins, dirs))
     # Eval mode reads density from one precomputed trilinear volume: the same field.
     assert torch.allclose(render(loaded.eval(), origins, dirs), render(model, origins, dirs), atol=1e-5)
     # A resumed optimizer state fits the rebuilt model's parameter groups.
     resumed = torch.optim.Adam(loaded.param_groups(1.0))
     resumed.load_state_dict(optimizer.state_dict())
+    # Checkpoints from before the estimator module kept the mask under "occupancy": they load.
+    old = {("occupancy" if k == "estimator.occupancy" else k): v for k, v in model.state_dict().items()}
+    older = TensoRF(**spec)
+    older.load_state_dict(old)
+    assert torch.equal(older.estimator.occupancy, model.estimator.occupancy)
 
 
 def test_registered_and_built_from_settings(tiny_settings):
@@ -239,3 +244,90 @@ def test_an_interrupted_run_resumes_a_grown_model(synthetic_dataset, tmp_path, t
     summary = train(synthetic_dataset, tmp_path / "run", settings, progress=False)
     assert "resuming from" in capsys.readouterr().out
     assert summary["iterations"] == 30
+
+
+def ceiling_model(**kw) -> TensoRF:
+    """An unbounded field (inner box BOX) that is near-empty (σ ≈ 5e-5) except for a "ceiling":
+    the slab 1.6 ≤ z' ≤ 1.8 of contracted space (σ = softplus(10) ≈ 10), which straight above
+    the centre is world height 1/(2 − 1.6) = 2.5 to 5, beyond the inner box. One rank-1 pair:
+    a constant (x, y) plane times an indicator line along z."""
+    res = 41
+    model = TensoRF(aabb=BOX, resolution=[res] * 3, density_scale=1.0, unbounded=True, **{**SMALL, **kw})
+    axis = torch.linspace(-1.0, 1.0, res)  # grid coordinates: contracted / 2
+    with torch.no_grad():
+        for p in model.density.parameters():
+            p.zero_()
+        model.density.planes[0][0, 0] = 20.0
+        model.density.lines[0][0, 0, :, 0] = ((axis >= 0.8 - 1e-6) & (axis <= 0.9 + 1e-6)).float()
+        model.beyond.fill_(2.2)  # what lies beyond: light grey (0.9), unlike the field's own mid-grey
+    return model
+
+
+def up_and_down_rays(n: int = 400):
+    """Rays from points near the centre, half within 20° of straight up, half of straight down."""
+    g = torch.Generator().manual_seed(0)
+    origins = (torch.rand(n, 3, generator=g) * 2 - 1) * 0.3
+    tilt = (torch.rand(n, 2, generator=g) * 2 - 1) * 0.25
+    z = torch.where(torch.arange(n) < n // 2, 1.0, -1.0)
+    dirs = torch.cat([tilt, z[:, None]], dim=1)
+    return origins, dirs / dirs.norm(dim=-1, keepdim=True), z > 0
+
+
+def render_rays(model, origins, dirs):
+    with torch.no_grad():
+        n = torch.full((origins.shape[0],), 0.05)
+        return model(origins, dirs, n, n + 4.0, num_samples=0, perturb=False, background=1.0)
+
+
+def test_an_unbounded_field_renders_what_lies_beyond_its_inner_box():
+    model = ceiling_model()
+    assert model.keep_rays is None  # no ray is dropped for missing a box
+    origins, dirs, up = up_and_down_rays()
+    for masked in (False, True):
+        out = render_rays(model, origins, dirs)
+        # Up: opaque at the ceiling, far beyond the box and beyond the ray's given far (4.05).
+        hit = origins[up] + out["depth"][up, None] / out["acc"][up, None] * dirs[up]
+        assert (out["acc"][up] > 0.99).all()
+        assert (hit[:, 2] > 2.4).all() and (hit[:, 2] < 5.0).all(), hit[:, 2]
+        # Down: nothing there but the faint start density (σ ≈ 4.5e-5 over the ~1,000 units to
+        # the far end: 4.5 % opacity); the rays end on the colour beyond.
+        assert (out["acc"][~up] < 0.06).all()
+        assert torch.allclose(out["rgb"][~up], torch.full_like(out["rgb"][~up], 0.9), atol=0.03)
+        if not masked:
+            exact = out
+            assert not model.update_mask()  # the box never changes ...
+            assert model.has_mask and model.spec()["mask_aabb"] == [[-2.0] * 3, [2.0] * 3]  # ... the mask is contracted
+    # The mask hides nothing that shows: same colours, same depths.
+    assert (out["rgb"] - exact["rgb"]).abs().max() < 2e-3
+    assert (out["depth"][up] - exact["depth"][up]).abs().max() < 0.05
+    # It holds the ceiling, world height 2.5 to 5 above the centre, and not the empty box.
+    assert model.occupied(torch.tensor([[0.0, 0.0, 3.0], [1.0, -1.0, 4.0]])).all()
+    assert not model.occupied(torch.rand(500, 3) * 1.6 - 0.8).any()
+    # The mask skips the empty inner box: rays going up keep samples near the ceiling only;
+    # rays going down only far out, where one step spans so much space that even the faint
+    # start density is visible.
+    s = model.march(origins, dirs, torch.full((400,), 0.05), torch.full((400,), 4.05), torch.full((400,), 0.5))
+    x = origins[s.ray] + s.t[:, None] * dirs[s.ray]
+    assert s.ray.numel() > 0 and (x[up[s.ray], 2] > 1.5).all()
+    assert (x.abs().amax(-1) > 1.0).all()
+
+
+def test_a_capture_split_chooses_the_unbounded_field(tiny_settings):
+    from pipeline.dataset import Split
+
+    poses = torch.from_numpy(orbit_poses(5, 3.0, 30.0)).float()
+    scene = Split(images=torch.zeros(5, 4, 4, 3), c2w=poses, K=torch.eye(3).expand(5, 3, 3), names=["a"] * 5,
+                  near=0.5, far=8.0, aabb=torch.tensor(BOX), unbounded=True)
+    settings = tiny_settings("model=tensorf")
+    model = TensoRF.from_settings(settings, scene.aabb, scene=scene)
+    spec = model.spec()
+    assert spec["unbounded"] and spec["num_images"] == 5 and spec["appearance_dim"] == 8 and model.per_image
+    lo, hi = torch.tensor(spec["aabb"])
+    centres = poses[:, :3, 3]
+    assert (centres > lo).all() and (centres < hi).all()  # the cameras are in the inner box
+    scene.unbounded = False
+    bounded = TensoRF.from_settings(settings, scene.aabb, scene=scene).spec()
+    assert not bounded["unbounded"] and bounded["aabb"] == BOX and bounded["appearance_dim"] == 0
+    forced = TensoRF.from_settings(tiny_settings("model=tensorf", "tensorf.unbounded=true",
+                                                 "tensorf.appearance_dim=0"), scene.aabb, scene=scene).spec()
+    assert forced["unbounded"] and forced["appearance_dim"] == 0

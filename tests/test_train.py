@@ -60,6 +60,7 @@ def test_a_killed_run_resumes_from_its_last_checkpoint(synthetic_dataset, tmp_pa
     rerun = subprocess.run(cmd, env=subprocess_env, capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stdout + rerun.stderr
     assert f"resuming from {ckpt} at iteration {killed_at}" in rerun.stdout
+    assert "2000 iterations" in rerun.stdout and f"(resumed from iteration {killed_at})" in rerun.stdout
     iters = [int(r["iteration"]) for r in read_log(out / "train_log.csv")]
     assert iters == list(range(50, 2001, 50))  # one continuous log, no restart, no duplicates
     assert load_state(out / "model.pt")["step"] == 2000
@@ -114,3 +115,27 @@ def test_a_finished_run_leaves_no_resumable_state(synthetic_dataset, tmp_path, t
     train(synthetic_dataset, tmp_path / "run", settings, progress=False)
     assert not (tmp_path / "run" / "checkpoints" / "last.pt").exists()
     assert (tmp_path / "run" / "model.pt").exists()
+
+
+def test_resuming_under_another_thread_count_says_so(synthetic_dataset, tmp_path, tiny_settings, capsys):
+    # The thread count changes the last bits of CPU sums, so the resumed part would not repeat an
+    # uninterrupted run exactly: the rerun says so (and still resumes).
+    def crash(step, seconds, model):
+        if step == 20:
+            raise KeyboardInterrupt
+
+    settings = tiny_settings("train.iterations=30", "train.checkpoint_every=10", "train.log_every=10")
+    with pytest.raises(KeyboardInterrupt):
+        train(synthetic_dataset, tmp_path / "run", settings, progress=False, on_log=crash)
+    threads = torch.get_num_threads()
+    other = 1 if threads != 1 else 2
+    capsys.readouterr()
+    torch.set_num_threads(other)
+    try:
+        summary = train(synthetic_dataset, tmp_path / "run", settings, progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    out = capsys.readouterr().out
+    assert summary["resumed_from"] == 10
+    assert f"resuming under another runtime (threads {threads} -> {other})" in out
+    assert load_state(tmp_path / "run" / "model.pt")["runtime"]["threads"] == other

@@ -166,6 +166,23 @@ def test_mixed_photo_sizes_and_duplicate_names_are_refused(tmp_path):
     assert not (tmp_path / "images").exists() and not (tmp_path / "frames.json").exists()
 
 
+def test_the_default_minimum_is_what_the_later_stages_need(tmp_path):
+    # 11 good photos (a facade, say) are plenty for COLMAP; the minimum follows to_transforms
+    # (every 8th frame a test view) and training (7 views or more): 8, and the message says why.
+    assert default_settings()["frames"]["min_frames"] == "auto"
+    assert video.minimum_frames("auto")[0] == 8 and video.minimum_frames(20) == (20, "frames.min_frames is 20")
+    write_orbit_photos(tmp_path / "eleven", 11, 96, 64)
+    report = video.extract_frames(tmp_path / "eleven", tmp_path / "images", tmp_path / "frames.json",
+                                  frames_settings(), progress=False)
+    assert report["summary"]["kept"] == 11
+    write_orbit_photos(tmp_path / "seven", 7, 96, 64)
+    with pytest.raises(PipelineError, match=r"\[extract_frames\] .*seven has 7 readable photos; at least 8 are "
+                                            r"needed \(the later stages need 8: every 8th frame becomes a test view "
+                                            r"\(transforms.test_every\) and training needs 7 views or more"):
+        video.extract_frames(tmp_path / "seven", tmp_path / "images7", tmp_path / "frames7.json",
+                             frames_settings(), progress=False)
+
+
 def test_find_capture_any_case_and_ambiguity(tmp_path):
     scene = tmp_path / "scene"
     assert video.find_capture(scene) == scene / "video.mp4"            # missing: Snakemake names it
@@ -193,7 +210,8 @@ def test_bad_input_fails_clearly_and_writes_nothing(case, tmp_path, orbit_views)
         expect = r"\[extract_frames\] cannot open .*video.mp4 as a video"
     elif case == "too_few":
         synthetic.write_video(orbit_views[:8], src, 160, 90)
-        expect = r"\[extract_frames\] .*video.mp4 has 8 frames, giving 8 usable frames; at least frames.min_frames = 20"
+        expect = (r"\[extract_frames\] .*video.mp4 has 8 frames, giving 8 usable frames; at least 20 are needed "
+                  r"\(frames.min_frames is 20\)")
     else:
         expect = r"\[extract_frames\] video .*video.mp4 does not exist: put your clip at data/<scene>/video.mp4"
     with pytest.raises(PipelineError, match=expect):
@@ -216,7 +234,7 @@ def test_truncated_video_uses_what_it_can_then_fails_below_the_minimum(tmp_path,
     shutil.rmtree(tmp_path / "images")
     (tmp_path / "frames.json").unlink()
     with pytest.raises(PipelineError, match=r"\[extract_frames\] .*video.mp4 is truncated: only \d+ of its 30 "
-                                            r"frames could be decoded.*frames.min_frames = 28"):
+                                            r"frames could be decoded.*at least 28 are needed \(frames.min_frames is 28\)"):
         video.extract_frames(cut, tmp_path / "images", tmp_path / "frames.json",
                              frames_settings(target=30, min_frames=28), progress=False)
     assert _no_outputs(tmp_path)

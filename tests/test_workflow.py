@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import re
@@ -32,6 +33,15 @@ def snakemake(workdir: Path, env: dict, *args: str, check: bool = True) -> subpr
 def jobs_planned(proc: subprocess.CompletedProcess) -> set[str]:
     """Rule names of the jobs a dry run lists (each job is printed as `rule NAME:`)."""
     return set(re.findall(r"^(?:local)?rule (\w+):", proc.stdout + proc.stderr, flags=re.M))
+
+
+def job_field(proc: subprocess.CompletedProcess, rule: str, field: str) -> str:
+    """A field of the one job of `rule` a dry run lists: `input`, or `shell` with -p."""
+    out = proc.stdout + proc.stderr
+    block = re.search(rf"^(?:local)?rule {rule}:\n(.*?)(?=^(?:local)?rule |\Z)", out, flags=re.M | re.S)
+    assert block, f"no job of rule {rule} in:\n{out[-3000:]}"
+    pattern = r"^Shell command: (.*)$" if field == "shell" else rf"^\s+{field}: (.*)$"
+    return re.search(pattern, block[1], flags=re.M)[1]
 
 
 @pytest.fixture(scope="module")
@@ -100,3 +110,107 @@ def test_unknown_config_key_fails_before_any_job(lego_run):
     proc = snakemake(work, env, "results/lego", "-n", "--configfile", str(twice), check=False)
     out = proc.stdout + proc.stderr
     assert proc.returncode != 0 and "'train' appears twice" in out and "line 1" in out and "twice.yaml" in out
+
+
+def test_operational_settings_retrain_and_re_evaluate_nothing_but_reach_the_stages(lego_run):
+    """device, log and checkpoint intervals, a time cap and the render chunk decide how a stage
+    runs, not its result: changing them reruns nothing (workflow/rules/common.smk, OPERATIONAL)."""
+    work, src, env = lego_run
+    changed = ["--config", f"lego_source={src}", "device=cpu", "evaluate={'chunk': 100}",
+               "train={'log_every': 5, 'checkpoint_every': 7, 'time_budget_s': 100}"]
+    plan = snakemake(work, env, "results/lego", "-n", *changed)
+    assert jobs_planned(plan) == set(), plan.stdout[-3000:]
+    forced = snakemake(work, env, "results/lego", "-n", "-p", "--forcerun", "train", *changed)
+    train_cmd, evaluate_cmd = job_field(forced, "train", "shell"), job_field(forced, "evaluate", "shell")
+    for flag in ("--set device=cpu", "--set train.log_every=5", "--set train.checkpoint_every=7",
+                 "--set train.time_budget_s=100"):
+        assert flag in train_cmd, train_cmd
+    assert "--set device=cpu" in evaluate_cmd and "--set evaluate.chunk=100" in evaluate_cmd
+    assert "log_every" not in train_cmd.split("--config-json")[1].split("--set")[0]  # not in params.settings
+
+
+def lego_test_settings(**override) -> dict:
+    """The workflow test's settings (.test/config.yaml over the defaults) for scene lego."""
+    config = deep_merge(load_defaults(), yaml.safe_load((REPO / ".test" / "config.yaml").read_text()))
+    return scene_config(deep_merge(config, override), "lego")
+
+
+def test_the_render_chunk_changes_no_result(lego_run, tmp_path):
+    """Why evaluate.chunk is operational: every ray is rendered on its own, whatever the chunk
+    it travels in, so the metrics agree to float rounding."""
+    work, _, _ = lego_run
+    settings = lego_test_settings(evaluate={"video_frames": 0})
+    model = work / "results" / "train" / "lego" / "model.pt"
+    psnr = [evaluate(model, work / "data" / "lego", tmp_path / f"c{chunk}", deep_merge(settings, {"evaluate": {"chunk": chunk}}),
+                     progress=False)["psnr"] for chunk in (4096, 37)]
+    assert abs(psnr[0] - psnr[1]) < 1e-4, psnr
+
+
+def test_the_log_and_checkpoint_intervals_leave_the_weights_bit_identical(lego_run, tmp_path):
+    """Why train.log_every and train.checkpoint_every are operational."""
+    import torch
+    work, _, _ = lego_run
+    short = lego_test_settings(train={"iterations": 6})
+    weights = []
+    for every in (1, 4):
+        run = deep_merge(short, {"train": {"log_every": every, "checkpoint_every": every + 1}})
+        train(work / "data" / "lego", tmp_path / f"t{every}", run, progress=False)
+        weights.append(torch.load(tmp_path / f"t{every}" / "model.pt", weights_only=True)["model"])
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+
+
+def test_the_report_shows_the_stage_figures_of_the_runs_that_made_it(lego_run, tmp_path):
+    from tests.test_report import Page
+    work, src, env = lego_run
+    bench = work / "results" / "benchmarks" / "lego"
+    cells = Page((work / "results" / "lego" / "report.html").read_text()).cells
+    for stage in ("prepare_lego", "train"):
+        with open(bench / f"{stage}.tsv", newline="") as f:
+            seconds = float(next(csv.DictReader(f, delimiter="\t"))["s"])
+        assert cells[cells.index(stage) + 1] == f"{seconds:.3f}", stage
+    assert float(cells[cells.index("evaluate") + 1]) > 0                # measured inside the stage
+    plan = snakemake(work, env, "results/lego", "-n", "--forcerun", "evaluate", "--config", f"lego_source={src}")
+    inputs = job_field(plan, "evaluate", "input").split(", ")
+    assert {str(Path("results/benchmarks/lego") / f"{s}.tsv") for s in ("prepare_lego", "train")} <= set(inputs)
+    # A benchmark file deleted on its own leaves the report; it does not rerun its stage.
+    (bench / "train.tsv").rename(tmp_path / "train.tsv")
+    try:
+        plan = snakemake(work, env, "results/lego", "-n", "--forcerun", "evaluate", "--config", f"lego_source={src}")
+        assert jobs_planned(plan) == {"evaluate"}
+    finally:
+        (tmp_path / "train.tsv").rename(bench / "train.tsv")
+
+
+def test_a_scene_override_of_the_lego_source_keys_reaches_prepare_lego(lego_run):
+    work, src, env = lego_run
+    plan = snakemake(work, env, "results/lego", "-n", "--config", f"lego_source={src}",
+                     "scenes={'lego': {'resolution': 40}}")
+    assert "prepare_lego" in jobs_planned(plan) and "Params have changed" in plan.stdout + plan.stderr
+    proc = snakemake(work, env, "results/lego", "-n", "--config", f"lego_source={src}",
+                     "scenes={'mug': {'lego_source': '/x'}}", check=False)
+    assert proc.returncode != 0 and "'lego_source' should not be valid" in proc.stdout + proc.stderr
+
+
+def test_prepare_lego_reruns_when_its_source_changes_and_training_only_when_the_data_did(lego_run):
+    """A file touched or changed inside the source folder (here in train/, which leaves the
+    folder's own mtime alone) reruns prepare_lego; training follows only when a prepared file
+    changed (train reads data/lego/checksums.sha256, compared by checksum)."""
+    work, src, env = lego_run
+    cfg = ["--config", f"lego_source={src}"]
+    image = src / "train" / "r_0.png"
+    original = image.read_bytes()
+    try:
+        os.utime(image, ns=(image.stat().st_atime_ns, image.stat().st_mtime_ns + 10**9))  # touched
+        assert "prepare_lego" in jobs_planned(snakemake(work, env, "results/lego", "-n", *cfg))
+        snakemake(work, env, "data/lego/transforms_train.json", *cfg)
+        assert jobs_planned(snakemake(work, env, "results/lego", "-n", *cfg)) == set()  # same data
+        import imageio.v3 as iio
+        pixels = iio.imread(image)
+        pixels[0, 0] = 255 - pixels[0, 0]                                            # changed
+        iio.imwrite(image, pixels)
+        snakemake(work, env, "data/lego/transforms_train.json", *cfg)
+        assert jobs_planned(snakemake(work, env, "results/lego", "-n", *cfg)) == {"train", "evaluate"}
+    finally:
+        image.write_bytes(original)
+        snakemake(work, env, "data/lego/transforms_train.json", *cfg)   # back to the data the model saw
+    assert jobs_planned(snakemake(work, env, "results/lego", "-n", *cfg)) == set()

@@ -78,7 +78,8 @@ def test_every_rule_has_log_benchmark_threads_resources_and_the_conda_env(tmp_pa
     env = (REPO / "workflow" / "envs" / "pipeline.yaml").resolve()
     for name, rule in rules.items():
         assert rule.log and rule.benchmark, f"rule {name} lacks log: or benchmark:"
-        assert re.search(r"^    threads: \d+$", blocks[name], flags=re.M), f"rule {name} declares no threads"
+        # a number, or a function of the scene's settings (sfm: sfm.threads)
+        assert re.search(r"^    threads: (\d+|lambda w: .+)$", blocks[name], flags=re.M), f"rule {name} declares no threads"
         for key in ("mem_mb", "runtime"):
             assert rule.resources.get(key) is not None, f"rule {name} declares no {key}"
         assert (Path(rule.snakefile).parent / rule.conda_env).resolve() == env, name
@@ -113,7 +114,8 @@ def test_slurm_profile_dry_run_requests_threads_memory_time_and_gpus(tmp_path, s
     for job in jobs:
         rule, res = rules[job["rule"]], job["resources"]
         assert int(res["mem_mb"]) == rule.resources["mem_mb"] and int(res["runtime"]) == rule.resources["runtime"]
-        assert job["threads"] == rule.resources["_cores"]
+        cores = rule.resources["_cores"]
+        assert job["threads"] == cores if isinstance(cores, int) else 1 <= job["threads"] <= 64, job
         assert res.get("gpu") == ("1" if job["rule"] in GPU_RULES else None), job
     train = next(j for j in jobs if j["rule"] == "train")
     assert train["threads"] == 2 and train["resources"]["mem_mb"] == "4000"

@@ -19,20 +19,24 @@ background: white        # white: composite RGBA onto white and render onto whit
 near: 2.0                # ray range when the dataset JSON carries no near/far (Blender scenes: 2, 6)
 far: 6.0
 
-# Training defaults suit the fast model: a 10-minute budget ends training. For model: nerf on
-# a CPU use e.g. downscale: 4, train: {batch_rays: 1024, iterations: 2000, time_budget_s: null}.
+# Training ends after a fixed number of steps, so the same commit, data, seed and thread count
+# give the same model on any machine, however busy. Each model has its own step count
+# (tensorf.iterations, nerf.iterations); train.iterations overrides it for whichever model runs.
+# For model: nerf on a CPU use e.g. downscale: 4, train: {batch_rays: 1024}.
 train:
-  iterations: 100000     # an upper bound; the time budget below ends training first on a CPU
+  iterations: null       # null: the model's own step count (tensorf.iterations or nerf.iterations)
   batch_rays: 4096       # rays per step, drawn at random across all training images
   lr: 5.0e-4             # Adam learning rate at step 0 ...
   lr_final: 5.0e-5       # ... decayed exponentially to this at the last step
   samples: 64            # stratified samples per ray
   checkpoint_every: 250  # steps between resumable checkpoints
   log_every: 25          # steps between rows of train_log.csv
-  time_budget_s: 600     # stop after this many seconds of training (null: no limit); the lr schedule follows it
+  time_budget_s: null    # opt-in cap: also stop after this many seconds. NOT reproducible: how far a run gets
+                         # (and its lr schedule, which then follows the clock) depends on the machine's speed and load
 
 # The classic NeRF of the seed (model: nerf).
 nerf:
+  iterations: 20000      # training steps (train.iterations overrides); ~9 h at 1,024 rays x 64 samples on 2 CPU cores
   depth: 8
   width: 256
   skip: 4                # re-concatenate the encoded input after this many layers
@@ -49,6 +53,7 @@ nerf:
 # (pipeline/models/tensorf.py). Samples per ray follow from step_ratio and the grid, not from
 # train.samples / evaluate.samples. Steps below count iterations from 1.
 tensorf:
+  iterations: 4000       # training steps (train.iterations overrides); about 10 minutes on Lego on 2 CPU cores
   init_voxels: 32768     # grid points at the start (32^3), spread over the scene box by its aspect
   final_voxels: 8000000  # ... grown log-evenly to this (200^3) at the upsample_steps
   upsample_steps: [100, 200, 350, 500, 700]  # iterations after which the grids are resampled finer
@@ -72,6 +77,10 @@ tensorf:
   l1_weight: 8.0e-5      # L1 sparsity weight on the density factors before the first mask ...
   l1_weight_masked: 4.0e-5  # ... and after it
   march_block: 32        # samples per ray marched at once in the gradient-free pass (fewer: less work past a ray's end, more steps)
+  unbounded: auto        # auto: from the dataset (captures: true; Lego, RGBA: false) | true: all of space by scene contraction (pipeline/contraction.py) | false: the scene box only, background colour beyond
+  appearance_dim: auto   # per-training-image appearance code size (exposure, white balance); auto: 8 when unbounded, else 0 | an integer (0: none)
+  distortion_weight: auto  # Mip-NeRF 360's distortion loss (against floaters and fog along rays); auto: 0.01 when unbounded, else 0 | a number
+  tv_weight: auto        # total variation of the grids' planes (smooth geometry and colour from few views); auto: 1.0 when unbounded, else 0 | a number
 
 evaluate:
   every: 1               # evaluate every k-th test view (1: all 200 Lego views)
@@ -90,20 +99,23 @@ frames:
   max_side: 960          # longer side of the written frames in px (area downscaling; never enlarged)
   blur_ratio: 0.35       # drop a window whose sharpest frame is below this x its neighbours' median sharpness (0: keep all)
   blur_neighbours: 2     # windows on each side that the blur test compares with
-  min_frames: 20         # fewer usable frames (or photos) than this is an error
+  min_frames: auto       # fewer usable frames (or photos) than this is an error; auto: 8, what the later stages need (every 8th frame a test view, 7 or more to train on)
 
 sfm:
   camera_model: OPENCV   # COLMAP model of the one camera all frames share: SIMPLE_PINHOLE | PINHOLE | SIMPLE_RADIAL | RADIAL | OPENCV | FULL_OPENCV
-  matcher: auto          # auto: sequential for video frames, exhaustive for photos | sequential | exhaustive
+  matcher: auto          # auto: exhaustive for photos and videos of <= 35 frames (bench/bench_matching.py), sequential + loop detection for longer videos | sequential | exhaustive
   sequential_overlap: 10 # sequential: each frame is matched with this many following frames ...
-  quadratic_overlap: false # ... and, if true, with those 2, 4, 8, ... frames ahead as well
+  quadratic_overlap: true # ... and, if true, with those 2, 4, 8, ... frames ahead as well (COLMAP's default: wide-baseline pairs to start a model from)
   loop_detection: true   # sequential: also match the earlier frames a path returns to (closes an orbit)
   vocab_tree_path: null  # COLMAP vocabulary tree for loop detection; null: build a small one from the capture (offline)
   mapper: incremental    # incremental (COLMAP) | global (GLOMAP, merged into COLMAP 4)
   max_num_features: 4096 # SIFT features kept per image
-  first_octave: 0        # SIFT first octave; -1 (COLMAP's default) doubles images first: more small features, ~3x slower on CPU
-  min_registered_ratio: 0.5  # fail below this fraction of frames registered; above it, go on without the others
-  seed: 0                # random seed of COLMAP (mapping is then repeatable)
+  first_octave: auto     # SIFT first octave; -1 (COLMAP's default) doubles images first: more small features, ~3x slower on CPU; auto: -1 when 8 probed frames give < 0.3 x max_num_features at 0
+  attempts: 6            # at most this many tries (1: the configured settings only); each adds one change: SIMPLE_RADIAL camera, relaxed initial pair, more pairs, upsampled/more SIFT, global mapper
+  good_ratio: 0.95       # stop trying once a model registers this fraction of the frames with a plausible camera; else the best attempt is kept
+  min_registered_ratio: 0.5  # fail below this fraction of frames registered (by the best attempt); above it, go on without the others
+  threads: -1            # COLMAP's CPU threads (-1: all the rule is given); 1: repeatable poses (sfm.json says "repeatable")
+  seed: 0                # random seed of COLMAP (with threads: 1, mapping is then repeatable)
   verbose: false         # show COLMAP's own log lines
 
 transforms:
@@ -136,7 +148,7 @@ image2d:
   size: 256              # the target is centre-cropped square and resized to size × size
   iterations: 10000
   batch: 2048            # random pixels per step (the score is always on the whole image)
-  log_every: 250
+  log_every: 500         # steps between whole-image scores in log.csv (each costs ~10-20 steps' time)
   defaults:              # every variant starts from these (the seed's baseline model) ...
     pe_freqs: 6          # L of the positional encoding (0: raw coordinates)
     include_input: true
@@ -155,14 +167,17 @@ image2d:
     garf: {pe_freqs: 0, activation: garf, hidden: 3, lr: 1.0e-3, lr_final: 1.0e-4}
 
 # NeRF ablation: `snakemake results/ablation/<scene>` trains each variant (settings merged
-# over the scene's) for the same wall-clock budget at a reduced resolution, then tabulates.
+# over the scene's) for the same number of steps at a reduced resolution, then tabulates
+# PSNR, SSIM, steps, training seconds and render time: the same steps on any machine, the
+# seconds show what each variant costs.
 ablation:
-  time_budget_s: 240     # training seconds per variant
+  iterations: 1000       # training steps of every variant (a variant may set its own train.iterations)
+  time_budget_s: null    # opt-in cap in training seconds per variant. NOT reproducible: where a run stops depends on the machine and its load
   downscale: 8           # Lego 400 -> 50×50
   evaluate_every: 8      # every 8th test view
   # The classic variants draw 256 rays × 32 samples per step: at ~30 µs per sample (forward +
-  # backward, 2 cores) that is ~4 steps a second, ~1,000 steps in the budget; the seed's 1024
-  # × 64 would leave ~130 steps, too few for any variant to get past the white background.
+  # backward, 2 cores) that is ~4 steps a second, ~4 minutes for the 1,000 steps (hierarchical
+  # sampling ~2.4× that); the seed's 1024 × 64 would be ~8× the time per step.
   variants:
     baseline: {model: nerf, train: {batch_rays: 256, samples: 32}, evaluate: {samples: 32}}
     view_dependence: {model: nerf, train: {batch_rays: 256, samples: 32}, evaluate: {samples: 32}, nerf: {view_dependence: true}}
@@ -172,10 +187,10 @@ ablation:
     fast: {model: tensorf}
 
 # Per-scene overrides. The demo capture (84 training views of 640×360) trains at quarter size
-# for 5 minutes with smaller batches and renders a shorter video, so `snakemake` on the
-# embedded default ends within 15 minutes on 2 cores.
+# for 3,000 steps (about 4 minutes on 2 cores) with smaller batches and renders a shorter video,
+# so `snakemake` on the embedded default ends within 15 minutes.
 scenes:
   demo:
     downscale: 4
-    train: {time_budget_s: 300, batch_rays: 2048}
+    train: {iterations: 3000, batch_rays: 2048}
     evaluate: {video_frames: 24}

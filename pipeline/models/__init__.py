@@ -17,9 +17,14 @@ MODELS: dict[str, type[RadianceModel]] = {Nerf.name: Nerf, TensoRF.name: TensoRF
 __all__ = ["MODELS", "Nerf", "NerfModel", "RadianceModel", "TensoRF", "build_model", "model_from_state"]
 
 
-def build_model(settings: dict, aabb: torch.Tensor) -> RadianceModel:
-    """A fresh model of kind ``settings["model"]`` for a scene inside ``aabb`` (2, 3)."""
-    return MODELS[settings["model"]].from_settings(settings, aabb)
+def build_model(settings: dict, aabb: torch.Tensor, scene=None) -> RadianceModel:
+    """A fresh model of kind ``settings["model"]`` for a scene inside ``aabb`` (2, 3). ``scene``,
+    the training :class:`pipeline.dataset.Split`, goes to models that read it (``uses_scene``:
+    the fast model's unbounded flag, inner box and per-image codes)."""
+    cls = MODELS[settings["model"]]
+    if scene is not None and getattr(cls, "uses_scene", False):
+        return cls.from_settings(settings, aabb, scene=scene)
+    return cls.from_settings(settings, aabb)
 
 
 def model_from_state(state: dict) -> RadianceModel:

@@ -15,12 +15,18 @@ import math
 import torch
 from torch import nn
 
+from pipeline.config import model_settings
 from pipeline.encoding import encoded_size, positional_encoding
 from pipeline.models.base import RadianceModel
 from pipeline.render import render_samples
 from pipeline.sampling import sample_pdf, stratified_samples
 
 ACTIVATIONS = ("relu", "siren", "garf")
+# Initial bias of the density output (before softplus). With a zero bias softplus gives ~0.7 per
+# world unit everywhere, and 4 units of ray make an untrained field ~95 % opaque: a flat grey
+# scene that must first learn to be empty. At −4 it starts ~8 % opaque, nearly the background
+# (as TensoRF's density_shift starts it); on a tiny Lego run it passes 16 dB in fewer steps.
+DENSITY_BIAS = -4.0
 
 
 class Sine(nn.Module):
@@ -34,18 +40,45 @@ class Sine(nn.Module):
         return torch.sin(self.w0 * x)
 
 
+# Below this exponent GARF's Gaussian is exactly 0, value and gradient (exp(−60) = 9e-27).
+# On a CPU, exp of an argument under about −87 (a result that is subnormal or underflows) is
+# ~100× slower per element, and subnormal products in the backward GEMMs slow those as much.
+GAUSSIAN_CUTOFF = -60.0
+
+
+class _GaussianFunction(torch.autograd.Function):
+    """y = exp(−x²/(2σ²)), 0 where the exponent is below GAUSSIAN_CUTOFF; dy/dx = −x/σ² · y.
+
+    One function instead of autograd's chain (div, square, mul, clamp, exp and a backward op for
+    each): forward and backward together ~3.5x cheaper on a (2048, 256) tensor, GARF's 2D-fit
+    step ~15-25 % (bench/bench_image2d.py)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, sigma: float) -> torch.Tensor:
+        exponent = torch.square(x).mul_(-0.5 / sigma ** 2)
+        # 1.0 / 0.0 in x's dtype: multiplying by it is ~3x cheaper than by a bool mask
+        keep = torch.gt(exponent, GAUSSIAN_CUTOFF, out=torch.empty_like(exponent))
+        y = exponent.clamp_(min=GAUSSIAN_CUTOFF).exp_().mul_(keep)  # in place: one buffer
+        ctx.save_for_backward(x, y)
+        ctx.scale = -1.0 / sigma ** 2
+        return y
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: torch.Tensor):
+        x, y = ctx.saved_tensors
+        return (grad * y).mul_(x).mul_(ctx.scale), None  # exactly 0 where y is
+
+
 class Gaussian(nn.Module):
-    """exp(−x² / (2σ²)), GARF's activation."""
+    """exp(−x² / (2σ²)), GARF's activation (see _GaussianFunction)."""
 
     def __init__(self, sigma: float):
         super().__init__()
         self.sigma = sigma
 
     def forward(self, x):
-        # The exponent is clamped at −60 (exp = 9e-27, a difference nothing downstream sees):
-        # on a CPU, exp of arguments that underflow float32 takes a slow path, which made GARF
-        # ~3× slower per step than SIREN; the clamp halves the activation's cost.
-        return torch.exp(torch.clamp(torch.square(x / self.sigma) * -0.5, min=-60.0))
+        return _GaussianFunction.apply(x, self.sigma)
 
 
 def make_activation(name: str, w0: float = 30.0, sigma: float = 0.1) -> nn.Module:
@@ -106,6 +139,8 @@ class NerfModel(nn.Module):
             self.head = nn.Linear(width, 4)
         if activation == "siren":
             siren_init_(list(self.layers), w0)
+        with torch.no_grad():
+            (self.sigma_head if dir_dim else self.head).bias[0] = DENSITY_BIAS
 
     def forward(self, x: torch.Tensor, d: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(P, in_dim) encoded points [+ (P, dir_dim) encoded directions] -> density (P,) ≥ 0
@@ -147,7 +182,7 @@ class Nerf(RadianceModel):
 
     @classmethod
     def from_settings(cls, settings: dict, aabb: torch.Tensor) -> "Nerf":
-        kwargs = dict(settings["nerf"])
+        kwargs = model_settings(settings)
         if kwargs.get("activation", "relu") != "relu":
             # Periodic/Gaussian activations see raw coordinates: bring the scene box to [−1, 1].
             kwargs["input_scale"] = 1.0 / float(aabb.abs().max())
@@ -175,22 +210,22 @@ class Nerf(RadianceModel):
         sigma, rgb = field(x, d)
         return sigma.reshape(points.shape[:-1]), rgb.reshape(*points.shape[:-1], 3)
 
-    def _render(self, field, origins, dirs, t, background):
+    def _render(self, field, origins, dirs, t, far, background):
         points = origins[:, None, :] + t[..., None] * dirs[:, None, :]  # (R, N, 3)
         view = dirs[:, None, :].expand_as(points)
         sigma, rgb = self.query(points, view, field)
-        return render_samples(sigma, rgb, t, dirs, background)
+        return render_samples(sigma, rgb, t, dirs, far, background)
 
     def forward(self, origins, dirs, near, far, *, num_samples, perturb, background):
         t = stratified_samples(near, far, num_samples, perturb)  # (R, N)
-        coarse = self._render(self.field, origins, dirs, t, background)
+        coarse = self._render(self.field, origins, dirs, t, far, background)
         if self.fine is None:
             return coarse
         # Fine samples where the coarse pass put its weight (bins between sample midpoints).
         mids = 0.5 * (t[:, 1:] + t[:, :-1])
         t_fine = sample_pdf(mids, coarse["weights"][:, 1:-1].detach(), self._spec["fine_samples"], perturb)
         t_all = torch.sort(torch.cat([t, t_fine], dim=-1), dim=-1).values
-        fine = self._render(self.fine, origins, dirs, t_all, background)
+        fine = self._render(self.fine, origins, dirs, t_all, far, background)
         fine["rgb_coarse"] = coarse["rgb"]
         return fine
 

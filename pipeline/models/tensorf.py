@@ -8,35 +8,87 @@ one bilinear ``grid_sample`` lookup in a 16-channel plane costs ~0.01 s, and its
 alone ~0.002 s. So the field is a sum of products of planes and lines (``VMGrid``), and the
 expensive backward pass only runs on the samples that can matter:
 
-1. rays are clipped to the scene box (``aabb``), which shrinks to the occupied region;
-2. candidate samples every ``step`` (``step_ratio`` voxels) are dropped where the occupancy
-   mask (a bool buffer, rebuilt at ``mask_steps``) says the space is empty;
-3. a gradient-free first pass (``march``) evaluates density on the survivors segment by
-   segment and stops each ray once its transmittance falls below ``early_stop``;
-4. only those samples get density with gradients, and only samples whose weight exceeds
+1. candidate samples every ``step`` (``step_ratio`` voxels) are placed along each ray;
+2. the occupancy estimator (:class:`pipeline.occupancy.OccupancyGrid`, rebuilt at
+   ``mask_steps``) drops those in empty space and, in a gradient-free first pass, evaluates
+   density on the survivors segment by segment, stopping each ray once its transmittance
+   falls below ``early_stop``;
+3. only those samples get density with gradients, and only samples whose weight exceeds
    ``weight_threshold`` get a colour (appearance grid + a small MLP).
 
+Two kinds of scene (``unbounded``, chosen from the dataset by default):
+
+* **bounded** (Lego, RGBA datasets): the grids span the scene box ``aabb``, which shrinks to
+  the occupied region; rays are clipped to it and what they do not absorb shows the
+  ``background`` colour;
+* **unbounded** (captures): ``aabb`` is the inner box (the cameras and the sparse points) and
+  the grids span the contracted space of :mod:`pipeline.contraction` ([−2, 2]³, the inner box
+  in its middle half), so the room around the object is part of the field and no ray is
+  dropped. Samples are even in t inside the inner box and even in disparity beyond, out to
+  ``FAR_FACTOR`` × the box's size; what a ray has not absorbed by then shows a learned colour
+  (the colour of what lies beyond). The occupancy mask covers the contracted cube.
+
+Per-image appearance (``appearance_dim`` > 0): a learned code per training image (exposure,
+white balance) joins the colour MLP's input, as in NeRF-W and nerfacto; a view without an
+image index is rendered with the mean code or with :meth:`TensoRF.using_code`'s.
+
 Samples per ray follow from the step (``step_ratio`` × mean voxel side of the current grid)
-and the ray's length inside the box; the ``num_samples`` argument of ``forward`` is unused.
+and the ray's length; the ``num_samples`` argument of ``forward`` is unused.
 """
 
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pipeline.config import model_settings
+from pipeline.contraction import OUTER, contract, even_steps, inner_box, lin_disp_steps
 from pipeline.encoding import encoded_size, positional_encoding
 from pipeline.models.base import RadianceModel
-from pipeline.render import composite, compositing_weights, transmittance
+from pipeline.occupancy import SKIP, OccupancyGrid, dilate_mask, packed_to_padded, ray_box
+from pipeline.render import composite, compositing_weights
 
 # Plane i spans axes PLANE_AXES[i]; its line runs along LINE_AXES[i] (the remaining axis).
 PLANE_AXES = ((0, 1), (0, 2), (1, 2))
-# Coarse step of the empty-space skip, in mask points (see TensoRF.skip_empty).
-SKIP = 4
 LINE_AXES = (2, 1, 0)
+# Unbounded scenes: rays end this many inner-box half-sizes away (contracted radius 2 − ~1e-3).
+FAR_FACTOR = 1e3
+# Config values resolved from the dataset when "auto", for unbounded scenes (bounded: 0):
+# appearance code size, the weights of the distortion loss (Mip-NeRF 360's value) and of the
+# total variation of the grids' planes.
+AUTO_APPEARANCE_DIM = 8
+AUTO_DISTORTION_WEIGHT = 0.01
+AUTO_TV_WEIGHT = 1.0  # TensoRF's weight for its real forward-facing scenes
+
+__all__ = ["SKIP", "AppearanceMLP", "AppearanceSH", "TensoRF", "VMGrid", "dilate_mask", "packed_to_padded",
+           "ray_box", "resolution_for", "sh_basis"]
+
+
+def distortion(weights: torch.Tensor, s: torch.Tensor, width: torch.Tensor) -> torch.Tensor:
+    """Mip-NeRF 360's distortion loss of each ray: Σ_ij w_i w_j |s_i − s_j| + ⅓ Σ_i w_i² δ_i.
+
+    Small when a ray's weight sits in one compact spot (a surface), large when it is spread
+    along the ray (floaters, fog). The double sum is 2 Σ_i w_i (s_i W_<i − (ws)_<i) over
+    samples sorted by s, O(N) with exclusive cumulative sums.
+
+    Args:
+        weights: (R, N) compositing weights (padding: 0); s: (R, N) sorted sample positions in
+            a normalised ray coordinate; width: (R, N) the width δ of each sample's interval in s.
+
+    Returns:
+        (R,) the loss per ray.
+
+    >>> distortion(torch.tensor([[0.5, 0.5]]), torch.tensor([[0.0, 1.0]]), torch.ones(1, 2))
+    tensor([0.6667])
+    """
+    ws = weights * s
+    before_w = torch.cumsum(weights, -1) - weights
+    before_ws = torch.cumsum(ws, -1) - ws
+    return 2.0 * (weights * (s * before_w - before_ws)).sum(-1) + (weights ** 2 * width).sum(-1) / 3.0
 
 
 def resolution_for(voxels: int, aabb: torch.Tensor) -> list[int]:
@@ -48,65 +100,6 @@ def resolution_for(voxels: int, aabb: torch.Tensor) -> list[int]:
     size = aabb[1] - aabb[0]
     side = (float(size.prod()) / voxels) ** (1.0 / 3.0)
     return [max(2, int(round(float(s) / side))) for s in size]
-
-
-def ray_box(origins: torch.Tensor, dirs: torch.Tensor, aabb: torch.Tensor):
-    """Slab test: entry and exit parameters of rays o + t·d through the box ``aabb`` (2, 3).
-
-    Args:
-        origins, dirs: (R, 3).
-
-    Returns:
-        t_in, t_out: (R,); a ray misses the box where t_out <= t_in.
-
-    >>> ray_box(torch.tensor([[0.0, 0.0, 5.0]]), torch.tensor([[0.0, 0.0, -1.0]]),
-    ...         torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]))
-    (tensor([4.]), tensor([6.]))
-    """
-    # A zero direction component would divide by zero; a tiny one gives ±inf-like slabs instead.
-    safe = torch.where(dirs.abs() < 1e-9, torch.full_like(dirs, 1e-9), dirs)
-    inv = 1.0 / safe
-    t_a = (aabb[0] - origins) * inv
-    t_b = (aabb[1] - origins) * inv
-    t_in = torch.minimum(t_a, t_b).amax(dim=-1)
-    t_out = torch.maximum(t_a, t_b).amin(dim=-1)
-    return t_in, t_out
-
-
-def packed_to_padded(ray: torch.Tensor, num_rays: int):
-    """Row and column of each packed sample in an (R, M) padded layout.
-
-    Args:
-        ray: (P,) ray index of each sample, sorted (samples of a ray contiguous, in order).
-        num_rays: R.
-
-    Returns:
-        col: (P,) position of each sample within its ray; M: the longest ray's sample count.
-
-    >>> packed_to_padded(torch.tensor([0, 0, 2, 2, 2]), 3)
-    (tensor([0, 1, 0, 1, 2]), 3)
-    """
-    counts = torch.bincount(ray, minlength=num_rays)
-    first = torch.cumsum(counts, 0) - counts
-    col = torch.arange(ray.shape[0], device=ray.device) - first[ray]
-    return col, int(counts.max()) if ray.numel() else 0
-
-
-def dilate_mask(mask: torch.Tensor, radius: int) -> torch.Tensor:
-    """(X, Y, Z) bool -> the same, True within Chebyshev distance ``radius`` of a True point
-    (one max-pool per axis: separable, so cost grows with radius, not radius³).
-
-    >>> dilate_mask(torch.tensor([[[False, False, True, False]]]), 1).int().tolist()
-    [[[0, 1, 1, 1]]]
-    """
-    x = mask[None, None].float()
-    for axis in range(3):
-        kernel = [1, 1, 1]
-        kernel[axis] = 2 * radius + 1
-        pad = [0, 0, 0]
-        pad[axis] = radius
-        x = F.max_pool3d(x, kernel, stride=1, padding=pad)
-    return x[0, 0] > 0
 
 
 class VMGrid(nn.Module):
@@ -181,6 +174,15 @@ class VMGrid(nn.Module):
         return (torch.einsum("ryx,rz->zyx", p0, l0) + torch.einsum("rzx,ry->zyx", p1, l1)
                 + torch.einsum("rzy,rx->zyx", p2, l2))
 
+    def tv(self) -> torch.Tensor:
+        """Total variation of the planes, TensoRF's smoothness prior for real scenes:
+        Σ_planes 0.02 · (mean squared difference of neighbours along each of the two axes)."""
+        total = 0.0
+        for p in self.planes:
+            total = total + 0.02 * ((p[:, :, 1:] - p[:, :, :-1]).square().mean() +
+                                    (p[:, :, :, 1:] - p[:, :, :, :-1]).square().mean())
+        return total
+
     def l1(self) -> torch.Tensor:
         """Mean absolute value of the factors (TensoRF's sparsity prior on density)."""
         return sum(p.abs().mean() + q.abs().mean() for p, q in zip(self.planes, self.lines))
@@ -189,22 +191,25 @@ class VMGrid(nn.Module):
 class AppearanceMLP(nn.Module):
     """Colour from appearance features and view direction (TensoRF's "MLP_Fea" decoder).
 
-    c = sigmoid(MLP([f, γ(f), d, γ(d)])), two hidden ReLU layers of ``width``.
+    c = sigmoid(MLP([f, γ(f), d, γ(d), a])), two hidden ReLU layers of ``width``; a is the
+    optional per-image appearance code (``code_dim`` > 0; NeRF-W's and nerfacto's embedding).
     """
 
-    def __init__(self, feat_dim: int, feat_pe: int, view_pe: int, width: int):
+    def __init__(self, feat_dim: int, feat_pe: int, view_pe: int, width: int, code_dim: int = 0):
         super().__init__()
         self.feat_pe, self.view_pe = feat_pe, view_pe
-        in_dim = encoded_size(feat_dim, feat_pe) + encoded_size(3, view_pe)
+        in_dim = encoded_size(feat_dim, feat_pe) + encoded_size(3, view_pe) + code_dim
         self.net = nn.Sequential(nn.Linear(in_dim, width), nn.ReLU(inplace=True),
                                  nn.Linear(width, width), nn.ReLU(inplace=True),
                                  nn.Linear(width, 3))
         nn.init.zeros_(self.net[-1].bias)
 
-    def forward(self, feat: torch.Tensor, viewdir: torch.Tensor) -> torch.Tensor:
-        """(P, feat_dim) features and (P, 3) unit directions -> (P, 3) colours in [0, 1]."""
-        x = torch.cat([positional_encoding(feat, self.feat_pe), positional_encoding(viewdir, self.view_pe)], -1)
-        return torch.sigmoid(self.net(x))
+    def forward(self, feat: torch.Tensor, viewdir: torch.Tensor, code: torch.Tensor | None = None) -> torch.Tensor:
+        """(P, feat_dim) features, (P, 3) unit directions and (P, code_dim) codes -> (P, 3) colours in [0, 1]."""
+        parts = [positional_encoding(feat, self.feat_pe), positional_encoding(viewdir, self.view_pe)]
+        if code is not None:
+            parts.append(code)
+        return torch.sigmoid(self.net(torch.cat(parts, -1)))
 
 
 def sh_basis(d: torch.Tensor) -> torch.Tensor:
@@ -227,7 +232,7 @@ class AppearanceSH(nn.Module):
     """Colour from 27 features read as 9 SH coefficients per channel (TensoRF's "SH" decoder,
     no network): c = sigmoid(Σ_m k_{c,m} Y_m(d))."""
 
-    def forward(self, feat: torch.Tensor, viewdir: torch.Tensor) -> torch.Tensor:
+    def forward(self, feat: torch.Tensor, viewdir: torch.Tensor, code: None = None) -> torch.Tensor:
         """(P, 27) features and (P, 3) unit directions -> (P, 3) colours in [0, 1]."""
         coeffs = feat.reshape(-1, 3, 9)
         return torch.sigmoid(torch.einsum("pcm,pm->pc", coeffs, sh_basis(viewdir)))
@@ -239,15 +244,19 @@ class TensoRF(RadianceModel):
     current state, so ``cls(**spec())`` rebuilds a grown model for ``load_state_dict``.
 
     Args:
-        aabb: [[x, y, z] min, [x, y, z] max] of the current (possibly shrunk) scene box.
+        aabb: [[x, y, z] min, [x, y, z] max]: a bounded scene's current (possibly shrunk) box;
+            an unbounded scene's inner box (fixed).
         resolution: current grid points per axis.
-        mask_aabb, mask_resolution: box and size of the occupancy buffer; [1, 1, 1] means no
-            mask yet (all space occupied).
+        mask_aabb, mask_resolution: box (grid space: world, or the contracted cube when
+            unbounded) and size of the occupancy mask; [1, 1, 1] means no mask yet.
         final_voxels, upsample_steps, mask_steps, shrink: the training schedule (see config).
+        unbounded: model all of space by contraction (see the module docstring); no shrinking.
+        num_images, appearance_dim: rows and size of the per-image appearance codes (0: none).
         The rest are the hyper-parameters of ``workflow/config.yaml``'s ``tensorf`` section.
     """
 
     name = "tensorf"
+    uses_scene = True  # from_settings reads the training split (see pipeline.models.build_model)
 
     def __init__(self, aabb: list, resolution: list[int], *, mask_aabb: list | None = None,
                  mask_resolution: list[int] | None = None, density_rank: int = 16,
@@ -258,10 +267,16 @@ class TensoRF(RadianceModel):
                  final_voxels: int = 200 ** 3, upsample_steps: list[int] | None = None,
                  mask_steps: list[int] | None = None, shrink: bool = True,
                  grid_lr: float = 0.02, network_lr: float = 1e-3, l1_weight: float = 8e-5,
-                 l1_weight_masked: float = 4e-5, march_block: int = 128):
+                 l1_weight_masked: float = 4e-5, march_block: int = 128, unbounded: bool = False,
+                 num_images: int = 0, appearance_dim: int = 0, distortion_weight: float = 0.0,
+                 tv_weight: float = 0.0):
         super().__init__()
         mask_resolution = list(mask_resolution or [1, 1, 1])
+        if unbounded:
+            shrink = False  # the contracted cube is all of space: nothing to crop
+            mask_aabb = mask_aabb or [[-OUTER] * 3, [OUTER] * 3]
         mask_aabb = mask_aabb or aabb
+        appearance_dim = int(appearance_dim) if num_images > 0 else 0
         self._spec = dict(
             aabb=[[float(v) for v in row] for row in aabb], resolution=[int(v) for v in resolution],
             mask_aabb=[[float(v) for v in row] for row in mask_aabb], mask_resolution=mask_resolution,
@@ -272,105 +287,139 @@ class TensoRF(RadianceModel):
             init_voxels=init_voxels, final_voxels=final_voxels,
             upsample_steps=list(upsample_steps or []), mask_steps=list(mask_steps or []),
             shrink=shrink, grid_lr=grid_lr, network_lr=network_lr, l1_weight=l1_weight,
-            l1_weight_masked=l1_weight_masked, march_block=march_block)
+            l1_weight_masked=l1_weight_masked, march_block=march_block, unbounded=bool(unbounded),
+            num_images=int(num_images), appearance_dim=appearance_dim, distortion_weight=float(distortion_weight),
+            tv_weight=float(tv_weight))
         self.density = VMGrid([density_rank] * 3, resolution)
         self.appearance = VMGrid([app_rank] * 3, resolution)
         self.basis = nn.Linear(3 * app_rank, app_dim, bias=False)
         if decoder == "sh":
             if app_dim != 27:
                 raise ValueError(f"decoder 'sh' reads 27 features (3 colours × 9 SH coefficients), not app_dim {app_dim}")
+            if appearance_dim:
+                raise ValueError("decoder 'sh' has no network to take per-image appearance codes: "
+                                 "set tensorf.appearance_dim: 0 or decoder: mlp")
             self.decoder = AppearanceSH()
         else:
-            self.decoder = AppearanceMLP(app_dim, feat_pe, view_pe, mlp_width)
+            self.decoder = AppearanceMLP(app_dim, feat_pe, view_pe, mlp_width, appearance_dim)
+        # Per-image codes start near zero: at first every image looks the same, as without them.
+        self.codes = nn.Embedding(num_images, appearance_dim) if appearance_dim else None
+        if self.codes is not None:
+            nn.init.normal_(self.codes.weight, std=0.01)
+        # Unbounded: the colour of what lies beyond the far end (logit; starts mid-grey).
+        self.beyond = nn.Parameter(torch.zeros(3)) if unbounded else None
         self.register_buffer("aabb", torch.tensor(self._spec["aabb"]), persistent=False)
-        self.register_buffer("mask_aabb", torch.tensor(self._spec["mask_aabb"]), persistent=False)
-        self.register_buffer("occupancy", torch.ones(mask_resolution, dtype=torch.bool))
+        self.estimator = OccupancyGrid(self._spec["mask_aabb"], mask_resolution, contracted=bool(unbounded),
+                                       steps=self._spec["mask_steps"])
+        self.test_code: torch.Tensor | None = None  # see using_code()
 
     # --- construction and checkpoints ------------------------------------------------------
     @classmethod
-    def from_settings(cls, settings: dict, aabb: torch.Tensor) -> "TensoRF":
-        cfg = dict(settings["tensorf"])
+    def from_settings(cls, settings: dict, aabb: torch.Tensor, scene=None) -> "TensoRF":
+        """A fresh model for a scene box ``aabb`` (2, 3); ``scene`` (the training
+        :class:`pipeline.dataset.Split`) decides ``unbounded: auto``, places the inner box
+        around its cameras and sizes the appearance codes."""
+        cfg = model_settings(settings)
+        unbounded = cfg.pop("unbounded", False)
+        unbounded = bool(getattr(scene, "unbounded", False)) if unbounded == "auto" else bool(unbounded)
+        appearance_dim = cfg.pop("appearance_dim", 0)
+        if appearance_dim == "auto":
+            appearance_dim = AUTO_APPEARANCE_DIM if unbounded and cfg.get("decoder", "mlp") == "mlp" else 0
+        distortion_weight = cfg.pop("distortion_weight", 0.0)
+        if distortion_weight == "auto":
+            distortion_weight = AUTO_DISTORTION_WEIGHT if unbounded else 0.0
+        tv_weight = cfg.pop("tv_weight", 0.0)
+        if tv_weight == "auto":
+            tv_weight = AUTO_TV_WEIGHT if unbounded else 0.0
         box = aabb.reshape(2, 3).float()
-        return cls(aabb=box.tolist(), resolution=resolution_for(cfg["init_voxels"], box), **cfg)
+        if unbounded and scene is not None:
+            box = torch.from_numpy(inner_box(scene.c2w[:, :3, 3].double().numpy(), box.double().numpy())).float()
+        return cls(aabb=box.tolist(), resolution=resolution_for(cfg["init_voxels"], box), unbounded=unbounded,
+                   num_images=len(scene) if scene is not None else 0, appearance_dim=int(appearance_dim),
+                   distortion_weight=float(distortion_weight), tv_weight=float(tv_weight), **cfg)
 
     def spec(self) -> dict:
         return {k: (list(v) if isinstance(v, list) else v) for k, v in self._spec.items()}
 
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # Checkpoints from before the estimator was its own module kept the mask at "occupancy".
+        if prefix + "occupancy" in state_dict:
+            state_dict[prefix + "estimator.occupancy"] = state_dict.pop(prefix + "occupancy")
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     def param_groups(self, lr: float) -> list[dict]:
-        """Grids at ``grid_lr``, basis and MLP at ``network_lr``: the trainer's schedule multiplies
-        each group's ``lr_scale`` by its decaying rate, so express both relative to ``lr``."""
+        """Grids at ``grid_lr``, basis, MLP, codes and the beyond colour at ``network_lr``: the
+        trainer's schedule multiplies each group's ``lr_scale`` by its decaying rate, so express
+        both relative to ``lr``."""
         grids = self.grid_parameters()
         nets = list(self.basis.parameters()) + list(self.decoder.parameters())
+        nets += list(self.codes.parameters()) if self.codes is not None else []
+        nets += [self.beyond] if self.beyond is not None else []
         return [{"params": grids, "lr": self._spec["grid_lr"], "lr_scale": self._spec["grid_lr"] / lr},
                 {"params": nets, "lr": self._spec["network_lr"], "lr_scale": self._spec["network_lr"] / lr}]
 
     def sampling(self, num_samples: int) -> dict:
         """Steps of a fixed length through the occupied grid, not ``num_samples`` per ray."""
         return {"samples_per_ray": None, "step_size": self.step_size(),
-                "grid_resolution": list(self._spec["resolution"]), "early_stop": self._spec["early_stop"]}
+                "grid_resolution": list(self._spec["resolution"]), "early_stop": self._spec["early_stop"],
+                "unbounded": self._spec["unbounded"], "appearance_dim": self._spec["appearance_dim"]}
+
+    @property
+    def unbounded(self) -> bool:
+        return self._spec["unbounded"]
 
     @property
     def has_mask(self) -> bool:
-        return self.occupancy.numel() > 1
+        return self.estimator.has_mask
+
+    @property
+    def per_image(self) -> bool:
+        """Whether training rays should come with their image's index (``image_index``)."""
+        return self.codes is not None
 
     # --- geometry ----------------------------------------------------------------------------
     def step_size(self) -> float:
-        """World distance between samples: ``step_ratio`` × mean voxel side of the current grid."""
+        """World distance between samples (inside the inner box when unbounded): ``step_ratio``
+        × mean voxel side of the current grid."""
         size = self.aabb[1] - self.aabb[0]
+        if self.unbounded:
+            size = size * OUTER  # the grid spans twice the inner box, which fills its middle half
         units = size / (torch.tensor(self._spec["resolution"], device=size.device) - 1)
         return float(units.mean()) * self._spec["step_ratio"]
 
+    def inner(self, x: torch.Tensor) -> torch.Tensor:
+        """World points (P, 3) -> normalised coordinates of an unbounded scene (inner box: [−1, 1]³)."""
+        return (x - (self.aabb[0] + self.aabb[1]) / 2) * (2.0 / (self.aabb[1] - self.aabb[0]))
+
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
-        """World points (P, 3) -> grid coordinates in [−1, 1] (outside the box: beyond)."""
+        """World points (P, 3) -> grid coordinates in [−1, 1] (bounded: outside the box, beyond)."""
+        if self.unbounded:
+            return contract(self.inner(x)) / OUTER
         return (x - self.aabb[0]) * (2.0 / (self.aabb[1] - self.aabb[0])) - 1.0
 
-    def mask_frame(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(lo, scale): world point x lies at mask grid coordinates (x − lo) · scale (3,)."""
-        top = torch.tensor(self.occupancy.shape, device=self.mask_aabb.device, dtype=torch.float32) - 1
-        return self.mask_aabb[0], top / (self.mask_aabb[1] - self.mask_aabb[0])
+    def rays_in_grid(self, origins: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+        """(R, 3) world rays -> (R, 6) origins and directions in which the field is sampled:
+        grid coordinates (bounded: a sample o + t·d of the world lies at o' + t·d'), or
+        normalised coordinates to be contracted (unbounded; see :meth:`field_points`)."""
+        if self.unbounded:
+            return torch.cat([self.inner(origins), dirs * (2.0 / (self.aabb[1] - self.aabb[0]))], dim=1)
+        return torch.cat([self.normalize(origins), dirs * (2.0 / (self.aabb[1] - self.aabb[0]))], dim=1)
 
-    def padded_mask(self, dilate: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
-        """The occupancy (dilated by ``dilate`` points, Chebyshev) with one empty point of
-        padding on every side, flattened, and its strides (3,): a point a rounding error
-        outside the mask reads "empty", unclamped. Cached until the mask changes."""
-        key = (self.occupancy.data_ptr(), self.occupancy._version, self.occupancy.shape, dilate)
-        cache = getattr(self, "_padded", {})
-        if key not in cache:
-            occ = dilate_mask(self.occupancy, dilate) if dilate else self.occupancy
-            padded = F.pad(occ, (1, 1, 1, 1, 1, 1))
-            n = padded.shape
-            strides = torch.tensor([n[1] * n[2], n[2], 1], dtype=torch.float64 if padded.numel() >= (1 << 24)
-                                   else torch.float32, device=padded.device)
-            cache = {k: v for k, v in cache.items() if k[:3] == key[:3]}  # drop stale masks
-            cache[key] = (padded.reshape(-1), strides)
-            self._padded = cache
-        return cache[key]
-
-    def lookup(self, g: torch.Tensor, clamp: bool = True, dilate: int = 0) -> torch.Tensor:
-        """(..., 3) mask grid coordinates -> (...) bool occupancy of the nearest mask point
-        (the mask is defined at grid points, align_corners style). ``clamp``: points outside
-        read the nearest edge; without, they must lie within one point of the mask."""
-        flat_mask, strides = self.padded_mask(dilate)
-        if clamp:
-            top = torch.tensor(self.occupancy.shape, device=g.device, dtype=g.dtype) - 1
-            g = torch.minimum(g.clamp(min=0.0), top)
-        # +1: the padding. A float flat index is exact below 2^24 points (else float64 strides).
-        flat = torch.matmul((g + 1.0).round_().to(strides.dtype), strides)
-        return flat_mask[flat.long()]
+    def field_points(self, rays: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """(P, 6) rays of :meth:`rays_in_grid` and (P,) parameters -> (P, 3) grid coordinates."""
+        x = torch.addcmul(rays[:, :3], t[:, None], rays[:, 3:])
+        return contract(x) / OUTER if self.unbounded else x
 
     def occupied(self, x: torch.Tensor) -> torch.Tensor:
-        """(..., 3) world points inside the box -> (...) bool: in an occupied mask cell."""
-        if not self.has_mask:
-            return torch.ones(x.shape[:-1], dtype=torch.bool, device=x.device)
-        lo, scale = self.mask_frame()
-        return self.lookup((x - lo) * scale)
+        """(..., 3) world points (inside the box when bounded) -> (...) bool: in an occupied mask cell."""
+        return self.estimator.occupied(contract(self.inner(x)) if self.unbounded else x)
 
     def sigma(self, x: torch.Tensor) -> torch.Tensor:
         """(P, 3) world points -> (P,) density per world unit: softplus(f + shift) · scale."""
         return self.sigma_norm(self.normalize(x))
 
     def sigma_norm(self, xn: torch.Tensor) -> torch.Tensor:
-        """:meth:`sigma` of points already in grid coordinates ([−1, 1] over the box)."""
+        """:meth:`sigma` of points already in grid coordinates ([−1, 1] over the grid)."""
         if not self.training and not torch.is_grad_enabled():
             # Rendering a fixed model: one trilinear read of the summed density volume instead
             # of six factor reads (same values; ~6x less work per sample, measured).
@@ -391,160 +440,107 @@ class TensoRF(RadianceModel):
         return cache[1]
 
     def rgb(self, x: torch.Tensor, viewdir: torch.Tensor) -> torch.Tensor:
-        """(P, 3) world points and unit view directions -> (P, 3) colours."""
-        return self.rgb_norm(self.normalize(x), viewdir)
+        """(P, 3) world points and unit view directions -> (P, 3) colours (test-view appearance)."""
+        return self.rgb_norm(self.normalize(x), viewdir, self.codes_for(torch.zeros(x.shape[0], dtype=torch.long), None))
 
-    def rgb_norm(self, xn: torch.Tensor, viewdir: torch.Tensor) -> torch.Tensor:
-        """:meth:`rgb` of points already in grid coordinates."""
-        return self.decoder(self.basis(self.appearance.features(xn)), viewdir)
+    def rgb_norm(self, xn: torch.Tensor, viewdir: torch.Tensor, code: torch.Tensor | None = None) -> torch.Tensor:
+        """:meth:`rgb` of points already in grid coordinates, with (P, appearance_dim) codes."""
+        return self.decoder(self.basis(self.appearance.features(xn)), viewdir, code)
 
-    def keep_rays(self, origins: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+    # --- per-image appearance ----------------------------------------------------------------
+    def codes_for(self, rays: torch.Tensor, image_index: torch.Tensor | None) -> torch.Tensor | None:
+        """(P, appearance_dim) codes of the samples of rays ``rays`` (P,): their training image's
+        (``image_index`` (R,)), else the test code of :meth:`using_code`, else the mean code."""
+        if self.codes is None:
+            return None
+        if image_index is not None:
+            return self.codes(image_index[rays])
+        code = self.test_code if self.test_code is not None else self.codes.weight.mean(0)
+        return code.expand(rays.shape[0], -1)
+
+    def mean_code(self) -> torch.Tensor | None:
+        """(appearance_dim,) the mean of the training images' codes (None without codes)."""
+        return None if self.codes is None else self.codes.weight.detach().mean(0)
+
+    @contextmanager
+    def using_code(self, code: torch.Tensor | None):
+        """Render rays without an image index with ``code`` (appearance_dim,) inside the block."""
+        previous, self.test_code = self.test_code, code
+        try:
+            yield self
+        finally:
+            self.test_code = previous
+
+    # --- rendering ---------------------------------------------------------------------------
+    @property
+    def keep_rays(self):
+        """Bounded: :meth:`rays_in_box`, the rays worth training on. Unbounded: None (all)."""
+        return None if self.unbounded else self.rays_in_box
+
+    def rays_in_box(self, origins: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
         """(R,) bool: rays that cross the current box; the others render the background only
         and give no gradient, so the trainer need not draw them."""
         t_in, t_out = ray_box(origins, dirs, self.aabb)
         return t_out > torch.clamp(t_in, min=0.0)
 
-    # --- rendering ---------------------------------------------------------------------------
     @torch.no_grad()
-    def march(self, origins, dirs, t0, t1, step_t, offset, rays_norm=None):
-        """Gradient-free pass: which samples can contribute to each ray.
+    def march(self, origins, dirs, near, far, offset, rays_f=None):
+        """The estimator's gradient-free pass over rays (R, 3) from near to far (R,), samples at
+        ``offset`` (R,) within their bins: a :class:`pipeline.occupancy.Samples`.
 
-        Samples sit at t_k = t0 + (k + offset)·step_t, k = 0, 1, …, while t_k < t1. A sample is
-        kept if it lies in occupied space and the transmittance in front of it exceeds
-        ``early_stop``; rays are processed ``march_block`` samples at a time and retired once
-        their transmittance (T_start of the next block = T_start · exp(−Σ σδ)) is below it.
-
-        Args:
-            origins, dirs: (R, 3); t0, t1, step_t, offset: (R,).
-            rays_norm: (R, 6) origins and directions in grid coordinates (computed if None).
-
-        Returns:
-            ray (P,), k (P,) and sigma (P,) of the kept samples, sorted by ray then k.
+        Bounded: bins of one step from where the ray enters the box (or ``near``) to where it
+        leaves (or ``far``). Unbounded: from ``near``, even inside the inner box and even in
+        disparity beyond it, to ``FAR_FACTOR`` × the box's half-size (or ``far`` if further).
         """
-        device, R = origins.device, origins.shape[0]
-        eps, block = self._spec["early_stop"], self._spec["march_block"]
+        norm = dirs.norm(dim=-1)
         step_world = self.step_size()
-        n_steps = torch.ceil((t1 - t0) / step_t).clamp(min=0)
-        # Per-ray state in one (R, 11) table, gathered once per segment for the live rays:
-        # t0 + offset·step, step, t1, steps, transmittance, origin and direction in mask units.
-        if self.has_mask:
-            lo, scale = self.mask_frame()
-            o_grid, d_grid = (origins - lo) * scale, dirs * scale  # samples lie inside the mask's box
+        step_t = step_world / norm
+        if rays_f is None:
+            rays_f = self.rays_in_grid(origins, dirs)
+        if self.unbounded:
+            reach = FAR_FACTOR * float((self.aabb[1] - self.aabb[0]).max()) / 2
+            t_end = torch.clamp(far, min=reach)
+            steps = lin_disp_steps(near, t_end, step_t, rays_f[:, :3], rays_f[:, 3:])
+            mask_o, mask_d = rays_f[:, :3], rays_f[:, 3:]
         else:
-            o_grid = d_grid = torch.zeros_like(origins)
-        first = torch.zeros_like(n_steps)
-        if self.has_mask:
-            first, n_steps = self.skip_empty(o_grid, d_grid, t0, t1, step_t, offset, n_steps)
-        # March k = first + j, j = 0, 1, …: count j, the samples left after the empty prefix.
-        n_left = (n_steps - first).clamp(min=0)
-        total = int(n_left.max()) if n_left.numel() else 0
-        alive = torch.nonzero(n_left > 0).squeeze(1)
-        state = torch.cat([(t0 + (first + offset) * step_t)[:, None], step_t[:, None], t1[:, None],
-                           n_left[:, None], torch.ones(R, 1, device=device), o_grid, d_grid], dim=1)
-        if rays_norm is None:
-            rays_norm = self.rays_in_grid(origins, dirs)
-        # Results go into dense (R, total) arrays, so that nonzero() returns them sorted.
-        keep_all = torch.zeros(R, total, dtype=torch.bool, device=device)
-        sigma_all = torch.zeros(R, total, device=device)
-        for start in range(0, total, block):
-            if alive.numel() == 0:
-                break
-            stop = min(start + block, total)
-            live = state[alive]  # (A, 11)
-            k = torch.arange(start, stop, device=device, dtype=t0.dtype)
-            t = torch.addcmul(live[:, :1], k, live[:, 1:2])  # (A, K)
-            valid = t < live[:, 2:3]
-            if self.has_mask:
-                # Clipped at t1 (the box's exit, inside the mask's box): no lookup falls outside.
-                t_in_box = torch.minimum(t, live[:, 2:3])
-                g = torch.addcmul(live[:, None, 5:8], t_in_box[..., None], live[:, None, 8:11])
-                valid &= self.lookup(g, clamp=False)
-            r_idx, k_idx = torch.nonzero(valid, as_tuple=True)
-            sigma = torch.zeros(t.shape, device=device)
-            if r_idx.numel():
-                ray = rays_norm[alive[r_idx]]
-                sigma[r_idx, k_idx] = self.sigma_norm(torch.addcmul(ray[:, :3], t[r_idx, k_idx, None], ray[:, 3:]))
-            deltas = torch.full_like(sigma, step_world)
-            t_start = live[:, 4:5]
-            keep_all[alive, start:stop] = valid & (t_start * transmittance(sigma, deltas) > eps)
-            sigma_all[alive, start:stop] = sigma
-            t_end = t_start[:, 0] * torch.exp(-(sigma * deltas).sum(-1))
-            state[alive, 4] = t_end
-            alive = alive[(t_end > eps) & (live[:, 3] > stop)]
-        ray, j = torch.nonzero(keep_all, as_tuple=True)
-        return ray, first.long()[ray] + j, sigma_all[ray, j]
+            t_in, t_out = ray_box(origins, dirs, self.aabb)
+            t0, t_end = torch.maximum(t_in, near), torch.minimum(t_out, far)
+            steps = even_steps(t0, t_end, step_t)
+            mask_o, mask_d = origins, dirs
 
-    @torch.no_grad()
-    def skip_empty(self, o_grid, d_grid, t0, t1, step_t, offset, n_steps):
-        """Empty-space skipping: the first and last fine sample worth marching, per ray.
+        def sigma_fn(ray, t):
+            return self.sigma_norm(self.field_points(rays_f[ray], t))
 
-        Coarse samples every c = SKIP mask points along the ray read the mask dilated by c: an
-        occupied fine sample lies within c/2 (+1 for rounding) ≤ c points of its nearest coarse
-        sample, so every one is seen, and the march can start one coarse step before the first
-        occupied coarse sample and stop one after the last.
+        return self.estimator.sampling(mask_o, mask_d, steps, offset, sigma_fn, step_world=step_world, norm=norm,
+                                       t_end=t_end, early_stop_eps=self._spec["early_stop"],
+                                       block=self._spec["march_block"])
 
-        Args:
-            o_grid, d_grid: (R, 3) rays in mask units; t0, t1, step_t, offset, n_steps: (R,).
-
-        Returns:
-            first (R,): index k of the first fine sample to march; n_steps (R,): one past the
-            last (0 for a ray that meets nothing).
-        """
-        some = torch.nonzero(n_steps > 0).squeeze(1)  # rays that cross the box at all
-        first = torch.zeros_like(n_steps)
-        n_out = torch.zeros_like(n_steps)
-        o_grid, d_grid, t0, t1, step_t, offset = (v[some] for v in (o_grid, d_grid, t0, t1, step_t, offset))
-        n_steps = n_steps[some]
-        dt = SKIP / d_grid.norm(dim=-1).clamp(min=1e-9)  # (R,) coarse spacing in t
-        n_coarse = int(torch.ceil(((t1 - t0) / dt).clamp(min=0)).max()) + 1 if t0.numel() else 1
-        j = torch.arange(n_coarse, device=t0.device, dtype=t0.dtype)
-        tc = torch.minimum(torch.addcmul(t0[:, None], j, dt[:, None]), t1[:, None])  # (R, C)
-        g = torch.addcmul(o_grid[:, None], tc[..., None], d_grid[:, None])
-        occ = self.lookup(g, clamp=False, dilate=SKIP)
-        hit = occ.any(dim=1)
-        j_first = torch.argmax(occ.to(torch.uint8), dim=1).to(t0.dtype)
-        j_last = (n_coarse - 1) - torch.argmax(occ.flip(1).to(torch.uint8), dim=1).to(t0.dtype)
-        t_from = t0 + (j_first - 1.0) * dt
-        t_to = t0 + (j_last + 1.0) * dt
-        last = torch.ceil((t_to - t0) / step_t - offset) + 1
-        n_steps = torch.where(hit, torch.minimum(n_steps, last), torch.zeros_like(n_steps))
-        first[some] = torch.minimum(torch.floor((t_from - t0) / step_t - offset).clamp(min=0), n_steps)
-        n_out[some] = n_steps
-        return first, n_out
-
-    def rays_in_grid(self, origins: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
-        """(R, 3) world rays -> (R, 6) origins and directions in grid coordinates, where a
-        sample o + t·d of the world lies at o' + t·d' ([−1, 1] over the box)."""
-        return torch.cat([self.normalize(origins), dirs * (2.0 / (self.aabb[1] - self.aabb[0]))], dim=1)
-
-    def forward(self, origins, dirs, near, far, *, num_samples=None, perturb=False, background=None):
+    def forward(self, origins, dirs, near, far, *, num_samples=None, perturb=False, background=None,
+                image_index=None):
         """Render rays (see :class:`RadianceModel`); ``num_samples`` is unused (step-based).
+
+        ``image_index`` (R,): each ray's training image, for its appearance code (None: the
+        test code, see :meth:`codes_for`). Unbounded scenes ignore ``background`` (their
+        rays end on the learned colour beyond) and reach at least ``FAR_FACTOR`` half-sizes.
 
         Returns the usual ``rgb`` (R, 3), ``depth`` (R,), ``acc`` (R,). Sets ``last_counts``:
         (density samples, coloured samples, rays) of this batch, for logs.
         """
         R, device = origins.shape[0], origins.device
-        t_in, t_out = ray_box(origins, dirs, self.aabb)
-        t0, t1 = torch.maximum(t_in, near), torch.minimum(t_out, far)
-        norm = dirs.norm(dim=-1)
-        step_world = self.step_size()
-        step_t = step_world / norm
         offset = torch.rand(R, device=device) if perturb else torch.full((R,), 0.5, device=device)
-        rays_norm = self.rays_in_grid(origins, dirs)
-        ray, k, sigma_nograd = self.march(origins, dirs, t0, t1, step_t, offset, rays_norm)
-
+        rays_f = self.rays_in_grid(origins, dirs)
+        s = self.march(origins, dirs, near, far, offset, rays_f)
+        ray = s.ray
         col, M = packed_to_padded(ray, R)
         M = max(M, 1)
-        t = t0[ray] + (k + offset[ray]) * step_t[ray]
-        r = rays_norm[ray]
-        xn = torch.addcmul(r[:, :3], t[:, None], r[:, 3:])  # samples in grid coordinates
-        sigma = self.sigma_norm(xn) if torch.is_grad_enabled() else sigma_nograd
+        xn = self.field_points(rays_f[ray], s.t)  # samples in grid coordinates
+        sigma = self.sigma_norm(xn) if torch.is_grad_enabled() else s.sigma
 
         # Padded (R, M) layout for the shared compositing functions: a padding slot has σ = 0,
-        # so it neither absorbs nor shows colour; each kept sample stands for one step of length δ.
+        # so it neither absorbs nor shows colour; each kept sample stands for its bin of length δ.
         sigma_pad = torch.zeros(R, M, device=device).index_put((ray, col), sigma)
-        deltas = torch.full((R, M), step_world, device=device)
-        t_pad = torch.zeros(R, M, device=device).index_put((ray, col), t)
+        deltas = torch.full((R, M), self.step_size(), device=device).index_put((ray, col), s.delta)
+        t_pad = torch.zeros(R, M, device=device).index_put((ray, col), s.t)
         weights = compositing_weights(sigma_pad, deltas)
 
         # Colour only where the weight can be seen; elsewhere it would be multiplied by ~0.
@@ -552,19 +548,34 @@ class TensoRF(RadianceModel):
         rgb = torch.zeros(R, M, 3, device=device)
         if show.any():
             shown = ray[show]
-            viewdir = dirs[shown] / norm[shown, None]
-            rgb = rgb.index_put((shown, col[show]), self.rgb_norm(xn[show], viewdir))
-        out = composite(weights, rgb, t_pad, background)
+            viewdir = dirs[shown] / dirs[shown].norm(dim=-1, keepdim=True)
+            rgb = rgb.index_put((shown, col[show]),
+                                self.rgb_norm(xn[show], viewdir, self.codes_for(shown, image_index)))
+        out = composite(weights, rgb, t_pad, torch.sigmoid(self.beyond) if self.unbounded else background)
+        if self._spec["distortion_weight"] > 0 and torch.is_grad_enabled():
+            # Positions in bins (about one grid voxel each, in contracted space), scaled so a ray
+            # across the whole grid spans ~2.
+            unit = self._spec["step_ratio"] / (sum(self._spec["resolution"]) / 3 - 1)
+            s_pad = torch.zeros(R, M, device=device).index_put((ray, col), (s.k + offset[ray]) * unit)
+            out["distortion"] = distortion(weights, s_pad, torch.full_like(s_pad, unit))
         # Work done for this batch, for logs and benchmarks (not part of the model's state).
         self.last_counts = (int(ray.shape[0]), int(show.sum()), R)
         return out
 
     # --- training ----------------------------------------------------------------------------
     def loss(self, out: dict[str, torch.Tensor], target: torch.Tensor) -> torch.Tensor:
-        """MSE + λ · L1(density factors); λ drops to ``l1_weight_masked`` once a mask exists."""
-        mse = torch.mean((out["rgb"] - target) ** 2)
+        """MSE + λ · L1(density factors) (+ ``distortion_weight`` × the rays' mean distortion and
+        ``tv_weight`` × the planes' total variation, when set); λ drops to ``l1_weight_masked``
+        once a mask exists."""
+        loss = torch.mean((out["rgb"] - target) ** 2)
         weight = self._spec["l1_weight_masked"] if self.has_mask else self._spec["l1_weight"]
-        return mse + weight * self.density.l1() if weight > 0 else mse
+        if weight > 0:
+            loss = loss + weight * self.density.l1()
+        if "distortion" in out:
+            loss = loss + self._spec["distortion_weight"] * out["distortion"].mean()
+        if self._spec["tv_weight"] > 0:
+            loss = loss + self._spec["tv_weight"] * (self.density.tv() + self.appearance.tv())
+        return loss
 
     def after_step(self, step: int, optimizer: torch.optim.Optimizer) -> bool:
         """Grow the grids and rebuild the mask on schedule (``step`` is 0-based: step + 1 done).
@@ -574,7 +585,7 @@ class TensoRF(RadianceModel):
         done = step + 1
         changed = False
         old = self.grid_parameters()
-        if done in self._spec["mask_steps"]:
+        if self.estimator.due(step):
             changed = self.update_mask(shrink=self._spec["shrink"])
         if done in self._spec["upsample_steps"]:
             i = self._spec["upsample_steps"].index(done)
@@ -604,14 +615,16 @@ class TensoRF(RadianceModel):
 
     @torch.no_grad()
     def update_mask(self, shrink: bool = False, chunk: int = 1 << 18) -> bool:
-        """Rebuild the occupancy buffer at the grid points of the current box.
+        """Rebuild the occupancy mask at the grid points (:meth:`OccupancyGrid.update`: α of one
+        step above min(``mask_threshold``, mean α), dilated by one point).
 
-        A point is occupied if α = 1 − exp(−σ · step) > min(``mask_threshold``, mean α) (the
-        mean caps the threshold while the field is still faint, as in nerfacc's occupancy grid),
-        or if any of its 26 neighbours is (a 3×3×3 dilation, so trilinear support near a surface
-        is never cut). With ``shrink``, the box (and the grids, cropped at grid points) shrinks to
-        the occupied points' bounding box. Returns True if the box changed.
+        Bounded: with ``shrink``, the box (and the grids, cropped at grid points) then shrinks
+        to the occupied points' bounding box; returns True if the box changed. Unbounded: the
+        mask covers the contracted cube, where one step at contracted radius r > 1 spans
+        1 / (2 − r)² times its length inside (the radial stretch of the contraction); returns False.
         """
+        if self.unbounded:
+            return self.update_contracted_mask()
         device = self.aabb.device
         res = self._spec["resolution"]
         lo, hi = self.aabb[0], self.aabb[1]
@@ -620,12 +633,9 @@ class TensoRF(RadianceModel):
         step = self.step_size()
         alpha = torch.cat([1.0 - torch.exp(-self.sigma(grid[i:i + chunk]) * step)
                            for i in range(0, grid.shape[0], chunk)]).reshape(res)
-        occ = alpha > min(self._spec["mask_threshold"], float(alpha.mean()))
-        occ = dilate_mask(occ, 1)
-        if not occ.any():
+        if not self.estimator.update(alpha, self._spec["mask_threshold"], box=self.aabb):
             return False  # nothing learnt yet: keep the old mask rather than empty the scene
-        self.occupancy = occ
-        self.mask_aabb = self.aabb.clone()
+        occ = self.estimator.occupancy
         self._spec["mask_aabb"] = self.aabb.tolist()
         self._spec["mask_resolution"] = list(occ.shape)
         if not shrink:
@@ -644,3 +654,18 @@ class TensoRF(RadianceModel):
         self.aabb = torch.stack([new_lo, new_hi])
         self._spec["aabb"] = self.aabb.tolist()
         return True
+
+    @torch.no_grad()
+    def update_contracted_mask(self) -> bool:
+        """:meth:`update_mask` of an unbounded scene, from the summed density volume (exact at
+        the grid points, one einsum instead of 8 million factor reads)."""
+        res = self._spec["resolution"]
+        feat = self.density.dense().permute(2, 1, 0)  # (X, Y, Z)
+        sigma = F.softplus(feat + self._spec["density_shift"]) * self._spec["density_scale"]
+        axes = [torch.linspace(-OUTER, OUTER, r, device=feat.device).abs() for r in res]
+        radius = torch.maximum(torch.maximum(axes[0][:, None, None], axes[1][None, :, None]), axes[2][None, None, :])
+        stretch = torch.where(radius > 1.0, (OUTER - radius).clamp(min=1.0 / FAR_FACTOR) ** -2, 1.0)
+        alpha = 1.0 - torch.exp(-sigma * self.step_size() * stretch)
+        if self.estimator.update(alpha, self._spec["mask_threshold"]):
+            self._spec["mask_resolution"] = list(self.estimator.occupancy.shape)
+        return False

@@ -2,22 +2,10 @@
 #   -> extract_frames -> sfm (COLMAP) -> to_transforms -> data/<scene>/transforms_{train,val,test}.json,
 # the Lego-style dataset that train/evaluate read. `snakemake data/<scene>/transforms_train.json`
 # stops there. Each rule passes only its own config section, so a settings change reruns just
-# the stages it concerns. Needs common.smk (scene_settings).
-import json
-
-from pipeline.video import find_capture
+# the stages it concerns. Helpers in common.smk (capture_source, section_json).
 
 # Lego's transforms come from its own rule, not from COLMAP.
 ruleorder: prepare_lego > to_transforms
-
-
-def capture_source(wildcards):
-    """The scene's video or photo folder (data/<scene>/video.mp4 when there is neither)."""
-    return str(find_capture(f"data/{wildcards.scene}"))
-
-
-def section_json(wildcards, section):
-    return json.dumps({section: scene_settings(wildcards)[section]}, sort_keys=True)
 
 
 rule demo_video:
@@ -74,12 +62,15 @@ rule sfm:
         colmap=directory("data/{scene}/colmap"),
         undistorted=directory("data/{scene}/images_undistorted"),
     params:
-        cfg=lambda w: section_json(w, "sfm"),
+        cfg=lambda w: section_json(w, "sfm", "sfm"),
+        runtime=lambda w, threads: runtime_args(w.scene, "sfm"),  # no rerun trigger (common.smk)
     log:
         "results/logs/{scene}/sfm.log",
     benchmark:
         "results/benchmarks/{scene}/sfm.tsv"
-    threads: 2
+    # sfm.threads (1: repeatable poses); -1: every core, which --cores caps (--set-threads sfm=N
+    # overrides). COLMAP gets exactly what the job is given, and sfm.json says if it repeats.
+    threads: lambda w: scene_settings(w)["sfm"]["threads"] if scene_settings(w)["sfm"]["threads"] > 0 else (os.cpu_count() or 1)
     resources:
         mem_mb=4000,
         runtime=60,
@@ -88,7 +79,7 @@ rule sfm:
     shell:
         "python -m pipeline sfm --images {input.images:q} --frames-json {input.report:q}"
         " --out {output.colmap:q} --undistorted {output.undistorted:q} --threads {threads}"
-        " --config-json {params.cfg:q} 2>&1 | tee {log:q}"
+        " --config-json {params.cfg:q} {params.runtime:q} 2>&1 | tee {log:q}"
 
 
 rule to_transforms:

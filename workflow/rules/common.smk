@@ -1,11 +1,13 @@
 # Helpers shared by the rules. No pipeline logic here: only what each rule passes on.
+import copy
 import json
 import os
 from pathlib import Path
 
 from snakemake_interface_executor_plugins.settings import DeploymentMethod
 
-from pipeline.config import scene_config
+from pipeline.config import parse_scalar, scene_config, variant_settings
+from pipeline.lego import source_fingerprint
 from pipeline.video import find_capture
 
 # With --use-conda each rule runs in workflow/envs/pipeline.yaml, which holds this package's
@@ -13,9 +15,33 @@ from pipeline.video import find_capture
 if DeploymentMethod.CONDA in workflow.deployment_settings.deployment_method:
     os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [workflow.basedir, os.environ.get("PYTHONPATH")]))
 
-# Settings that decide what a trained model is (train's params), and what evaluation reads.
+# The settings each stage reads, passed to it in two parts:
+#   params.settings  JSON of the settings that decide the stage's result: a change reruns the stage
+#                    (Snakemake's params trigger) and everything downstream;
+#   params.runtime   `--set KEY=VALUE` flags for the OPERATIONAL settings below, which change how a
+#                    stage runs or how often it logs, never its result (to float rounding): a change
+#                    reruns nothing. Its function names `threads`, and Snakemake leaves params that
+#                    are computed from threads, resources, input or output ("derived" params) out of
+#                    the params trigger (snakemake/persistence: non_derived_params), while the shell
+#                    command's text, the code trigger, is the same whatever the values.
+# A time cap is operational too: a capped run is not reproducible anyway, so after changing
+# one, `--forcerun train` retrains. tests/test_workflow.py checks this with real dry runs.
 TRAIN_KEYS = ["seed", "device", "model", "downscale", "background", "near", "far", "train"]
 EVALUATE_KEYS = ["device", "downscale", "background", "near", "far", "evaluate"]
+OPERATIONAL = {
+    # device: CPU and CUDA agree to rounding; log_every/checkpoint_every: rows of train_log.csv
+    # and resumable checkpoints (train.fingerprint ignores them too).
+    "train": ["device", "train.log_every", "train.checkpoint_every", "train.time_budget_s"],
+    # chunk: rays per forward pass; every ray is rendered on its own, so only rounding changes.
+    "evaluate": ["device", "evaluate.chunk"],
+    "fit_image": ["device", "image2d.log_every"],
+    "sfm": ["sfm.verbose"],  # COLMAP's own log lines
+}
+
+
+def lego_settings():
+    """The settings of scene `lego`, whose source keys prepare_lego reads (scenes.lego over the top level)."""
+    return scene_config(config, "lego")
 
 
 def scene_settings(wildcards):
@@ -23,13 +49,46 @@ def scene_settings(wildcards):
     return scene_config(config, wildcards.scene)
 
 
-def settings_json(scene, keys):
-    """JSON of just the settings a stage reads, so Snakemake's params trigger is precise."""
-    settings = scene_config(config, scene)
-    keys = list(keys)
-    if "model" in keys:
-        keys.append(settings["model"])  # the chosen model's own section, e.g. `nerf`
-    return json.dumps({key: settings[key] for key in keys}, sort_keys=True)
+def result_settings(settings, keys, stage):
+    """The settings of `keys` (and the chosen model's own section, when `model` is one of them)
+    without the stage's operational ones: what decides the stage's result."""
+    keys = list(keys) + ([settings["model"]] if "model" in keys else [])
+    out = {key: copy.deepcopy(settings[key]) for key in keys}
+    if "model" in keys and out.get("train", {}).get("iterations") is not None:
+        out[settings["model"]].pop("iterations", None)  # the model's own step count, overridden
+    for dotted in OPERATIONAL.get(stage, []):
+        *parents, last = dotted.split(".")
+        section = out
+        for part in parents:
+            section = section.get(part, {})
+        section.pop(last, None)
+    return out
+
+
+def operational_args(settings, stage):
+    """`--set KEY=VALUE` for the stage's operational settings."""
+    args = []
+    for dotted in OPERATIONAL.get(stage, []):
+        value = settings
+        for part in dotted.split("."):
+            value = value[part]
+        args += ["--set", f"{dotted}={cli_value(value)}"]
+    return args
+
+
+def cli_value(value):
+    """`value` as `--set` reads it back (YAML): a plain word as it is, anything else as JSON."""
+    return value if isinstance(value, str) and parse_scalar(value) == value else json.dumps(value)
+
+
+def settings_json(scene, keys, stage):
+    """JSON of the result-deciding settings a stage reads, so Snakemake's params trigger is precise."""
+    return json.dumps(result_settings(scene_config(config, scene), keys, stage), sort_keys=True)
+
+
+def runtime_args(scene, stage):
+    """The operational flags of `stage` for `scene` (for a params function that names `threads`)."""
+    return operational_args(scene_config(config, scene), stage)
 
 
 def scene_kind(scene):
@@ -72,3 +131,82 @@ def capture_report_args(input):
         return []
     return ["--frames-json", input.frames, "--sfm-json", f"{input.colmap}/sfm.json",
             "--points-ply", f"{input.colmap}/points3D.ply"]
+
+
+def dataset_inputs(wildcards, split):
+    """What train (split `train`) or evaluate (`test`) reads of data/<scene>/: the split's JSON,
+    and for Lego prepare_lego's checksums of every file, so that changed images rerun them too
+    (Snakemake compares small inputs by checksum: a JSON rewritten unchanged reruns nothing)."""
+    inputs = {"transforms": dataset_file(wildcards, split)}
+    if scene_kind(wildcards.scene) == "lego":
+        inputs["checksums"] = "data/lego/checksums.sha256"
+    return inputs
+
+
+def upstream_stages(scene):
+    """(stage, a file it writes) for each stage that makes the scene's data and model."""
+    kind = scene_kind(scene)
+    stages = [("demo_video", "data/demo/video.mp4")] if scene == "demo" else []
+    if kind == "lego":
+        stages.append(("prepare_lego", "data/lego/transforms_train.json"))
+    elif kind == "capture":
+        stages += [("extract_frames", f"data/{scene}/frames.json"), ("sfm", f"data/{scene}/colmap"),
+                   ("to_transforms", f"data/{scene}/transforms_train.json")]
+    return stages + [("train", f"results/train/{scene}/model.pt")]
+
+
+def stage_benchmarks(wildcards):
+    """The benchmark files of those stages, as inputs of evaluate: its report then shows the
+    figures of the runs that made this model and its data (Snakemake writes a job's benchmark
+    when the job ends, so evaluate runs after them). A file is declared when it exists or when
+    its stage has still to run (its output is missing): one deleted on its own drops out of the
+    report rather than rerunning its stage. ancient(): new timings alone rerun nothing (a stage
+    rerun that left its outputs as they were, say after a touched Lego source, does not
+    re-evaluate); a changed model or dataset reruns evaluate anyway."""
+    scene = wildcards.scene
+    return [ancient(bench) for stage, output in upstream_stages(scene)
+            if os.path.exists(bench := f"results/benchmarks/{scene}/{stage}.tsv") or not os.path.exists(output)]
+
+
+# ----------------------------------------------------------------------------- capture.smk
+
+def capture_source(wildcards):
+    """The scene's video or photo folder (data/<scene>/video.mp4 when there is neither)."""
+    return str(find_capture(f"data/{wildcards.scene}"))
+
+
+def section_json(wildcards, section, stage=None):
+    """JSON of one config section, without `stage`'s operational keys (common.smk)."""
+    return json.dumps(result_settings(scene_settings(wildcards), [section], stage), sort_keys=True)
+
+
+# ----------------------------------------------------------------------------- experiments.smk
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
+
+
+def image2d_files(wildcards):
+    """A user's image data/image2d/<name>.*, or nothing for a scikit-image sample."""
+    return [str(p) for p in (Path("data/image2d") / f"{wildcards.name}{s}" for s in IMAGE_SUFFIXES)
+            if p.exists()][:1]
+
+
+def image2d_source(wildcards):
+    files = image2d_files(wildcards)
+    return files[0] if files else f"skimage:{wildcards.name}"
+
+
+def image2d_json(variant):
+    """Only what this variant's fit reads, so editing one variant reruns only that one."""
+    settings = result_settings(config, ["seed", "image2d"], "fit_image")
+    settings["image2d"]["variants"] = {variant: settings["image2d"]["variants"][variant]}
+    return json.dumps(settings, sort_keys=True)
+
+
+def ablation_settings(wildcards):
+    return variant_settings(scene_config(config, wildcards.scene), wildcards.variant)
+
+
+def ablation_json(wildcards, keys, stage):
+    """What one variant's train or evaluate reads (its result-deciding part, as in nerf.smk)."""
+    return json.dumps(result_settings(ablation_settings(wildcards), keys, stage), sort_keys=True)

@@ -1,29 +1,7 @@
 # The seed's experiments: 2D image fits and the NeRF ablation, each a target with a table.
 #   snakemake -c2 results/image2d/astronaut      (or any data/image2d/<name>.png|jpg)
 #   snakemake -c2 results/ablation/lego
-from pathlib import Path
-
-from pipeline.config import variant_settings
-
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
-
-
-def image2d_files(wildcards):
-    """A user's image data/image2d/<name>.*, or nothing for a scikit-image sample."""
-    return [str(p) for p in (Path("data/image2d") / f"{wildcards.name}{s}" for s in IMAGE_SUFFIXES)
-            if p.exists()][:1]
-
-
-def image2d_source(wildcards):
-    files = image2d_files(wildcards)
-    return files[0] if files else f"skimage:{wildcards.name}"
-
-
-def image2d_json(variant):
-    """Only what this variant's fit reads, so editing one variant reruns only that one."""
-    cfg = dict(config["image2d"])
-    cfg["variants"] = {variant: cfg["variants"][variant]}
-    return json.dumps({"seed": config["seed"], "image2d": cfg}, sort_keys=True)
+# Helpers in common.smk (image2d_*, ablation_*).
 
 
 rule fit_image:
@@ -36,6 +14,7 @@ rule fit_image:
     params:
         source=image2d_source,
         settings=lambda w: image2d_json(w.variant),
+        runtime=lambda w, threads: operational_args(config, "fit_image"),  # no rerun trigger (common.smk)
     log:
         "results/logs/image2d/{name}/{variant}.log",
     benchmark:
@@ -48,8 +27,8 @@ rule fit_image:
         "../envs/pipeline.yaml"
     shell:
         "python -m pipeline fit_image --image {params.source:q} --variant {wildcards.variant:q}"
-        " --out results/image2d/runs/{wildcards.name}/{wildcards.variant}"
-        " --config-json {params.settings:q} 2>&1 | tee {log:q}"
+        " --out results/image2d/runs/{wildcards.name}/{wildcards.variant} --threads {threads}"
+        " --config-json {params.settings:q} {params.runtime:q} 2>&1 | tee {log:q}"
 
 
 rule image2d_report:
@@ -75,20 +54,15 @@ rule image2d_report:
         "python -m pipeline report --kind image2d --out {output:q} {params.runs:q} 2>&1 | tee {log:q}"
 
 
-def ablation_json(scene, variant, keys):
-    settings = variant_settings(scene_config(config, scene), variant)
-    keys = list(keys) + [settings["model"]]
-    return json.dumps({key: settings[key] for key in keys}, sort_keys=True)
-
-
 rule ablation_train:
     input:
-        lambda w: dataset_file(w, "train"),
+        unpack(lambda w: dataset_inputs(w, "train")),
     output:
         model="results/ablation/runs/{scene}/{variant}/model.pt",
         log="results/ablation/runs/{scene}/{variant}/train_log.csv",
     params:
-        settings=lambda w: ablation_json(w.scene, w.variant, TRAIN_KEYS),
+        settings=lambda w: ablation_json(w, TRAIN_KEYS, "train"),
+        runtime=lambda w, threads: operational_args(ablation_settings(w), "train"),  # no rerun trigger
     log:
         "results/logs/ablation/{scene}/{variant}/train.log",
     benchmark:
@@ -102,17 +76,18 @@ rule ablation_train:
     shell:
         "python -m pipeline train --data data/{wildcards.scene}"
         " --out results/ablation/runs/{wildcards.scene}/{wildcards.variant}"
-        " --config-json {params.settings:q} 2>&1 | tee {log:q}"
+        " --config-json {params.settings:q} {params.runtime:q} 2>&1 | tee {log:q}"
 
 
 rule ablation_evaluate:
     input:
+        unpack(lambda w: dataset_inputs(w, "test")),
         model="results/ablation/runs/{scene}/{variant}/model.pt",
-        test=lambda w: dataset_file(w, "test"),
     output:
         directory("results/ablation/runs/{scene}/{variant}/eval"),
     params:
-        settings=lambda w: ablation_json(w.scene, w.variant, EVALUATE_KEYS),
+        settings=lambda w: ablation_json(w, EVALUATE_KEYS, "evaluate"),
+        runtime=lambda w, threads: operational_args(ablation_settings(w), "evaluate"),  # no rerun trigger
     log:
         "results/logs/ablation/{scene}/{variant}/evaluate.log",
     benchmark:
@@ -125,7 +100,7 @@ rule ablation_evaluate:
         "../envs/pipeline.yaml"
     shell:
         "python -m pipeline evaluate --model {input.model:q} --data data/{wildcards.scene}"
-        " --out {output:q} --config-json {params.settings:q} 2>&1 | tee {log:q}"
+        " --out {output:q} --config-json {params.settings:q} {params.runtime:q} 2>&1 | tee {log:q}"
 
 
 rule ablation_report:

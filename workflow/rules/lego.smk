@@ -1,4 +1,5 @@
-# The NeRF-synthetic Lego scene, from the folder, archive or URL named by `lego_source`.
+# The NeRF-synthetic Lego scene, from the folder, archive or URL named by `lego_source`
+# (top level, or under `scenes: {lego: ...}` like every other setting of the scene).
 
 
 rule prepare_lego:
@@ -6,11 +7,17 @@ rule prepare_lego:
         train="data/lego/transforms_train.json",
         val="data/lego/transforms_val.json",
         test="data/lego/transforms_test.json",
+        # every prepared file's SHA-256: what train and evaluate depend on besides the JSONs
+        checksums="data/lego/checksums.sha256",
     params:
-        source=config["lego_source"],
+        source=lego_settings()["lego_source"],
         # the digest flag only when one is configured (a folder source has no digest)
-        sha256=["--sha256", config["lego_sha256"]] if config["lego_sha256"] else [],
-        resolution=config["resolution"],
+        sha256=["--sha256", lego_settings()["lego_sha256"]] if lego_settings()["lego_sha256"] else [],
+        resolution=lego_settings()["resolution"],
+        # A local source's files (paths, sizes, modification times), so that a file changed or
+        # added inside the folder reruns this rule: a folder as input would only be seen through
+        # its own mtime, which a file changed in a subfolder (train/r_0.png) leaves alone.
+        source_state=lambda w: source_fingerprint(lego_settings()["lego_source"]),
     log:
         "results/logs/lego/prepare_lego.log",
     benchmark:

@@ -5,13 +5,14 @@
 
 rule train:
     input:
-        lambda w: dataset_file(w, "train"),
+        unpack(lambda w: dataset_inputs(w, "train")),
     output:
         model="results/train/{scene}/model.pt",
         log=report("results/train/{scene}/train_log.csv", caption="../report/train_log.rst",
                    category="Training", labels={"scene": "{scene}", "file": "train_log.csv"}),
     params:
-        settings=lambda w: settings_json(w.scene, TRAIN_KEYS),
+        settings=lambda w: settings_json(w.scene, TRAIN_KEYS, "train"),
+        runtime=lambda w, threads: runtime_args(w.scene, "train"),  # no rerun trigger (common.smk)
     log:
         "results/logs/{scene}/train.log",
     benchmark:
@@ -24,22 +25,25 @@ rule train:
         "../envs/pipeline.yaml"
     shell:
         "python -m pipeline train --data data/{wildcards.scene} --out results/train/{wildcards.scene}"
-        " --config-json {params.settings:q} 2>&1 | tee {log:q}"
+        " --config-json {params.settings:q} {params.runtime:q} 2>&1 | tee {log:q}"
 
 
 rule evaluate:
     input:
         unpack(capture_report_inputs),
+        unpack(lambda w: dataset_inputs(w, "test")),
         model="results/train/{scene}/model.pt",
         train_log="results/train/{scene}/train_log.csv",
-        test=lambda w: dataset_file(w, "test"),
+        benchmarks=stage_benchmarks,
     output:
         # `snakemake --report report.zip` shows the scene's own report.html (with all it links).
         report(directory("results/{scene}"), htmlindex="report.html", caption="../report/evaluate.rst",
                category="Scenes", labels={"scene": "{scene}"}),
     params:
-        settings=lambda w: settings_json(w.scene, EVALUATE_KEYS),
+        settings=lambda w: settings_json(w.scene, EVALUATE_KEYS, "evaluate"),
+        runtime=lambda w, threads: runtime_args(w.scene, "evaluate"),  # no rerun trigger (common.smk)
         capture=lambda w, input: capture_report_args(input),
+        benchmarks=lambda w, input: [a for f in input.benchmarks for a in ("--benchmark", f)],
     log:
         "results/logs/{scene}/evaluate.log",
     benchmark:
@@ -53,5 +57,4 @@ rule evaluate:
     shell:
         "python -m pipeline evaluate --model {input.model:q} --data data/{wildcards.scene}"
         " --out {output:q} --train-log {input.train_log:q} --config-json {params.settings:q}"
-        " {params.capture:q} --benchmarks results/benchmarks/{wildcards.scene}"
-        " 2>&1 | tee {log:q}"
+        " {params.runtime:q} {params.capture:q} {params.benchmarks:q} 2>&1 | tee {log:q}"

@@ -41,7 +41,10 @@ $defs:
         type: object
         additionalProperties: false
         properties:
-          iterations: {type: integer, minimum: 0}
+          iterations:
+            oneOf:
+              - {type: "null"}
+              - {type: integer, minimum: 0}
           batch_rays: {$ref: "#/$defs/positive_int"}
           lr: {$ref: "#/$defs/positive_number"}
           lr_final: {$ref: "#/$defs/positive_number"}
@@ -56,6 +59,7 @@ $defs:
         type: object
         additionalProperties: false
         properties:
+          iterations: {type: integer, minimum: 0}
           depth: {type: integer, minimum: 2, maximum: 32}
           width: {type: integer, minimum: 8, maximum: 4096}
           skip: {type: integer, minimum: 0}
@@ -71,6 +75,7 @@ $defs:
         type: object
         additionalProperties: false
         properties:
+          iterations: {type: integer, minimum: 0}
           init_voxels: {type: integer, minimum: 8, maximum: 1000000000}
           final_voxels: {type: integer, minimum: 8, maximum: 1000000000}
           upsample_steps: {type: array, items: {$ref: "#/$defs/positive_int"}, uniqueItems: true}
@@ -94,6 +99,22 @@ $defs:
           l1_weight: {type: number, minimum: 0}
           l1_weight_masked: {type: number, minimum: 0}
           march_block: {type: integer, minimum: 1, maximum: 65536}
+          unbounded:
+            oneOf:
+              - {type: string, enum: [auto]}
+              - {type: boolean}
+          appearance_dim:
+            oneOf:
+              - {type: string, enum: [auto]}
+              - {type: integer, minimum: 0, maximum: 256}
+          distortion_weight:
+            oneOf:
+              - {type: string, enum: [auto]}
+              - {type: number, minimum: 0}
+          tv_weight:
+            oneOf:
+              - {type: string, enum: [auto]}
+              - {type: number, minimum: 0}
       evaluate:
         type: object
         additionalProperties: false
@@ -113,7 +134,10 @@ $defs:
           max_side: {type: integer, minimum: 32, maximum: 16384}
           blur_ratio: {type: number, minimum: 0, maximum: 1}
           blur_neighbours: {type: integer, minimum: 1, maximum: 100}
-          min_frames: {type: integer, minimum: 2}
+          min_frames:
+            oneOf:
+              - {type: integer, minimum: 2}
+              - {type: string, enum: [auto]}
       sfm:
         type: object
         additionalProperties: false
@@ -129,8 +153,14 @@ $defs:
               - {type: string, minLength: 1}
           mapper: {type: string, enum: [incremental, global]}
           max_num_features: {type: integer, minimum: 64, maximum: 65536}
-          first_octave: {type: integer, minimum: -1, maximum: 4}
+          first_octave:
+            oneOf:
+              - {type: integer, minimum: -1, maximum: 4}
+              - {type: string, enum: [auto]}
+          attempts: {type: integer, minimum: 1, maximum: 6}
+          good_ratio: {type: number, exclusiveMinimum: 0, maximum: 1}
           min_registered_ratio: {type: number, exclusiveMinimum: 0, maximum: 1}
+          threads: {type: integer, minimum: -1, not: {const: 0}}
           seed: {type: integer, minimum: 0}
           verbose: {type: boolean}
       transforms:
@@ -180,7 +210,11 @@ $defs:
         type: object
         additionalProperties: false
         properties:
-          time_budget_s: {$ref: "#/$defs/positive_number"}
+          iterations: {$ref: "#/$defs/positive_int"}
+          time_budget_s:
+            oneOf:
+              - {type: "null"}
+              - {$ref: "#/$defs/positive_number"}
           downscale: {type: integer, minimum: 1, maximum: 64}
           evaluate_every: {$ref: "#/$defs/positive_int"}
           variants:
@@ -195,7 +229,18 @@ $defs:
       scenes:
         type: object
         propertyNames: {pattern: "^[A-Za-z0-9_-]+$"}
+        # Each scene takes the settings its rules read: only `lego` the Lego source keys (rule
+        # prepare_lego) and no capture sections (Lego has no capture stages), only `demo` the demo
+        # video's; none `image2d` (2D fits are no scene) or `scenes`. A key no rule would read for
+        # the scene is refused by name, not ignored.
+        properties:
+          lego:
+            $ref: "#/$defs/settings"
+            propertyNames: {not: {enum: [scenes, image2d, demo, frames, sfm, transforms]}}
+          demo:
+            $ref: "#/$defs/settings"
+            propertyNames: {not: {enum: [scenes, image2d, lego_source, lego_sha256, resolution]}}
         additionalProperties:
           $ref: "#/$defs/settings"
-          not: {required: [scenes]}
+          propertyNames: {not: {enum: [scenes, image2d, demo, lego_source, lego_sha256, resolution]}}
 $ref: "#/$defs/settings"
