@@ -77,7 +77,7 @@ def main() -> int:
         cv2.imwrite(str(images / f"frame_{i:05d}.png"), view[:, :, ::-1])
     names = sfm.list_images(images)
     probe = sfm.probe_features(work, images, names, settings["max_num_features"], args.threads, pycolmap.Device.auto)
-    first_octave, why = sfm.choose_first_octave(settings["first_octave"], probe, settings["max_num_features"])
+    first_octave, why = sfm.choose_first_octave(settings["first_octave"], probe)
 
     rows = []
     for n in sorted(args.frames):

@@ -17,6 +17,12 @@ fastest axis, a = ‖d_n‖∞. For a ray through the centre that is exactly an 
 contracted coordinate, so the samples stay about one grid voxel apart all the way to the far
 end instead of crowding near the camera or thinning out at the horizon, and a ray takes at
 most 1/Δu samples outside the box.
+
+Every bin counts as one step of optical length, in the shell too (density is per contracted
+length there, as the grid sees it, not per world length): a bin at the horizon spans
+thousands of world units, and with world lengths the faint density of an untrained field
+would already make the far shell an opaque fog at the start, a "sky box" that explains the
+training images without any geometry (measured: Lego trained this way stalled at 11 dB).
 """
 
 from __future__ import annotations
@@ -127,17 +133,6 @@ class RaySteps:
         u = (1.0 - (kf - n_lin) * col(self.du)).clamp(min=col(self.u_far))
         t_out = torch.addcmul(col(self.t0), n_lin, col(self.step_t)) + (1.0 / u - 1.0) / col(self.rate)
         return torch.where(kf <= n_lin, t, t_out)
-
-    def deltas(self, k: torch.Tensor, step_world: float, norm: torch.Tensor) -> torch.Tensor:
-        """World length of bin ``k`` (integer indices, shaped like in :meth:`t_at`): ``step_world``
-        in the even part; (t_{k+1} − t_k) · ‖d‖ (``norm``: (R,)) beyond."""
-        even = torch.full(k.shape, step_world, device=k.device)
-        if not self.outer:
-            return even
-        kf = k.to(self.t0.dtype)
-        col = (lambda v: v if k.dim() == 1 else v[:, None])  # noqa: E731
-        far = (self.t_at(kf + 1.0) - self.t_at(kf)) * col(norm)
-        return torch.where(kf < col(self.n_lin), even, far)
 
 
 def even_steps(t0: torch.Tensor, t1: torch.Tensor, step_t: torch.Tensor) -> RaySteps:

@@ -16,8 +16,8 @@ instant-ngp's ``colmap2nerf.py`` write) loads too:
   ``fraction`` mode (90 % train) picks nearly the same share. ``val`` holds the test views.
 * Cameras: per-frame intrinsics override the top-level ones; ``camera_model`` PINHOLE /
   SIMPLE_PINHOLE (or none, with zero distortion) load as they are; OPENCV, SIMPLE_RADIAL and
-  RADIAL frames (``k1, k2, k3, p1, p2``) are undistorted on loading to a pinhole camera with
-  the same K; fisheye and other models are refused with a message. ``applied_transform``,
+  RADIAL frames (``k1, k2, k3, p1, p2``) are undistorted on loading to a pinhole camera of
+  the same size whose K (OpenCV's optimal one, alpha 0) has no pixel outside the frame; fisheye and other models are refused with a message. ``applied_transform``,
   ``applied_scale``, ``ply_file_path`` and instant-ngp's ``aabb_scale``/``scale``/``offset``
   describe the JSON's world for those tools and do not change the poses read here.
 * Bounds: such a capture is not scaled like Lego (nerfstudio keeps COLMAP's arbitrary scale).
@@ -362,9 +362,12 @@ def camera_model(meta: dict, frame: dict, where: str) -> tuple[str, np.ndarray |
                                "ns-process-data with a perspective camera type) and set camera_model PINHOLE")
 
 
-def undistort(img: np.ndarray, K: np.ndarray, coeffs: np.ndarray, cache: dict) -> np.ndarray:
-    """``img`` (H, W, C) seen through K and OpenCV distortion ``coeffs`` -> the pinhole image with
-    the same K (border pixels repeated where the pinhole view reaches beyond the frame)."""
+def undistort(img: np.ndarray, K: np.ndarray, coeffs: np.ndarray, cache: dict) -> tuple[np.ndarray, np.ndarray]:
+    """``img`` (H, W, C) seen through K and OpenCV distortion ``coeffs`` -> (the pinhole image,
+    its K). The pinhole camera keeps the size and takes the K that OpenCV's
+    ``getOptimalNewCameraMatrix`` gives with alpha 0: every pixel of it sees what the frame
+    saw, so no border pixel is invented (the same K would reach beyond the frame wherever the
+    lens distorts outwards)."""
     h, w = img.shape[:2]
     key = (h, w, K.tobytes(), coeffs.tobytes())
     if key not in cache:
@@ -372,9 +375,15 @@ def undistort(img: np.ndarray, K: np.ndarray, coeffs: np.ndarray, cache: dict) -
         K_cv = K.copy()
         K_cv[0, 2] -= 0.5
         K_cv[1, 2] -= 0.5
-        cache[key] = cv2.initUndistortRectifyMap(K_cv, coeffs, None, K_cv, (w, h), cv2.CV_32FC1)
-    map_x, map_y = cache[key]
-    return cv2.remap(img, map_x, map_y, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE).clip(0.0, 1.0)
+        new_cv, _ = cv2.getOptimalNewCameraMatrix(K_cv, coeffs, (w, h), 0.0, (w, h))
+        maps = cv2.initUndistortRectifyMap(K_cv, coeffs, None, new_cv, (w, h), cv2.CV_32FC1)
+        new = new_cv.copy()
+        new[0, 2] += 0.5
+        new[1, 2] += 0.5
+        cache[key] = (maps, new)
+    (map_x, map_y), new = cache[key]
+    flat = cv2.remap(img, map_x, map_y, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE).clip(0.0, 1.0)
+    return flat, new.copy()
 
 
 def load_split(root: str | Path, split: str, downscale: int = 1, background: str = "white",
@@ -406,7 +415,7 @@ def load_split(root: str | Path, split: str, downscale: int = 1, background: str
                                        f"the first frame {size[1]}×{size[0]}: all images must share one size")
         K = frame_intrinsics(meta, frame, img.shape[1], img.shape[0], where)
         if coeffs is not None:
-            img = undistort(img, K, coeffs, maps)
+            img, K = undistort(img, K, coeffs, maps)
         if downscale > 1:
             h, w = img.shape[0] // downscale, img.shape[1] // downscale
             K = K.copy()

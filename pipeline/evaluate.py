@@ -2,7 +2,8 @@
 
 Writes ``results/<scene>/`` as one unit (built in a temporary folder, then renamed):
 ``metrics.json``, ``renders/<view>.png`` (prediction | ground truth), ``depth/<view>.png``,
-``video.mp4`` (an orbit of novel views), a copy of ``train_log.csv``, ``run.json`` (the
+``video.mp4`` (novel views along ``evaluate.path``: an orbit, the capture's own path or a
+nerfstudio camera_path.json), a copy of ``train_log.csv``, ``run.json`` (the
 versions and full settings the result was made with) and ``report.html`` (one page with all
 of it, plus the cameras and, for captures, the frame selection and SfM statistics; see
 :mod:`pipeline.report`).
@@ -21,9 +22,8 @@ import numpy as np
 import torch
 from matplotlib import colormaps
 
-from pipeline import PipelineError, __version__, appearance
-from pipeline.cameras import orbit_poses
-from pipeline.dataset import load_split
+from pipeline import PipelineError, __version__, appearance, camera_path
+from pipeline.dataset import load_split, read_split
 from pipeline.io import atomic_dir, write_json
 from pipeline.metrics import psnr, ssim
 from pipeline.models import model_from_state
@@ -96,8 +96,12 @@ def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, 
             iio.imwrite(tmp / "depth" / f"{name}.png",
                         colorize_depth(out["depth"].numpy(), out["acc"].numpy(), split.near, split.far))
 
+        video = None
         if cfg["video_frames"] > 0:
-            write_orbit_video(tmp / "video.mp4", model, split, cfg, render)
+            cameras = video_cameras(cfg, split, data_dir)
+            write_video(tmp / "video.mp4", model, split, cameras, render)
+            video = {"path": cameras["path"], "frames": len(cameras["poses"]), "fps": cameras["fps"],
+                     "size": [split.height, cameras["width"]]}
         if train_log is not None and Path(train_log).exists():
             shutil.copyfile(train_log, tmp / "train_log.csv")
 
@@ -116,6 +120,7 @@ def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, 
             "render_seconds_per_view": float(np.mean(render_seconds)),
             **model.sampling(cfg["samples"]),
             "appearance": appearance.summary(per_view),  # None without per-image codes
+            "video": video,  # which camera path video.mp4 follows (None: no video)
             "ssim_settings": "11x11 Gaussian window, sigma 1.5 (mip-NeRF)",
             "lpips": None,  # needs network weights from the internet; not computed
             "pipeline_version": __version__,
@@ -139,23 +144,44 @@ def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, 
     return metrics
 
 
-def write_orbit_video(path: Path, model, split, cfg: dict, render: dict) -> None:
-    """Novel views on a circle around the scene's vertical axis at the training cameras' radius."""
-    centres = split.c2w[:, :3, 3].numpy()
-    radius = float(np.median(np.linalg.norm(centres, axis=1)))
-    poses = orbit_poses(cfg["video_frames"], radius, cfg["video_elevation_deg"])
-    K = split.K[0]
+def video_cameras(cfg: dict, split, data_dir: str | Path) -> dict:
+    """The cameras of the video (``evaluate.path``, see :mod:`pipeline.camera_path`): ``path``
+    (what was rendered), ``poses`` (F, 4, 4), ``K`` (F, 3, 3), ``width``, ``fps``."""
+    choice = cfg["path"] if cfg["path"] not in camera_path.PATHS else camera_path.choose_path(cfg["path"],
+                                                                                                split.unbounded)
+    K, frames, fps, width = split.K[0].numpy(), cfg["video_frames"], float(cfg["video_fps"]), split.width
+    if choice == "orbit":
+        poses, Ks = camera_path.orbit(split.c2w[:, :3, 3].numpy(), K, frames, cfg["video_elevation_deg"])
+    elif choice == "capture":
+        poses, Ks = camera_path.along_capture(capture_cameras(data_dir), K, frames)
+    else:
+        poses, Ks, width, file_fps = camera_path.read_camera_path(choice, split.height)
+        fps = file_fps or fps
+    return {"path": choice, "poses": poses, "K": Ks, "width": width, "fps": fps}
+
+
+def capture_cameras(data_dir: str | Path) -> np.ndarray:
+    """(N, 4, 4) every camera of the train and test splits, in capture (file name) order."""
+    named = {}
+    for split_name in ("train", "test"):
+        cams = read_split(data_dir, split_name)
+        for frame, c2w in zip(cams.frames, cams.c2w):
+            named[str(frame.get("file_path"))] = c2w
+    return np.stack([named[k] for k in sorted(named)])
+
+
+def write_video(path: Path, model, split, cameras: dict, render: dict) -> None:
+    """Render ``cameras`` (:func:`video_cameras`) into an H.264 video."""
     frames = []
-    for c2w in bar(poses, desc="video", leave=False):
-        out = render_image(model, split.height, split.width, K, torch.from_numpy(c2w).float(),
-                           split.near, split.far, **render)
+    for c2w, K in bar(list(zip(cameras["poses"], cameras["K"])), desc="video", leave=False):
+        out = render_image(model, split.height, cameras["width"], torch.from_numpy(K).float(),
+                           torch.from_numpy(c2w).float(), split.near, split.far, **render)
         frames.append(to_uint8(out["rgb"].numpy()))
     # H.264 wants even sizes; pad by edge replication rather than resample.
     h, w = frames[0].shape[:2]
     pad = ((0, h % 2), (0, w % 2), (0, 0))
     frames = [np.pad(f, pad, mode="edge") for f in frames]
-    iio.imwrite(path, np.stack(frames), fps=cfg["video_fps"], codec="libx264",
-                macro_block_size=1)
+    iio.imwrite(path, np.stack(frames), fps=cameras["fps"], codec="libx264", macro_block_size=1)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -80,7 +80,7 @@ class Samples:
 
     Attributes:
         ray: (P,) ray index; k: (P,) bin index along the ray; t: (P,) ray parameter of the
-        sample; delta: (P,) world length of its bin; sigma: (P,) density found by the march
+        sample; delta: (P,) optical length of its bin; sigma: (P,) density found by the march
         (without gradients).
     """
 
@@ -223,7 +223,7 @@ class OccupancyGrid(nn.Module):
     @torch.no_grad()
     def sampling(self, rays_o: torch.Tensor, rays_d: torch.Tensor, steps: RaySteps, offset: torch.Tensor,
                  sigma_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], *, step_world: float,
-                 norm: torch.Tensor, t_end: torch.Tensor, early_stop_eps: float, block: int = 32) -> Samples:
+                 t_end: torch.Tensor, early_stop_eps: float, block: int = 32) -> Samples:
         """The gradient-free march: which samples can contribute to each ray.
 
         The sample of bin k sits at t_k = ``steps.t_at(k + offset)``, k = 0 … n − 1, t_k < t_end.
@@ -235,9 +235,9 @@ class OccupancyGrid(nn.Module):
             rays_o, rays_d: (R, 3) rays in grid space (bounded) or normalised coordinates
                 (``contracted``).
             steps: the bins of each ray; offset: (R,) where in its bin each sample lies, [0, 1).
-            sigma_fn: (ray (P,), t (P,)) -> (P,) density per world unit.
-            step_world: world length of the even bins; norm: (R,) world length of each ray's
-                direction (for the other bins' lengths); t_end: (R,) no sample at or beyond.
+            sigma_fn: (ray (P,), t (P,)) -> (P,) density.
+            step_world: the optical length δ of every bin (see :mod:`pipeline.contraction`:
+                beyond the inner box too); t_end: (R,) no sample at or beyond.
 
         Returns:
             the kept :class:`Samples`, sorted by ray then k.
@@ -247,7 +247,7 @@ class OccupancyGrid(nn.Module):
         first = torch.zeros_like(n)
         g_rays = self.mask_rays(rays_o, rays_d) if self.has_mask else None
         if self.has_mask:
-            first, n = self.skip_empty(g_rays, steps, offset, t_end)
+            first, n = self.skip_empty(g_rays, rays_o, rays_d, steps, offset, t_end)
         # March k = first + j, j = 0, 1, …: count j, the samples left after the empty prefix.
         n_left = (n - first).clamp(min=0)
         total = int(n_left.max()) if n_left.numel() else 0
@@ -269,24 +269,20 @@ class OccupancyGrid(nn.Module):
                                                              t_end[alive]), clamp=False)
             r_idx, k_idx = torch.nonzero(valid, as_tuple=True)
             sigma = torch.zeros(t.shape, device=device)
-            depth = torch.zeros(t.shape, device=device)  # optical depth σ·δ of each sample
             if r_idx.numel():
-                rows = alive[r_idx]
-                sigma[r_idx, k_idx] = sigma_fn(rows, t[r_idx, k_idx])
-                # Bin lengths only where σ can be non-zero (elsewhere σ·δ = 0 whatever δ is).
-                depth[r_idx, k_idx] = sigma[r_idx, k_idx] * steps.rows(rows).deltas(k[r_idx, k_idx], step_world,
-                                                                                    norm[rows])
+                sigma[r_idx, k_idx] = sigma_fn(alive[r_idx], t[r_idx, k_idx])
+            deltas = torch.full_like(sigma, step_world)
             t_first = trans[alive, None]  # transmittance in front of this block
-            keep_all[alive, start:stop] = valid & (t_first * transmittance(depth, 1.0) > early_stop_eps)
+            keep_all[alive, start:stop] = valid & (t_first * transmittance(sigma, deltas) > early_stop_eps)
             sigma_all[alive, start:stop] = sigma
-            t_after = t_first[:, 0] * torch.exp(-depth.sum(-1))
+            t_after = t_first[:, 0] * torch.exp(-(sigma * deltas).sum(-1))
             trans[alive] = t_after
             alive = alive[(t_after > early_stop_eps) & (n_left[alive] > stop)]
         ray, j = torch.nonzero(keep_all, as_tuple=True)
         k = first.long()[ray] + j
         sub = steps.rows(ray)
         t = sub.t_at(k + offset[ray])
-        return Samples(ray, k, t, sub.deltas(k, step_world, norm[ray]), sigma_all[ray, j])
+        return Samples(ray, k, t, torch.full_like(t, step_world), sigma_all[ray, j])
 
     def sample_mask_coords(self, g_rays, rays_o, rays_d, t, t_end) -> torch.Tensor:
         """(A, K, 3) mask coordinates of the candidate samples at t (A, K) of A rays (their
@@ -299,7 +295,8 @@ class OccupancyGrid(nn.Module):
         return self.to_mask(x)  # contracted: always inside [−2, 2]³
 
     @torch.no_grad()
-    def skip_empty(self, g_rays: torch.Tensor, steps: RaySteps, offset: torch.Tensor, t_end: torch.Tensor):
+    def skip_empty(self, g_rays: torch.Tensor, rays_o: torch.Tensor, rays_d: torch.Tensor, steps: RaySteps,
+                   offset: torch.Tensor, t_end: torch.Tensor):
         """Empty-space skipping over each ray's evenly spaced bins: the first bin worth marching
         and one past the last.
 
@@ -308,11 +305,13 @@ class OccupancyGrid(nn.Module):
         sample, so every one is seen, and the march can start one coarse step before the first
         occupied coarse sample and stop one after the last. Bins beyond the even part (the
         contracted shell of an unbounded scene) are not skipped, only masked sample by sample:
-        a ray that meets nothing inside the box starts marching where the shell begins.
+        a ray that meets nothing inside the box starts marching where the shell begins. (Coarse
+        samples are contracted like fine ones where they lie outside the inner box; the
+        contraction brings no two points further apart, so the argument holds there too.)
 
         Args:
-            g_rays: (R, 6) rays in mask coordinates (:meth:`mask_rays`); steps, offset: as in
-                :meth:`sampling`; t_end: (R,).
+            g_rays: (R, 6) rays in mask coordinates (:meth:`mask_rays`); rays_o, rays_d, steps,
+                offset: as in :meth:`sampling`; t_end: (R,).
 
         Returns:
             first (R,): the first bin to march; n (R,): one past the last (first ≥ n: none).
@@ -322,14 +321,13 @@ class OccupancyGrid(nn.Module):
         some = torch.nonzero(n_lin > 0).squeeze(1)  # rays with an even part at all
         first = torch.zeros_like(steps.n) if steps.outer else torch.zeros_like(n_lin)
         n_out = steps.n.clone() if steps.outer else torch.zeros_like(n_lin)
-        o_grid, d_grid = g_rays[some, :3], g_rays[some, 3:]
         t0, t1, step_t, off = (v[some] for v in (steps.t0, t_lin, steps.step_t, offset))
         n_some = n_lin[some]
-        dt = SKIP / d_grid.norm(dim=-1).clamp(min=1e-9)  # (R,) coarse spacing in t
+        dt = SKIP / g_rays[some, 3:].norm(dim=-1).clamp(min=1e-9)  # (R,) coarse spacing in t
         n_coarse = int(torch.ceil(((t1 - t0) / dt).clamp(min=0)).max()) + 1 if t0.numel() else 1
         j = torch.arange(n_coarse, device=t0.device, dtype=t0.dtype)
         tc = torch.minimum(torch.addcmul(t0[:, None], j, dt[:, None]), t1[:, None])  # (R, C)
-        g = torch.addcmul(o_grid[:, None], tc[..., None], d_grid[:, None])
+        g = self.sample_mask_coords(g_rays[some], rays_o[some], rays_d[some], tc, t_end[some])
         occ = self.lookup(g, clamp=False, dilate=SKIP)
         hit = occ.any(dim=1)
         j_first = torch.argmax(occ.to(torch.uint8), dim=1).to(t0.dtype)

@@ -506,17 +506,25 @@ def _write_poster(video: Path, poster: Path) -> bool:
     return True
 
 
+VIDEO_PATHS = {"orbit": ("Orbit video", "Novel views on a circle around the scene"),
+               "capture": ("Video along the capture", "Novel views on a smooth path through the registered "
+                                                    "cameras, at the capture's own height and distance")}
+
+
 def _video_section(out_dir: Path, metrics: dict) -> str:
     video = out_dir / "video.mp4"
     if not video.exists():
-        return _section("video", "Orbit video", '<p class="note">No video was rendered (evaluate.video_frames: 0).</p>')
-    h, w = metrics["image_size"]
+        return _section("video", "Video", '<p class="note">No video was rendered (evaluate.video_frames: 0).</p>')
+    info = metrics.get("video") or {"path": "orbit", "size": metrics["image_size"]}
+    title, what = VIDEO_PATHS.get(info["path"], ("Video along a camera path",
+                                                 f"Novel views along the camera path {html.escape(str(info['path']))}"))
+    h, w = info.get("size", metrics["image_size"])
     scale = _display_height(h, 2 * THUMB_PX) / h
     poster = f' poster="{POSTER_NAME}"' if _write_poster(video, out_dir / POSTER_NAME) else ""
-    return _section("video", "Orbit video",
+    return _section("video", title,
                     f'<video controls loop muted playsinline width="{round(w * scale)}" height="{round(h * scale)}"{poster} '
                     f'src="video.mp4">Your browser cannot play <a href="video.mp4">video.mp4</a>.</video>'
-                    '<p class="note">Novel views on a circle around the scene (<a href="video.mp4">video.mp4</a>).</p>')
+                    f'<p class="note">{what} (evaluate.path; <a href="video.mp4">video.mp4</a>).</p>')
 
 
 # ----------------------------------------------------------------------------- the page

@@ -24,10 +24,10 @@ gives up. Phases (each timed in ``sfm.json``):
    vocabulary tree; COLMAP downloads its pretrained trees from the internet, impossible
    offline, so unless ``sfm.vocab_tree_path`` names a local file a small tree is built from the
    capture's own descriptors.
-4. Undistortion of the kept model to a pinhole camera with the same focal length, principal
-   point and image size (so the pixel grid, and the K in the JSON, stay those of the frames;
-   pixels that map from outside the frame repeat the border, and their fraction is reported).
-   Only registered frames are written.
+4. Undistortion of the kept model to the pinhole camera COLMAP's undistorter picks (a focal
+   length and size with no blank pixels: every pixel of the undistorted frames comes from
+   inside what the lens saw, so training and scoring never see invented border pixels; the
+   fraction that does not, ~0, is reported). Only registered frames are written.
 
 ``sfm.threads``: COLMAP's CPU threads (-1: all cores). Multi-threaded bundle adjustment and
 matching are not repeatable run to run; with 1 thread (and the CPU) they are, and ``sfm.json``
@@ -80,12 +80,12 @@ VOCAB_WORDS = 1024
 VOCAB_MAX_DESCRIPTORS = 40_000
 
 # `auto` settings. first_octave: PROBE_FRAMES evenly spaced frames are extracted at full size
-# (first octave 0); below UPSAMPLE_BELOW x max_num_features median features (1,229 of 4,096) the
-# first octave is upsampled (-1). Measured at full size: the kitchen photos (779x520) give 920 and
-# register 12/25 (24/25 upsampled); a 854x480 walk-around video 1,067, 6/29 (27/29 upsampled);
-# the synthetic 960x540 orbit of bench/bench_capture.py 1,474, 100/100 without upsampling.
+# (first octave 0); below UPSAMPLE_BELOW median features the first octave is upsampled (-1).
+# Measured at full size: the kitchen photos (779x520) give 871 and register 12/25 (24/25
+# upsampled); a 854x480 walk-around video 1,067, 6/29 (27/29 upsampled); the colosseum video
+# (640x360) 1,038; the synthetic 960x540 orbit of bench/bench_capture.py 1,474, 100/100 as it is.
 PROBE_FRAMES = 8
-UPSAMPLE_BELOW = 0.3
+UPSAMPLE_BELOW = 1250
 # matcher: exhaustive up to this many video frames, sequential + loop detection above: the
 # crossover of bench/bench_matching.py on the 2-core machine (640x360 frames, upsampled SIFT:
 # exhaustive took 0.82x the time of sequential + loop detection at 30 frames, 1.23x at 40,
@@ -127,25 +127,43 @@ def list_images(images_dir: Path) -> list[str]:
 
 
 def pinhole_intrinsics(camera) -> dict:
-    """The pinhole camera frames are undistorted to: same focal, principal point and size."""
+    """K and size of a pinhole camera, as the transforms JSON writes them."""
     return {"fl_x": float(camera.focal_length_x), "fl_y": float(camera.focal_length_y),
             "cx": float(camera.principal_point_x), "cy": float(camera.principal_point_y),
             "w": int(camera.width), "h": int(camera.height)}
 
 
-def undistortion_maps(camera) -> tuple[np.ndarray, np.ndarray, float]:
-    """cv2.remap maps (H, W) float32 from the pinhole image back into the distorted frame.
+def pinhole_camera(camera):
+    """The pinhole camera the frames of ``camera`` are undistorted to: COLMAP's own choice
+    (``undistort_camera`` with no blank pixels, as its image_undistorter), whose focal length
+    and size keep every pixel inside what the lens saw, so no pixel is invented. A pinhole
+    camera stays as it is."""
+    import pycolmap
+
+    if camera.model.name in PINHOLE_MODELS:
+        return camera
+    options = pycolmap.UndistortCameraOptions()
+    options.blank_pixels = 0.0
+    return pycolmap.undistort_camera(options, camera)
+
+
+def undistortion_maps(camera, pinhole) -> tuple[np.ndarray, np.ndarray, float]:
+    """cv2.remap maps (H, W) float32 (the ``pinhole`` camera's size) from the pinhole image
+    back into the distorted frame of ``camera``.
 
     Works for any COLMAP model (``img_from_cam`` applies its distortion). COLMAP puts pixel
     centres at +0.5, OpenCV's remap at integers: hence the -0.5. Also returns the fraction
-    of pinhole pixels whose source lies outside the frame.
+    of pinhole pixels whose source lies outside the frame (0 for :func:`pinhole_camera`'s
+    choice, to rounding at the very edge).
     """
-    k = pinhole_intrinsics(camera)
+    k = pinhole_intrinsics(pinhole)
     w, h = k["w"], k["h"]
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     rays = np.stack([(u - k["cx"]) / k["fl_x"], (v - k["cy"]) / k["fl_y"], np.ones_like(u)], -1)
     src = camera.img_from_cam(rays.reshape(-1, 3), check_cheirality=False).reshape(h, w, 2) - 0.5
-    outside = (src[..., 0] < -0.5) | (src[..., 0] > w - 0.5) | (src[..., 1] < -0.5) | (src[..., 1] > h - 0.5)
+    w_in, h_in = int(camera.width), int(camera.height)
+    outside = ((src[..., 0] < -0.5) | (src[..., 0] > w_in - 0.5) | (src[..., 1] < -0.5)
+               | (src[..., 1] > h_in - 0.5))
     return src[..., 0].astype(np.float32), src[..., 1].astype(np.float32), float(outside.mean())
 
 
@@ -163,17 +181,16 @@ def choose_matcher(setting: str, source_kind: str | None, n_frames: int = 0) -> 
     return "sequential", f"{n_frames} video frames > {EXHAUSTIVE_MAX_FRAMES}: consecutive frames and loop closures"
 
 
-def choose_first_octave(setting, probe_median: float | None, max_num_features: int) -> tuple[int, str]:
+def choose_first_octave(setting, probe_median: float | None) -> tuple[int, str]:
     """(first_octave, why). ``auto``: -1 (SIFT on the frames upsampled 2x, COLMAP's stock
-    setting) when the frames at full size give fewer than UPSAMPLE_BELOW x max_num_features
-    features (``probe_median``: median over a few frames), else 0 (about 3x cheaper)."""
+    setting) when the frames at full size give fewer than UPSAMPLE_BELOW features
+    (``probe_median``: median over a few frames), else 0 (about 3x cheaper)."""
     if setting != "auto":
         return int(setting), "as configured"
-    wanted = UPSAMPLE_BELOW * max_num_features
-    if probe_median is not None and probe_median < wanted:
-        return -1, (f"{probe_median:.0f} median features at full size < {wanted:.0f}: small or plain frames, "
-                    "first octave upsampled")
-    return 0, f"{probe_median:.0f} median features at full size >= {wanted:.0f}: enough without upsampling"
+    if probe_median is not None and probe_median < UPSAMPLE_BELOW:
+        return -1, (f"{probe_median:.0f} median features at full size < {UPSAMPLE_BELOW}: small or plain "
+                    "frames, first octave upsampled")
+    return 0, f"{probe_median:.0f} median features at full size >= {UPSAMPLE_BELOW}: enough without upsampling"
 
 
 def camera_problem(camera) -> str | None:
@@ -671,7 +688,7 @@ def _first_attempt(settings: dict, tmp: Path, images_dir: Path, names: list[str]
     probe = None
     if settings["first_octave"] == "auto":
         probe = probe_features(tmp, images_dir, names, settings["max_num_features"], threads, device)
-    first_octave, octave_why = choose_first_octave(settings["first_octave"], probe, settings["max_num_features"])
+    first_octave, octave_why = choose_first_octave(settings["first_octave"], probe)
     first = Attempt("as configured", first_octave, settings["max_num_features"], matcher,
                     settings["sequential_overlap"], settings["quadratic_overlap"], settings["camera_model"],
                     settings["mapper"])
@@ -720,9 +737,10 @@ def write_model(rec, tmp: Path, seconds: dict) -> None:
         rec.export_PLY(tmp / "points3D.ply")
 
 
-def undistort_frames(camera, images_dir: Path, undistorted_dir: Path, registered: set[str], threads: int,
+def undistort_frames(camera, pinhole, images_dir: Path, undistorted_dir: Path, registered: set[str], threads: int,
                      seconds: dict, progress: bool) -> float:
-    """Write the registered frames undistorted to a pinhole camera; returns the border fraction."""
+    """Write the registered frames undistorted to ``pinhole`` (:func:`pinhole_camera`);
+    returns the fraction of pixels that map from outside the frame."""
     from pipeline.progress import bar as progress_bar
 
     with _phase(seconds, "undistortion"):
@@ -732,7 +750,7 @@ def undistort_frames(camera, images_dir: Path, undistorted_dir: Path, registered
                 for name in sorted(registered):
                     shutil.copyfile(images_dir / name, und / name)
                 return blank
-            map_x, map_y, blank = undistortion_maps(camera)
+            map_x, map_y, blank = undistortion_maps(camera, pinhole)
 
             def undistort(name: str) -> None:
                 image = cv2.imread(str(images_dir / name), cv2.IMREAD_UNCHANGED)
@@ -816,7 +834,9 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
         shutil.rmtree(workspace.root)
         write_model(rec, tmp, seconds)
         camera = next(iter(rec.cameras.values()))
-        blank = undistort_frames(camera, images_dir, undistorted_dir, best.registered, threads, seconds, progress)
+        pinhole = pinhole_camera(camera)
+        blank = undistort_frames(camera, pinhole, images_dir, undistorted_dir, best.registered, threads, seconds,
+                                 progress)
         dropped = [n for n in names if n not in best.registered]
         report = {
             "stage": STAGE,
@@ -846,7 +866,7 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
                          "median_inliers": float(np.median(best.pair_inliers)) if best.pair_inliers else 0.0},
             "camera": {"model": camera.model.name, "width": int(camera.width), "height": int(camera.height),
                        "params": [float(p) for p in camera.params], "params_info": camera.params_info},
-            "undistorted_camera": {"camera_model": "PINHOLE", **pinhole_intrinsics(camera),
+            "undistorted_camera": {"camera_model": "PINHOLE", **pinhole_intrinsics(pinhole),
                                    "border_fraction": round(blank, 5)},
             "timings_s": seconds,
             "cpu_s": round(time.process_time() - cpu0, 1),

@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import torch
+from torch.profiler import record_function  # labels for bench/bench_profile.py; ~free when not profiling
 
 from pipeline import PipelineError
 from pipeline.config import model_settings, training_steps
@@ -171,7 +172,9 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
         # Rebuilt from the checkpoint's spec: a model whose grids grew has other shapes than a
         # fresh one from the settings.
         model = model_from_state(resumed).to(device)
-    optimizer = torch.optim.Adam(model.param_groups(cfg["lr"]))
+    # Fused Adam: one kernel over all tensors (on 2 CPU cores 1.7 ms a step for the grown
+    # TensoRF's 4 million parameters, against 8.4 ms for the per-tensor loop).
+    optimizer = torch.optim.Adam(model.param_groups(cfg["lr"]), fused=True)
     resumed_from = None
     if resumed is not None:
         optimizer.load_state_dict(resumed["optimizer"])
@@ -209,7 +212,8 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
         lr = learning_rate(training_progress(step, total, seconds, budget), cfg["lr"], cfg["lr_final"])
         for group in optimizer.param_groups:
             group["lr"] = lr * group.get("lr_scale", 1.0)
-        origins, dirs, target = sampler.sample(cfg["batch_rays"])
+        with record_function("train.sample_rays"):
+            origins, dirs, target = sampler.sample(cfg["batch_rays"])
         extra = {"image_index": sampler.last_image.to(device)} if getattr(model, "per_image", False) else {}
         out = model(origins, dirs, near, far, num_samples=cfg["samples"], perturb=True,
                     background=background, **extra)
@@ -219,8 +223,10 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
                                        f"last good checkpoint: {_last_good(ckpt_path)}. "
                                        "Lower train.lr or check the data; nothing was saved from this run.")
         optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
+        with record_function("train.backward"):
+            loss.backward()
+        with record_function("train.optimizer"):
+            optimizer.step()
         if model.after_step(step, optimizer):
             sampler.restrict(keep_rays)  # the model's box changed: re-filter the training rays
         now = time.perf_counter()

@@ -8,8 +8,10 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 import torch
 
+from pipeline import PipelineError
 from pipeline.appearance import PROTOCOL, fit_test_code
 from pipeline.cameras import focal_from_fov, orbit_poses
 from pipeline.dataset import load_split
@@ -20,6 +22,7 @@ from pipeline.rays import get_rays
 from pipeline.render import render_samples
 from pipeline.sampling import stratified_samples
 from pipeline.train import load_state, train
+from tests.conftest import TINY_TENSORF, write_synthetic_dataset
 
 BOX = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
 SIZE = 16
@@ -124,10 +127,8 @@ def write_unbounded_dataset(root, size=24):
     return root
 
 
-TINY = ["model=tensorf", "tensorf.init_voxels=4096", "tensorf.final_voxels=13824", "tensorf.upsample_steps=[6]",
-        "tensorf.mask_steps=[8, 16]", "tensorf.density_rank=4", "tensorf.app_rank=4", "tensorf.app_dim=8",
-        "tensorf.mlp_width=16", "train.batch_rays=256", "train.log_every=5", "train.checkpoint_every=10",
-        "evaluate.video_frames=0"]
+TINY = TINY_TENSORF + ["train.batch_rays=256", "train.log_every=5", "train.checkpoint_every=10",
+                       "evaluate.video_frames=0"]
 
 
 def test_a_capture_trains_with_codes_and_evaluate_reports_both_scores(tmp_path, tiny_settings):
@@ -151,3 +152,24 @@ def test_a_capture_trains_with_codes_and_evaluate_reports_both_scores(tmp_path, 
         assert np.isfinite(metrics["appearance"][key]) and all(key in row for row in metrics["per_view"])
     saved = json.loads((tmp_path / "res" / "metrics.json").read_text())
     assert saved["appearance"] == metrics["appearance"]
+
+
+def test_which_datasets_are_unbounded(tmp_path):
+    """RGBA images: bounded whatever the JSON says (the background is known); otherwise the
+    JSON's flag; without one, bounded (Lego-style per-split JSONs)."""
+    def flagged(root, value):
+        for split in ("train", "val", "test"):
+            path = root / f"transforms_{split}.json"
+            meta = json.loads(path.read_text())
+            meta["unbounded"] = value
+            path.write_text(json.dumps(meta))
+        return root
+
+    rgba = flagged(write_synthetic_dataset(tmp_path / "rgba"), True)
+    rgb = write_synthetic_dataset(tmp_path / "rgb", rgba=False)
+    assert not load_split(rgba, "train").unbounded
+    assert not load_split(rgb, "train").unbounded
+    assert load_split(flagged(rgb, True), "train").unbounded
+    assert not load_split(flagged(rgb, False), "train").unbounded
+    with pytest.raises(PipelineError, match="unbounded must be true or false"):
+        load_split(flagged(rgb, "yes"), "train")

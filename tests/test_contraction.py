@@ -84,14 +84,13 @@ def test_unbounded_samples_tile_the_ray_up_to_far_and_stay_in_the_cube():
     within = k <= plan.n[:, None]
     # Bin edges increase from near, the last one is far: the bins tile [near, far] exactly.
     assert torch.all((edges[:, 1:] > edges[:, :-1]) | ~within[:, 1:])
+    assert torch.allclose(edges[:, 0], torch.full_like(edges[:, 0], 0.01))
     last = edges.gather(1, plan.n.long()[:, None])[:, 0]
     assert torch.allclose(last, torch.full_like(last, 1e3), rtol=1e-4)
-    lengths = plan.deltas(k[:, :-1].long(), 0.02, torch.ones(plan.n.shape[0]))
-    total = torch.where(within[:, 1:], lengths, 0.0).sum(1)
-    assert torch.allclose(total, 1e3 - 0.01 * torch.ones_like(total), rtol=1e-3)
     # Evenly spaced (the step) inside the box, as many bins as the box takes.
+    lengths = edges[:, 1:] - edges[:, :-1]
     inside = k[:, 1:] <= plan.n_lin[:, None]
-    assert torch.allclose(lengths[inside & within[:, 1:]], torch.tensor(0.02))
+    assert torch.allclose(lengths[inside & within[:, 1:]], torch.tensor(0.02), atol=1e-5)
     assert torch.all(plan.n_lin >= torch.ceil((t_exit - 0.01) / 0.02))
     # Samples (mid-bin) contract into the cube, never onto its surface.
     mid = plan.t_at(k[:, :-1] + 0.5)

@@ -157,8 +157,14 @@ def test_the_nerfstudio_fixture_itself_loads(tmp_path):
                                                               aabb=[[-3, -3, -3], [3, 3, 3]])))
     split = load_split(tmp_path, "test")
     assert split.names == ["images/frame_00001.png"]
-    assert split.K[0, 0, 0].item() == pytest.approx(1400.5 / 20) and split.K[0, 1, 2].item() == pytest.approx(539.8 / 20)
     assert np.allclose(split.c2w[0].numpy(), NERFSTUDIO_FIXTURE["frames"][0]["transform_matrix"])  # not re-applied
+    # Distorted (OPENCV): undistorted to a pinhole K near the JSON's (its view kept inside the frame).
+    assert split.K[0, 0, 0].item() == pytest.approx(1400.5 / 20, rel=0.05)
+    # Without distortion the JSON's own K, scaled to the image.
+    flat = dict(NERFSTUDIO_FIXTURE, near=0.1, far=9.0, aabb=[[-3, -3, -3], [3, 3, 3]], k1=0.0, k2=0.0, p1=0.0, p2=0.0)
+    (tmp_path / "transforms.json").write_text(json.dumps(flat))
+    split = load_split(tmp_path, "test")
+    assert split.K[0, 0, 0].item() == pytest.approx(1400.5 / 20) and split.K[0, 1, 2].item() == pytest.approx(539.8 / 20)
 
 
 # ----------------------------------------------------------------------------- 2. what we read
@@ -265,14 +271,10 @@ def smooth_view(xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
                      0.5 + 0.4 * np.sin(24 * yn + 8 * xn)], -1)
 
 
-def test_distorted_opencv_frames_are_undistorted_on_loading(tmp_path):
-    """A frame recorded through OpenCV distortion (rendered exactly at each distorted pixel)
-    loads as the pinhole view of the same K, to within resampling error."""
-    w, h = 160, 120
-    K = synthetic.intrinsics_for(w, h, 60.0)
-    coeffs = np.array([-0.12, 0.03, 0.002, -0.001])
+def distorted_frame(tmp_path, K, coeffs, w, h):
+    """A frame recorded through OpenCV distortion, rendered exactly at each distorted pixel
+    from the smooth pattern of its pinhole view; written as a one-frame nerfstudio dataset."""
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)           # pixel centres, COLMAP/nerfstudio
-    pinhole = smooth_view((u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1])
     # Each recorded pixel sees the ray whose distorted image it is: invert OpenCV's model
     # (x_d = x r(x) + tangential(x)) by fixed-point iteration, written out here.
     k1, k2, p1, p2 = coeffs
@@ -290,19 +292,40 @@ def test_distorted_opencv_frames_are_undistorted_on_loading(tmp_path):
             "k1": coeffs[0], "k2": coeffs[1], "p1": coeffs[2], "p2": coeffs[3],
             "near": 1.0, "far": 5.0, "frames": [{"file_path": "images/a.png", "transform_matrix": np.eye(4).tolist()}]}
     (tmp_path / "transforms.json").write_text(json.dumps(meta))
-    got = load_split(tmp_path, "test").images[0].numpy()
-    inner = (slice(8, -8), slice(8, -8))  # the border repeats pixels from outside the frame
-    err = np.abs(got[inner] - pinhole[inner]).mean()
-    err_raw = np.abs(recorded[inner] - pinhole[inner]).mean()
-    assert err < 0.003 and err < 0.1 * err_raw, (err, err_raw)
-    assert np.allclose(load_split(tmp_path, "test").K[0].numpy(), K)   # the same K, now a pinhole one
+    return recorded
+
+
+def pinhole_truth(K, w, h):
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    return smooth_view((u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1])
+
+
+@pytest.mark.parametrize("coeffs", [(-0.12, 0.03, 0.002, -0.001),    # barrel
+                                    (0.15, 0.02, 0.001, 0.002)])      # pincushion: corners reach outside
+def test_distorted_opencv_frames_are_undistorted_on_loading_without_invented_pixels(tmp_path, coeffs):
+    """A distorted frame loads as a pinhole view of the same size, every pixel of it (borders
+    too) to within resampling error: its K is one whose view stays inside the frame."""
+    w, h = 160, 120
+    K = synthetic.intrinsics_for(w, h, 60.0)
+    recorded = distorted_frame(tmp_path, K, np.array(coeffs), w, h)
+    split = load_split(tmp_path, "test")
+    got, K_new = split.images[0].numpy(), split.K[0].numpy().astype(np.float64)
+    assert got.shape == (h, w, 3)
+    truth = pinhole_truth(K_new, w, h)
+    err = np.abs(got - truth)
+    err_raw = np.abs(recorded - pinhole_truth(K, w, h)).mean()
+    assert err.mean() < 0.003 and err.mean() < 0.1 * err_raw, (err.mean(), err_raw)
+    edge = np.concatenate([err[:2].ravel(), err[-2:].ravel(), err[:, :2].ravel(), err[:, -2:].ravel()])
+    assert edge.mean() < 0.01, edge.mean()                              # no repeated border pixels
+    assert K_new[0, 1] == 0.0 and K_new[2].tolist() == [0.0, 0.0, 1.0]
 
 
 def test_instant_ngp_style_per_frame_intrinsics_and_aabb_scale(tmp_path):
     write_capture(tmp_path / "ngp", count=9, style="instant-ngp", per_frame=True, coeffs=(0.02, 0.0, 0.0, 0.0))
     split = load_split(tmp_path / "ngp", "train")
     assert split.names[0] == "./images/frame_00002.png" and len(split) == 7
-    assert split.K[0, 0, 0].item() == pytest.approx(synthetic.intrinsics_for(48, 32, 55.0)[0, 0])
+    # k1 = 0.02: undistorted to a pinhole K within a few percent of the frame's own
+    assert split.K[0, 0, 0].item() == pytest.approx(synthetic.intrinsics_for(48, 32, 55.0)[0, 0], rel=0.03)
 
 
 @pytest.mark.parametrize("model", ["OPENCV_FISHEYE", "EQUIRECTANGULAR"])

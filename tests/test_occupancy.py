@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
 from pipeline.contraction import contract, even_steps, lin_disp_steps, uncontract
@@ -96,8 +97,8 @@ def test_the_march_keeps_every_sample_that_matters_in_a_box():
         calls.append(ray.shape[0])
         return box_sigma(origins[ray] + t[:, None] * dirs[ray])
 
-    s = grid.sampling(origins, dirs, plan, offset, sigma_fn, step_world=step, norm=torch.ones(n), t_end=t1,
-                      early_stop_eps=1e-3, block=16)
+    s = grid.sampling(origins, dirs, plan, offset, sigma_fn, step_world=step, t_end=t1, early_stop_eps=1e-3,
+                      block=16)
     # The dense reference: every bin of every ray, exact transmittance.
     steps = int(plan.n.max())
     k = torch.arange(steps)[None].expand(n, -1)
@@ -117,7 +118,7 @@ def test_the_march_keeps_every_sample_that_matters_in_a_box():
     assert (trans[s.ray, s.k] > 1e-3 * 0.999).all()
     # The coarse skip starts each ray before its first sample that matters and ends it after
     # its last, yet skips most of the empty prefix; the mask spares most density evaluations.
-    first, end = grid.skip_empty(grid.mask_rays(origins, dirs), plan, offset, t1)
+    first, end = grid.skip_empty(grid.mask_rays(origins, dirs), origins, dirs, plan, offset, t1)
     first_must = torch.where(must, k, steps).amin(1)
     last_must = torch.where(must, k, -1).amax(1)
     assert (first <= first_must).all() and (end > last_must).all()
@@ -129,8 +130,8 @@ def test_the_march_keeps_every_sample_that_matters_in_a_box():
         unmasked.append(ray.shape[0])
         return box_sigma(origins[ray] + t[:, None] * dirs[ray])
 
-    OccupancyGrid(BOX).sampling(origins, dirs, plan, offset, unmasked_sigma, step_world=step, norm=torch.ones(n),
-                                t_end=t1, early_stop_eps=1e-3, block=16)
+    OccupancyGrid(BOX).sampling(origins, dirs, plan, offset, unmasked_sigma, step_world=step, t_end=t1,
+                                early_stop_eps=1e-3, block=16)
     assert sum(calls) < 0.5 * sum(unmasked)
     # The composited opacity matches the dense one.
     w = torch.zeros(n, steps).index_put((s.ray, s.k), compositing_weights(
@@ -139,26 +140,27 @@ def test_the_march_keeps_every_sample_that_matters_in_a_box():
     assert torch.allclose(w.sum(1), dense, atol=2e-3)
 
 
-# A shell of world radius 6 to 30 around the centre, far outside the inner box: contracted
-# radius 1.83 to 1.97, two mask cells thick (thinner than a cell, samples could step over it).
-WALL = (6.0, 30.0)
+# A shell of world radius 2 to 2.6 around the centre, outside the inner box [−1, 1]³: two
+# mask cells thick in contracted space (thinner than a cell, samples could step over it).
+WALL = (2.0, 2.6)
+WALL_SIGMA = 40.0  # per step of optical length: α ≈ 0.92 per bin
 
 
 def wall_sigma(x: torch.Tensor) -> torch.Tensor:
     r = x.norm(dim=-1)
-    return ((r > WALL[0]) & (r < WALL[1])).float() * 20.0
+    return ((r > WALL[0]) & (r < WALL[1])).float() * WALL_SIGMA
 
 
-def test_the_march_through_contracted_space_finds_a_distant_wall():
+@pytest.mark.parametrize("start", ["inside", "outside"])
+def test_the_march_through_contracted_space_finds_a_distant_wall(start):
+    """From cameras inside the inner box, and from cameras out in the shell beyond the wall
+    (radius 3), looking inwards: every ray meets the wall, in front of it."""
     res = 65
     grid = OccupancyGrid([[-2.0] * 3, [2.0] * 3], [res] * 3, contracted=True, steps=[1])
     step = 4.0 / (res - 1)
 
     def occ_eval_fn(y):
-        # One step at contracted radius m > 1 spans 1/(2 − m)² times as much space (radially).
-        m = y.abs().amax(-1)
-        stretch = torch.where(m > 1, (2.0 - m).clamp(min=1e-3) ** -2, 1.0)
-        return 1 - torch.exp(-wall_sigma(uncontract(y)) * step * stretch)
+        return 1 - torch.exp(-wall_sigma(uncontract(y)) * step)  # every bin is one step long
 
     assert grid.update_every_n_steps(0, occ_eval_fn, 0.01)
     assert not grid.occupied(contract(torch.randn(2000, 3) * 0.3)).any()  # empty inside
@@ -166,6 +168,9 @@ def test_the_march_through_contracted_space_finds_a_distant_wall():
     n = 2000
     origins = (torch.rand(n, 3, generator=g) * 2 - 1) * 0.8
     dirs = torch.randn(n, 3, generator=g)
+    if start == "outside":
+        origins = origins / origins.norm(dim=-1, keepdim=True) * 3.0
+        dirs = -origins + 0.5 * torch.randn(n, 3, generator=g)  # inwards, within ~45° of the centre
     dirs = dirs / dirs.norm(dim=-1, keepdim=True)
     far = torch.full((n,), 1e3)
     plan = lin_disp_steps(torch.full((n,), 0.01), far, torch.full((n,), step), origins, dirs)
@@ -175,8 +180,8 @@ def test_the_march_through_contracted_space_finds_a_distant_wall():
         calls.append(ray.shape[0])
         return wall_sigma(origins[ray] + t[:, None] * dirs[ray])
 
-    s = grid.sampling(origins, dirs, plan, torch.full((n,), 0.5), sigma_fn, step_world=step, norm=torch.ones(n),
-                      t_end=far, early_stop_eps=1e-3)
+    s = grid.sampling(origins, dirs, plan, torch.full((n,), 0.5), sigma_fn, step_world=step, t_end=far,
+                      early_stop_eps=1e-3)
     # Every ray meets the wall where it should and turns opaque there.
     counts = torch.bincount(s.ray, minlength=n)
     col = torch.arange(s.ray.shape[0]) - (torch.cumsum(counts, 0) - counts)[s.ray]
@@ -188,9 +193,9 @@ def test_the_march_through_contracted_space_finds_a_distant_wall():
     assert (w.sum(1) > 0.99).all()
     hit = origins + ((w * tt).sum(1) / w.sum(1))[:, None] * dirs
     assert ((hit.norm(dim=-1) > WALL[0] - 0.3) & (hit.norm(dim=-1) < WALL[1])).all()
-    # Only samples near the wall (contracted radius ≥ 1.71, less the mask's dilation) are
-    # kept: the inner box and the empty shell around it are masked.
+    # Only samples near the wall (give or take the mask's dilation) are kept: the empty space
+    # in front of it is masked.
     x = origins[s.ray] + s.t[:, None] * dirs[s.ray]
-    assert (contract(x).abs().amax(-1) > 1.55).all()
+    assert ((x.norm(dim=-1) > 1.4) & (x.norm(dim=-1) < 3.5)).all()
     assert sum(calls) < 20 * n
     assert math.isfinite(float(s.delta.sum()))

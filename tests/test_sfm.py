@@ -34,13 +34,14 @@ def test_choose_matcher_follows_the_input_kind_and_the_frame_count():
 
 
 def test_first_octave_auto_upsamples_only_frames_with_few_features():
-    wanted = sfm.UPSAMPLE_BELOW * 4096
-    assert sfm.choose_first_octave("auto", wanted - 1, 4096)[0] == -1
-    assert sfm.choose_first_octave("auto", wanted, 4096)[0] == 0
-    assert sfm.choose_first_octave("auto", 920.0, 4096) == (
-        -1, f"920 median features at full size < {wanted:.0f}: small or plain frames, first octave upsampled")
-    assert sfm.choose_first_octave(0, 10.0, 4096) == (0, "as configured")
-    assert sfm.choose_first_octave(-1, 1e5, 4096) == (-1, "as configured")
+    wanted = sfm.UPSAMPLE_BELOW
+    assert sfm.choose_first_octave("auto", wanted - 1)[0] == -1
+    assert sfm.choose_first_octave("auto", wanted)[0] == 0
+    assert sfm.choose_first_octave("auto", 871.0) == (           # the kitchen photos at full size
+        -1, f"871 median features at full size < {wanted}: small or plain frames, first octave upsampled")
+    assert sfm.choose_first_octave("auto", 1474.0)[0] == 0       # bench_capture's synthetic 960x540 frames
+    assert sfm.choose_first_octave(0, 10.0) == (0, "as configured")
+    assert sfm.choose_first_octave(-1, 1e5) == (-1, "as configured")
 
 
 def test_a_camera_with_disagreeing_focal_lengths_or_wild_distortion_is_implausible():
@@ -125,20 +126,39 @@ def test_diagnosis_is_chosen_from_the_numbers(features, pairs, contrast, sharp, 
     assert expect in what and todo
 
 
-def test_undistortion_maps_are_the_identity_without_distortion_and_invert_it_with():
+def test_undistortion_maps_shift_only_without_distortion_and_invert_it_with():
     cam = pycolmap.Camera.create_from_model_name(1, "OPENCV", 100.0, 64, 48)
-    map_x, map_y, outside = sfm.undistortion_maps(cam)
-    u, v = np.meshgrid(np.arange(64, dtype=np.float32), np.arange(48, dtype=np.float32))
-    np.testing.assert_allclose(map_x, u, atol=1e-4)
-    np.testing.assert_allclose(map_y, v, atol=1e-4)
+    pinhole = sfm.pinhole_camera(cam)
+    assert pinhole.model.name == "PINHOLE" and pinhole.focal_length_x == pytest.approx(100.0)
+    map_x, map_y, outside = sfm.undistortion_maps(cam, pinhole)
+    u, v = np.meshgrid(np.arange(pinhole.width, dtype=np.float32), np.arange(pinhole.height, dtype=np.float32))
+    np.testing.assert_allclose(map_x, u + (cam.principal_point_x - pinhole.principal_point_x), atol=1e-4)
+    np.testing.assert_allclose(map_y, v + (cam.principal_point_y - pinhole.principal_point_y), atol=1e-4)
     assert outside == 0.0
     cam.params = [100.0, 100.0, 32.0, 24.0, -0.2, 0.05, 0.001, 0.0]
-    map_x, map_y, outside = sfm.undistortion_maps(cam)
+    pinhole = sfm.pinhole_camera(cam)
+    map_x, map_y, outside = sfm.undistortion_maps(cam, pinhole)
     # The pinhole pixel (50, 40) reads from where the distorted camera sees the same ray.
-    ray = np.array([[(50.5 - 32.0) / 100.0, (40.5 - 24.0) / 100.0, 1.0]])
+    ray = np.array([[(50.5 - pinhole.principal_point_x) / pinhole.focal_length_x,
+                     (40.5 - pinhole.principal_point_y) / pinhole.focal_length_y, 1.0]])
     src = cam.img_from_cam(ray)[0] - 0.5
     assert (map_x[40, 50], map_y[40, 50]) == pytest.approx(tuple(src), abs=1e-3)
-    assert outside == 0.0                          # barrel distortion: the pinhole view stays inside
+    assert outside == 0.0
+
+
+def test_undistorted_frames_invent_no_pixels():
+    """Pincushion distortion: a pinhole view with the frame's own K reaches beyond the frame at
+    its corners (those pixels would repeat the border and be trained on); COLMAP's choice of
+    pinhole camera stays inside it."""
+    cam = pycolmap.Camera.create_from_model_name(1, "OPENCV", 100.0, 64, 48)
+    cam.params = [100.0, 100.0, 32.0, 24.0, 0.2, 0.05, 0.001, 0.0]
+    same_k = pycolmap.Camera.create_from_model_name(2, "PINHOLE", 100.0, 64, 48)
+    same_k.params = [100.0, 100.0, 32.0, 24.0]
+    assert sfm.undistortion_maps(cam, same_k)[2] > 0.02
+    pinhole = sfm.pinhole_camera(cam)
+    map_x, map_y, outside = sfm.undistortion_maps(cam, pinhole)
+    assert outside == 0.0 and map_x.shape == (pinhole.height, pinhole.width)
+    assert map_x.min() >= -0.5 and map_x.max() <= 63.5 and map_y.min() >= -0.5 and map_y.max() <= 47.5
 
 
 # ----------------------------------------------------------------------------- the full video path
@@ -222,7 +242,10 @@ def test_video_path_dataset_loads_in_the_training_loader(video_path_run):
     test = load_split(root, "test")
     n = video_path_run["sfm"]["registered"]
     assert len(train) + len(test) == n and len(test) == len(range(0, n, 8))
-    assert train.images.shape[1:] == (324, 576, 3) and float(train.images.max()) <= 1.0
+    # COLMAP's undistorted camera: about the frames' 576x324, a little smaller (no blank pixels)
+    cam = video_path_run["sfm"]["undistorted_camera"]
+    assert train.images.shape[1:] == (cam["h"], cam["w"], 3) and float(train.images.max()) <= 1.0
+    assert 300 <= cam["h"] <= 324 and 540 <= cam["w"] <= 576
     assert train.near == pytest.approx(out["train"]["near"]) and train.far > train.near
     # Normalised like Lego: cameras at radius 4 around the scene, up +z; the still life
     # (its sparse points) inside the aabb around the origin.

@@ -92,3 +92,41 @@ def test_demo_video_stage_writes_video_and_ground_truth(tmp_path, subprocess_env
     cap = cv2.VideoCapture(str(out))
     assert cap.isOpened() and int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 5
     assert sorted(p.name for p in out.parent.iterdir()) == ["ground_truth.json", "video.mp4"]  # no temporaries
+
+
+def test_forward_cameras_move_ahead_looking_down_and_turning_a_little():
+    c2ws = synthetic.forward_cameras(9, length=4.0, height=1.2, pitch_deg=20.0, sway=0.1, yaw_deg=8.0, nod_deg=4.0)
+    centres = c2ws[:, :3, 3]
+    np.testing.assert_allclose(centres[:, 0], np.linspace(0.0, 4.0, 9))         # along +x ...
+    np.testing.assert_allclose(centres[:, 2], 1.2)                              # ... at the height
+    assert np.abs(centres[:, 1]).max() == pytest.approx(0.1)                    # swaying sideways
+    ahead = -c2ws[:, :3, 2]                                                     # OpenGL: -z looks forward
+    pitch = np.degrees(np.arcsin(-ahead[:, 2]))
+    yaw = np.degrees(np.arctan2(ahead[:, 1], ahead[:, 0]))
+    np.testing.assert_allclose(pitch, 20.0 + 4.0 * np.cos(np.linspace(0, 2 * np.pi, 9)), atol=1e-9)
+    np.testing.assert_allclose(yaw, 8.0 * np.sin(np.linspace(0, 2 * np.pi, 9)), atol=1e-9)
+    assert (c2ws[:, 2, 1] > 0).all()                                            # image up is world up
+    for c2w in c2ws:
+        np.testing.assert_allclose(c2w[:3, :3].T @ c2w[:3, :3], np.eye(3), atol=1e-12)
+
+
+def test_a_supersampled_view_is_the_same_view_with_finer_detail_averaged_in():
+    # Rendered 2x larger and area-averaged: the same K, so no shift against the plain render.
+    c2w = synthetic.orbit_cameras(8)[1]
+    K = synthetic.intrinsics_for(160, 90, 50.0)
+    plain = synthetic.render_view(c2w, K, 160, 90).astype(np.float32).mean(axis=2)
+    fine = synthetic._downsampled(c2w, 160, 90, 50.0, 0, synthetic.STILL_LIFE, 2).astype(np.float32).mean(axis=2)
+    (dx, dy), _ = cv2.phaseCorrelate(plain, fine)
+    assert abs(dx) < 0.1 and abs(dy) < 0.1
+    assert 0 < np.abs(plain - fine).mean() < 20
+
+
+@pytest.mark.parametrize("name", sorted(synthetic.FAILURE_MODES))
+def test_failure_mode_captures_render_deterministically_with_their_truth(name):
+    truth, views = synthetic.render_failure_mode(name)
+    first = next(views)
+    render, kwargs = synthetic.FAILURE_MODES[name]
+    assert first.shape == (kwargs["height"], kwargs["width"], 3) and first.dtype == np.uint8
+    assert len(truth["frames"]) == kwargs["count"] and truth["failure_mode"] == name
+    assert np.array_equal(first, next(synthetic.render_failure_mode(name)[1]))
+    assert first.std() > 20                                       # textured, not blank

@@ -9,12 +9,13 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from pipeline.cameras import focal_from_fov, orbit_poses
 from pipeline.evaluate import evaluate
 from pipeline.metrics import mse_to_psnr
 from pipeline.models import MODELS, TensoRF, model_from_state
-from pipeline.models.tensorf import packed_to_padded, ray_box, resolution_for
+from pipeline.models.tensorf import GRID_READ_SPLIT, grid_read, packed_to_padded, ray_box, resolution_for
 from pipeline.rays import get_rays
 from pipeline.render import render_samples, transmittance
 from pipeline.sampling import stratified_samples
@@ -248,7 +249,7 @@ def test_an_interrupted_run_resumes_a_grown_model(synthetic_dataset, tmp_path, t
 
 def ceiling_model(**kw) -> TensoRF:
     """An unbounded field (inner box BOX) that is near-empty (σ ≈ 5e-5) except for a "ceiling":
-    the slab 1.6 ≤ z' ≤ 1.8 of contracted space (σ = softplus(10) ≈ 10), which straight above
+    the slab 1.6 ≤ z' ≤ 1.8 of contracted space (σ = softplus(25) ≈ 25), which straight above
     the centre is world height 1/(2 − 1.6) = 2.5 to 5, beyond the inner box. One rank-1 pair:
     a constant (x, y) plane times an indicator line along z."""
     res = 41
@@ -257,9 +258,8 @@ def ceiling_model(**kw) -> TensoRF:
     with torch.no_grad():
         for p in model.density.parameters():
             p.zero_()
-        model.density.planes[0][0, 0] = 20.0
+        model.density.planes[0][0, 0] = 35.0
         model.density.lines[0][0, 0, :, 0] = ((axis >= 0.8 - 1e-6) & (axis <= 0.9 + 1e-6)).float()
-        model.beyond.fill_(2.2)  # what lies beyond: light grey (0.9), unlike the field's own mid-grey
     return model
 
 
@@ -289,10 +289,11 @@ def test_an_unbounded_field_renders_what_lies_beyond_its_inner_box():
         hit = origins[up] + out["depth"][up, None] / out["acc"][up, None] * dirs[up]
         assert (out["acc"][up] > 0.99).all()
         assert (hit[:, 2] > 2.4).all() and (hit[:, 2] < 5.0).all(), hit[:, 2]
-        # Down: nothing there but the faint start density (σ ≈ 4.5e-5 over the ~1,000 units to
-        # the far end: 4.5 % opacity); the rays end on the colour beyond.
-        assert (out["acc"][~up] < 0.06).all()
-        assert torch.allclose(out["rgb"][~up], torch.full_like(out["rgb"][~up], 0.9), atol=0.03)
+        # Down: nothing there (the faint start density over the few hundred steps to the far
+        # end: every step, however much space it spans, counts one step); the rays end on black,
+        # not on the background colour asked for.
+        assert (out["acc"][~up] < 0.01).all()
+        assert (out["rgb"][~up] < 0.01).all()
         if not masked:
             exact = out
             assert not model.update_mask()  # the box never changes ...
@@ -303,13 +304,11 @@ def test_an_unbounded_field_renders_what_lies_beyond_its_inner_box():
     # It holds the ceiling, world height 2.5 to 5 above the centre, and not the empty box.
     assert model.occupied(torch.tensor([[0.0, 0.0, 3.0], [1.0, -1.0, 4.0]])).all()
     assert not model.occupied(torch.rand(500, 3) * 1.6 - 0.8).any()
-    # The mask skips the empty inner box: rays going up keep samples near the ceiling only;
-    # rays going down only far out, where one step spans so much space that even the faint
-    # start density is visible.
+    # The mask skips empty space: rays going up keep samples near the ceiling only, rays
+    # going down none.
     s = model.march(origins, dirs, torch.full((400,), 0.05), torch.full((400,), 4.05), torch.full((400,), 0.5))
     x = origins[s.ray] + s.t[:, None] * dirs[s.ray]
-    assert s.ray.numel() > 0 and (x[up[s.ray], 2] > 1.5).all()
-    assert (x.abs().amax(-1) > 1.0).all()
+    assert s.ray.numel() > 0 and up[s.ray].all() and (x[:, 2] > 1.5).all()
 
 
 def test_a_capture_split_chooses_the_unbounded_field(tiny_settings):
@@ -322,12 +321,74 @@ def test_a_capture_split_chooses_the_unbounded_field(tiny_settings):
     model = TensoRF.from_settings(settings, scene.aabb, scene=scene)
     spec = model.spec()
     assert spec["unbounded"] and spec["num_images"] == 5 and spec["appearance_dim"] == 8 and model.per_image
+    assert spec["weight_threshold"] == 1e-5 and spec["distortion_weight"] > 0 and spec["tv_weight"] > 0
     lo, hi = torch.tensor(spec["aabb"])
     centres = poses[:, :3, 3]
     assert (centres > lo).all() and (centres < hi).all()  # the cameras are in the inner box
     scene.unbounded = False
     bounded = TensoRF.from_settings(settings, scene.aabb, scene=scene).spec()
     assert not bounded["unbounded"] and bounded["aabb"] == BOX and bounded["appearance_dim"] == 0
+    assert bounded["weight_threshold"] == 1e-3 and bounded["distortion_weight"] == bounded["tv_weight"] == 0
     forced = TensoRF.from_settings(tiny_settings("model=tensorf", "tensorf.unbounded=true",
                                                  "tensorf.appearance_dim=0"), scene.aabb, scene=scene).spec()
     assert forced["unbounded"] and forced["appearance_dim"] == 0
+
+
+def test_the_regularisers_of_unbounded_scenes_add_what_they_say():
+    """distortion_weight × mean distortion and tv_weight × the planes' total variation, each on
+    top of the plain loss; the distortion of a ray whose weight sits in one spot is lower than
+    of one whose weight is spread out."""
+    from pipeline.models.tensorf import distortion
+
+    origins, dirs, _ = up_and_down_rays(64)
+    target = torch.rand(64, 3)
+    n = torch.full((64,), 0.05)
+
+    def loss_with(**weights):
+        torch.manual_seed(0)
+        model = ceiling_model(**weights)
+        out = model(origins, dirs, n, n + 4.0, num_samples=0, perturb=False, background=1.0)
+        return model, out, model.loss(out, target)
+
+    _, plain_out, plain = loss_with()
+    assert "distortion" not in plain_out
+    model, out, loss = loss_with(distortion_weight=0.5)
+    assert torch.allclose(loss - plain, 0.5 * out["distortion"].mean(), atol=1e-6)
+    assert out["distortion"][:32].mean() > 0  # the rays up meet the ceiling
+    model, out, loss = loss_with(tv_weight=2.0)
+    assert torch.allclose(loss - plain, 2.0 * (model.density.tv() + model.appearance.tv()), atol=1e-6)
+    # TV by hand: planes that rise by 1 per point along one axis, flat along the other.
+    from pipeline.models.tensorf import VMGrid
+    grid = VMGrid([1, 1, 1], [3, 3, 3])
+    with torch.no_grad():
+        for p in grid.planes:
+            p.copy_(torch.arange(3.0).expand(1, 1, 3, 3))
+    assert torch.allclose(grid.tv(), torch.tensor(3 * 0.02 * (1.0 + 0.0)))
+    # The O(N) form equals the definition's double sum.
+    w, pos = torch.rand(5, 7) / 7, torch.sort(torch.rand(5, 7), dim=1).values
+    pairs = (w[:, :, None] * w[:, None, :] * (pos[:, :, None] - pos[:, None, :]).abs()).sum((1, 2))
+    assert torch.allclose(distortion(w, pos, torch.full_like(pos, 0.1)), pairs + (w ** 2 * 0.1).sum(1) / 3, atol=1e-6)
+    s = torch.linspace(0, 1, 10)[None]
+    compact = torch.zeros(1, 10).index_fill(1, torch.tensor([4]), 0.9)
+    spread = torch.full((1, 10), 0.09)
+    assert distortion(compact, s, torch.full_like(s, 0.1)) < distortion(spread, s, torch.full_like(s, 0.1))
+
+
+@pytest.mark.parametrize("dims", [2, 3])
+def test_a_split_grid_read_equals_one_grid_sample_with_its_gradient(dims):
+    """grid_read reads the points as several batch items (all cores busy on a CPU): the same
+    values as one grid_sample call, in point order, and the same gradient to rounding."""
+    torch.manual_seed(0)
+    shape = (1, 5) + (7, 6, 9)[3 - dims:]
+    points = GRID_READ_SPLIT * 256 * 3 + 5  # split, with padding
+    grid = torch.randn(shape, requires_grad=True)
+    coords = torch.rand(points, dims) * 2.2 - 1.1  # a few outside [-1, 1] (zero padding)
+    weights = torch.randn(5, points)
+    split = grid_read(grid, coords)
+    (g_split,) = torch.autograd.grad((split * weights).sum(), grid)
+    plain = F.grid_sample(grid, coords.reshape(1, -1, *[1] * (dims - 1), dims), mode="bilinear",
+                          align_corners=True).reshape(5, -1)
+    (g_plain,) = torch.autograd.grad((plain * weights).sum(), grid)
+    assert split.shape == (5, points)
+    assert torch.equal(split, plain)
+    assert torch.allclose(g_split, g_plain, atol=1e-4)

@@ -263,9 +263,11 @@ def test_4k_video_is_streamed_not_held(tmp_path, subprocess_env):
                       (3840, 2160), interpolation=cv2.INTER_NEAREST)
     frames = (np.roll(base, 16 * i, axis=1) for i in range(60))
     synthetic.write_video(frames, src, 3840, 2160, fps=30, extra_output_params=["-preset", "ultrafast"])
-    code = ("import resource, sys, json; from pipeline import video;"
+    # The peak of this process's own memory (VmHWM, kB): getrusage's ru_maxrss would also count
+    # the parent's pages at the fork (1 GiB after the training tests of a full run).
+    code = ("import sys, json; from pipeline import video;"
             "video.extract_frames(sys.argv[1], sys.argv[2], sys.argv[3], json.loads(sys.argv[4]), progress=False);"
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+            "print(next(l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM')))")
     settings = json.dumps(frames_settings(target=60, blur_ratio=0.0))  # default max_side: 960
     done = subprocess.run([sys.executable, "-c", code, str(src), str(tmp_path / "images"),
                            str(tmp_path / "frames.json"), settings],

@@ -53,7 +53,7 @@ nerf:
 # (pipeline/models/tensorf.py). Samples per ray follow from step_ratio and the grid, not from
 # train.samples / evaluate.samples. Steps below count iterations from 1.
 tensorf:
-  iterations: 4000       # training steps (train.iterations overrides); about 10 minutes on Lego on 2 CPU cores
+  iterations: 3000       # training steps (train.iterations overrides); Lego: 4,000 took 633 s on 2 CPU cores (2026-12-15), 3,000 keep it under 10 minutes
   init_voxels: 32768     # grid points at the start (32^3), spread over the scene box by its aspect
   final_voxels: 8000000  # ... grown log-evenly to this (200^3) at the upsample_steps
   upsample_steps: [100, 200, 350, 500, 700]  # iterations after which the grids are resampled finer
@@ -70,7 +70,7 @@ tensorf:
   density_scale: 25.0    # ... and reaches opaque within a few voxels once features grow
   step_ratio: 1.0        # sample spacing in voxel sides of the current grid
   early_stop: 1.0e-3     # stop a ray once its transmittance is below this
-  weight_threshold: 1.0e-3  # colour only samples whose compositing weight exceeds this
+  weight_threshold: auto # colour only samples whose compositing weight exceeds this; auto: 1e-3, or 1e-5 when unbounded (a scene that starts black must colour its faint first samples to learn)
   mask_threshold: 1.0e-2 # a grid point is occupied if its alpha over one step exceeds min(this, mean alpha); then dilated by 1
   grid_lr: 0.02          # Adam rate of the grids at step 0 (decays like train.lr -> train.lr_final)
   network_lr: 1.0e-3     # Adam rate of the basis and MLP at step 0 (same decay)
@@ -87,9 +87,10 @@ evaluate:
   chunk: 4096            # rays per forward pass when rendering
   samples: 64            # samples per ray when rendering (deterministic bin midpoints)
   ssim: true             # SSIM with the mip-NeRF settings (11×11 Gaussian, sigma 1.5)
-  video_frames: 40       # frames of the orbit video of novel views
+  video_frames: 40       # frames of the video of novel views (0: no video)
   video_fps: 20
-  video_elevation_deg: 30
+  video_elevation_deg: 30  # orbit: camera elevation above the scene's horizontal plane
+  path: auto             # camera path of the video: orbit | capture (a smooth path through the registered cameras) | a nerfstudio camera_path.json; auto: capture for captures, orbit for Lego
 
 # --- captures: video or photos -> frames -> COLMAP -> Lego-style dataset -------------------
 # Rules extract_frames, sfm, to_transforms (workflow/rules/capture.smk) for data/<scene>/video.mp4
@@ -109,8 +110,8 @@ sfm:
   loop_detection: true   # sequential: also match the earlier frames a path returns to (closes an orbit)
   vocab_tree_path: null  # COLMAP vocabulary tree for loop detection; null: build a small one from the capture (offline)
   mapper: incremental    # incremental (COLMAP) | global (GLOMAP, merged into COLMAP 4)
-  max_num_features: 4096 # SIFT features kept per image
-  first_octave: auto     # SIFT first octave; -1 (COLMAP's default) doubles images first: more small features, ~3x slower on CPU; auto: -1 when 8 probed frames give < 0.3 x max_num_features at 0
+  max_num_features: 2048 # SIFT features kept per image (whole scale levels: upsampled frames keep up to ~2x); matching costs ~its square per pair
+  first_octave: auto     # SIFT first octave; -1 (COLMAP's default) doubles images first: more small features, ~3x slower on CPU; auto: -1 when 8 probed frames give < 1,250 median features at 0
   attempts: 6            # at most this many tries (1: the configured settings only); each adds one change: SIMPLE_RADIAL camera, relaxed initial pair, more pairs, upsampled/more SIFT, global mapper
   good_ratio: 0.95       # stop trying once a model registers this fraction of the frames with a plausible camera; else the best attempt is kept
   min_registered_ratio: 0.5  # fail below this fraction of frames registered (by the best attempt); above it, go on without the others

@@ -25,8 +25,13 @@ Two kinds of scene (``unbounded``, chosen from the dataset by default):
   the grids span the contracted space of :mod:`pipeline.contraction` ([−2, 2]³, the inner box
   in its middle half), so the room around the object is part of the field and no ray is
   dropped. Samples are even in t inside the inner box and even in disparity beyond, out to
-  ``FAR_FACTOR`` × the box's size; what a ray has not absorbed by then shows a learned colour
-  (the colour of what lies beyond). The occupancy mask covers the contracted cube.
+  ``FAR_FACTOR`` × the box's size. What a ray has not absorbed by then is black: the field
+  must cover every pixel itself. (Measured on kitchen: with a learned constant colour there
+  instead, a third of each view stayed transparent, painted by that colour where it happened
+  to match the tablecloth, and held-out views lost 1 dB.) So that colours are learnt from the
+  start, when every sample is faint, unbounded scenes colour samples down to a weight of
+  ``UNBOUNDED_WEIGHT_THRESHOLD`` (``weight_threshold: auto``). The occupancy mask covers the
+  contracted cube.
 
 Per-image appearance (``appearance_dim`` > 0): a learned code per training image (exposure,
 white balance) joins the colour MLP's input, as in NeRF-W and nerfacto; a view without an
@@ -44,6 +49,7 @@ from contextlib import contextmanager
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.profiler import record_function  # phase labels for bench/bench_profile.py
 
 from pipeline.config import model_settings
 from pipeline.contraction import OUTER, contract, even_steps, inner_box, lin_disp_steps
@@ -63,6 +69,12 @@ FAR_FACTOR = 1e3
 AUTO_APPEARANCE_DIM = 8
 AUTO_DISTORTION_WEIGHT = 0.01
 AUTO_TV_WEIGHT = 1.0  # TensoRF's weight for its real forward-facing scenes
+# weight_threshold "auto": a sample gets a colour above this weight. Bounded scenes start on
+# their background colour and need colours only where the field is already visible; an
+# unbounded one starts black everywhere and must colour its faint first samples to learn.
+BOUNDED_WEIGHT_THRESHOLD = 1e-3
+UNBOUNDED_WEIGHT_THRESHOLD = 1e-5
+GRID_READ_SPLIT = 4  # batch items per grid read (see grid_read)
 
 __all__ = ["SKIP", "AppearanceMLP", "AppearanceSH", "TensoRF", "VMGrid", "dilate_mask", "packed_to_padded",
            "ray_box", "resolution_for", "sh_basis"]
@@ -89,6 +101,30 @@ def distortion(weights: torch.Tensor, s: torch.Tensor, width: torch.Tensor) -> t
     before_w = torch.cumsum(weights, -1) - weights
     before_ws = torch.cumsum(ws, -1) - ws
     return 2.0 * (weights * (s * before_w - before_ws)).sum(-1) + (weights ** 2 * width).sum(-1) / 3.0
+
+
+def grid_read(image: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
+    """Bilinear (trilinear) reads of a (1, C, H, W) ((1, C, D, H, W)) grid at (P, 2) ((P, 3))
+    coordinates in [−1, 1] (``align_corners=True``): (C, P).
+
+    A CPU runs ``grid_sample`` (forward and backward) on one thread per batch item, so one grid
+    read at P points uses one core. The points are read as ``GRID_READ_SPLIT`` batch items of
+    the same grid (an expanded view); the values are the same, the backward's sums over points
+    come in another grouping (a fixed one: it does not depend on the thread count). Measured on
+    2 cores, a 16-channel 200² plane at 300,000 points: forward + backward 101 ms in one piece,
+    54 ms in four.
+
+    >>> grid_read(torch.arange(4.0).reshape(1, 1, 2, 2), torch.tensor([[-1.0, -1.0], [0.0, 0.0]]))
+    tensor([[0.0000, 1.5000]])
+    """
+    P, dims = coords.shape
+    n = GRID_READ_SPLIT if P >= GRID_READ_SPLIT * 256 else 1
+    pad = (-P) % n
+    if pad:  # padding points read something, but their outputs are dropped (no gradient)
+        coords = torch.cat([coords, coords.new_zeros(pad, dims)])
+    grid = coords.reshape(n, -1, *([1] * (dims - 1)), dims)
+    out = F.grid_sample(image.expand(n, *image.shape[1:]), grid, mode="bilinear", align_corners=True)
+    return out.reshape(n, image.shape[1], -1).transpose(0, 1).reshape(image.shape[1], -1)[:, :P]
 
 
 def resolution_for(voxels: int, aabb: torch.Tensor) -> list[int]:
@@ -128,13 +164,10 @@ class VMGrid(nn.Module):
         """(P, 3) points in [−1, 1] -> three (r_i, P) plane·line products, one per pair."""
         out = []
         for i, (a, b) in enumerate(PLANE_AXES):
-            coords = x[:, (a, b)].reshape(1, -1, 1, 2)
             along = x[:, LINE_AXES[i]]
             # A line is a (r, L, 1) image read at (0, x_l): grid_sample does the linear interpolation.
-            line_coords = torch.stack([torch.zeros_like(along), along], dim=-1).reshape(1, -1, 1, 2)
-            p = F.grid_sample(self.planes[i], coords, mode="bilinear", align_corners=True)
-            q = F.grid_sample(self.lines[i], line_coords, mode="bilinear", align_corners=True)
-            out.append((p * q).reshape(self.ranks[i], -1))
+            line_coords = torch.stack([torch.zeros_like(along), along], dim=-1)
+            out.append(grid_read(self.planes[i], x[:, (a, b)]) * grid_read(self.lines[i], line_coords))
         return out
 
     def summed(self, x: torch.Tensor) -> torch.Tensor:
@@ -306,8 +339,6 @@ class TensoRF(RadianceModel):
         self.codes = nn.Embedding(num_images, appearance_dim) if appearance_dim else None
         if self.codes is not None:
             nn.init.normal_(self.codes.weight, std=0.01)
-        # Unbounded: the colour of what lies beyond the far end (logit; starts mid-grey).
-        self.beyond = nn.Parameter(torch.zeros(3)) if unbounded else None
         self.register_buffer("aabb", torch.tensor(self._spec["aabb"]), persistent=False)
         self.estimator = OccupancyGrid(self._spec["mask_aabb"], mask_resolution, contracted=bool(unbounded),
                                        steps=self._spec["mask_steps"])
@@ -322,6 +353,8 @@ class TensoRF(RadianceModel):
         cfg = model_settings(settings)
         unbounded = cfg.pop("unbounded", False)
         unbounded = bool(getattr(scene, "unbounded", False)) if unbounded == "auto" else bool(unbounded)
+        if cfg.get("weight_threshold") == "auto":
+            cfg["weight_threshold"] = UNBOUNDED_WEIGHT_THRESHOLD if unbounded else BOUNDED_WEIGHT_THRESHOLD
         appearance_dim = cfg.pop("appearance_dim", 0)
         if appearance_dim == "auto":
             appearance_dim = AUTO_APPEARANCE_DIM if unbounded and cfg.get("decoder", "mlp") == "mlp" else 0
@@ -348,13 +381,12 @@ class TensoRF(RadianceModel):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def param_groups(self, lr: float) -> list[dict]:
-        """Grids at ``grid_lr``, basis, MLP, codes and the beyond colour at ``network_lr``: the
+        """Grids at ``grid_lr``, basis, MLP and codes at ``network_lr``: the
         trainer's schedule multiplies each group's ``lr_scale`` by its decaying rate, so express
         both relative to ``lr``."""
         grids = self.grid_parameters()
         nets = list(self.basis.parameters()) + list(self.decoder.parameters())
         nets += list(self.codes.parameters()) if self.codes is not None else []
-        nets += [self.beyond] if self.beyond is not None else []
         return [{"params": grids, "lr": self._spec["grid_lr"], "lr_scale": self._spec["grid_lr"] / lr},
                 {"params": nets, "lr": self._spec["network_lr"], "lr_scale": self._spec["network_lr"] / lr}]
 
@@ -424,7 +456,7 @@ class TensoRF(RadianceModel):
             # Rendering a fixed model: one trilinear read of the summed density volume instead
             # of six factor reads (same values; ~6x less work per sample, measured).
             vol = self.density_volume()
-            f = F.grid_sample(vol, xn.reshape(1, -1, 1, 1, 3), mode="bilinear", align_corners=True).reshape(-1)
+            f = grid_read(vol, xn)[0]
         else:
             f = self.density.summed(xn)
         return F.softplus(f + self._spec["density_shift"]) * self._spec["density_scale"]
@@ -492,9 +524,8 @@ class TensoRF(RadianceModel):
         leaves (or ``far``). Unbounded: from ``near``, even inside the inner box and even in
         disparity beyond it, to ``FAR_FACTOR`` × the box's half-size (or ``far`` if further).
         """
-        norm = dirs.norm(dim=-1)
         step_world = self.step_size()
-        step_t = step_world / norm
+        step_t = step_world / dirs.norm(dim=-1)
         if rays_f is None:
             rays_f = self.rays_in_grid(origins, dirs)
         if self.unbounded:
@@ -511,7 +542,7 @@ class TensoRF(RadianceModel):
         def sigma_fn(ray, t):
             return self.sigma_norm(self.field_points(rays_f[ray], t))
 
-        return self.estimator.sampling(mask_o, mask_d, steps, offset, sigma_fn, step_world=step_world, norm=norm,
+        return self.estimator.sampling(mask_o, mask_d, steps, offset, sigma_fn, step_world=step_world,
                                        t_end=t_end, early_stop_eps=self._spec["early_stop"],
                                        block=self._spec["march_block"])
 
@@ -521,7 +552,7 @@ class TensoRF(RadianceModel):
 
         ``image_index`` (R,): each ray's training image, for its appearance code (None: the
         test code, see :meth:`codes_for`). Unbounded scenes ignore ``background`` (their
-        rays end on the learned colour beyond) and reach at least ``FAR_FACTOR`` half-sizes.
+        rays end on black) and reach at least ``FAR_FACTOR`` half-sizes.
 
         Returns the usual ``rgb`` (R, 3), ``depth`` (R,), ``acc`` (R,). Sets ``last_counts``:
         (density samples, coloured samples, rays) of this batch, for logs.
@@ -529,29 +560,35 @@ class TensoRF(RadianceModel):
         R, device = origins.shape[0], origins.device
         offset = torch.rand(R, device=device) if perturb else torch.full((R,), 0.5, device=device)
         rays_f = self.rays_in_grid(origins, dirs)
-        s = self.march(origins, dirs, near, far, offset, rays_f)
+        with record_function("tensorf.march"):
+            s = self.march(origins, dirs, near, far, offset, rays_f)
         ray = s.ray
         col, M = packed_to_padded(ray, R)
         M = max(M, 1)
-        xn = self.field_points(rays_f[ray], s.t)  # samples in grid coordinates
-        sigma = self.sigma_norm(xn) if torch.is_grad_enabled() else s.sigma
+        with record_function("tensorf.density"):
+            xn = self.field_points(rays_f[ray], s.t)  # samples in grid coordinates
+            sigma = self.sigma_norm(xn) if torch.is_grad_enabled() else s.sigma
 
         # Padded (R, M) layout for the shared compositing functions: a padding slot has σ = 0,
-        # so it neither absorbs nor shows colour; each kept sample stands for its bin of length δ.
-        sigma_pad = torch.zeros(R, M, device=device).index_put((ray, col), sigma)
-        deltas = torch.full((R, M), self.step_size(), device=device).index_put((ray, col), s.delta)
-        t_pad = torch.zeros(R, M, device=device).index_put((ray, col), s.t)
-        weights = compositing_weights(sigma_pad, deltas)
+        # so it neither absorbs nor shows colour; each kept sample stands for one step of length δ
+        # (in the contracted shell too: density there is per contracted step, see pipeline.contraction).
+        with record_function("tensorf.composite"):
+            sigma_pad = torch.zeros(R, M, device=device).index_put((ray, col), sigma)
+            deltas = torch.full((R, M), self.step_size(), device=device)
+            t_pad = torch.zeros(R, M, device=device).index_put((ray, col), s.t)
+            weights = compositing_weights(sigma_pad, deltas)
 
         # Colour only where the weight can be seen; elsewhere it would be multiplied by ~0.
-        show = weights.detach()[ray, col] > self._spec["weight_threshold"]
-        rgb = torch.zeros(R, M, 3, device=device)
-        if show.any():
-            shown = ray[show]
-            viewdir = dirs[shown] / dirs[shown].norm(dim=-1, keepdim=True)
-            rgb = rgb.index_put((shown, col[show]),
-                                self.rgb_norm(xn[show], viewdir, self.codes_for(shown, image_index)))
-        out = composite(weights, rgb, t_pad, torch.sigmoid(self.beyond) if self.unbounded else background)
+        with record_function("tensorf.colour"):
+            show = weights.detach()[ray, col] > self._spec["weight_threshold"]
+            rgb = torch.zeros(R, M, 3, device=device)
+            if show.any():
+                shown = ray[show]
+                viewdir = dirs[shown] / dirs[shown].norm(dim=-1, keepdim=True)
+                rgb = rgb.index_put((shown, col[show]),
+                                    self.rgb_norm(xn[show], viewdir, self.codes_for(shown, image_index)))
+        with record_function("tensorf.composite"):
+            out = composite(weights, rgb, t_pad, None if self.unbounded else background)
         if self._spec["distortion_weight"] > 0 and torch.is_grad_enabled():
             # Positions in bins (about one grid voxel each, in contracted space), scaled so a ray
             # across the whole grid spans ~2.
@@ -582,6 +619,10 @@ class TensoRF(RadianceModel):
 
         Returns True when the box changed, so the trainer re-filters its rays (``keep_rays``).
         """
+        with record_function("tensorf.after_step"):
+            return self._grow_on_schedule(step, optimizer)
+
+    def _grow_on_schedule(self, step: int, optimizer: torch.optim.Optimizer) -> bool:
         done = step + 1
         changed = False
         old = self.grid_parameters()
@@ -620,8 +661,7 @@ class TensoRF(RadianceModel):
 
         Bounded: with ``shrink``, the box (and the grids, cropped at grid points) then shrinks
         to the occupied points' bounding box; returns True if the box changed. Unbounded: the
-        mask covers the contracted cube, where one step at contracted radius r > 1 spans
-        1 / (2 − r)² times its length inside (the radial stretch of the contraction); returns False.
+        mask covers the contracted cube; returns False.
         """
         if self.unbounded:
             return self.update_contracted_mask()
@@ -659,13 +699,9 @@ class TensoRF(RadianceModel):
     def update_contracted_mask(self) -> bool:
         """:meth:`update_mask` of an unbounded scene, from the summed density volume (exact at
         the grid points, one einsum instead of 8 million factor reads)."""
-        res = self._spec["resolution"]
         feat = self.density.dense().permute(2, 1, 0)  # (X, Y, Z)
         sigma = F.softplus(feat + self._spec["density_shift"]) * self._spec["density_scale"]
-        axes = [torch.linspace(-OUTER, OUTER, r, device=feat.device).abs() for r in res]
-        radius = torch.maximum(torch.maximum(axes[0][:, None, None], axes[1][None, :, None]), axes[2][None, None, :])
-        stretch = torch.where(radius > 1.0, (OUTER - radius).clamp(min=1.0 / FAR_FACTOR) ** -2, 1.0)
-        alpha = 1.0 - torch.exp(-sigma * self.step_size() * stretch)
+        alpha = 1.0 - torch.exp(-sigma * self.step_size())
         if self.estimator.update(alpha, self._spec["mask_threshold"]):
             self._spec["mask_resolution"] = list(self.estimator.occupancy.shape)
         return False

@@ -16,6 +16,7 @@ dependencies:
       - imageio>=2.34
       - imageio-ffmpeg>=0.5
       - scikit-image>=0.22
+      - scipy>=1.11
       - matplotlib>=3.8
       - tqdm>=4.66
       - pyyaml>=6

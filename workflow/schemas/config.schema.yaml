@@ -92,7 +92,10 @@ $defs:
           density_scale: {$ref: "#/$defs/positive_number"}
           step_ratio: {type: number, exclusiveMinimum: 0, maximum: 10}
           early_stop: {type: number, minimum: 0, exclusiveMaximum: 1}
-          weight_threshold: {type: number, minimum: 0, exclusiveMaximum: 1}
+          weight_threshold:
+            oneOf:
+              - {type: string, enum: [auto]}
+              - {type: number, minimum: 0, exclusiveMaximum: 1}
           mask_threshold: {type: number, minimum: 0, exclusiveMaximum: 1}
           grid_lr: {$ref: "#/$defs/positive_number"}
           network_lr: {$ref: "#/$defs/positive_number"}
@@ -126,6 +129,7 @@ $defs:
           video_frames: {type: integer, minimum: 0, maximum: 10000}
           video_fps: {$ref: "#/$defs/positive_int"}
           video_elevation_deg: {type: number, minimum: -90, maximum: 90}
+          path: {type: string, minLength: 1}
       frames:
         type: object
         additionalProperties: false
