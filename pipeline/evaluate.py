@@ -147,8 +147,7 @@ def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, 
 def video_cameras(cfg: dict, split, data_dir: str | Path) -> dict:
     """The cameras of the video (``evaluate.path``, see :mod:`pipeline.camera_path`): ``path``
     (what was rendered), ``poses`` (F, 4, 4), ``K`` (F, 3, 3), ``width``, ``fps``."""
-    choice = cfg["path"] if cfg["path"] not in camera_path.PATHS else camera_path.choose_path(cfg["path"],
-                                                                                                split.unbounded)
+    choice = camera_path.choose_path(cfg["path"], split.unbounded)
     K, frames, fps, width = split.K[0].numpy(), cfg["video_frames"], float(cfg["video_fps"]), split.width
     if choice == "orbit":
         poses, Ks = camera_path.orbit(split.c2w[:, :3, 3].numpy(), K, frames, cfg["video_elevation_deg"])

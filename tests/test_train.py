@@ -66,14 +66,19 @@ def test_a_killed_run_resumes_from_its_last_checkpoint(synthetic_dataset, tmp_pa
     assert load_state(out / "model.pt")["step"] == 2000
 
 
-def test_other_settings_start_over(synthetic_dataset, tmp_path, tiny_settings, capsys):
+def interrupt_at_step_20(dataset, out, settings) -> None:
+    """Train until an interrupt at step 20 (checkpoints every 10 steps leave one at 10 or 20)."""
     def crash(step, seconds, model):
         if step == 20:
             raise KeyboardInterrupt
 
-    settings = tiny_settings("train.iterations=40", "train.checkpoint_every=10", "train.log_every=10")
     with pytest.raises(KeyboardInterrupt):
-        train(synthetic_dataset, tmp_path / "run", settings, progress=False, on_log=crash)
+        train(dataset, out, settings, progress=False, on_log=crash)
+
+
+def test_other_settings_start_over(synthetic_dataset, tmp_path, tiny_settings, capsys):
+    settings = tiny_settings("train.iterations=40", "train.checkpoint_every=10", "train.log_every=10")
+    interrupt_at_step_20(synthetic_dataset, tmp_path / "run", settings)
     assert load_state(tmp_path / "run" / "checkpoints" / "last.pt")["step"] == 10
     train(synthetic_dataset, tmp_path / "run", tiny_settings("train.iterations=40", "train.lr=0.002"),
           progress=False)
@@ -120,13 +125,8 @@ def test_a_finished_run_leaves_no_resumable_state(synthetic_dataset, tmp_path, t
 def test_resuming_under_another_thread_count_says_so(synthetic_dataset, tmp_path, tiny_settings, capsys):
     # The thread count changes the last bits of CPU sums, so the resumed part would not repeat an
     # uninterrupted run exactly: the rerun says so (and still resumes).
-    def crash(step, seconds, model):
-        if step == 20:
-            raise KeyboardInterrupt
-
     settings = tiny_settings("train.iterations=30", "train.checkpoint_every=10", "train.log_every=10")
-    with pytest.raises(KeyboardInterrupt):
-        train(synthetic_dataset, tmp_path / "run", settings, progress=False, on_log=crash)
+    interrupt_at_step_20(synthetic_dataset, tmp_path / "run", settings)
     threads = torch.get_num_threads()
     other = 1 if threads != 1 else 2
     capsys.readouterr()
