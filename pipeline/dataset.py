@@ -77,6 +77,8 @@ class Split:
         aabb: (2, 3) scene box, min and max corner.
         unbounded: the images show background everywhere, beyond any box (see the module
             docstring): a model should cover all of space.
+        depth_points: (P, 4) float32 ``[image index, u, v, depth]`` of the sparse points the
+            frames observe (their ``sparse_depth``, u, v at the loaded resolution), or None.
     """
 
     images: torch.Tensor
@@ -87,6 +89,7 @@ class Split:
     far: float
     aabb: torch.Tensor
     unbounded: bool = False
+    depth_points: torch.Tensor | None = None
 
     @property
     def height(self) -> int:
@@ -398,7 +401,7 @@ def load_split(root: str | Path, split: str, downscale: int = 1, background: str
     root = Path(root)
     cams = read_split(root, split)
     json_path, meta = cams.json_path, cams.meta
-    images, Ks, names = [], [], []
+    images, Ks, names, depth_points = [], [], [], []
     size = None
     maps: dict = {}
     any_alpha = False
@@ -422,6 +425,7 @@ def load_split(root: str | Path, split: str, downscale: int = 1, background: str
             K[0] *= w / img.shape[1]
             K[1] *= h / img.shape[0]
             img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+        depth_points.append(frame_depth_points(frame, len(images), img.shape[1] / size[1], coeffs, where))
         images.append(img)
         Ks.append(K)
         names.append(frame["file_path"])
@@ -436,7 +440,28 @@ def load_split(root: str | Path, split: str, downscale: int = 1, background: str
         K=torch.from_numpy(np.stack(Ks).astype(np.float32)),
         names=names, near=near, far=far, aabb=torch.from_numpy(np.asarray(aabb, dtype=np.float32)),
         unbounded=is_unbounded(meta, json_path, any_alpha, cams.normalization is not None),
+        depth_points=torch.from_numpy(np.concatenate(depth_points)) if any(len(d) for d in depth_points) else None,
     )
+
+
+def frame_depth_points(frame: dict, index: int, scale: float, coeffs, where: str) -> np.ndarray:
+    """(P, 4) float32 ``[index, u, v, depth]`` from the frame's ``sparse_depth`` rows ``[u, v,
+    depth, error]`` (written by the to_transforms stage), u and v scaled to the loaded size.
+    Empty where the frame has none, or where its image is undistorted on loading (its pixels move)."""
+    rows = frame.get("sparse_depth")
+    if not rows or coeffs is not None:
+        return np.zeros((0, 4), np.float32)
+    try:
+        arr = np.asarray(rows, dtype=np.float64)
+    except (TypeError, ValueError):
+        arr = np.zeros((0, 0))
+    if arr.ndim != 2 or arr.shape[1] < 3 or not np.all(np.isfinite(arr[:, :3])) or np.any(arr[:, 2] <= 0):
+        raise PipelineError(STAGE, f"{where}: sparse_depth must be rows of [u, v, depth, error] with depth > 0")
+    out = np.empty((len(arr), 4), np.float32)
+    out[:, 0] = index
+    out[:, 1:3] = arr[:, :2] * scale
+    out[:, 3] = arr[:, 2]
+    return out
 
 
 def is_unbounded(meta: dict, json_path: Path, has_alpha: bool, normalised: bool) -> bool:

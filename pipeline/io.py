@@ -166,10 +166,21 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
+# A list of numbers only, as json.dumps(indent=2) spreads it over one line per number.
+_NUMBER_LIST = re.compile(r"\[\s+(-?[\d.eE+-]+(?:,\s+-?[\d.eE+-]+)*)\s+\]")
+
+
+def dumps(obj) -> str:
+    """``obj`` as indented JSON with every list of numbers on one line (a matrix row, a sparse
+    point), so that files with thousands of them stay small and readable."""
+    text = json.dumps(obj, indent=2, allow_nan=False)
+    return _NUMBER_LIST.sub(lambda m: "[" + " ".join(m.group(1).split()) + "]", text) + "\n"
+
+
 def write_json(path: str | os.PathLike, obj) -> None:
-    """Write ``obj`` as indented JSON, atomically."""
+    """Write ``obj`` as indented JSON (:func:`dumps`), atomically."""
     with atomic_file(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=2, allow_nan=False) + "\n")
+        tmp.write_text(dumps(obj))
 
 
 def write_json_files(items: list[tuple[str | os.PathLike, object]]) -> None:
@@ -181,7 +192,7 @@ def write_json_files(items: list[tuple[str | os.PathLike, object]]) -> None:
         # the renames happen in the order given.
         for path, obj in reversed(items):
             tmp = stack.enter_context(atomic_file(path))
-            tmp.write_text(json.dumps(obj, indent=2, allow_nan=False) + "\n")
+            tmp.write_text(dumps(obj))
 
 
 def write_text(path: str | os.PathLike, text: str) -> None:

@@ -86,14 +86,37 @@ def composite(weights: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor,
             transmittance 1 − Σ w_i shows it. None: no background (black).
 
     Returns:
-        dict with ``rgb`` (R, 3), ``depth`` (R,) and ``acc`` (R,).
+        dict with ``rgb`` (R, 3), ``depth`` (R,) and ``acc`` (R,), and the ``weights`` and ``t``
+        it was given (for losses on the samples, e.g. :func:`sparse_depth_loss`).
     """
     acc = weights.sum(-1)
     color = (weights[..., None] * rgb).sum(-2)
     if background is not None:
         color = color + (1.0 - acc)[:, None] * background
     depth = (weights * t).sum(-1)
-    return {"rgb": color, "depth": depth, "acc": acc}
+    return {"rgb": color, "depth": depth, "acc": acc, "weights": weights, "t": t}
+
+
+def sparse_depth_loss(weights: torch.Tensor, t: torch.Tensor, depth: torch.Tensor,
+                      margin: float = 0.1) -> torch.Tensor:
+    """Per-ray loss (R,) of rays through pixels where structure from motion saw a point at
+    ``depth`` (R,): the weight the ray puts in front of the point, closer than (1 − ``margin``)
+    × depth (free space, as in URF's line-of-sight loss; the fog a few views paint near their
+    cameras), plus the relative error of the ray's expected depth (Σ w t against depth; DS-NeRF
+    and depth-nerfacto supervise it too).
+
+    Args:
+        weights, t: (R, N) compositing weights and sample depths (padding: weight 0).
+        depth: (R,) the sparse points' depths, same unit as t.
+
+    >>> t = torch.tensor([[1.0, 2.0, 3.0]])
+    >>> sparse_depth_loss(torch.tensor([[0.0, 0.0, 1.0]]), t, torch.tensor([3.0]))  # all at the point
+    tensor([0.])
+    >>> sparse_depth_loss(torch.tensor([[1.0, 0.0, 0.0]]), t, torch.tensor([3.0]))  # fog in front
+    tensor([1.6667])
+    """
+    in_front = (weights * (t < (1.0 - margin) * depth[:, None])).sum(-1)
+    return in_front + ((weights * t).sum(-1) - depth).abs() / depth
 
 
 def render_samples(sigma: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, dirs: torch.Tensor,
@@ -111,9 +134,7 @@ def render_samples(sigma: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, dirs
     (tensor([[1., 1., 1.]]), tensor([0.]))
     """
     weights = compositing_weights(sigma, sample_deltas(t, far, dirs))
-    out = composite(weights, rgb, t, background)
-    out["weights"] = weights
-    return out
+    return composite(weights, rgb, t, background)
 
 
 @torch.no_grad()

@@ -348,7 +348,25 @@ def _metrics_section(metrics: dict) -> str:
     links = ('<p class="note">Raw files: <a href="metrics.json">metrics.json</a> · '
              '<a href="run.json">run.json</a> (versions and settings)</p>')
     return _section("metrics", "Metrics", headline + f'<div class="cols"><div class="scroll">{per_view}</div>'
-                                          f"<div>{facts}{links}</div></div>")
+                                          f"<div>{facts}{links}</div></div>" + _appearance_table(metrics))
+
+
+def _appearance_table(metrics: dict) -> str:
+    """With per-image appearance codes: the right-half scores with the mean code and with a
+    code fitted on the left half, and the protocol in words ("" without codes)."""
+    app = metrics.get("appearance")
+    if not app:
+        return ""
+    has_ssim = "ssim_right_mean" in app
+    rows = [[r["view"], r.get("psnr_right_mean"), r.get("psnr_right_fitted")]
+            + ([r.get("ssim_right_mean"), r.get("ssim_right_fitted")] if has_ssim else [])
+            for r in metrics["per_view"]]
+    rows.append(["mean", app.get("psnr_right_mean"), app.get("psnr_right_fitted")]
+                + ([app.get("ssim_right_mean"), app.get("ssim_right_fitted")] if has_ssim else []))
+    header = ["view", "PSNR, mean code", "PSNR, fitted code"] + (["SSIM, mean code", "SSIM, fitted code"]
+                                                                 if has_ssim else [])
+    return (f'<h3>Per-image appearance (right half of each test view)</h3>{_table(header, rows, "appearance")}'
+            f'<p class="note">Protocol: {_e(app.get("protocol", ""))}.</p>')
 
 
 def _training_section(log_path: Path | None, linked: bool) -> str:
@@ -433,15 +451,36 @@ def _capture_section(frames_json: Path | None, sfm_json: Path | None) -> str:
             ("undistorted to", f'{und.get("camera_model")}, border pixels {100 * und.get("border_fraction", 0):.2f} %'),
             ("phase timings (s)", sfm.get("timings_s")),
             ("auto settings", {k: v.get("value") for k, v in sfm.get("auto", {}).items()} or None),
-            ("attempts", " | ".join(a.get("summary", "") for a in sfm.get("attempts", [])) or None),
             ("repeatable (threads)", f'{_fmt(sfm.get("repeatable"))} ({sfm.get("threads")})' if "threads" in sfm else None),
             ("not registered", ", ".join(dropped[:20]) + (f" … ({len(dropped)} in all)" if len(dropped) > 20 else "")
              if dropped else "none"),
         ]
-        parts.append("<h3>Structure from motion (COLMAP)</h3>" + _kv_table(pairs))
+        parts.append("<h3>Structure from motion (COLMAP)</h3>" + _kv_table(pairs) + _attempts_table(sfm))
     if not parts:
         return ""
     return _section("capture", "Capture", "\n".join(parts))
+
+
+def _attempts_table(sfm: dict) -> str:
+    """One row per attempt of the sfm stage's ladder: what it changed, its settings, time and result."""
+    attempts = sfm.get("attempts") or []
+    if not attempts:
+        return ""
+    def settings(a: dict) -> str:
+        c = a.get("settings") or {}
+        pairs = "exhaustive" if c.get("matcher") == "exhaustive" else \
+            f'sequential (overlap {c.get("overlap")}{", quadratic" if c.get("quadratic") else ""})'
+        return (f'first octave {c.get("first_octave")}, {c.get("max_num_features")} features, {pairs}, '
+                f'{c.get("camera_model")}, {c.get("mapper")}{" (relaxed)" if c.get("relaxed") else ""}')
+
+    rows = [[a.get("attempt", i + 1), a.get("change"), settings(a),
+             "; ".join(f"{k} {v:.1f}" for k, v in (a.get("seconds") or {}).items()),
+             f'{a.get("registered")} of {a.get("total", sfm.get("total"))}', a.get("models"),
+             a.get("mean_reprojection_error_px"), a.get("camera_problem") or "", "kept" if a.get("kept") else ""]
+            for i, a in enumerate(attempts)]
+    return ("<h4>Attempts (the sfm stage changes one setting at a time until a model is good; see sfm.attempts)</h4>"
+            + _table(["#", "change", "settings", "seconds", "registered", "models", "error (px)", "problem", ""],
+                     rows, "attempts"))
 
 
 class StageClock:

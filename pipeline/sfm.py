@@ -193,6 +193,16 @@ def choose_first_octave(setting, probe_median: float | None) -> tuple[int, str]:
     return 0, f"{probe_median:.0f} median features at full size >= {UPSAMPLE_BELOW}: enough without upsampling"
 
 
+def choose_mapper(setting: str, n_frames: int) -> tuple[str, str]:
+    """(mapper, why). ``auto``: COLMAP's incremental mapper up to LONG_CAPTURE frames, GLOMAP's
+    global one beyond, where incremental bundle adjustment takes most of the stage's time."""
+    if setting != "auto":
+        return setting, "as configured"
+    if n_frames > LONG_CAPTURE:
+        return "global", f"{n_frames} frames > {LONG_CAPTURE}: global mapping (incremental BA grows with every frame)"
+    return "incremental", f"{n_frames} frames <= {LONG_CAPTURE}: incremental mapping"
+
+
 def camera_problem(camera) -> str | None:
     """Why a reconstructed camera cannot be right, or None: focal lengths that disagree
     (forward motion or a flat scene leave them unconstrained) or COLMAP's bogus bounds."""
@@ -430,14 +440,14 @@ def _finer_features(a: Attempt, n_frames: int, last: Outcome) -> Attempt | None:
     return None
 
 
-def _global_mapper(a: Attempt, n_frames: int, last: Outcome) -> Attempt | None:
+def _other_mapper(a: Attempt, n_frames: int, last: Outcome) -> Attempt | None:
     if a.mapper == "global":
-        return None
+        return dataclasses.replace(a, mapper="incremental", change="incremental mapper (COLMAP)")
     return dataclasses.replace(a, mapper="global", relaxed=False, change="global mapper (GLOMAP)")
 
 
 # Cheapest first: the first two only map again, the third adds pairs, the fourth extracts again.
-LADDER = (_simpler_camera, _relaxed_thresholds, _more_pairs, _finer_features, _global_mapper)
+LADDER = (_simpler_camera, _relaxed_thresholds, _more_pairs, _finer_features, _other_mapper)
 
 
 @dataclasses.dataclass
@@ -689,11 +699,13 @@ def _first_attempt(settings: dict, tmp: Path, images_dir: Path, names: list[str]
     if settings["first_octave"] == "auto":
         probe = probe_features(tmp, images_dir, names, settings["max_num_features"], threads, device)
     first_octave, octave_why = choose_first_octave(settings["first_octave"], probe)
+    mapper, mapper_why = choose_mapper(settings["mapper"], len(names))
     first = Attempt("as configured", first_octave, settings["max_num_features"], matcher,
                     settings["sequential_overlap"], settings["quadratic_overlap"], settings["camera_model"],
-                    settings["mapper"])
+                    mapper)
     resolved = {"first_octave": {"setting": settings["first_octave"], "value": first_octave, "why": octave_why},
-                "matcher": {"setting": settings["matcher"], "value": matcher, "why": matcher_why}}
+                "matcher": {"setting": settings["matcher"], "value": matcher, "why": matcher_why},
+                "mapper": {"setting": settings["mapper"], "value": mapper, "why": mapper_why}}
     if probe is not None:
         resolved["first_octave"]["probe_median_features"] = probe
     return first, resolved

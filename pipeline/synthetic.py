@@ -2,9 +2,12 @@
 
 The scene is built here, from nothing downloaded: a few boxes and spheres standing on a
 disc, all with a procedural solid texture (random-coloured cells times value noise, so SIFT
-finds plenty of corners), lit by one fixed directional light, and plain white beyond the
-disc so the scene is bounded like the Lego one. Views are ray cast with numpy, one image
-at a time, from cameras on an orbit around the world +z axis (world z is up).
+finds plenty of corners), lit by one fixed directional light. Beyond the disc the tests'
+scenes are plain white (bounded like the Lego one); the demo's (:data:`ROOM_STILL_LIFE`)
+stands on a table inside a textured room, so that, as in a phone video, every pixel shows
+something. Views are ray cast with numpy, one image at a time, from cameras on an orbit
+around the world +z axis (world z is up); the demo's camera is hand-held (:func:`handheld_cameras`),
+its lens has mild barrel distortion and its exposure and white balance drift (:func:`exposure`).
 
 Cameras are OpenGL camera-to-world 4×4 matrices (the project's convention, see
 :mod:`pipeline.cameras`); K uses the pixel-corner origin of :func:`pipeline.cameras.project`.
@@ -71,16 +74,31 @@ class Texture:
 
 
 @dataclass(frozen=True)
+class Room:
+    """The inside of an axis-aligned box around the scene: floor, four walls and a ceiling,
+    textured like the rest (cells of ``cell_size``) so that SfM finds corners there too."""
+    half_x: float = 7.0
+    half_y: float = 6.0
+    floor_z: float = -1.0     # the table top (the disc) is at z = 0
+    ceiling_z: float = 4.0
+    cell_size: float = 0.35
+
+
+@dataclass(frozen=True)
 class Scene:
     """What is rendered: a textured ground (a disc of ``ground_radius``; inf: to the horizon),
-    the boxes and spheres on it, their texture. The default is the demo's still life."""
+    the boxes and spheres on it, their texture, and optionally a room around it all (None:
+    white beyond). The default is the tests' still life."""
     boxes: tuple[Box, ...] = BOXES
     spheres: tuple[Sphere, ...] = SPHERES
     ground_radius: float = DISC_RADIUS
     texture: Texture = Texture()
+    room: Room | None = None
 
 
 STILL_LIFE = Scene()
+# The demo: the still life on a table in a room, background in every pixel.
+ROOM_STILL_LIFE = Scene(room=Room())
 
 
 # ----------------------------------------------------------------------------- cameras
@@ -114,6 +132,42 @@ def orbit_cameras(count: int, radius: float = 4.0, elevation_deg: float = 25.0,
                                            math.sin(el)])
         out[i] = look_at_c2w(eye)
     return out
+
+
+def handheld_cameras(count: int, radius: float = 4.0, elevation_deg: float = 25.0, wobble_deg: float = 5.0,
+                     shake: float = 0.05, roll_deg: float = 2.0, seed: int = 0) -> np.ndarray:
+    """:func:`orbit_cameras` (count, 4, 4) as a hand holds them: each camera is displaced by up to
+    ``shake`` × ``radius`` and aims at a point up to ``shake`` × ``radius`` off the target, and it
+    rolls by up to ±``roll_deg``, all varying smoothly from frame to frame (sums of sines of
+    unrelated periods, phases from ``seed``), as a walking hand does."""
+    rng = np.random.default_rng(seed)
+    phases = rng.uniform(0.0, 2.0 * math.pi, (7, 3))
+    periods = np.array([3.1, 5.3, 7.7])  # wiggles per orbit, no common factor
+
+    def wiggle(i: int, row: int) -> float:
+        x = 2.0 * math.pi * i / count
+        return float(np.mean(np.sin(periods * x + phases[row])))
+
+    out = orbit_cameras(count, radius, elevation_deg, wobble_deg)
+    for i in range(count):
+        eye = out[i, :3, 3] + shake * radius * np.array([wiggle(i, 0), wiggle(i, 1), wiggle(i, 2)])
+        target = LOOK_AT + shake * radius * np.array([wiggle(i, 3), wiggle(i, 4), 0.5 * wiggle(i, 5)])
+        c2w = look_at_c2w(eye, target)
+        roll = math.radians(roll_deg * wiggle(i, 6))
+        c, r = math.cos(roll), math.sin(roll)
+        c2w[:3, :2] = c2w[:3, :2] @ np.array([[c, r], [-r, c]])  # turn x and y about the viewing axis
+        out[i] = c2w
+    return out
+
+
+def exposure(count: int, gain_stops: float = 0.3, white_balance: float = 0.05) -> np.ndarray:
+    """(count, 3) per-frame colour gains of a phone camera's auto exposure and white balance: the
+    brightness drifts by up to ±``gain_stops`` stops and red against blue by ±``white_balance``,
+    slowly (one and two periods over the capture)."""
+    x = 2.0 * np.pi * np.arange(count) / count
+    gain = 2.0 ** (gain_stops * np.sin(x + 0.7))
+    tint = white_balance * np.sin(2.0 * x + 1.9)
+    return gain[:, None] * np.stack([1.0 + tint, np.ones(count), 1.0 - tint], axis=1)
 
 
 def intrinsics_for(width: int, height: int, fov_x_deg: float) -> np.ndarray:
@@ -226,11 +280,41 @@ def _intersect_box(o: np.ndarray, d: np.ndarray, b: Box):
     return np.where(hit, t_near, np.inf), _rowmul(n_local, R.T)
 
 
-def render_view(c2w: np.ndarray, K: np.ndarray, width: int, height: int, seed: int = 0,
-                scene: Scene = STILL_LIFE) -> np.ndarray:
-    """Render one view: uint8 RGB image (height, width, 3) of ``scene`` from an OpenGL c2w."""
+def _intersect_room(o: np.ndarray, d: np.ndarray, room: Room):
+    """Where rays from inside the room leave it (a slab test's far side); the normal faces in."""
+    lo = np.array([-room.half_x, -room.half_y, room.floor_z])
+    hi = np.array([room.half_x, room.half_y, room.ceiling_z])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_exit = np.where(d > 0, (hi - o) / d, np.where(d < 0, (lo - o) / d, np.inf))
+    axis = np.argmin(t_exit, axis=1)
+    rows = np.arange(len(d))
+    normal = np.zeros_like(d)
+    normal[rows, axis] = -np.sign(d[rows, axis])
+    return t_exit[rows, axis], normal
+
+
+def pixel_directions(K: np.ndarray, width: int, height: int, distortion: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    """(H·W, 3) OpenCV camera-frame directions (z = 1) of the pixel centres of a camera with
+    intrinsics K and radial distortion (k1, k2) (OpenCV's, as COLMAP's OPENCV model)."""
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    dirs_cv = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
+    xy = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]], -1).reshape(-1, 2)
+    k1, k2 = distortion
+    if k1 or k2:
+        # The pixel shows the point whose undistorted coordinates x satisfy x · (1 + k1 r² + k2 r⁴)
+        # = the pixel's; a fixed-point iteration converges for mild distortion (|k| r² << 1).
+        distorted = xy.copy()
+        for _ in range(30):
+            r2 = np.sum(xy * xy, axis=1, keepdims=True)
+            xy = distorted / (1.0 + k1 * r2 + k2 * r2 * r2)
+    return np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+
+
+def render_view(c2w: np.ndarray, K: np.ndarray, width: int, height: int, seed: int = 0,
+                scene: Scene = STILL_LIFE, distortion: tuple[float, float] = (0.0, 0.0),
+                gain: np.ndarray | None = None) -> np.ndarray:
+    """Render one view: uint8 RGB image (height, width, 3) of ``scene`` from an OpenGL c2w,
+    through a lens with radial ``distortion`` (k1, k2), with colour ``gain`` (3,) (exposure)."""
+    dirs_cv = pixel_directions(K, width, height, distortion)
     c2w_cv = c2w[:3, :3] * np.array([1.0, -1.0, -1.0])  # OpenGL -> OpenCV camera axes
     d = _rowmul(dirs_cv, c2w_cv.T)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -242,17 +326,27 @@ def render_view(c2w: np.ndarray, K: np.ndarray, width: int, height: int, seed: i
     shapes = [_intersect_disc(o, d, scene.ground_radius)]
     shapes += [_intersect_sphere(o, d, s) for s in scene.spheres]
     shapes += [_intersect_box(o, d, b) for b in scene.boxes]
+    if scene.room is not None:
+        shapes.append(_intersect_room(o, d, scene.room))
     for k, (t, n) in enumerate(shapes):
         closer = t < best_t
         best_t = np.where(closer, t, best_t)
         normal[closer] = n[closer]
         obj[closer] = k
 
-    rgb = np.ones_like(d)  # white beyond the disc
+    rgb = np.ones_like(d)  # white beyond the disc (no room)
     hit = obj >= 0
     p = o + best_t[hit, None] * d[hit]
     shade = AMBIENT + (1.0 - AMBIENT) * np.clip(_rowmul(normal[hit], LIGHT_DIR[:, None])[:, 0], 0.0, 1.0)
     rgb[hit] = albedo(p, obj[hit], seed, scene.texture) * shade[:, None]
+    if scene.room is not None:
+        walls = obj[hit] == len(shapes) - 1
+        # Coarser cells on the walls: a room's surfaces are larger than the objects on the table.
+        wall = albedo(p[walls], obj[hit][walls], seed, Texture(cell_size=scene.room.cell_size, cell_step=0.0))
+        wall = 0.6 * wall.mean(axis=1, keepdims=True) + 0.4 * wall  # muted, so the still life stands out
+        rgb[np.flatnonzero(hit)[walls]] = wall * shade[walls, None]
+    if gain is not None:
+        rgb = rgb * gain
     return np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8).reshape(height, width, 3)
 
 
@@ -385,8 +479,32 @@ def write_video(frames, path: str | Path, width: int, height: int, fps: float = 
     return n
 
 
+def render_demo(settings: dict) -> tuple[dict, Iterator[np.ndarray]]:
+    """Ground truth and views of the demo capture of ``settings`` (the ``demo`` config section):
+    the still life on a table in a room (``room: false``: white beyond the disc), filmed along
+    one hand-held orbit through a lens with radial distortion (``k1``, ``k2``) and with drifting
+    exposure and white balance. The truth holds the pinhole K, the distortion and each frame's
+    colour gain."""
+    n, w, h = settings["frames"], settings["width"], settings["height"]
+    K = intrinsics_for(w, h, settings["fov_x_deg"])
+    c2ws = handheld_cameras(n, settings["radius"], settings["elevation_deg"], settings["wobble_deg"],
+                            settings["shake"], settings["roll_deg"], settings["seed"])
+    gains = exposure(n, settings["exposure_stops"], settings["white_balance"])
+    distortion = (settings["k1"], settings["k2"])
+    scene = ROOM_STILL_LIFE if settings["room"] else STILL_LIFE
+    truth = ground_truth(c2ws, K, w, h, k1=settings["k1"], k2=settings["k2"], orbit={
+        "count": n, "radius": settings["radius"], "elevation_deg": settings["elevation_deg"],
+        "wobble_deg": settings["wobble_deg"], "shake": settings["shake"], "roll_deg": settings["roll_deg"],
+        "arc_deg": 360.0, "fov_x_deg": settings["fov_x_deg"], "seed": settings["seed"], "look_at": LOOK_AT.tolist(),
+        "room": bool(settings["room"])})
+    for f, g in zip(truth["frames"], gains):
+        f["colour_gain"] = g.tolist()
+    views = (render_view(c, K, w, h, settings["seed"], scene, distortion, g) for c, g in zip(c2ws, gains))
+    return truth, views
+
+
 def write_demo(video: str | Path, truth_path: str | Path, settings: dict, progress: bool = True) -> dict:
-    """Render the demo orbit of ``settings`` (the ``demo`` config section) into ``video``.
+    """Render the demo capture of ``settings`` (:func:`render_demo`) into ``video``.
 
     Both files are written atomically; returns the ground truth written to ``truth_path``.
     """
@@ -394,9 +512,7 @@ def write_demo(video: str | Path, truth_path: str | Path, settings: dict, progre
 
     from pipeline.io import atomic_file, write_json
 
-    truth, views = render_orbit(settings["frames"], settings["width"], settings["height"],
-                                settings["fov_x_deg"], settings["radius"], settings["elevation_deg"],
-                                settings["wobble_deg"], 360.0, settings["seed"])
+    truth, views = render_demo(settings)
     truth["fps"] = settings["fps"]
     for f in truth["frames"]:
         f["time_s"] = f["index"] / settings["fps"]

@@ -29,6 +29,7 @@ from pipeline.models import RadianceModel, build_model, model_from_state
 from pipeline.progress import bar as progress_bar
 from pipeline.provenance import runtime
 from pipeline.rays import rays_from_pixels
+from pipeline.render import sparse_depth_loss
 
 STAGE = "train"
 LOG_COLUMNS = ["iteration", "seconds", "loss", "train_psnr", "lr"]
@@ -57,6 +58,17 @@ def fingerprint(settings: dict) -> str:
     relevant["train"] = train
     relevant["steps"] = training_steps(settings)
     return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:16]
+
+
+# train.batch_rays "auto": rays per step of a bounded scene (Lego) and of an unbounded one (a
+# capture), whose rays cross the whole room: measured on kitchen (2026-12-17, 2 cores), 4,096
+# rays a step took its 3,000 steps 853 s, over the 10-minute training goal.
+AUTO_BATCH_RAYS = {False: 4096, True: 2048}
+
+
+def batch_size(setting, unbounded: bool) -> int:
+    """Rays per step: ``train.batch_rays``, or for ``auto`` AUTO_BATCH_RAYS by the scene's kind."""
+    return AUTO_BATCH_RAYS[bool(unbounded)] if setting == "auto" else int(setting)
 
 
 def learning_rate(progress: float, lr: float, lr_final: float) -> float:
@@ -101,6 +113,19 @@ class RaySampler:
             kept.append(torch.nonzero(mask).squeeze(1) + i * self.h * self.w)
         index = torch.cat(kept)
         self.index = index if index.numel() > 0 else None
+
+    def sample_depth(self, batch: int):
+        """Rays through ``batch`` random sparse points of the split (its ``depth_points``) ->
+        origins, directions, target colours (the pixel the point falls in), (B, 3) each, and the
+        points' depths (B,), on the device; sets ``last_image`` like :meth:`sample`."""
+        points = self.split.depth_points[torch.randint(0, self.split.depth_points.shape[0], (batch,))]
+        img, u, v = points[:, 0].long(), points[:, 1], points[:, 2]
+        col = u.long().clamp(0, self.w - 1)
+        row = v.long().clamp(0, self.h - 1)
+        self.last_image = img
+        origins, dirs = rays_from_pixels(u, v, self.split.K[img], self.split.c2w[img])
+        target = self.pixels[img * self.h * self.w + row * self.w + col]
+        return origins.to(self.device), dirs.to(self.device), target.to(self.device), points[:, 3].to(self.device)
 
     def sample(self, batch: int):
         """-> origins (B, 3), directions (B, 3), target colours (B, 3), on the device."""
@@ -155,8 +180,12 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
     model: RadianceModel = build_model(settings, split.aabb, scene=split).to(device)
     sampler = RaySampler(split, device)
     background = 1.0 if settings["background"] == "white" else 0.0
-    near = torch.full((cfg["batch_rays"],), split.near, device=device)
-    far = torch.full((cfg["batch_rays"],), split.far, device=device)
+    # Sparse depth (a capture's SfM points, see pipeline.transforms.sparse_depth): that many more
+    # rays a step, through the points, whose weight in front of the point is penalised.
+    depth_rays = cfg["depth_rays"] if split.depth_points is not None and cfg["depth_weight"] > 0 else 0
+    batch_rays = batch_size(cfg["batch_rays"], split.unbounded)
+    near = torch.full((batch_rays + depth_rays,), split.near, device=device)
+    far = torch.full((batch_rays + depth_rays,), split.far, device=device)
 
     ckpt_path = out_dir / "checkpoints" / "last.pt"
     fp = fingerprint(settings)
@@ -213,11 +242,20 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
         for group in optimizer.param_groups:
             group["lr"] = lr * group.get("lr_scale", 1.0)
         with record_function("train.sample_rays"):
-            origins, dirs, target = sampler.sample(cfg["batch_rays"])
-        extra = {"image_index": sampler.last_image.to(device)} if getattr(model, "per_image", False) else {}
+            origins, dirs, target = sampler.sample(batch_rays)
+            image = sampler.last_image
+            if depth_rays:
+                d_origins, d_dirs, d_target, d_depth = sampler.sample_depth(depth_rays)
+                origins, dirs, target = torch.cat([origins, d_origins]), torch.cat([dirs, d_dirs]), \
+                    torch.cat([target, d_target])
+                image = torch.cat([image, sampler.last_image])
+        extra = {"image_index": image.to(device)} if getattr(model, "per_image", False) else {}
         out = model(origins, dirs, near, far, num_samples=cfg["samples"], perturb=True,
                     background=background, **extra)
         loss = model.loss(out, target)
+        if depth_rays:
+            loss = loss + cfg["depth_weight"] * sparse_depth_loss(
+                out["weights"][-depth_rays:], out["t"][-depth_rays:], d_depth, cfg["depth_margin"]).mean()
         if not torch.isfinite(loss):
             raise PipelineError(STAGE, f"the loss became {loss.item()} at iteration {step + 1}; "
                                        f"last good checkpoint: {_last_good(ckpt_path)}. "

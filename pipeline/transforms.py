@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import PipelineError
-from pipeline.cameras import fov_from_focal, w2c_opencv_to_c2w_opengl
+from pipeline.cameras import fov_from_focal, project, w2c_opencv_to_c2w_opengl
 from pipeline.io import write_json_files
 
 STAGE = "to_transforms"
@@ -97,13 +97,17 @@ def nearest_point_to_axes(origins: np.ndarray, dirs: np.ndarray) -> tuple[np.nda
     return np.linalg.lstsq(A, b, rcond=None)[0], float(eig[0] / eig[-1])  # lstsq: parallel axes are singular
 
 
-def normalization(c2w: np.ndarray, center: str = "focus", radius: float = 4.0) -> dict:
+def normalization(c2w: np.ndarray, center: str = "focus", radius: float = 4.0,
+                  points: np.ndarray | None = None) -> dict:
     """The similarity that normalises a set of OpenGL c2w poses (N, 4, 4).
 
     Returns ``{"transform": T (4×4), "scale": s, "rotation": R, "center": c, "center_method"}``
     with ``x_n = s R (x - c)``. ``center``: ``focus`` (nearest point to all optical axes,
-    falling back to ``poses`` when the axes are nearly parallel or it lies far outside the
-    cameras) or ``poses`` (mean camera position).
+    falling back when the axes are nearly parallel or it lies far outside the cameras: to the
+    median of the sparse ``points`` (P, 3) when given, else to ``poses``) or ``poses`` (mean
+    camera position). A camera path that looks ahead, not inwards (a drone's arc, a walk down a
+    street), sees a scene far larger than its own spread: centred on the points, the scale puts
+    the cameras at ``radius`` from the scene rather than the scene at ten times that.
     """
     origins = c2w[:, :3, 3]
     forward = -c2w[:, :3, 2]        # OpenGL cameras look down -z
@@ -114,6 +118,9 @@ def normalization(c2w: np.ndarray, center: str = "focus", radius: float = 4.0) -
         spread = np.linalg.norm(origins - c, axis=1).max() + 1e-12
         if cond > 1e-3 and np.linalg.norm(focus - c) < 3.0 * spread:
             c = focus
+        elif points is not None and len(points):
+            c = np.median(points, axis=0)
+            method = "points (focus ill-posed)"
         else:
             method = "poses (focus ill-posed)"
     up = c2w[:, :3, 1].mean(0)      # OpenGL camera up is +y
@@ -148,6 +155,37 @@ def _split_of(k: int, test_every: int) -> str:
     return "test" if k % test_every == 0 else "train"
 
 
+# Per frame, at most this many of its sparse points go into the JSON as depth samples (those
+# with the lowest reprojection error): enough to supervise depth (train.depth_weight), few
+# enough that a 150-frame capture's JSON stays around a megabyte.
+MAX_DEPTH_POINTS = 400
+MAX_DEPTH_POINT_ERROR = 2.0   # px: a point seen worse than this is left out
+
+
+def sparse_depth(rec, im, T: np.ndarray, c2w: np.ndarray, K: np.ndarray, w: int, h: int) -> list[list[float]]:
+    """The sparse points frame ``im`` observes, as ``[u, v, depth, error]`` rows: where the point
+    lies in the undistorted pinhole frame (K, w × h; pixel corners at 0, as :func:`project`),
+    its depth along the normalised camera's optical axis, and its reprojection error in px."""
+    rows = []
+    for p in im.points2D:
+        if not p.has_point3D():
+            continue
+        point = rec.points3D[p.point3D_id]
+        if point.error <= MAX_DEPTH_POINT_ERROR:
+            rows.append((float(point.error), T[:3, :3] @ point.xyz + T[:3, 3]))
+    rows.sort(key=lambda r: r[0])
+    rows = rows[:MAX_DEPTH_POINTS]
+    if not rows:
+        return []
+    errors = np.array([r[0] for r in rows])
+    pts = np.stack([r[1] for r in rows])
+    uv = project(pts, c2w, K)
+    depth = -(pts - c2w[:3, 3]) @ c2w[:3, 2]
+    ok = (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    return [[round(float(a), 2), round(float(b), 2), round(float(c), 4), round(float(e), 3)]
+            for (a, b), c, e in zip(uv[ok], depth[ok], errors[ok])]
+
+
 def colmap_to_transforms(colmap_dir: str | Path, undistorted_dir: str | Path, out_dir: str | Path,
                          settings: dict) -> dict[str, dict]:
     """Write ``out_dir/transforms_{train,val,test}.json`` from the sfm stage's outputs.
@@ -175,7 +213,8 @@ def colmap_to_transforms(colmap_dir: str | Path, undistorted_dir: str | Path, ou
                                    f"(e.g. {missing[0]}): rerun the sfm stage")
 
     c2w = np.stack([w2c_opencv_to_c2w_opengl(im.cam_from_world().matrix()) for im in images])
-    norm = normalization(c2w, settings["center"], settings["radius"])
+    norm = normalization(c2w, settings["center"], settings["radius"],
+                         np.array([p.xyz for p in rec.points3D.values()]))
     T, s = norm["transform"], norm["scale"]
     c2w_n = apply_to_poses(T, s, c2w)
 
@@ -225,9 +264,11 @@ def colmap_to_transforms(colmap_dir: str | Path, undistorted_dir: str | Path, ou
                    "dropped": sfm.get("dropped", [])},
     }
     out = {name: {**common, "split": name, "frames": []} for name in SPLITS}
+    K = np.array([[cam["fl_x"], 0.0, cam["cx"]], [0.0, cam["fl_y"], cam["cy"]], [0.0, 0.0, 1.0]])
     for k, (im, pose) in enumerate(zip(images, c2w_n)):
         frame = {"file_path": (rel / im.name).as_posix(), "transform_matrix": pose.tolist(),
-                 "colmap_image_id": int(im.image_id)}
+                 "colmap_image_id": int(im.image_id),
+                 "sparse_depth": sparse_depth(rec, im, T, pose, K, w, h)}
         split = _split_of(k, settings["test_every"])
         out[split]["frames"].append(frame)
         if split == "test":

@@ -8,6 +8,7 @@ and the PLY of sparse points that sfm writes).
 from __future__ import annotations
 
 import base64
+import html
 import json
 from html.parser import HTMLParser
 from pathlib import Path
@@ -43,7 +44,7 @@ class Page(HTMLParser):
                 self.links.append((tag, name, value))
         if tag == "section":
             self.sections.append(dict(attrs)["id"])
-        if tag in ("h2", "h3", "td", "th"):
+        if tag in ("h2", "h3", "h4", "td", "th"):
             self._capture = tag
             self._text = ""
 
@@ -53,7 +54,7 @@ class Page(HTMLParser):
 
     def handle_endtag(self, tag):
         if tag == self._capture:
-            (self.titles if tag in ("h2", "h3") else self.cells).append(self._text.strip())
+            (self.titles if tag in ("h2", "h3", "h4") else self.cells).append(self._text.strip())
             self._capture = None
 
 
@@ -193,8 +194,11 @@ def test_ply_reader_reads_ascii_and_refuses_lists(tmp_path):
         read_ply(path)
 
 
-def test_capture_report_shows_frames_sfm_and_sparse_points(capture, tiny_settings, tmp_path):
-    settings = tiny_settings("downscale=4", "train.iterations=6", "train.log_every=2",
+def test_capture_report_shows_frames_sfm_attempts_appearance_and_sparse_points(capture, tiny_settings, tmp_path):
+    from tests.conftest import TINY_TENSORF
+
+    # The fast model (what captures train by default): unbounded, with per-image appearance codes.
+    settings = tiny_settings(*TINY_TENSORF, "downscale=4", "train.iterations=6", "train.log_every=2",
                              "evaluate.video_frames=2", "background=black")
     train(capture, tmp_path / "train", settings, progress=False)
     out = tmp_path / "results" / "clip"
@@ -210,3 +214,13 @@ def test_capture_report_shows_frames_sfm_and_sparse_points(capture, tiny_setting
     assert cells[cells.index("sparse points") + 1] == str(sfm["points3D"])
     assert cells[cells.index("kept") + 1] == str(json.loads((capture / "frames.json").read_text())["summary"]["kept"])
     assert f"{sfm['points3D']} sparse points" in (out / "report.html").read_text()
+    # Every SfM attempt as a row: its change, its frames registered, which was kept.
+    assert any(t.startswith("Attempts") for t in page.titles)
+    for a in sfm["attempts"]:
+        assert a["change"] in cells and f"{a['registered']} of {sfm['total']}" in cells
+    assert cells.count("kept") >= 1 + len([a for a in sfm["attempts"] if a["kept"]])  # frames' "kept" row too
+    # The appearance protocol and both right-half scores.
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert "Per-image appearance (right half of each test view)" in page.titles
+    assert html.escape(metrics["appearance"]["protocol"]) in (out / "report.html").read_text()
+    assert f"{metrics['appearance']['psnr_right_fitted']:.3f}"[:5] in " ".join(cells)

@@ -88,6 +88,19 @@ def test_the_ladder_adds_one_change_at_a_time_cheapest_first():
     assert [a.features_key for a in attempts] == [(0, 4096)] * 4 + [(-1, 4096)] * 2
 
 
+def test_mapper_auto_maps_long_captures_globally_and_the_ladder_falls_back_to_incremental():
+    assert sfm.choose_mapper("auto", sfm.LONG_CAPTURE)[0] == "incremental"
+    assert sfm.choose_mapper("auto", sfm.LONG_CAPTURE + 1)[0] == "global"
+    assert sfm.choose_mapper("incremental", 500) == ("incremental", "as configured")
+    first = sfm.Attempt("as configured", -1, 2048, "sequential", 10, True, "OPENCV", "global")
+    attempts = _climb(first, 150, median_features=1500)
+    # Relaxed thresholds are the incremental mapper's: not tried while mapping globally.
+    assert [a.change for a in attempts] == [
+        "as configured", "SIMPLE_RADIAL camera (one focal length, one distortion term)",
+        "wider sequential matching (overlap 20, quadratic)", "incremental mapper (COLMAP)"]
+    assert attempts[-1].mapper == "incremental"
+
+
 def test_the_ladder_skips_what_is_done_or_cannot_help():
     # A long video: more pairs means a wider sequential window, not every pair.
     first = sfm.Attempt("as configured", -1, 4096, "sequential", 10, False, "SIMPLE_RADIAL", "incremental")
@@ -228,11 +241,52 @@ def test_sfm_writes_model_points_and_report(video_path_run):
     per_image = {e["name"]: e for e in on_disk["images"]}
     assert len(per_image) == 40 and all(e["features"] > 300 for e in per_image.values())
     assert all(e["reprojection_error_px"] < 1.5 for e in per_image.values() if e["registered"])
-    assert on_disk["camera"]["model"] == "OPENCV" and on_disk["undistorted_camera"]["camera_model"] == "PINHOLE"
+    assert on_disk["camera"]["model"] == "SIMPLE_RADIAL" and on_disk["undistorted_camera"]["camera_model"] == "PINHOLE"
     undistorted = sorted(p.name for p in (root / "images_undistorted").iterdir())
     assert undistorted == sorted(n for n, e in per_image.items() if e["registered"])
     # No temporaries left beside the outputs.
     assert not [p for p in root.iterdir() if p.name.startswith(".")]
+
+
+@pytest.fixture(scope="module")
+def demo_capture_run(tmp_path_factory):
+    """The demo capture as the default target makes it (room, hand-held camera, lens distortion,
+    drifting exposure), shortened to 40 frames, through extract_frames -> sfm -> to_transforms
+    with the default settings."""
+    from pipeline import config
+
+    root = tmp_path_factory.mktemp("demo_capture")
+    settings = default_settings()
+    demo = {**config.resolve()["demo"], "frames": 40}
+    synthetic.write_demo(root / "video.mp4", root / "ground_truth.json", demo, progress=False)
+    truth = json.loads((root / "ground_truth.json").read_text())
+    video.extract_frames(root / "video.mp4", root / "images", root / "frames.json", settings["frames"], progress=False)
+    report = sfm.run_sfm(root / "images", root / "colmap", root / "images_undistorted", settings["sfm"],
+                         root / "frames.json", progress=False, threads=1)
+    transforms.colmap_to_transforms(root / "colmap", root / "images_undistorted", root, settings["transforms"])
+    accuracy = pose_accuracy(root, root / "frames.json", truth, 1.0)
+    print("\ndemo capture accuracy:", json.dumps({"registered": f"{report['registered']}/{report['total']}",
+                                                  **accuracy, "camera": report["camera"]}))
+    return {"truth": truth, "sfm": report, "accuracy": accuracy, "root": root}
+
+
+@pytest.mark.slow
+def test_the_demo_capture_recovers_its_true_cameras_and_lens(demo_capture_run):
+    # Through the room, the shake, the distortion and the exposure drift: every frame registers,
+    # poses as accurate as on the plain orbit, and COLMAP's SIMPLE_RADIAL camera (the default)
+    # finds the focal length and the barrel distortion the frames were rendered with.
+    report, acc, truth = demo_capture_run["sfm"], demo_capture_run["accuracy"], demo_capture_run["truth"]
+    assert report["registered"] == report["total"] == 40
+    assert acc["median_rotation_deg"] <= 0.5 and acc["median_centre_err_rel"] <= 0.01
+    cam = report["camera"]
+    assert cam["model"] == "SIMPLE_RADIAL"
+    f, cx, cy, k = cam["params"]
+    assert abs(f - truth["fl_x"]) / truth["fl_x"] <= 0.03
+    assert abs(k - truth["k1"]) <= 0.02
+    # The undistorted frames are pinhole: the SfM points' projections through the written K land
+    # on them (sparse_depth rows), and the frames carry the exposure drift into training.
+    meta = json.loads((demo_capture_run["root"] / "transforms_train.json").read_text())
+    assert meta["camera_model"] == "PINHOLE" and all(len(f["sparse_depth"]) > 50 for f in meta["frames"])
 
 
 @pytest.mark.slow
@@ -267,7 +321,8 @@ def test_video_path_dataset_loads_in_the_training_loader(video_path_run):
 # ----------------------------------------------------------------------------- failure modes of real captures
 
 # The stage before it adapted: SIFT at full size, sequential matching, the one attempt.
-FIXED_SETTINGS = {"first_octave": 0, "matcher": "sequential", "quadratic_overlap": False, "attempts": 1}
+FIXED_SETTINGS = {"first_octave": 0, "matcher": "sequential", "quadratic_overlap": False, "attempts": 1,
+                  "camera_model": "OPENCV", "mapper": "incremental"}
 GOOD = {"registered": 0.95, "relative_rotation_deg": 0.5, "centre_err": 0.02, "focal_err": 0.03}
 
 

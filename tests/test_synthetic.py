@@ -130,3 +130,73 @@ def test_failure_mode_captures_render_deterministically_with_their_truth(name):
     assert len(truth["frames"]) == kwargs["count"] and truth["failure_mode"] == name
     assert np.array_equal(first, next(synthetic.render_failure_mode(name)[1]))
     assert first.std() > 20                                       # textured, not blank
+
+
+# ----------------------------------------------------------------------------- the demo: like a phone video
+
+def test_the_demo_room_fills_every_pixel_with_texture():
+    c2w = synthetic.orbit_cameras(1)[0]
+    K = synthetic.intrinsics_for(160, 90, 50.0)
+    plain = synthetic.render_view(c2w, K, 160, 90)
+    room = synthetic.render_view(c2w, K, 160, 90, scene=synthetic.ROOM_STILL_LIFE)
+    assert (plain[0] == 255).all()                         # without the room: white above the table
+    white = (room == 255).all(axis=2)
+    assert not white.any()                                 # with it: a wall in every pixel ...
+    assert room[:20].std() > 15                            # ... textured, for SfM and for the field
+    assert np.array_equal(room[80:], plain[80:])          # the table near the camera: the same either way
+
+
+def test_handheld_cameras_shake_and_roll_about_the_orbit_smoothly():
+    orbit = synthetic.orbit_cameras(96)
+    hand = synthetic.handheld_cameras(96, shake=0.05, roll_deg=2.0)
+    shift = hand[:, :3, 3] - orbit[:, :3, 3]
+    offset = np.linalg.norm(shift, axis=1)
+    assert 0.02 < offset.max() <= 0.05 * 4.0 * np.sqrt(3) + 1e-9      # displaced, within the shake
+    roll = np.degrees(np.arcsin(np.clip(hand[:, 2, 0], -1, 1)))       # camera x tilted out of the horizontal
+    assert 0.5 < np.abs(roll).max() <= 2.0 + 1e-9
+    step = np.linalg.norm(np.diff(orbit[:, :3, 3], axis=0), axis=1).min()
+    assert np.linalg.norm(np.diff(shift, axis=0), axis=1).max() < 0.4 * step  # smooth: less than the walk
+    for c2w in hand:
+        np.testing.assert_allclose(c2w[:3, :3].T @ c2w[:3, :3], np.eye(3), atol=1e-12)
+    assert np.array_equal(hand, synthetic.handheld_cameras(96, shake=0.05, roll_deg=2.0))
+    np.testing.assert_allclose(synthetic.handheld_cameras(96, shake=0.0, roll_deg=0.0), orbit, atol=1e-12)
+
+
+def test_exposure_drifts_in_brightness_and_white_balance():
+    gains = synthetic.exposure(96, gain_stops=0.3, white_balance=0.05)
+    brightness = np.log2(gains[:, 1])
+    assert gains.shape == (96, 3)
+    assert brightness.max() == pytest.approx(0.3, abs=0.01) and brightness.min() == pytest.approx(-0.3, abs=0.01)
+    tint = gains[:, 0] / gains[:, 1] - 1.0
+    assert tint.max() == pytest.approx(0.05, abs=0.002) and (gains[:, 0] / gains[:, 1] + gains[:, 2] / gains[:, 1]
+                                                             == pytest.approx(2.0))
+    np.testing.assert_allclose(synthetic.exposure(8, 0.0, 0.0), 1.0)
+
+
+def test_the_lens_distortion_moves_a_pixel_where_the_opencv_model_says():
+    # A point seen through the distorted lens: its pixel is where OpenCV's model (COLMAP's OPENCV,
+    # k1, k2) projects it, independently computed with cv2.projectPoints.
+    K = synthetic.intrinsics_for(320, 180, 50.0)
+    dirs = synthetic.pixel_directions(K, 320, 180, (-0.05, 0.01)).reshape(180, 320, 3)
+    for j, i in [(5, 7), (90, 160), (170, 300)]:
+        K_cv = K.copy()
+        K_cv[:2, 2] -= 0.5  # OpenCV's pixel centres are integers
+        pixel, _ = cv2.projectPoints(dirs[j, i][None], np.zeros(3), np.zeros(3), K_cv, np.array([-0.05, 0.01, 0, 0]))
+        np.testing.assert_allclose(pixel.ravel(), [i, j], atol=1e-6)
+    straight = synthetic.pixel_directions(K, 320, 180).reshape(180, 320, 3)
+    np.testing.assert_allclose(dirs[90, 160], straight[90, 160], atol=1e-8)    # hardly any at the centre ...
+    assert np.abs(dirs[0, 0] - straight[0, 0]).max() > 0.005                   # ... most in the corners (~2 px)
+
+
+def test_the_demo_capture_carries_its_distortion_and_gains_in_the_truth():
+    from pipeline import config
+
+    settings = {**config.resolve()["demo"], "frames": 4, "width": 96, "height": 54}
+    truth, views = synthetic.render_demo(settings)
+    frames = list(views)
+    assert truth["k1"] == settings["k1"] and truth["orbit"]["room"] is True
+    gains = np.array([f["colour_gain"] for f in truth["frames"]])
+    np.testing.assert_allclose(gains, synthetic.exposure(4, settings["exposure_stops"], settings["white_balance"]))
+    brighter, darker = int(np.argmax(gains[:, 1])), int(np.argmin(gains[:, 1]))
+    assert frames[brighter].mean() > frames[darker].mean()
+    assert not any((f == 255).all(axis=2).any() for f in frames)

@@ -139,3 +139,45 @@ def test_resuming_under_another_thread_count_says_so(synthetic_dataset, tmp_path
     assert summary["resumed_from"] == 10
     assert f"resuming under another runtime (threads {threads} -> {other})" in out
     assert load_state(tmp_path / "run" / "model.pt")["runtime"]["threads"] == other
+
+
+def test_depth_rays_pass_through_their_sparse_points_and_see_their_pixel():
+    # A split with known cameras and 3D points: each sparse-depth ray, followed for the point's
+    # depth, ends on the point, and its target is the pixel the point falls in.
+    from pipeline import synthetic
+    from pipeline.cameras import project
+    from pipeline.dataset import Split
+    from pipeline.train import RaySampler
+
+    c2w = synthetic.orbit_cameras(2)
+    K = synthetic.intrinsics_for(32, 24, 50.0)
+    points = torch.tensor([[0.3, -0.2, 0.4], [-0.5, 0.1, 0.2], [0.0, 0.0, 0.0]], dtype=torch.float64)
+    rows = []
+    for i in range(2):
+        uv = project(points.numpy(), c2w[i], K)
+        depth = -(points.numpy() - c2w[i][:3, 3]) @ c2w[i][:3, 2]
+        rows += [[i, u, v, d] for (u, v), d in zip(uv, depth)]
+    images = torch.rand(2, 24, 32, 3)
+    split = Split(images=images, c2w=torch.tensor(c2w, dtype=torch.float32),
+                  K=torch.tensor(K, dtype=torch.float32).expand(2, 3, 3), names=["a", "b"], near=1.0, far=8.0,
+                  aabb=torch.tensor([[-1.0] * 3, [1.0] * 3]), unbounded=True,
+                  depth_points=torch.tensor(rows, dtype=torch.float32))
+    torch.manual_seed(0)
+    sampler = RaySampler(split, torch.device("cpu"))
+    origins, dirs, target, depth = sampler.sample_depth(64)
+    ends = origins + depth[:, None] * dirs
+    assert (ends[:, None] - points.float()[None]).norm(dim=2).min(dim=1).values.max() < 1e-3  # float32
+    img = sampler.last_image
+    hit = split.depth_points[:, 1:3]
+    for k in range(8):
+        match = torch.nonzero((split.depth_points[:, 3] == depth[k]) & (split.depth_points[:, 0] == img[k]))[0, 0]
+        u, v = hit[match].long().tolist()
+        assert torch.equal(target[k], images[img[k], v, u])
+
+
+def test_batch_rays_auto_halves_the_batch_of_an_unbounded_scene():
+    from pipeline.train import AUTO_BATCH_RAYS, batch_size
+
+    assert batch_size("auto", False) == AUTO_BATCH_RAYS[False] == 4096   # Lego: what its figures were measured with
+    assert batch_size("auto", True) == AUTO_BATCH_RAYS[True] == 2048     # a capture
+    assert batch_size(1024, True) == batch_size(1024, False) == 1024

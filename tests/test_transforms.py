@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings as hsettings, strategies as st
 
-from pipeline import PipelineError, synthetic
+from pipeline import PipelineError, synthetic, transforms
 from pipeline.cameras import project
 from pipeline.dataset import load_split
 from pipeline.io import write_json
@@ -86,6 +86,19 @@ def test_normalization_centres_levels_and_scales_an_orbit():
     poses = normalization(colmap, "poses", 2.0)
     np.testing.assert_allclose(apply_to_poses(poses["transform"], poses["scale"], colmap)[:, :3, 3].mean(0), 0,
                                atol=1e-9)
+
+
+def test_a_path_that_looks_ahead_is_centred_on_its_sparse_points():
+    # A drone's arc (axes nearly parallel, the focus ill-posed) over a scene ten times as far
+    # away as the cameras are spread: centred on the points' median, cameras at the radius from it.
+    c2w = synthetic.forward_cameras(12, length=4.0, height=1.2, pitch_deg=20.0, yaw_deg=0.0, nod_deg=0.0)
+    points = np.random.default_rng(0).normal([40.0, 0.0, 0.0], 3.0, (500, 3))
+    norm = normalization(c2w, "focus", 4.0, points)
+    assert norm["center_method"] == "points (focus ill-posed)"
+    np.testing.assert_allclose(norm["center"], np.median(points, axis=0))
+    out = apply_to_poses(norm["transform"], norm["scale"], c2w)
+    assert np.linalg.norm(out[:, :3, 3], axis=1).mean() == pytest.approx(4.0)
+    assert normalization(c2w, "focus", 4.0)["center_method"] == "poses (focus ill-posed)"   # no points
 
 
 def fake_sfm_output(root, c2ws, K, width, height, points, names):
@@ -204,6 +217,29 @@ def test_the_json_loads_in_the_training_loader_and_projects_like_the_truth(conve
         np.testing.assert_allclose(uv, uv_true, atol=1e-3)
     half = load_split(root, "test", downscale=2)
     assert half.images.shape == (2, 18, 32, 3)
+
+
+def test_each_frame_lists_the_sparse_points_it_sees_where_the_true_camera_sees_them(converted):
+    # sparse_depth rows [u, v, depth, error]: each is a true point's pixel and depth in that frame.
+    train = converted["out"]["train"]
+    truth = {f"frame_{i:05d}.png": c for i, c in enumerate(converted["truth"])}
+    p = converted["pts_true"]
+    for fr in train["frames"]:
+        rows = np.array(fr["sparse_depth"])
+        assert rows.shape[1] == 4 and 0 < len(rows) <= transforms.MAX_DEPTH_POINTS
+        gt = truth[fr["file_path"].split("/")[-1]]
+        uv_true = project(p, gt, converted["K"])
+        depth_true = -(p - gt[:3, 3]) @ gt[:3, 2]       # scale 1: normalised depth = true depth
+        nearest = np.argmin(np.linalg.norm(rows[:, None, :2] - uv_true[None], axis=2), axis=1)
+        np.testing.assert_allclose(rows[:, :2], uv_true[nearest], atol=0.01)
+        np.testing.assert_allclose(rows[:, 2], depth_true[nearest], rtol=1e-3)
+    split = load_split(converted["root"], "train", downscale=2)
+    first = np.array(train["frames"][0]["sparse_depth"])
+    loaded = split.depth_points.numpy()
+    assert loaded.shape == (sum(len(f["sparse_depth"]) for f in train["frames"]), 4)
+    np.testing.assert_allclose(loaded[:len(first), 1:3], first[:, :2] / 2, atol=1e-3)   # at the loaded size
+    np.testing.assert_allclose(loaded[:len(first), 3], first[:, 2], rtol=1e-6)
+    assert loaded[:len(first), 0].max() == 0 and loaded[-1, 0] == len(train["frames"]) - 1
 
 
 def test_missing_model_is_a_clear_error(tmp_path):

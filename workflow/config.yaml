@@ -25,10 +25,15 @@ far: 6.0
 # For model: nerf on a CPU use e.g. downscale: 4, train: {batch_rays: 1024}.
 train:
   iterations: null       # null: the model's own step count (tensorf.iterations or nerf.iterations)
-  batch_rays: 4096       # rays per step, drawn at random across all training images
+  batch_rays: auto       # rays per step, drawn at random across all training images; auto: 4096, or 2048 for
+                         # an unbounded scene (a capture: its rays cross the room, ~2x the samples)
   lr: 5.0e-4             # Adam learning rate at step 0 ...
   lr_final: 5.0e-5       # ... decayed exponentially to this at the last step
   samples: 64            # stratified samples per ray
+  depth_weight: 0.1      # captures: weight of the sparse-depth loss on rays through the SfM points (0: off);
+                         # without it 21 views of a room fit their images with fog just in front of each camera
+  depth_rays: 512        # ... rays through random SfM points added to each step's batch
+  depth_margin: 0.1      # ... weight closer than (1 - this) x the point's depth counts as fog
   checkpoint_every: 250  # steps between resumable checkpoints
   log_every: 25          # steps between rows of train_log.csv
   time_budget_s: null    # opt-in cap: also stop after this many seconds. NOT reproducible: how far a run gets
@@ -103,13 +108,15 @@ frames:
   min_frames: auto       # fewer usable frames (or photos) than this is an error; auto: 8, what the later stages need (every 8th frame a test view, 7 or more to train on)
 
 sfm:
-  camera_model: OPENCV   # COLMAP model of the one camera all frames share: SIMPLE_PINHOLE | PINHOLE | SIMPLE_RADIAL | RADIAL | OPENCV | FULL_OPENCV
+  camera_model: SIMPLE_RADIAL  # COLMAP model of the one camera all frames share (SIMPLE_RADIAL: one focal length, one radial
+                         # term, COLMAP's own default; OPENCV's two focal lengths drifted apart on the colosseum and kitchen):
+                         # SIMPLE_PINHOLE | PINHOLE | SIMPLE_RADIAL | RADIAL | OPENCV | FULL_OPENCV
   matcher: auto          # auto: exhaustive for photos and videos of <= 35 frames (bench/bench_matching.py), sequential + loop detection for longer videos | sequential | exhaustive
   sequential_overlap: 10 # sequential: each frame is matched with this many following frames ...
   quadratic_overlap: true # ... and, if true, with those 2, 4, 8, ... frames ahead as well (COLMAP's default: wide-baseline pairs to start a model from)
   loop_detection: true   # sequential: also match the earlier frames a path returns to (closes an orbit)
   vocab_tree_path: null  # COLMAP vocabulary tree for loop detection; null: build a small one from the capture (offline)
-  mapper: incremental    # incremental (COLMAP) | global (GLOMAP, merged into COLMAP 4)
+  mapper: auto           # auto: incremental (COLMAP) up to 100 frames, global (GLOMAP, merged into COLMAP 4) beyond | incremental | global
   max_num_features: 2048 # SIFT features kept per image (whole scale levels: upsampled frames keep up to ~2x); matching costs ~its square per pair
   first_octave: auto     # SIFT first octave; -1 (COLMAP's default) doubles images first: more small features, ~3x slower on CPU; auto: -1 when 8 probed frames give < 1,250 median features at 0
   attempts: 6            # at most this many tries (1: the configured settings only); each adds one change: SIMPLE_RADIAL camera, relaxed initial pair, more pairs, upsampled/more SIFT, global mapper
@@ -128,8 +135,10 @@ transforms:
   aabb_percentiles: [1.0, 99.0]   # aabb from these per-axis percentiles of the normalised sparse points ...
   aabb_padding: 0.1      # ... grown by this fraction of its size on every side
 
-# The synthetic demo scene (rule demo_video -> data/demo/video.mp4 + ground_truth.json), a
-# textured still life on a disc filmed along one orbit; `snakemake results/demo` runs it all.
+# The synthetic demo scene (rule demo_video -> data/demo/video.mp4 + ground_truth.json): a
+# textured still life on a table inside a textured room, filmed like a phone video: one
+# hand-held orbit at eye level, mild lens distortion, drifting exposure and white balance.
+# `snakemake results/demo` runs it all.
 demo:
   frames: 96             # video frames, evenly spaced along one full orbit
   width: 640             # video size in px (even numbers)
@@ -137,10 +146,17 @@ demo:
   fps: 24
   fov_x_deg: 50.0        # horizontal field of view
   radius: 4.0            # orbit radius around the look-at point (world units)
-  elevation_deg: 25.0    # camera elevation above the disc ...
-  wobble_deg: 5.0        # ... varying by this much, twice per orbit, like a hand-held capture
+  elevation_deg: 25.0    # camera elevation above the table ...
+  wobble_deg: 5.0        # ... varying by this much, twice per orbit
+  shake: 0.05            # hand shake: camera position and aim off by up to this x radius, smoothly
+  roll_deg: 2.0          # ... and the camera rolled by up to this
+  room: true             # the table stands in a room (false: white beyond the table, a bounded scene)
+  k1: -0.05              # radial lens distortion (OpenCV / COLMAP OPENCV k1, k2): mild barrel
+  k2: 0.0
+  exposure_stops: 0.3    # auto exposure: brightness drifts by up to this many stops over the clip
+  white_balance: 0.05    # auto white balance: red against blue drifts by up to this fraction
   crf: 18                # libx264 constant quality (lower: better, larger)
-  seed: 0                # texture seed
+  seed: 0                # texture and hand-shake seed
 
 # --- the seed's experiments ---------------------------------------------------------------
 # 2D image fitting: `snakemake results/image2d/<name>` fits every variant to the image
@@ -187,11 +203,12 @@ ablation:
     garf: {model: nerf, train: {batch_rays: 256, samples: 32}, evaluate: {samples: 32}, nerf: {activation: garf, pe_freqs: 0}}
     fast: {model: tensorf}
 
-# Per-scene overrides. The demo capture (84 training views of 640×360) trains at quarter size
-# for 3,000 steps (about 4 minutes on 2 cores) with smaller batches and renders a shorter video,
-# so `snakemake` on the embedded default ends within 15 minutes.
+# Per-scene overrides. The demo capture (84 training views of 640×360, a room around the table)
+# trains at half size (320×180) for 2,000 steps of 1,024 rays (+ 256 through SfM points) and
+# renders a shorter video, so `snakemake` on the embedded default ends within 15 minutes: every
+# ray of a room crosses it, some 3x the samples of a Lego ray (3,000 steps took ~11 minutes).
 scenes:
   demo:
-    downscale: 4
-    train: {iterations: 3000, batch_rays: 2048}
+    downscale: 2
+    train: {iterations: 2000, batch_rays: 1024, depth_rays: 256}
     evaluate: {video_frames: 24}

@@ -45,10 +45,16 @@ $defs:
             oneOf:
               - {type: "null"}
               - {type: integer, minimum: 0}
-          batch_rays: {$ref: "#/$defs/positive_int"}
+          batch_rays:
+            oneOf:
+              - {const: auto}
+              - {$ref: "#/$defs/positive_int"}
           lr: {$ref: "#/$defs/positive_number"}
           lr_final: {$ref: "#/$defs/positive_number"}
           samples: {type: integer, minimum: 2, maximum: 4096}
+          depth_weight: {type: number, minimum: 0}
+          depth_rays: {$ref: "#/$defs/positive_int"}
+          depth_margin: {type: number, minimum: 0, exclusiveMaximum: 1}
           checkpoint_every: {$ref: "#/$defs/positive_int"}
           log_every: {$ref: "#/$defs/positive_int"}
           time_budget_s:
@@ -155,7 +161,7 @@ $defs:
             oneOf:
               - {type: "null"}
               - {type: string, minLength: 1}
-          mapper: {type: string, enum: [incremental, global]}
+          mapper: {type: string, enum: [auto, incremental, global]}
           max_num_features: {type: integer, minimum: 64, maximum: 65536}
           first_octave:
             oneOf:
@@ -194,6 +200,13 @@ $defs:
           radius: {type: number, minimum: 2.5, maximum: 100}
           elevation_deg: {type: number, minimum: 5, maximum: 85}
           wobble_deg: {type: number, minimum: 0, maximum: 30}
+          shake: {type: number, minimum: 0, maximum: 0.3}
+          roll_deg: {type: number, minimum: 0, maximum: 30}
+          room: {type: boolean}
+          k1: {type: number, minimum: -0.5, maximum: 0.5}
+          k2: {type: number, minimum: -0.5, maximum: 0.5}
+          exposure_stops: {type: number, minimum: 0, maximum: 2}
+          white_balance: {type: number, minimum: 0, maximum: 0.5}
           crf: {type: integer, minimum: 0, maximum: 51}
           seed: {type: integer, minimum: 0}
       image2d:
