@@ -26,7 +26,7 @@ far: 6.0
 train:
   iterations: null       # null: the model's own step count (tensorf.iterations or nerf.iterations)
   batch_rays: auto       # rays per step, drawn at random across all training images; auto: 4096, or 2048 for
-                         # an unbounded scene (a capture: its rays cross the room, ~2x the samples)
+                         # an unbounded scene (a capture; see pipeline/train.py AUTO_BATCH_RAYS)
   lr: 5.0e-4             # Adam learning rate at step 0 ...
   lr_final: 5.0e-5       # ... decayed exponentially to this at the last step
   samples: 64            # stratified samples per ray
@@ -108,9 +108,8 @@ frames:
   min_frames: auto       # fewer usable frames (or photos) than this is an error; auto: 8, what the later stages need (every 8th frame a test view, 7 or more to train on)
 
 sfm:
-  camera_model: SIMPLE_RADIAL  # COLMAP model of the one camera all frames share (SIMPLE_RADIAL: one focal length, one radial
-                         # term, COLMAP's own default; OPENCV's two focal lengths drifted apart on the colosseum and kitchen):
-                         # SIMPLE_PINHOLE | PINHOLE | SIMPLE_RADIAL | RADIAL | OPENCV | FULL_OPENCV
+  camera_model: OPENCV   # COLMAP model of the one camera all frames share: SIMPLE_PINHOLE | PINHOLE | SIMPLE_RADIAL | RADIAL | OPENCV | FULL_OPENCV
+                         # (OPENCV's two focal lengths drifting apart flags a wrong model, and the ladder's next step is SIMPLE_RADIAL)
   matcher: auto          # auto: exhaustive for photos and videos of <= 35 frames (bench/bench_matching.py), sequential + loop detection for longer videos | sequential | exhaustive
   sequential_overlap: 10 # sequential: each frame is matched with this many following frames ...
   quadratic_overlap: true # ... and, if true, with those 2, 4, 8, ... frames ahead as well (COLMAP's default: wide-baseline pairs to start a model from)
