@@ -466,14 +466,7 @@ def _attempts_table(sfm: dict) -> str:
     attempts = sfm.get("attempts") or []
     if not attempts:
         return ""
-    def settings(a: dict) -> str:
-        c = a.get("settings") or {}
-        pairs = "exhaustive" if c.get("matcher") == "exhaustive" else \
-            f'sequential (overlap {c.get("overlap")}{", quadratic" if c.get("quadratic") else ""})'
-        return (f'first octave {c.get("first_octave")}, {c.get("max_num_features")} features, {pairs}, '
-                f'{c.get("camera_model")}, {c.get("mapper")}{" (relaxed)" if c.get("relaxed") else ""}')
-
-    rows = [[a.get("attempt", i + 1), a.get("change"), settings(a),
+    rows = [[a.get("attempt", i + 1), a.get("change"), a.get("described", ""),
              "; ".join(f"{k} {v:.1f}" for k, v in (a.get("seconds") or {}).items()),
              f'{a.get("registered")} of {a.get("total", sfm.get("total"))}', a.get("models"),
              a.get("mean_reprojection_error_px"), a.get("camera_problem") or "", "kept" if a.get("kept") else ""]

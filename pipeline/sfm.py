@@ -645,7 +645,8 @@ def attempt_record(i: int, outcome: Outcome, total: int, kept: bool) -> dict:
     summary = (f"{i}. {a.change}: {len(outcome.registered)}/{total} in {spent:.0f} s"
                + (f", models {outcome.models}" if len(outcome.models) > 1 else "")
                + (f"; rejected: {outcome.problem}" if outcome.problem else ""))
-    return {"attempt": i, "change": a.change, "settings": a.as_dict(), "seconds": outcome.seconds,
+    return {"attempt": i, "change": a.change, "settings": a.as_dict(), "described": a.describe(),
+            "seconds": outcome.seconds,
             "registered": len(outcome.registered), "total": total, "models": outcome.models,
             "mean_reprojection_error_px": round(outcome.error, 4) if np.isfinite(outcome.error) else None,
             "camera": outcome.camera, "camera_problem": outcome.problem, "kept": kept, "summary": summary}

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import PipelineError
-from pipeline.cameras import fov_from_focal, project, w2c_opencv_to_c2w_opengl
+from pipeline.cameras import fov_from_focal, intrinsics_matrix, project, w2c_opencv_to_c2w_opengl
 from pipeline.io import write_json_files
 
 STAGE = "to_transforms"
@@ -162,28 +162,35 @@ MAX_DEPTH_POINTS = 400
 MAX_DEPTH_POINT_ERROR = 2.0   # px: a point seen worse than this is left out
 
 
-def sparse_depth(rec, im, T: np.ndarray, c2w: np.ndarray, K: np.ndarray, w: int, h: int) -> list[list[float]]:
-    """The sparse points frame ``im`` observes, as ``[u, v, depth, error]`` rows: where the point
-    lies in the undistorted pinhole frame (K, w × h; pixel corners at 0, as :func:`project`),
-    its depth along the normalised camera's optical axis, and its reprojection error in px."""
-    rows = []
-    for p in im.points2D:
-        if not p.has_point3D():
-            continue
-        point = rec.points3D[p.point3D_id]
-        if point.error <= MAX_DEPTH_POINT_ERROR:
-            rows.append((float(point.error), T[:3, :3] @ point.xyz + T[:3, 3]))
-    rows.sort(key=lambda r: r[0])
-    rows = rows[:MAX_DEPTH_POINTS]
-    if not rows:
+def observations(rec, im, T: np.ndarray, xyz: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The sparse points frame ``im`` observes: their normalised positions (M, 3) (``T`` the
+    similarity, ``xyz`` point id -> COLMAP position) and reprojection errors in px (M,)."""
+    ids = [p.point3D_id for p in im.points2D if p.has_point3D()]
+    if not ids:
+        return np.zeros((0, 3)), np.zeros(0)
+    pts = np.array([xyz[i] for i in ids]) @ T[:3, :3].T + T[:3, 3]
+    return pts, np.array([rec.points3D[i].error for i in ids], dtype=np.float64)
+
+
+def camera_depths(pts: np.ndarray, c2w: np.ndarray) -> np.ndarray:
+    """Depth (M,) of points (M, 3) along the optical axis of an OpenGL camera c2w (OpenCV z = −z_gl)."""
+    return -(pts - c2w[:3, 3]) @ c2w[:3, 2]
+
+
+def sparse_depth(pts: np.ndarray, errors: np.ndarray, depth: np.ndarray, c2w: np.ndarray, K: np.ndarray,
+                 w: int, h: int) -> list[list[float]]:
+    """A frame's observed sparse points (:func:`observations`, their ``depth`` in the frame) as
+    ``[u, v, depth, error]`` rows: where each lies in the undistorted pinhole frame (K, w × h;
+    pixel corners at 0, as :func:`project`), its depth and its reprojection error in px. The
+    MAX_DEPTH_POINTS best seen within MAX_DEPTH_POINT_ERROR px, best first."""
+    good = np.nonzero(errors <= MAX_DEPTH_POINT_ERROR)[0]
+    keep = good[np.argsort(errors[good], kind="stable")][:MAX_DEPTH_POINTS]
+    if not len(keep):
         return []
-    errors = np.array([r[0] for r in rows])
-    pts = np.stack([r[1] for r in rows])
-    uv = project(pts, c2w, K)
-    depth = -(pts - c2w[:3, 3]) @ c2w[:3, 2]
-    ok = (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    uv = project(pts[keep], c2w, K)
+    ok = (depth[keep] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
     return [[round(float(a), 2), round(float(b), 2), round(float(c), 4), round(float(e), 3)]
-            for (a, b), c, e in zip(uv[ok], depth[ok], errors[ok])]
+            for (a, b), c, e in zip(uv[ok], depth[keep][ok], errors[keep][ok])]
 
 
 def colmap_to_transforms(colmap_dir: str | Path, undistorted_dir: str | Path, out_dir: str | Path,
@@ -213,20 +220,17 @@ def colmap_to_transforms(colmap_dir: str | Path, undistorted_dir: str | Path, ou
                                    f"(e.g. {missing[0]}): rerun the sfm stage")
 
     c2w = np.stack([w2c_opencv_to_c2w_opengl(im.cam_from_world().matrix()) for im in images])
-    norm = normalization(c2w, settings["center"], settings["radius"],
-                         np.array([p.xyz for p in rec.points3D.values()]))
+    xyz = {pid: p.xyz for pid, p in rec.points3D.items()}
+    points = np.array(list(xyz.values())).reshape(-1, 3)
+    norm = normalization(c2w, settings["center"], settings["radius"], points)
     T, s = norm["transform"], norm["scale"]
     c2w_n = apply_to_poses(T, s, c2w)
 
-    # Depth of every observation of a sparse point in the normalised cameras (OpenCV z = -z_gl).
-    xyz = {pid: p.xyz for pid, p in rec.points3D.items()}
-    depths = []
-    for im, pose in zip(images, c2w_n):
-        pts = np.array([xyz[p.point3D_id] for p in im.points2D if p.has_point3D()])
-        if len(pts):
-            pts_n = pts @ T[:3, :3].T + T[:3, 3]
-            depths.append(-(pts_n - pose[:3, 3]) @ pose[:3, 2])
-    depths = np.concatenate(depths) if depths else np.zeros(0)
+    # Every observation of a sparse point in the normalised cameras: its depths bound the rays
+    # (near, far), the best of them supervise depth (sparse_depth).
+    seen = [observations(rec, im, T, xyz) for im in images]
+    frame_depths = [camera_depths(pts, pose) for (pts, _), pose in zip(seen, c2w_n)]
+    depths = np.concatenate(frame_depths) if frame_depths else np.zeros(0)
     depths = depths[depths > 0]
     if len(depths) < 10 or len(xyz) < 10:
         raise PipelineError(STAGE, f"the model in {model_dir} has too few 3D points ({len(xyz)}) to bound the "
@@ -236,7 +240,7 @@ def colmap_to_transforms(colmap_dir: str | Path, undistorted_dir: str | Path, ou
     near = max(float(lo) * (1.0 - pad), 1e-3 * settings["radius"])
     far = float(hi) * (1.0 + pad)
 
-    points_n = np.array(list(xyz.values())) @ T[:3, :3].T + T[:3, 3]
+    points_n = points @ T[:3, :3].T + T[:3, 3]
     pmin, pmax = np.percentile(points_n, settings["aabb_percentiles"], axis=0)
     grow = settings["aabb_padding"] * (pmax - pmin)
     aabb = [(pmin - grow).tolist(), (pmax + grow).tolist()]
@@ -264,11 +268,11 @@ def colmap_to_transforms(colmap_dir: str | Path, undistorted_dir: str | Path, ou
                    "dropped": sfm.get("dropped", [])},
     }
     out = {name: {**common, "split": name, "frames": []} for name in SPLITS}
-    K = np.array([[cam["fl_x"], 0.0, cam["cx"]], [0.0, cam["fl_y"], cam["cy"]], [0.0, 0.0, 1.0]])
-    for k, (im, pose) in enumerate(zip(images, c2w_n)):
+    K = intrinsics_matrix(cam["fl_x"], cam["fl_y"], cam["cx"], cam["cy"])
+    for k, (im, pose, (pts, errors), depth) in enumerate(zip(images, c2w_n, seen, frame_depths)):
         frame = {"file_path": (rel / im.name).as_posix(), "transform_matrix": pose.tolist(),
                  "colmap_image_id": int(im.image_id),
-                 "sparse_depth": sparse_depth(rec, im, T, pose, K, w, h)}
+                 "sparse_depth": sparse_depth(pts, errors, depth, pose, K, w, h)}
         split = _split_of(k, settings["test_every"])
         out[split]["frames"].append(frame)
         if split == "test":

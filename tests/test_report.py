@@ -218,6 +218,7 @@ def test_capture_report_shows_frames_sfm_attempts_appearance_and_sparse_points(c
     assert any(t.startswith("Attempts") for t in page.titles)
     for a in sfm["attempts"]:
         assert a["change"] in cells and f"{a['registered']} of {sfm['total']}" in cells
+        assert a["described"] and a["described"] in cells  # its settings, as the sfm stage describes them
     assert cells.count("kept") >= 1 + len([a for a in sfm["attempts"] if a["kept"]])  # frames' "kept" row too
     # The appearance protocol and both right-half scores.
     metrics = json.loads((out / "metrics.json").read_text())
