@@ -98,10 +98,10 @@ def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, 
 
         video = None
         if cfg["video_frames"] > 0:
-            cameras = video_cameras(cfg, split, data_dir)
+            cameras = video_cameras(cfg, split, data_dir, settings["downscale"])
             write_video(tmp / "video.mp4", model, split, cameras, render)
             video = {"path": cameras["path"], "frames": len(cameras["poses"]), "fps": cameras["fps"],
-                     "size": [split.height, cameras["width"]]}
+                     "size": [cameras["height"], cameras["width"]]}
         if train_log is not None and Path(train_log).exists():
             shutil.copyfile(train_log, tmp / "train_log.csv")
 
@@ -144,19 +144,32 @@ def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, 
     return metrics
 
 
-def video_cameras(cfg: dict, split, data_dir: str | Path) -> dict:
+def video_scale(setting, downscale: int) -> float:
+    """The video's size relative to the scored views (``evaluate.video_scale``); ``auto``: the
+    stored frames' size, undoing ``downscale`` (a capture scored at half size still gets a
+    full-size video)."""
+    return float(downscale) if setting == "auto" else float(setting)
+
+
+def video_cameras(cfg: dict, split, data_dir: str | Path, downscale: int = 1) -> dict:
     """The cameras of the video (``evaluate.path``, see :mod:`pipeline.camera_path`): ``path``
-    (what was rendered), ``poses`` (F, 4, 4), ``K`` (F, 3, 3), ``width``, ``fps``."""
+    (what was rendered), ``poses`` (F, 4, 4), ``K`` (F, 3, 3), ``height``, ``width``, ``fps``,
+    at ``evaluate.video_scale`` × the scored views' size."""
     choice = camera_path.choose_path(cfg["path"], split.unbounded)
-    K, frames, fps, width = split.K[0].numpy(), cfg["video_frames"], float(cfg["video_fps"]), split.width
+    scale = video_scale(cfg["video_scale"], downscale)
+    height, width = max(2, round(split.height * scale)), max(2, round(split.width * scale))
+    K = split.K[0].numpy().astype(np.float64).copy()
+    K[0] *= width / split.width  # as the loader scales K with its images
+    K[1] *= height / split.height
+    frames, fps = cfg["video_frames"], float(cfg["video_fps"])
     if choice == "orbit":
         poses, Ks = camera_path.orbit(split.c2w[:, :3, 3].numpy(), K, frames, cfg["video_elevation_deg"])
     elif choice == "capture":
         poses, Ks = camera_path.along_capture(capture_cameras(data_dir), K, frames)
     else:
-        poses, Ks, width, file_fps = camera_path.read_camera_path(choice, split.height)
+        poses, Ks, width, file_fps = camera_path.read_camera_path(choice, height)
         fps = file_fps or fps
-    return {"path": choice, "poses": poses, "K": Ks, "width": width, "fps": fps}
+    return {"path": choice, "poses": poses, "K": Ks, "height": height, "width": width, "fps": fps}
 
 
 def capture_cameras(data_dir: str | Path) -> np.ndarray:
@@ -173,7 +186,7 @@ def write_video(path: Path, model, split, cameras: dict, render: dict) -> None:
     """Render ``cameras`` (:func:`video_cameras`) into an H.264 video."""
     frames = []
     for c2w, K in bar(list(zip(cameras["poses"], cameras["K"])), desc="video", leave=False):
-        out = render_image(model, split.height, cameras["width"], torch.from_numpy(K).float(),
+        out = render_image(model, cameras["height"], cameras["width"], torch.from_numpy(K).float(),
                            torch.from_numpy(c2w).float(), split.near, split.far, **render)
         frames.append(to_uint8(out["rgb"].numpy()))
     # H.264 wants even sizes; pad by edge replication rather than resample.

@@ -203,6 +203,20 @@ def choose_mapper(setting: str, n_frames: int) -> tuple[str, str]:
     return "incremental", f"{n_frames} frames <= {LONG_CAPTURE}: incremental mapping"
 
 
+def choose_camera_model(setting: str, n_frames: int) -> tuple[str, str]:
+    """(COLMAP camera model, why). ``auto``: OPENCV up to LONG_CAPTURE frames, where its two
+    focal lengths drifting apart flag a wrong model (the ladder's next step is SIMPLE_RADIAL);
+    SIMPLE_RADIAL (COLMAP's own default) beyond, where the many frames of a long video pin one
+    focal length and one distortion term down and OPENCV's extra freedom only costs a failed
+    attempt (colosseum, 150 frames: OPENCV + global mapping rejected after 253 s, fx 619 px
+    against fy 1,128 px; SIMPLE_RADIAL then registered all 150)."""
+    if setting != "auto":
+        return setting, "as configured"
+    if n_frames > LONG_CAPTURE:
+        return "SIMPLE_RADIAL", f"{n_frames} frames > {LONG_CAPTURE}: SIMPLE_RADIAL (many frames constrain it)"
+    return "OPENCV", f"{n_frames} frames <= {LONG_CAPTURE}: OPENCV (disagreeing focal lengths flag a wrong model)"
+
+
 def camera_problem(camera) -> str | None:
     """Why a reconstructed camera cannot be right, or None: focal lengths that disagree
     (forward motion or a flat scene leave them unconstrained) or COLMAP's bogus bounds."""
@@ -701,12 +715,13 @@ def _first_attempt(settings: dict, tmp: Path, images_dir: Path, names: list[str]
         probe = probe_features(tmp, images_dir, names, settings["max_num_features"], threads, device)
     first_octave, octave_why = choose_first_octave(settings["first_octave"], probe)
     mapper, mapper_why = choose_mapper(settings["mapper"], len(names))
+    camera_model, camera_why = choose_camera_model(settings["camera_model"], len(names))
     first = Attempt("as configured", first_octave, settings["max_num_features"], matcher,
-                    settings["sequential_overlap"], settings["quadratic_overlap"], settings["camera_model"],
-                    mapper)
+                    settings["sequential_overlap"], settings["quadratic_overlap"], camera_model, mapper)
     resolved = {"first_octave": {"setting": settings["first_octave"], "value": first_octave, "why": octave_why},
                 "matcher": {"setting": settings["matcher"], "value": matcher, "why": matcher_why},
-                "mapper": {"setting": settings["mapper"], "value": mapper, "why": mapper_why}}
+                "mapper": {"setting": settings["mapper"], "value": mapper, "why": mapper_why},
+                "camera_model": {"setting": settings["camera_model"], "value": camera_model, "why": camera_why}}
     if probe is not None:
         resolved["first_octave"]["probe_median_features"] = probe
     return first, resolved

@@ -124,7 +124,7 @@ def test_a_malformed_camera_path_is_refused_by_name(tmp_path, content, message):
 def test_the_video_cameras_follow_the_setting(tmp_path):
     data = write_synthetic_dataset(tmp_path / "scene", rgba=False)
     split = load_split(data, "test")
-    cfg = {"video_frames": 10, "video_fps": 20, "video_elevation_deg": 30.0, "path": "capture"}
+    cfg = {"video_frames": 10, "video_fps": 20, "video_elevation_deg": 30.0, "path": "capture", "video_scale": 1}
     every = capture_cameras(data)
     assert len(every) == len(load_split(data, "train")) + len(split)
     cams = video_cameras(cfg, split, data)
@@ -135,4 +135,13 @@ def test_the_video_cameras_follow_the_setting(tmp_path):
     assert ns["fps"] == 12.0 and np.allclose(ns["poses"], every[:3], atol=1e-6)
     assert ns["width"] == round(split.height * 1.5)
     assert video_cameras({**cfg, "path": "orbit"}, split, data)["path"] == "orbit"
+    # video_scale: auto renders at the stored frames' size (a split loaded at half size -> twice
+    # its size, K scaled like the loader's); a number scales the scored size.
+    half = load_split(data, "test", downscale=2)
+    full = video_cameras({**cfg, "video_scale": "auto"}, half, data, downscale=2)
+    assert (full["height"], full["width"]) == (2 * half.height, 2 * half.width)
+    assert np.allclose(full["K"][0], split.K[0].numpy(), atol=1e-4)
+    small = video_cameras({**cfg, "video_scale": 0.5}, split, data)
+    assert (small["height"], small["width"]) == (round(split.height / 2), round(split.width / 2))
+    assert np.allclose(small["K"][0][:2], split.K[0].numpy()[:2] / 2, atol=1e-4)
     assert torch.is_tensor(split.K)

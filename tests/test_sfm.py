@@ -92,6 +92,10 @@ def test_mapper_auto_maps_long_captures_globally_and_the_ladder_falls_back_to_in
     assert sfm.choose_mapper("auto", sfm.LONG_CAPTURE)[0] == "incremental"
     assert sfm.choose_mapper("auto", sfm.LONG_CAPTURE + 1)[0] == "global"
     assert sfm.choose_mapper("incremental", 500) == ("incremental", "as configured")
+    # and gives long videos COLMAP's SIMPLE_RADIAL camera first, short ones OPENCV.
+    assert sfm.choose_camera_model("auto", sfm.LONG_CAPTURE)[0] == "OPENCV"
+    assert sfm.choose_camera_model("auto", sfm.LONG_CAPTURE + 1)[0] == "SIMPLE_RADIAL"
+    assert sfm.choose_camera_model("OPENCV", 500) == ("OPENCV", "as configured")
     first = sfm.Attempt("as configured", -1, 2048, "sequential", 10, True, "OPENCV", "global")
     attempts = _climb(first, 150, median_features=1500)
     # Relaxed thresholds are the incremental mapper's: not tried while mapping globally.

@@ -85,7 +85,8 @@ tensorf:
   unbounded: auto        # auto: from the dataset (captures: true; Lego, RGBA: false) | true: all of space by scene contraction (pipeline/contraction.py) | false: the scene box only, background colour beyond
   appearance_dim: auto   # per-training-image appearance code size (exposure, white balance); auto: 8 when unbounded, else 0 | an integer (0: none)
   distortion_weight: auto  # Mip-NeRF 360's distortion loss (against floaters and fog along rays); auto: 0.01 when unbounded, else 0 | a number
-  tv_weight: auto        # total variation of the grids' planes (smooth geometry and colour from few views); auto: 1.0 when unbounded, else 0 | a number
+  tv_weight: auto        # total variation of the grids' planes (smooth geometry and colour from few views); auto: 1.0 when unbounded, else 0 | a number.
+                         # Off (0) at 3,000 steps: kitchen 17.82 dB (on: 17.89), demo 21.05 dB (on: 21.42), ~5 % faster steps
 
 evaluate:
   every: 1               # evaluate every k-th test view (1: all 200 Lego views)
@@ -94,6 +95,8 @@ evaluate:
   ssim: true             # SSIM with the mip-NeRF settings (11×11 Gaussian, sigma 1.5)
   video_frames: 40       # frames of the video of novel views (0: no video)
   video_fps: 20
+  video_scale: auto      # video size relative to the scored views; auto: the stored frames' size (undoes downscale: the demo,
+                         # scored at 320×180, gets a 640×360 video) | a number (0.5: half size, a quarter of the render time)
   video_elevation_deg: 30  # orbit: camera elevation above the scene's horizontal plane
   path: auto             # camera path of the video: orbit | capture (a smooth path through the registered cameras) | a nerfstudio camera_path.json; auto: capture for captures, orbit for Lego
 
@@ -108,8 +111,9 @@ frames:
   min_frames: auto       # fewer usable frames (or photos) than this is an error; auto: 8, what the later stages need (every 8th frame a test view, 7 or more to train on)
 
 sfm:
-  camera_model: OPENCV   # COLMAP model of the one camera all frames share: SIMPLE_PINHOLE | PINHOLE | SIMPLE_RADIAL | RADIAL | OPENCV | FULL_OPENCV
-                         # (OPENCV's two focal lengths drifting apart flags a wrong model, and the ladder's next step is SIMPLE_RADIAL)
+  camera_model: auto     # COLMAP model of the one camera all frames share: auto | SIMPLE_PINHOLE | PINHOLE | SIMPLE_RADIAL | RADIAL | OPENCV | FULL_OPENCV;
+                         # auto: OPENCV up to 100 frames (its two focal lengths drifting apart flag a wrong model, and the ladder's
+                         # next step is SIMPLE_RADIAL), SIMPLE_RADIAL (COLMAP's default) for longer videos (see pipeline/sfm.py)
   matcher: auto          # auto: exhaustive for photos and videos of <= 35 frames (bench/bench_matching.py), sequential + loop detection for longer videos | sequential | exhaustive
   sequential_overlap: 10 # sequential: each frame is matched with this many following frames ...
   quadratic_overlap: true # ... and, if true, with those 2, 4, 8, ... frames ahead as well (COLMAP's default: wide-baseline pairs to start a model from)

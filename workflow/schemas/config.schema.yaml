@@ -134,6 +134,10 @@ $defs:
           ssim: {type: boolean}
           video_frames: {type: integer, minimum: 0, maximum: 10000}
           video_fps: {$ref: "#/$defs/positive_int"}
+          video_scale:
+            oneOf:
+              - {type: string, enum: [auto]}
+              - {type: number, exclusiveMinimum: 0, maximum: 8}
           video_elevation_deg: {type: number, minimum: -90, maximum: 90}
           path: {type: string, minLength: 1}
       frames:
@@ -152,7 +156,7 @@ $defs:
         type: object
         additionalProperties: false
         properties:
-          camera_model: {type: string, enum: [SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV, FULL_OPENCV]}
+          camera_model: {type: string, enum: [auto, SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV, FULL_OPENCV]}
           matcher: {type: string, enum: [auto, sequential, exhaustive]}
           sequential_overlap: {type: integer, minimum: 1, maximum: 1000}
           quadratic_overlap: {type: boolean}
