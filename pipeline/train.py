@@ -63,7 +63,8 @@ def fingerprint(settings: dict) -> str:
 # train.batch_rays "auto": rays per step of a bounded scene (Lego) and of an unbounded one (a
 # capture, whose rays cross the whole room). Measured on kitchen (2026-12-17, 2 cores), 3,000
 # steps: 4,096 rays 853 s and 17.60 dB, 2,048 rays 851.5 s and 17.89 dB: the step's cost there
-# is not in the rays (still to be profiled), so the smaller batch is kept for its score only.
+# is not in the rays (bench/bench_profile.py: ~12 samples a ray survive the mask and early stop,
+# so the march and the whole-plane grid work dominate), so the smaller batch is kept for its score.
 AUTO_BATCH_RAYS = {False: 4096, True: 2048}
 
 
