@@ -392,3 +392,42 @@ def test_a_split_grid_read_equals_one_grid_sample_with_its_gradient(dims):
     assert split.shape == (5, points)
     assert torch.equal(split, plain)
     assert torch.allclose(g_split, g_plain, atol=1e-4)
+
+
+def test_the_colour_mlp_takes_its_per_ray_inputs_once_per_ray_with_the_same_result():
+    """AppearanceMLP's first layer split into a per-ray term (direction, code, bias) and a
+    per-sample term (features) equals the layer over the concatenated input, with per-sample
+    rows or with per-ray rows gathered by ``ray``."""
+    from pipeline.encoding import positional_encoding
+    from pipeline.models.tensorf import AppearanceMLP
+    torch.manual_seed(0)
+    mlp = AppearanceMLP(feat_dim=5, feat_pe=1, view_pe=2, width=16, code_dim=3)
+    with torch.no_grad():
+        mlp.net[-1].bias.normal_()
+    ray = torch.tensor([0, 0, 1, 2, 2, 2])
+    feat = torch.randn(6, 5)
+    viewdir = F.normalize(torch.randn(3, 3), dim=-1)
+    code = torch.randn(3, 3)
+    joined = torch.cat([positional_encoding(feat, 1), positional_encoding(viewdir[ray], 2), code[ray]], -1)
+    expected = torch.sigmoid(mlp.net(joined))
+    torch.testing.assert_close(mlp(feat, viewdir[ray], code[ray]), expected)
+    torch.testing.assert_close(mlp(feat, viewdir, code, ray), expected)
+
+
+def test_a_render_colours_no_sample_below_the_render_threshold_and_training_does():
+    """Without gradients, samples of weight <= RENDER_WEIGHT_THRESHOLD get no colour (they
+    could move a pixel by at most their weight); a training pass still colours them down to
+    the model's own weight_threshold."""
+    from pipeline.models.tensorf import RENDER_WEIGHT_THRESHOLD
+    model = box_model(weight_threshold=1e-5, early_stop=1e-4)
+    origins = torch.tensor([[0.0, 0.0, 3.0], [0.1, -0.1, 3.0]])
+    dirs = torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]])
+    n, f = torch.full((2,), 1.0), torch.full((2,), 5.0)
+    train_out = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
+    trained_colours = model.last_counts[1]
+    weights = train_out["weights"].detach()
+    assert trained_colours == int((weights > 1e-5).sum())
+    with torch.no_grad():
+        render_out = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
+    assert model.last_counts[1] == int((weights > RENDER_WEIGHT_THRESHOLD).sum()) < trained_colours
+    torch.testing.assert_close(render_out["rgb"], train_out["rgb"].detach(), atol=2e-2, rtol=0)

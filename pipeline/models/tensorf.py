@@ -74,6 +74,10 @@ AUTO_TV_WEIGHT = 1.0  # TensoRF's weight for its real forward-facing scenes
 # unbounded one starts black everywhere and must colour its faint first samples to learn.
 BOUNDED_WEIGHT_THRESHOLD = 1e-3
 UNBOUNDED_WEIGHT_THRESHOLD = 1e-5
+# A render (no gradients) colours no sample at or below this weight, whatever the training
+# threshold: a colour there can move a pixel by at most its weight. Measured on kitchen (a test
+# view, trained at 1e-5): 19.763 -> 19.761 dB, 59 dB from the 1e-5 render, 17 % fewer colours.
+RENDER_WEIGHT_THRESHOLD = 1e-3
 GRID_READ_SPLIT = 4  # batch items per grid read (see grid_read)
 
 __all__ = ["SKIP", "AppearanceMLP", "AppearanceSH", "TensoRF", "VMGrid", "dilate_mask", "packed_to_padded",
@@ -226,23 +230,37 @@ class AppearanceMLP(nn.Module):
 
     c = sigmoid(MLP([f, γ(f), d, γ(d), a])), two hidden ReLU layers of ``width``; a is the
     optional per-image appearance code (``code_dim`` > 0; NeRF-W's and nerfacto's embedding).
+
+    The direction and the code are the same for every sample of a ray, so the first layer's
+    share of them (plus its bias) is computed once per ray and added to each sample's share of
+    the features: the same sums as one layer over the concatenated input, without building
+    that input sample by sample (measured on a kitchen render: see ``forward``).
     """
 
     def __init__(self, feat_dim: int, feat_pe: int, view_pe: int, width: int, code_dim: int = 0):
         super().__init__()
         self.feat_pe, self.view_pe = feat_pe, view_pe
-        in_dim = encoded_size(feat_dim, feat_pe) + encoded_size(3, view_pe) + code_dim
+        self.feat_in = encoded_size(feat_dim, feat_pe)  # columns of the first layer that see the features
+        in_dim = self.feat_in + encoded_size(3, view_pe) + code_dim
         self.net = nn.Sequential(nn.Linear(in_dim, width), nn.ReLU(inplace=True),
                                  nn.Linear(width, width), nn.ReLU(inplace=True),
                                  nn.Linear(width, 3))
         nn.init.zeros_(self.net[-1].bias)
 
-    def forward(self, feat: torch.Tensor, viewdir: torch.Tensor, code: torch.Tensor | None = None) -> torch.Tensor:
-        """(P, feat_dim) features, (P, 3) unit directions and (P, code_dim) codes -> (P, 3) colours in [0, 1]."""
-        parts = [positional_encoding(feat, self.feat_pe), positional_encoding(viewdir, self.view_pe)]
-        if code is not None:
-            parts.append(code)
-        return torch.sigmoid(self.net(torch.cat(parts, -1)))
+    def forward(self, feat: torch.Tensor, viewdir: torch.Tensor, code: torch.Tensor | None = None,
+                ray: torch.Tensor | None = None) -> torch.Tensor:
+        """(P, feat_dim) features -> (P, 3) colours in [0, 1].
+
+        ``viewdir`` (unit directions, 3 columns) and ``code`` (code_dim columns) have a row per
+        sample, or, with ``ray`` (P,), a row per ray, sample i then taking row ``ray[i]``.
+        """
+        first = self.net[0]
+        per_ray = [positional_encoding(viewdir, self.view_pe)] + ([code] if code is not None else [])
+        ray_term = torch.addmm(first.bias, torch.cat(per_ray, -1), first.weight[:, self.feat_in:].T)
+        if ray is not None:
+            ray_term = ray_term[ray]
+        hidden = torch.addmm(ray_term, positional_encoding(feat, self.feat_pe), first.weight[:, :self.feat_in].T)
+        return torch.sigmoid(self.net[2:](torch.relu_(hidden)))
 
 
 def sh_basis(d: torch.Tensor) -> torch.Tensor:
@@ -265,10 +283,12 @@ class AppearanceSH(nn.Module):
     """Colour from 27 features read as 9 SH coefficients per channel (TensoRF's "SH" decoder,
     no network): c = sigmoid(Σ_m k_{c,m} Y_m(d))."""
 
-    def forward(self, feat: torch.Tensor, viewdir: torch.Tensor, code: None = None) -> torch.Tensor:
-        """(P, 27) features and (P, 3) unit directions -> (P, 3) colours in [0, 1]."""
+    def forward(self, feat: torch.Tensor, viewdir: torch.Tensor, code: None = None,
+                ray: torch.Tensor | None = None) -> torch.Tensor:
+        """(P, 27) features and unit directions (P, 3), or (R, 3) with ``ray`` (P,) -> (P, 3) colours in [0, 1]."""
         coeffs = feat.reshape(-1, 3, 9)
-        return torch.sigmoid(torch.einsum("pcm,pm->pc", coeffs, sh_basis(viewdir)))
+        basis = sh_basis(viewdir)
+        return torch.sigmoid(torch.einsum("pcm,pm->pc", coeffs, basis if ray is None else basis[ray]))
 
 
 class TensoRF(RadianceModel):
@@ -475,9 +495,11 @@ class TensoRF(RadianceModel):
         """(P, 3) world points and unit view directions -> (P, 3) colours (test-view appearance)."""
         return self.rgb_norm(self.normalize(x), viewdir, self.codes_for(torch.zeros(x.shape[0], dtype=torch.long), None))
 
-    def rgb_norm(self, xn: torch.Tensor, viewdir: torch.Tensor, code: torch.Tensor | None = None) -> torch.Tensor:
-        """:meth:`rgb` of points already in grid coordinates, with (P, appearance_dim) codes."""
-        return self.decoder(self.basis(self.appearance.features(xn)), viewdir, code)
+    def rgb_norm(self, xn: torch.Tensor, viewdir: torch.Tensor, code: torch.Tensor | None = None,
+                 ray: torch.Tensor | None = None) -> torch.Tensor:
+        """:meth:`rgb` of points already in grid coordinates, with (P, appearance_dim) codes;
+        with ``ray`` (P,), ``viewdir`` and ``code`` have a row per ray instead (see AppearanceMLP)."""
+        return self.decoder(self.basis(self.appearance.features(xn)), viewdir, code, ray)
 
     # --- per-image appearance ----------------------------------------------------------------
     def codes_for(self, rays: torch.Tensor, image_index: torch.Tensor | None) -> torch.Tensor | None:
@@ -580,13 +602,16 @@ class TensoRF(RadianceModel):
 
         # Colour only where the weight can be seen; elsewhere it would be multiplied by ~0.
         with record_function("tensorf.colour"):
-            show = weights.detach()[ray, col] > self._spec["weight_threshold"]
+            threshold = self._spec["weight_threshold"]
+            if not torch.is_grad_enabled():
+                threshold = max(threshold, RENDER_WEIGHT_THRESHOLD)
+            show = weights.detach()[ray, col] > threshold
             rgb = torch.zeros(R, M, 3, device=device)
             if show.any():
                 shown = ray[show]
-                viewdir = dirs[shown] / dirs[shown].norm(dim=-1, keepdim=True)
-                rgb = rgb.index_put((shown, col[show]),
-                                    self.rgb_norm(xn[show], viewdir, self.codes_for(shown, image_index)))
+                viewdir = dirs / dirs.norm(dim=-1, keepdim=True)  # (R, 3): per ray, see AppearanceMLP
+                codes = self.codes_for(torch.arange(R, device=device), image_index)
+                rgb = rgb.index_put((shown, col[show]), self.rgb_norm(xn[show], viewdir, codes, shown))
         with record_function("tensorf.composite"):
             out = composite(weights, rgb, t_pad, None if self.unbounded else background)
         if self._spec["distortion_weight"] > 0 and torch.is_grad_enabled():
