@@ -102,15 +102,18 @@ MAX_FOCAL_ASPECT = 1.2
 BOGUS_FOCAL_RATIO = (0.1, 10.0)
 BOGUS_EXTRA_PARAM = 1.0
 
-# Incremental mapping of long captures (more than LONG_CAPTURE frames), where bundle adjustment
-# dominates: a global adjustment each time the model grows by 30 % (COLMAP: 10 %), at most 20
-# iterations each (10 for the local ones). On the colosseum (150 frames) the same 150 frames
-# register with the same reprojection error (0.411 px) in 915 s instead of 1,391 s on the busy
-# 2-core machine. Shorter captures keep COLMAP's defaults: capped iterations left the camera of
+# Incremental mapping, where bundle adjustment dominates: a global adjustment each time the
+# model grows by 30 % (COLMAP: 10 %; the final global adjustment still runs). On the 100-frame
+# capture bench (bench/bench_capture.py's frames, pycolmap 4.2.1) mapping took 45.1 s instead of
+# 62.1 s, 100/100 registered either way, 0.574 against 0.573 px.
+MAPPER_BA_RATIOS = {"ba_global_frames_ratio": 1.3, "ba_global_points_ratio": 1.3}
+# Long captures (more than LONG_CAPTURE frames) also cap each global adjustment at 20 iterations
+# (10 for the local ones). On the colosseum (150 frames; with the ratios above) the same 150
+# frames register with the same reprojection error (0.411 px) in 915 s instead of 1,391 s on the
+# busy 2-core machine. Shorter captures keep COLMAP's iterations: capped ones left the camera of
 # the 24-frame forward_ground capture unconverged (fx 457, fy 204 px; 281/274 uncapped).
 LONG_CAPTURE = 100
-MAPPER_SPEED = {"ba_global_frames_ratio": 1.3, "ba_global_points_ratio": 1.3, "ba_global_max_num_iterations": 20,
-                "ba_local_max_num_iterations": 10}
+MAPPER_SPEED = {"ba_global_max_num_iterations": 20, "ba_local_max_num_iterations": 10}
 
 # Relaxed initial pair and registration (COLMAP's defaults: 100 inliers, 16 deg triangulation
 # angle, forward motion <= 0.95, 30 inliers to register a frame): for wide baselines between
@@ -603,9 +606,8 @@ def map_frames(db_path: Path, images_dir: Path, models_dir: Path, attempt: Attem
     options = pycolmap.IncrementalPipelineOptions()
     options.random_seed = seed
     options.num_threads = threads
-    if n_frames > LONG_CAPTURE:
-        for key, value in MAPPER_SPEED.items():
-            setattr(options, key, value)
+    for key, value in {**MAPPER_BA_RATIOS, **(MAPPER_SPEED if n_frames > LONG_CAPTURE else {})}.items():
+        setattr(options, key, value)
     if attempt.relaxed:
         for key, value in RELAXED_MAPPER.items():
             setattr(options.mapper, key, value)

@@ -479,12 +479,12 @@ def write_video(frames, path: str | Path, width: int, height: int, fps: float = 
     return n
 
 
-def render_demo(settings: dict) -> tuple[dict, Iterator[np.ndarray]]:
+def render_demo(settings: dict, workers: int = 1) -> tuple[dict, Iterator[np.ndarray]]:
     """Ground truth and views of the demo capture of ``settings`` (the ``demo`` config section):
     the still life on a table in a room (``room: false``: white beyond the disc), filmed along
     one hand-held orbit through a lens with radial distortion (``k1``, ``k2``) and with drifting
     exposure and white balance. The truth holds the pinhole K, the distortion and each frame's
-    colour gain."""
+    colour gain. The views come in order, rendered by ``workers`` processes."""
     n, w, h = settings["frames"], settings["width"], settings["height"]
     K = intrinsics_for(w, h, settings["fov_x_deg"])
     c2ws = handheld_cameras(n, settings["radius"], settings["elevation_deg"], settings["wobble_deg"],
@@ -499,12 +499,33 @@ def render_demo(settings: dict) -> tuple[dict, Iterator[np.ndarray]]:
         "room": bool(settings["room"])})
     for f, g in zip(truth["frames"], gains):
         f["colour_gain"] = g.tolist()
-    views = (render_view(c, K, w, h, settings["seed"], scene, distortion, g) for c, g in zip(c2ws, gains))
-    return truth, views
+    jobs = [(c, K, w, h, settings["seed"], scene, distortion, g) for c, g in zip(c2ws, gains)]
+    return truth, render_views(jobs, workers)
 
 
-def write_demo(video: str | Path, truth_path: str | Path, settings: dict, progress: bool = True) -> dict:
-    """Render the demo capture of ``settings`` (:func:`render_demo`) into ``video``.
+def render_views(jobs: list[tuple], workers: int = 1) -> Iterator[np.ndarray]:
+    """:func:`render_view` of each argument tuple of ``jobs``, in order. With ``workers`` > 1
+    the views are rendered by that many processes (the numpy ray tracer uses one core); each
+    view depends on its arguments only, so the pixels are the same for any count."""
+    if workers <= 1:
+        yield from (render_view(*job) for job in jobs)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # spawn, not fork: the parent may hold torch's thread pool, which a forked child can deadlock on.
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        yield from pool.map(_render_job, jobs)
+
+
+def _render_job(job: tuple) -> np.ndarray:
+    return render_view(*job)
+
+
+def write_demo(video: str | Path, truth_path: str | Path, settings: dict, progress: bool = True,
+               workers: int = 1) -> dict:
+    """Render the demo capture of ``settings`` (:func:`render_demo`, by ``workers`` processes)
+    into ``video``.
 
     Both files are written atomically; returns the ground truth written to ``truth_path``.
     """
@@ -512,7 +533,7 @@ def write_demo(video: str | Path, truth_path: str | Path, settings: dict, progre
 
     from pipeline.io import atomic_file, write_json
 
-    truth, views = render_demo(settings)
+    truth, views = render_demo(settings, workers)
     truth["fps"] = settings["fps"]
     for f in truth["frames"]:
         f["time_s"] = f["index"] / settings["fps"]
@@ -533,6 +554,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="video file to write, e.g. data/demo/video.mp4")
     parser.add_argument("--truth", default=None,
                         help="ground-truth cameras JSON (default: ground_truth.json beside the video)")
+    parser.add_argument("--threads", type=int, default=1, help="processes rendering the frames (default: 1)")
     add_config_arguments(parser)
 
 
@@ -542,6 +564,6 @@ def run(args: argparse.Namespace) -> None:
     settings = settings_from_args(args)["demo"]
     out = Path(args.out)
     truth = Path(args.truth) if args.truth else out.with_name("ground_truth.json")
-    write_demo(out, truth, settings)
+    write_demo(out, truth, settings, workers=max(1, args.threads))
     print(f"[{STAGE}] wrote {out} ({settings['frames']} frames, {settings['width']}x{settings['height']}) "
           f"and {truth}")

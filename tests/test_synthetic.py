@@ -200,3 +200,15 @@ def test_the_demo_capture_carries_its_distortion_and_gains_in_the_truth():
     brighter, darker = int(np.argmax(gains[:, 1])), int(np.argmin(gains[:, 1]))
     assert frames[brighter].mean() > frames[darker].mean()
     assert not any((f == 255).all(axis=2).any() for f in frames)
+
+
+def test_the_demo_renders_the_same_frames_in_order_with_two_processes():
+    from pipeline import config
+
+    settings = {**config.resolve()["demo"], "frames": 4, "width": 48, "height": 27}
+    _, alone = synthetic.render_demo(settings)
+    _, shared = synthetic.render_demo(settings, workers=2)
+    alone, shared = list(alone), list(shared)
+    assert len(shared) == 4 and not np.array_equal(alone[0], alone[1])   # the frames differ ...
+    for a, b in zip(alone, shared):
+        np.testing.assert_array_equal(a, b)                                # ... and come back in order

@@ -20,14 +20,14 @@ rule demo_video:
         "results/logs/demo/demo_video.log",
     benchmark:
         "results/benchmarks/demo/demo_video.tsv"
-    threads: 1
+    threads: 2
     resources:
         mem_mb=1000,
         runtime=15,
     conda:
         "../envs/pipeline.yaml"
     shell:
-        "python -m pipeline demo_video --out {output.video:q} --truth {output.truth:q}"
+        "python -m pipeline demo_video --out {output.video:q} --truth {output.truth:q} --threads {threads}"
         " --config-json {params.cfg:q} 2>&1 | tee {log:q}"
 
 
