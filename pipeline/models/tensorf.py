@@ -76,7 +76,8 @@ BOUNDED_WEIGHT_THRESHOLD = 1e-3
 UNBOUNDED_WEIGHT_THRESHOLD = 1e-5
 # A render (no gradients) colours no sample at or below this weight, whatever the training
 # threshold: a colour there can move a pixel by at most its weight. Measured on kitchen (a test
-# view, trained at 1e-5): 19.763 -> 19.761 dB, 59 dB from the 1e-5 render, 17 % fewer colours.
+# view, trained at 1e-5): 19.763 -> 19.761 dB, 59 dB from the 1e-5 render; bench/bench_render.py:
+# 12.6 -> 7.8 coloured samples a pixel.
 RENDER_WEIGHT_THRESHOLD = 1e-3
 GRID_READ_SPLIT = 4  # batch items per grid read (see grid_read)
 
@@ -234,7 +235,8 @@ class AppearanceMLP(nn.Module):
     The direction and the code are the same for every sample of a ray, so the first layer's
     share of them (plus its bias) is computed once per ray and added to each sample's share of
     the features: the same sums as one layer over the concatenated input, without building
-    that input sample by sample (measured on a kitchen render: see ``forward``).
+    that input sample by sample (with RENDER_WEIGHT_THRESHOLD, the colour stage of half a
+    kitchen view went from 6.18 to 3.24 s of CPU time under torch.profiler).
     """
 
     def __init__(self, feat_dim: int, feat_pe: int, view_pe: int, width: int, code_dim: int = 0):
