@@ -507,19 +507,16 @@ def render_views(jobs: list[tuple], workers: int = 1) -> Iterator[np.ndarray]:
     """:func:`render_view` of each argument tuple of ``jobs``, in order. With ``workers`` > 1
     the views are rendered by that many processes (the numpy ray tracer uses one core); each
     view depends on its arguments only, so the pixels are the same for any count."""
+    arguments = zip(*jobs)  # one iterable per parameter of render_view, as map() takes them
     if workers <= 1:
-        yield from (render_view(*job) for job in jobs)
+        yield from map(render_view, *arguments)
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
     # spawn, not fork: the parent may hold torch's thread pool, which a forked child can deadlock on.
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        yield from pool.map(_render_job, jobs)
-
-
-def _render_job(job: tuple) -> np.ndarray:
-    return render_view(*job)
+        yield from pool.map(render_view, *arguments)
 
 
 def write_demo(video: str | Path, truth_path: str | Path, settings: dict, progress: bool = True,

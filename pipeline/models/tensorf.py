@@ -495,7 +495,7 @@ class TensoRF(RadianceModel):
 
     def rgb(self, x: torch.Tensor, viewdir: torch.Tensor) -> torch.Tensor:
         """(P, 3) world points and unit view directions -> (P, 3) colours (test-view appearance)."""
-        return self.rgb_norm(self.normalize(x), viewdir, self.codes_for(torch.zeros(x.shape[0], dtype=torch.long), None))
+        return self.rgb_norm(self.normalize(x), viewdir, self.codes_for(x.shape[0], None))
 
     def rgb_norm(self, xn: torch.Tensor, viewdir: torch.Tensor, code: torch.Tensor | None = None,
                  ray: torch.Tensor | None = None) -> torch.Tensor:
@@ -504,15 +504,15 @@ class TensoRF(RadianceModel):
         return self.decoder(self.basis(self.appearance.features(xn)), viewdir, code, ray)
 
     # --- per-image appearance ----------------------------------------------------------------
-    def codes_for(self, rays: torch.Tensor, image_index: torch.Tensor | None) -> torch.Tensor | None:
-        """(P, appearance_dim) codes of the samples of rays ``rays`` (P,): their training image's
-        (``image_index`` (R,)), else the test code of :meth:`using_code`, else the mean code."""
+    def codes_for(self, count: int, image_index: torch.Tensor | None) -> torch.Tensor | None:
+        """(count, appearance_dim) codes of ``count`` rays: their training image's
+        (``image_index`` (count,)), else the test code of :meth:`using_code`, else the mean code."""
         if self.codes is None:
             return None
         if image_index is not None:
-            return self.codes(image_index[rays])
+            return self.codes(image_index)
         code = self.test_code if self.test_code is not None else self.codes.weight.mean(0)
-        return code.expand(rays.shape[0], -1)
+        return code.expand(count, -1)
 
     def mean_code(self) -> torch.Tensor | None:
         """(appearance_dim,) the mean of the training images' codes (None without codes)."""
@@ -612,8 +612,8 @@ class TensoRF(RadianceModel):
             if show.any():
                 shown = ray[show]
                 viewdir = dirs / dirs.norm(dim=-1, keepdim=True)  # (R, 3): per ray, see AppearanceMLP
-                codes = self.codes_for(torch.arange(R, device=device), image_index)
-                rgb = rgb.index_put((shown, col[show]), self.rgb_norm(xn[show], viewdir, codes, shown))
+                rgb = rgb.index_put((shown, col[show]),
+                                    self.rgb_norm(xn[show], viewdir, self.codes_for(R, image_index), shown))
         with record_function("tensorf.composite"):
             out = composite(weights, rgb, t_pad, None if self.unbounded else background)
         if self._spec["distortion_weight"] > 0 and torch.is_grad_enabled():
