@@ -11,6 +11,7 @@ import http.server
 import json
 import os
 import shutil
+import signal
 import socket
 import tarfile
 import threading
@@ -296,7 +297,7 @@ class _Interrupting(_Quiet):
             self.wfile.write(b"\0" * (1 << 16))
             self.wfile.flush()
             _thread.interrupt_main()
-            for _ in range(100):  # keep data flowing so the client's read returns
+            for _ in range(1000):  # keep data flowing (up to ~10 s) so the client's read returns
                 time.sleep(0.01)
                 self.wfile.write(b"\0" * (1 << 16))
         except OSError:
@@ -362,9 +363,16 @@ def test_keyboard_interrupt_during_download_leaves_nothing(tmp_path, serve):
     (tmp_path / "www").mkdir()
     url = serve(tmp_path / "www", _Interrupting) + "/big.zip"
     out = tmp_path / "results" / "lego"
-    with pytest.raises(KeyboardInterrupt):
-        prepare_lego(url, out)
-        time.sleep(5)  # only reached if the interrupt arrived after the download
+    # A process started in the background of a non-interactive shell (as CI may start pytest)
+    # inherits SIGINT ignored, so Python installs no KeyboardInterrupt handler and
+    # interrupt_main() does nothing. This test is about Ctrl-C as a user presses it.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            prepare_lego(url, out)
+            time.sleep(5)  # only reached if the interrupt arrived after the download
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert not out.exists() and no_temp_left(out.parent)
 
 
