@@ -10,7 +10,9 @@ SfM registers such frames badly and NeRF learns their blur. Rotation metadata is
 
 Photos: every readable photo is kept under its own stem (``IMG_0042.jpg`` ->
 ``IMG_0042.png``), EXIF orientation applied, so a frame can be traced back to its photo
-through every later stage.
+through every later stage. HEIC/HEIF (an iPhone's default) is read with pillow-heif; a photo
+that embeds a colour profile other than sRGB (an iPhone's Display P3) is converted to sRGB,
+since training and scoring take pixel values as sRGB.
 
 Outputs: ``<out>/frame_00000.png`` ... (PNG: lossless and bit-identical run to run) and a
 report ``frames.json`` describing every candidate frame (source index, time, sharpness,
@@ -20,6 +22,7 @@ kept or why not). Both are written atomically; the report last.
 from __future__ import annotations
 
 import argparse
+import io
 import math
 import re
 import time
@@ -34,9 +37,10 @@ from pipeline.io import atomic_dir, write_json
 STAGE = "extract_frames"
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v")
-PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
-# Formats phones produce that OpenCV cannot read: named in the error so the user can convert.
-UNSUPPORTED_PHOTO_SUFFIXES = (".heic", ".heif", ".dng", ".raw", ".cr2", ".nef", ".arw")
+HEIF_SUFFIXES = (".heic", ".heif")
+PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp", *HEIF_SUFFIXES)
+# Raw formats cameras produce: named in the error so the user can convert them.
+UNSUPPORTED_PHOTO_SUFFIXES = (".dng", ".raw", ".cr2", ".nef", ".arw")
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 3]
 
 # frames.min_frames: auto, the fewest frames the later stages can use: to_transforms holds out
@@ -267,6 +271,48 @@ def extract_video_frames(video: str | Path, out_dir: str | Path, report_path: st
 
 # ----------------------------------------------------------------------------- photos
 
+def _colour_profile(image) -> tuple[object | None, str | None]:
+    """(the embedded ICC profile, its description) of a PIL image, or (None, None) without one."""
+    from PIL import ImageCms
+
+    icc = image.info.get("icc_profile")
+    if not icc:
+        return None, None
+    try:
+        profile = ImageCms.ImageCmsProfile(io.BytesIO(icc))
+        return profile, ImageCms.getProfileDescription(profile).strip()
+    except (OSError, ImageCms.PyCMSError):
+        return None, "unreadable colour profile (taken as sRGB)"
+
+
+def read_photo(path: Path) -> tuple[np.ndarray | None, str]:
+    """(8-bit BGR image upright by its EXIF orientation, in sRGB, or None if unreadable; how
+    its colours were taken). HEIC/HEIF and photos with a colour profile other than sRGB go
+    through Pillow (pillow-heif, LittleCMS); the rest through OpenCV, which also turns them
+    upright."""
+    from PIL import Image, ImageCms, ImageOps, UnidentifiedImageError
+
+    heif = path.suffix.lower() in HEIF_SUFFIXES
+    if heif:
+        import pillow_heif
+        pillow_heif.register_heif_opener()
+    try:
+        with Image.open(path) as image:
+            profile, described = _colour_profile(image)
+            if not heif and (profile is None or "srgb" in described.lower()):
+                return cv2.imread(str(path), cv2.IMREAD_COLOR), described or "sRGB (no profile)"
+            if image.mode not in ("1", "L", "LA", "P", "RGB", "RGBA", "CMYK", "YCbCr"):  # 16-bit, float
+                return cv2.imread(str(path), cv2.IMREAD_COLOR), f"{described} (not applied: {image.mode} pixels)"
+            # A JPEG's EXIF rotation; a HEIC comes rotated by libheif already (orientation 1 then).
+            image = ImageOps.exif_transpose(image).convert("RGB")  # alpha means nothing to SfM
+            if profile is not None and "srgb" not in described.lower():
+                image = ImageCms.profileToProfile(image, profile, ImageCms.createProfile("sRGB"), outputMode="RGB")
+                described = f"{described}, converted to sRGB"
+            return np.ascontiguousarray(np.asarray(image)[..., ::-1]), described or "sRGB (no profile)"
+    except (UnidentifiedImageError, OSError, ValueError):
+        return (None, "unreadable") if heif else (cv2.imread(str(path), cv2.IMREAD_COLOR), "sRGB (no profile)")
+
+
 def _natural_key(name: str):
     """IMG_2 before IMG_10."""
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
@@ -297,7 +343,7 @@ def extract_photo_frames(photos: str | Path, out_dir: str | Path, report_path: s
     sizes: dict[tuple[int, int], list[str]] = {}
     with atomic_dir(out_dir) as tmp:
         for i, p in enumerate(progress_bar(usable, desc=f"{STAGE}: photos", disable=not progress)):
-            image = cv2.imread(str(p), cv2.IMREAD_COLOR)  # applies the EXIF orientation
+            image, colour = read_photo(p)
             if image is None:
                 entries.append({"index": i, "source": p.name, "kept": False, "reason": "unreadable image"})
                 continue
@@ -307,11 +353,11 @@ def extract_photo_frames(photos: str | Path, out_dir: str | Path, report_path: s
             cv2.imwrite(str(tmp / name), small, PNG_PARAMS)
             sizes.setdefault((small.shape[1], small.shape[0]), []).append(p.name)
             entries.append({"index": i, "source": p.name, "file": name, "kept": True, "reason": "photo",
-                            "sharpness": round(sharp, 3), "contrast": round(contrast, 3)})
+                            "colour": colour, "sharpness": round(sharp, 3), "contrast": round(contrast, 3)})
         kept = sum(e["kept"] for e in entries)
         least, reason = minimum_frames(settings["min_frames"])
         if kept < least:
-            extra = (f"; {len(unsupported)} are in a format OpenCV cannot read ({', '.join(unsupported[:5])}): "
+            extra = (f"; {len(unsupported)} are raw files, which are not read ({', '.join(unsupported[:5])}): "
                      "convert them to JPEG" if unsupported else "")
             raise PipelineError(STAGE, f"{photos} has {kept} readable photos{extra}; at least {least} are "
                                        f"needed ({reason}): take more photos around the subject")

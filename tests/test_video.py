@@ -151,6 +151,88 @@ def test_exif_orientation_is_applied(tmp_path):
     assert out[:15].mean() > 200 and out[-30:].mean() < 30  # the left band is now on top
 
 
+def swapped_primaries_icc() -> bytes:
+    """A minimal ICC v2 RGB profile: sRGB's primaries (D50-adapted) with red and green
+    swapped, gamma 2.2. A pure red pixel in it is sRGB's pure green: a conversion that is
+    skipped, or done the wrong way round, cannot go unseen."""
+    import struct
+
+    def s15(v: float) -> bytes:
+        return struct.pack(">i", round(v * 65536))
+
+    def xyz(x: float, y: float, z: float) -> bytes:
+        return b"XYZ " + bytes(4) + s15(x) + s15(y) + s15(z)
+
+    text = b"swapped primaries\0"
+    desc = b"desc" + bytes(4) + struct.pack(">I", len(text)) + text + bytes(8) + bytes(3) + bytes(67)
+    curve = b"curv" + bytes(4) + struct.pack(">IH", 1, round(2.2 * 256)) + bytes(2)
+    red, green, blue = (0.4361, 0.2225, 0.0139), (0.3851, 0.7169, 0.0971), (0.1431, 0.0606, 0.7141)
+    tags = [(b"desc", desc), (b"wtpt", xyz(0.9642, 1.0, 0.8249)), (b"rXYZ", xyz(*green)),
+            (b"gXYZ", xyz(*red)), (b"bXYZ", xyz(*blue)), (b"rTRC", curve), (b"gTRC", curve), (b"bTRC", curve),
+            (b"cprt", b"text" + bytes(4) + b"none\0")]
+    offset = 128 + 4 + 12 * len(tags)
+    table, data = b"", b""
+    for sig, body in tags:
+        body += bytes(-len(body) % 4)
+        table += sig + struct.pack(">II", offset + len(data), len(body))
+        data += body
+    size = offset + len(data)
+    header = (struct.pack(">I", size) + b"lcms" + struct.pack(">I", 0x02100000) + b"mntrRGB XYZ " + bytes(12)
+              + b"acsp" + bytes(24) + struct.pack(">I", 0) + s15(0.9642) + s15(1.0) + s15(0.8249) + bytes(48))
+    return header + struct.pack(">I", len(tags)) + table + data
+
+
+def save_photo(path: Path, rgb: np.ndarray, **info) -> None:
+    """Save ``rgb`` (H, W, 3 uint8) as a JPEG or, by suffix, a HEIC (pillow-heif's encoder)."""
+    from PIL import Image
+
+    if path.suffix.lower() in (".heic", ".heif"):
+        import pillow_heif
+        pillow_heif.register_heif_opener()
+    Image.fromarray(rgb).save(path, quality=95, **info)
+
+
+@pytest.mark.parametrize("suffix", [".heic", ".jpg"])
+def test_photos_are_taken_upright_and_converted_to_srgb(tmp_path, suffix):
+    """iPhone photos: HEIC by default, often with a Display P3 profile and an EXIF rotation.
+    Each comes out upright and in sRGB: a red band saved under a profile whose red is sRGB's
+    green comes out green, on top after the 90° EXIF rotation."""
+    from PIL import Image
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    pixels = np.full((64, 96, 3), 40, np.uint8)
+    pixels[:, :24] = (255, 0, 0)                           # a "red" band on the left of the stored pixels
+    exif = Image.Exif()
+    exif[0x0112] = 6                                       # "rotate 90° clockwise to view"
+    for i in range(2):
+        save_photo(photos / f"IMG_{i}{suffix}", pixels, exif=exif.tobytes(), icc_profile=swapped_primaries_icc())
+    report = video.extract_frames(photos, tmp_path / "images", tmp_path / "frames.json",
+                                  frames_settings(min_frames=2), progress=False)
+    assert [f["file"] for f in report["frames"]] == ["IMG_0.png", "IMG_1.png"]
+    assert report["frames"][0]["colour"] == "swapped primaries, converted to sRGB"
+    out = cv2.imread(str(tmp_path / "images" / "IMG_0.png"))[..., ::-1]  # RGB
+    assert out.shape == (96, 64, 3)                        # upright: portrait
+    band = out[4:18, 8:56].reshape(-1, 3).mean(0)          # the band, now on top
+    assert band[1] > 200 and band[0] < 60 and band[2] < 60, band  # sRGB green
+    assert out[-30:].mean() < 80                           # the rest stays dark
+
+
+def test_a_heic_photo_without_a_profile_keeps_its_colours(tmp_path):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    rgb[:, :32] = (200, 30, 30)
+    for i in range(2):
+        save_photo(photos / f"p{i}.HEIC", rgb)
+    report = video.extract_frames(photos, tmp_path / "images", tmp_path / "frames.json",
+                                  frames_settings(min_frames=2), progress=False)
+    assert report["summary"]["kept"] == 2 and report["source"]["unsupported"] == []
+    out = cv2.imread(str(tmp_path / "images" / "p0.png"))[..., ::-1].astype(int)
+    assert out.shape == (48, 64, 3)
+    assert np.abs(out[8:40, 4:28] - (200, 30, 30)).max() < 12  # HEVC is lossy, colours stay
+
+
 def test_mixed_photo_sizes_and_duplicate_names_are_refused(tmp_path):
     photos = tmp_path / "photos"
     write_orbit_photos(photos, 3, 96, 64)

@@ -21,3 +21,4 @@ dependencies:
       - tqdm>=4.66
       - pyyaml>=6
       - jsonschema>=4.20
+      - pillow-heif>=0.18
