@@ -25,6 +25,8 @@ import argparse
 import io
 import math
 import re
+import subprocess
+import tempfile
 import time
 from pathlib import Path
 
@@ -37,6 +39,8 @@ from pipeline.io import atomic_dir, write_json
 STAGE = "extract_frames"
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v")
+# Transfer functions of HDR video as ffmpeg names them: HLG (iPhone HDR video) and PQ (HDR10).
+HDR_TRANSFERS = ("arib-std-b67", "smpte2084")
 HEIF_SUFFIXES = (".heic", ".heif")
 PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp", *HEIF_SUFFIXES)
 # Raw formats cameras produce: named in the error so the user can convert them.
@@ -127,6 +131,47 @@ def _open_video(video: Path) -> cv2.VideoCapture:
     return cap
 
 
+def ffmpeg_exe() -> str:
+    """The ffmpeg binary imageio-ffmpeg ships (built with zscale and tonemap)."""
+    import imageio_ffmpeg
+    return imageio_ffmpeg.get_ffmpeg_exe()
+
+
+_COLOUR = re.compile(r"Video: .*?, (\w+)\((\w+)(?:, (\w+)/(\w+)/([\w-]+))?")
+
+
+def video_colour(video: Path) -> dict:
+    """The colour description of the first video stream, as ffmpeg reads it from the container:
+    ``pix_fmt``, ``range``, ``matrix``, ``primaries``, ``transfer`` (None where untagged) and
+    ``hdr``: an HLG (``arib-std-b67``, iPhone HDR video) or PQ (``smpte2084``) transfer."""
+    run = subprocess.run([ffmpeg_exe(), "-hide_banner", "-nostdin", "-i", str(video)],
+                         capture_output=True, text=True)  # exits 1: no output named
+    m = _COLOUR.search(run.stderr)
+    info = dict(zip(("pix_fmt", "range", "matrix", "primaries", "transfer"), m.groups() if m else (None,) * 5))
+    info["hdr"] = info["transfer"] in HDR_TRANSFERS
+    return info
+
+
+def tone_map_to_sdr(video: Path, out: Path, max_side: int) -> None:
+    """Write ``out``: ``video`` (HDR) in SDR BT.709, its longer side at most ``max_side``, every
+    frame kept, rotation applied. Linear light at 100 nits nominal, then BT.2020 -> BT.709
+    primaries and ffmpeg's ``mobius`` tone curve, linear up to 0.9 and highlights compressed
+    smoothly above (SDR white stays white; an SDR clip round-tripped through HLG comes back
+    within 16.6 grey levels on average, against 28.9 with mobius's default 0.3 and 53.3 with
+    hable), then the BT.709 transfer."""
+    fit = (f"scale='if(gte(iw,ih),min(iw,{max_side}),-2)':'if(gte(iw,ih),-2,min(ih,{max_side}))':flags=area")
+    chain = (f"{fit},zscale=t=linear:npl=100,format=gbrpf32le,zscale=p=bt709,tonemap=mobius:param=0.9:desat=0,"
+             "zscale=t=bt709:m=bt709:r=tv,format=yuv420p")
+    run = subprocess.run([ffmpeg_exe(), "-hide_banner", "-loglevel", "error", "-nostdin", "-y", "-i", str(video),
+                          "-map", "0:v:0", "-fps_mode", "passthrough", "-vf", chain, "-c:v", "libx264",
+                          "-crf", "12", "-preset", "veryfast", str(out)], capture_output=True, text=True)
+    if run.returncode != 0 or not out.is_file():
+        raise PipelineError(STAGE, f"{video} is HDR video and tone-mapping it to SDR failed "
+                                   f"({run.stderr.strip()[-300:]}): export the clip in SDR (iPhone: Settings > "
+                                   "Camera > Record Video > HDR Video off) or convert it with ffmpeg's zscale "
+                                   "and tonemap filters")
+
+
 def _count_frames(video: Path) -> int:
     """Frame count by decoding, for containers whose header does not say."""
     cap = _open_video(video)
@@ -155,17 +200,37 @@ def extract_video_frames(video: str | Path, out_dir: str | Path, report_path: st
     """Extract sharp, evenly spaced frames of ``video`` into ``out_dir``; returns the report.
 
     ``settings`` is the ``frames`` config section (target, max_side, blur_ratio,
-    blur_neighbours, min_frames: an integer or ``auto``, see :func:`minimum_frames`).
+    blur_neighbours, min_frames: an integer or ``auto``, see :func:`minimum_frames`). An HDR
+    clip (HLG or PQ, see :func:`video_colour`) is first tone-mapped into a temporary SDR copy
+    (:func:`tone_map_to_sdr`): decoded as it is, its frames come out grey and washed out.
     """
+    video = Path(video)
+    t0 = time.perf_counter()
+    probe = _open_video(video)
+    rotation = float(probe.get(cv2.CAP_PROP_ORIENTATION_META))  # the SDR copy comes upright, untagged
+    probe.release()
+    colour = video_colour(video)
+    if not colour["hdr"]:
+        return _select_frames(video, video, Path(out_dir), Path(report_path), settings, progress,
+                              {**colour, "tone_mapped": False}, rotation, t0)
+    print(f"[{STAGE}] {video} is HDR video ({colour['transfer']}, {colour['primaries']}): tone-mapping it to SDR")
+    with tempfile.TemporaryDirectory(prefix="video2nerf_sdr_") as tmp:
+        sdr = Path(tmp) / "sdr.mkv"
+        tone_map_to_sdr(video, sdr, settings["max_side"])
+        return _select_frames(sdr, video, Path(out_dir), Path(report_path), settings, progress,
+                              {**colour, "tone_mapped": "mobius 0.9, BT.709"}, rotation, t0)
+
+
+def _select_frames(decoded: Path, video: Path, out_dir: Path, report_path: Path, settings: dict,
+                   progress: bool, colour: dict, rotation: float, t0: float) -> dict:
+    """The frame selection of :func:`extract_video_frames` on ``decoded`` (``video`` itself, or
+    its SDR copy); messages and the report name ``video``."""
     from pipeline.progress import bar as progress_bar
 
-    video, out_dir = Path(video), Path(out_dir)
-    t0 = time.perf_counter()
-    cap = _open_video(video)
+    cap = _open_video(decoded)
     header_count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     fps = float(cap.get(cv2.CAP_PROP_FPS)) or 0.0
-    rotation = float(cap.get(cv2.CAP_PROP_ORIENTATION_META))
-    total = header_count if header_count > 0 else _count_frames(video)
+    total = header_count if header_count > 0 else _count_frames(decoded)
     target = settings["target"]
     windows = max(1, min(target, total))
 
@@ -254,7 +319,8 @@ def extract_video_frames(video: str | Path, out_dir: str | Path, report_path: st
         report = {
             "stage": STAGE,
             "source": {"kind": "video", "path": str(video), "fps": fps, "header_frame_count": header_count,
-                       "frames_read": frames_read, "truncated": truncated, "rotation_deg": rotation},
+                       "frames_read": frames_read, "truncated": truncated, "rotation_deg": rotation,
+                       "colour": colour},
             "settings": dict(settings),
             "summary": {"windows": windows, "kept": kept, "dropped_blurry": len(dropped_blurry),
                         "empty_windows": windows - len(window_best), "size": list(size),

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from pipeline import PipelineError, synthetic, video
-from capture_fixtures import default_settings, write_orbit_photos
+from capture_fixtures import default_settings, write_orbit_photos, write_orbit_video
 
 
 def frames_settings(**overrides) -> dict:
@@ -149,6 +149,37 @@ def test_exif_orientation_is_applied(tmp_path):
     out = cv2.imread(str(tmp_path / "images" / "P0.png"))
     assert out.shape == (96, 64, 3)                        # upright: portrait
     assert out[:15].mean() > 200 and out[-30:].mean() < 30  # the left band is now on top
+
+
+def write_hlg_copy(sdr: Path, out: Path) -> None:
+    """``sdr`` re-encoded as an iPhone-style HDR clip: HEVC Main 10, BT.2020 primaries and HLG
+    transfer (100 nits as the SDR white), tagged so in the container, by imageio-ffmpeg's ffmpeg."""
+    chain = "zscale=tin=bt709:pin=bt709:min=bt709:t=arib-std-b67:p=bt2020:m=bt2020nc:npl=100,format=yuv420p10le"
+    subprocess.run([video.ffmpeg_exe(), "-hide_banner", "-loglevel", "error", "-y", "-i", str(sdr), "-vf", chain,
+                    "-c:v", "libx265", "-crf", "12", "-tag:v", "hvc1", "-x265-params",
+                    "colorprim=bt2020:transfer=arib-std-b67:colormatrix=bt2020nc:log-level=error", str(out)],
+                   check=True)
+
+
+def test_an_hdr_video_is_tone_mapped_to_the_colours_of_its_sdr_original(tmp_path):
+    """An HLG clip decoded as it is comes out washed out; extract_frames detects the transfer,
+    tone-maps it and gets frames close to the SDR clip it was made from."""
+    write_orbit_video(tmp_path / "sdr.mp4", 12, 320, 180)
+    write_hlg_copy(tmp_path / "sdr.mp4", tmp_path / "hlg.mov")
+    assert video.video_colour(tmp_path / "sdr.mp4")["hdr"] is False
+    colour = video.video_colour(tmp_path / "hlg.mov")
+    assert colour["hdr"] and colour["transfer"] == "arib-std-b67" and colour["primaries"] == "bt2020"
+    settings = frames_settings(target=12, blur_ratio=0.0, min_frames=2)
+    ref = video.extract_frames(tmp_path / "sdr.mp4", tmp_path / "ref", tmp_path / "ref.json", settings, progress=False)
+    report = video.extract_frames(tmp_path / "hlg.mov", tmp_path / "images", tmp_path / "frames.json", settings,
+                                  progress=False)
+    assert report["source"]["colour"]["tone_mapped"] and not ref["source"]["colour"]["tone_mapped"]
+    assert report["summary"]["kept"] == ref["summary"]["kept"] == 12 and report["summary"]["size"] == [320, 180]
+    mapped = np.stack([cv2.imread(str(p)) for p in sorted((tmp_path / "images").glob("*.png"))]).astype(float)
+    original = np.stack([cv2.imread(str(p)) for p in sorted((tmp_path / "ref").glob("*.png"))]).astype(float)
+    naive = np.stack(decode_all(tmp_path / "hlg.mov")).astype(float)  # what OpenCV alone makes of it
+    naive_error, mapped_error = np.abs(naive - original).mean(), np.abs(mapped - original).mean()
+    assert naive_error > 25 and mapped_error < 0.6 * naive_error, (naive_error, mapped_error)
 
 
 def swapped_primaries_icc() -> bytes:
