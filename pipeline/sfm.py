@@ -341,6 +341,17 @@ def _read_frames_report(path: Path | None) -> dict:
     return json.loads(Path(path).read_text())
 
 
+def _focal_prior(frames_report: dict) -> tuple[float | None, str]:
+    """(initial focal length in px, why) from extract_frames' report: the photos' EXIF focal
+    length (see pipeline.video.focal_prior), else None and COLMAP's own start."""
+    summary = frames_report.get("summary", {})
+    if "focal_prior" in summary:
+        return summary.get("focal_prior_px"), summary["focal_prior"]
+    kind = frames_report.get("source", {}).get("kind")
+    return None, (f"{'a video carries' if kind == 'video' else 'no frames.json with'} no focal length: "
+                  "COLMAP starts from 1.2 x the longer side")
+
+
 def _match_stats(db, image_ids: dict[int, str]) -> tuple[dict[str, int], list[int]]:
     """Verified pairs per image name and the inlier count of every verified pair."""
     import pycolmap
@@ -493,9 +504,11 @@ class Workspace:
     """The databases of one run, one per SIFT setting: features are extracted once per setting
     and matches only added, so an attempt that changes only the mapping reuses both."""
 
-    def __init__(self, root: Path, images_dir: Path, names: list[str], settings: dict, threads: int, device):
+    def __init__(self, root: Path, images_dir: Path, names: list[str], settings: dict, threads: int, device,
+                 focal_prior: float | None = None):
         self.root, self.images_dir, self.names = root, images_dir, names
         self.settings, self.threads, self.device = settings, threads, device
+        self.focal_prior = focal_prior            # px, from the photos' EXIF (frames.json), or None
         self.matched: dict[tuple, set] = {}       # features_key -> pairings matched so far
         self.matching: dict[tuple, dict] = {}     # features_key -> what the matching did (sfm.json)
 
@@ -513,7 +526,7 @@ class Workspace:
                 extract_features(db_path, self.images_dir, self.names, attempt, self.threads, self.device)
             self.matched[attempt.features_key] = set()
         self._match(attempt, db_path, seconds)
-        set_camera_model(db_path, attempt.camera_model)
+        set_camera_model(db_path, attempt.camera_model, self.focal_prior)
         return db_path
 
     def _match(self, attempt: Attempt, db_path: Path, seconds: dict) -> None:
@@ -556,19 +569,20 @@ def extract_features(db_path: Path, images_dir: Path, names: list[str], attempt:
         extraction_options=extraction, device=device)
 
 
-def set_camera_model(db_path: Path, model: str) -> None:
-    """Start the database's camera(s) afresh as ``model`` (same size and initial focal length),
-    so that the next mapping estimates that model; the features and matches stay."""
+def set_camera_model(db_path: Path, model: str, focal_prior: float | None = None) -> None:
+    """Start the database's camera(s) afresh as ``model`` (same size and initial focal length,
+    or ``focal_prior`` px marked as a prior: COLMAP then starts from calibrated two-view
+    geometry), so that the next mapping estimates that model; the features and matches stay."""
     import pycolmap
 
     db = pycolmap.Database.open(db_path)
     try:
         for cam in db.read_all_cameras():
-            if cam.model.name == model:
+            if cam.model.name == model and (focal_prior is None or cam.has_prior_focal_length):
                 continue
-            fresh = pycolmap.Camera.create_from_model_name(cam.camera_id, model, cam.mean_focal_length(),
-                                                           cam.width, cam.height)
-            fresh.has_prior_focal_length = cam.has_prior_focal_length
+            focal = cam.mean_focal_length() if focal_prior is None else focal_prior
+            fresh = pycolmap.Camera.create_from_model_name(cam.camera_id, model, focal, cam.width, cam.height)
+            fresh.has_prior_focal_length = cam.has_prior_focal_length or focal_prior is not None
             db.update_camera(fresh)
     finally:
         db.close()
@@ -851,7 +865,8 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
     with atomic_dir(out_dir) as tmp:
         with _phase(seconds, "settings (auto)"):
             first, resolved = _first_attempt(settings, tmp, images_dir, names, source_kind, threads, device)
-        workspace = Workspace(tmp / "work", images_dir, names, settings, threads, device)
+        prior, prior_why = _focal_prior(report_in)
+        workspace = Workspace(tmp / "work", images_dir, names, settings, threads, device, prior)
         best, tried = run_ladder(first, workspace, seconds, settings, progress)
         ratio = len(best.registered) / len(names)
         if best.rec is None or best.problem or ratio < settings["min_registered_ratio"]:
@@ -896,6 +911,7 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
                          "median_inliers": float(np.median(best.pair_inliers)) if best.pair_inliers else 0.0},
             "camera": {"model": camera.model.name, "width": int(camera.width), "height": int(camera.height),
                        "params": [float(p) for p in camera.params], "params_info": camera.params_info},
+            "focal_prior": {"px": prior, "why": prior_why},
             "undistorted_camera": {"camera_model": "PINHOLE", **pinhole_intrinsics(pinhole),
                                    "border_fraction": round(blank, 5)},
             "timings_s": seconds,

@@ -46,6 +46,10 @@ PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp", *HE
 # Raw formats cameras produce: named in the error so the user can convert them.
 UNSUPPORTED_PHOTO_SUFFIXES = (".dng", ".raw", ".cr2", ".nef", ".arw")
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 3]
+# The written frames carry no EXIF, so COLMAP cannot read a focal length from them: the photos'
+# FocalLengthIn35mmFilm (EXIF sub-IFD tag 0xA405) goes to sfm through frames.json instead.
+EXIF_IFD, EXIF_FOCAL_35MM = 0x8769, 0xA405
+FOCAL_AGREEMENT = 0.01
 
 # frames.min_frames: auto, the fewest frames the later stages can use: to_transforms holds out
 # every TEST_EVERY-th registered frame (transforms.test_every's default) as a test view, and a
@@ -351,6 +355,37 @@ def _colour_profile(image) -> tuple[object | None, str | None]:
         return None, "unreadable colour profile (taken as sRGB)"
 
 
+def exif_focal_35mm(path: Path) -> float | None:
+    """The photo's EXIF FocalLengthIn35mmFilm in mm (phones write it), or None."""
+    from PIL import Image, UnidentifiedImageError
+
+    if path.suffix.lower() in HEIF_SUFFIXES:
+        import pillow_heif
+        pillow_heif.register_heif_opener()
+    try:
+        with Image.open(path) as image:
+            value = image.getexif().get_ifd(EXIF_IFD).get(EXIF_FOCAL_35MM)
+    except (UnidentifiedImageError, OSError, ValueError):
+        return None
+    try:
+        return float(value) if value and float(value) > 0 else None
+    except (TypeError, ValueError):
+        return None
+
+
+def focal_prior(entries: list[dict]) -> tuple[float | None, str]:
+    """(initial focal length in px for SfM, why) from the kept photos' ``exif_focal_px``: their
+    median when every kept photo has one and they agree within FOCAL_AGREEMENT (one shared
+    camera: photos zoomed differently give none)."""
+    values = [e.get("exif_focal_px") for e in entries if e.get("kept")]
+    if not values or any(v is None for v in values):
+        return None, "not every photo carries an EXIF 35 mm focal length: COLMAP starts from 1.2 x the longer side"
+    if max(values) > min(values) * (1 + FOCAL_AGREEMENT):
+        return None, (f"the photos' EXIF focal lengths differ ({min(values):.0f}-{max(values):.0f} px: zoomed): "
+                      "COLMAP starts from 1.2 x the longer side")
+    return float(np.median(values)), "EXIF FocalLengthIn35mmFilm of the photos (focal / 35 mm x the longer side, as COLMAP reads it)"
+
+
 def read_photo(path: Path) -> tuple[np.ndarray | None, str]:
     """(8-bit BGR image upright by its EXIF orientation, in sRGB, or None if unreadable; how
     its colours were taken). HEIC/HEIF and photos with a colour profile other than sRGB go
@@ -418,8 +453,11 @@ def extract_photo_frames(photos: str | Path, out_dir: str | Path, report_path: s
             name = f"{p.stem}.png"
             cv2.imwrite(str(tmp / name), small, PNG_PARAMS)
             sizes.setdefault((small.shape[1], small.shape[0]), []).append(p.name)
+            f35 = exif_focal_35mm(p)
+            focal = round(f35 / 35.0 * max(small.shape[:2]), 2) if f35 else None  # in the written frame's px
             entries.append({"index": i, "source": p.name, "file": name, "kept": True, "reason": "photo",
-                            "colour": colour, "sharpness": round(sharp, 3), "contrast": round(contrast, 3)})
+                            "colour": colour, "exif_focal_px": focal, "sharpness": round(sharp, 3),
+                            "contrast": round(contrast, 3)})
         kept = sum(e["kept"] for e in entries)
         least, reason = minimum_frames(settings["min_frames"])
         if kept < least:
@@ -434,12 +472,14 @@ def extract_photo_frames(photos: str | Path, out_dir: str | Path, report_path: s
                                        "one shared camera needs one size: keep photos from one camera in "
                                        "one orientation")
         size = next(iter(sizes))
+        prior, prior_why = focal_prior(entries)
         report = {
             "stage": STAGE,
             "source": {"kind": "photos", "path": str(photos), "files": len(files),
                        "unsupported": unsupported},
             "settings": dict(settings),
-            "summary": {"kept": kept, "size": list(size), "seconds": round(time.perf_counter() - t0, 3)},
+            "summary": {"kept": kept, "size": list(size), "focal_prior_px": prior, "focal_prior": prior_why,
+                        "seconds": round(time.perf_counter() - t0, 3)},
             "frames": entries,
         }
     write_json(report_path, report)

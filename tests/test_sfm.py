@@ -513,6 +513,61 @@ def test_the_fewest_photos_accepted_are_enough_for_every_later_stage(tmp_path):
     assert len(load_split(tmp_path, "test")) == 1 and len(load_split(tmp_path, "train")) == 7
 
 
+def tag_focal_35mm(folder: Path, focal_px: float | list[float], width: int) -> None:
+    """Give each JPEG in ``folder`` the EXIF FocalLengthIn35mmFilm a phone would write for a
+    focal length of ``focal_px`` (one value, or one per photo) at ``width`` px."""
+    from PIL import Image
+
+    photos = sorted(folder.glob("*.jpg"))
+    focals = focal_px if isinstance(focal_px, list) else [focal_px] * len(photos)
+    for path, f in zip(photos, focals):
+        exif = Image.Exif()
+        exif[0x8769] = {0xA405: round(f / width * 35.0)}  # mm, an integer as EXIF has it
+        with Image.open(path) as image:
+            image.load()
+            image.save(path, exif=exif.tobytes(), quality=95)
+
+
+def test_photos_exif_focal_length_becomes_the_focal_prior(tmp_path):
+    truth = write_orbit_photos(tmp_path / "same", 8, 320, 180, arc_deg=90.0)
+    tag_focal_35mm(tmp_path / "same", truth["fl_x"], 320)
+    frames = default_settings()["frames"]
+    report = video.extract_frames(tmp_path / "same", tmp_path / "i1", tmp_path / "f1.json", frames, progress=False)
+    expected = round(truth["fl_x"] / 320 * 35) / 35 * 320      # what the rounded 35 mm value says
+    assert [f["exif_focal_px"] for f in report["frames"]] == [pytest.approx(expected, abs=0.01)] * 8
+    assert report["summary"]["focal_prior_px"] == pytest.approx(expected, abs=0.01)
+    assert "EXIF" in report["summary"]["focal_prior"]
+    write_orbit_photos(tmp_path / "zoomed", 8, 320, 180, arc_deg=90.0)
+    tag_focal_35mm(tmp_path / "zoomed", [300.0] * 4 + [400.0] * 4, 320)
+    zoomed = video.extract_frames(tmp_path / "zoomed", tmp_path / "i2", tmp_path / "f2.json", frames, progress=False)
+    assert zoomed["summary"]["focal_prior_px"] is None and "differ" in zoomed["summary"]["focal_prior"]
+    write_orbit_photos(tmp_path / "plain", 8, 320, 180, arc_deg=90.0)
+    plain = video.extract_frames(tmp_path / "plain", tmp_path / "i3", tmp_path / "f3.json", frames, progress=False)
+    assert plain["summary"]["focal_prior_px"] is None and "not every photo" in plain["summary"]["focal_prior"]
+
+
+@pytest.mark.slow
+def test_sfm_starts_from_the_exif_focal_length_as_a_prior(tmp_path):
+    """The frames carry no EXIF (PNG), so sfm takes the photos' focal length from frames.json:
+    COLMAP's camera starts there, marked as a prior, and sfm.json says so."""
+    truth = write_orbit_photos(tmp_path / "photos", 8, 320, 180, arc_deg=90.0)
+    tag_focal_35mm(tmp_path / "photos", truth["fl_x"], 320)
+    settings = default_settings()
+    frames = video.extract_frames(tmp_path / "photos", tmp_path / "images", tmp_path / "frames.json",
+                                  settings["frames"], progress=False)
+    prior = frames["summary"]["focal_prior_px"]
+    report = sfm.run_sfm(tmp_path / "images", tmp_path / "colmap", tmp_path / "und", settings["sfm"],
+                         tmp_path / "frames.json", progress=False, threads=1)
+    assert report["registered"] == 8
+    assert report["focal_prior"]["px"] == prior and "EXIF" in report["focal_prior"]["why"]
+    db = pycolmap.Database.open(tmp_path / "colmap" / "database.db")
+    try:
+        (camera,) = db.read_all_cameras()
+    finally:
+        db.close()
+    assert camera.has_prior_focal_length and camera.mean_focal_length() == pytest.approx(prior)
+
+
 def test_missing_frames_folder_is_a_clear_error(tmp_path, subprocess_env):
     cmd = [sys.executable, "-m", "pipeline", "sfm", "--images", str(tmp_path / "images"),
            "--out", str(tmp_path / "colmap"), "--undistorted", str(tmp_path / "und")]
