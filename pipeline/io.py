@@ -23,6 +23,8 @@ import time
 from pathlib import Path
 from typing import Iterator
 
+import numpy as np
+
 
 # Temporaries of this module are named .<target>.<random>.partial, and a folder being replaced
 # is parked in .<target>.<random>.old until the new one is in place; only those are cleared.
@@ -193,6 +195,24 @@ def write_json_files(items: list[tuple[str | os.PathLike, object]]) -> None:
         for path, obj in reversed(items):
             tmp = stack.enter_context(atomic_file(path))
             tmp.write_text(dumps(obj))
+
+
+def write_ply_points(path: str | os.PathLike, xyz: np.ndarray, rgb: np.ndarray) -> None:
+    """A binary little-endian PLY of points (N, 3) float with colours (N, 3) uint8, atomically:
+    the vertex layout (x y z, red green blue) that Open3D, MeshLab and Blender read."""
+    xyz, rgb = np.asarray(xyz, np.float32).reshape(-1, 3), np.asarray(rgb, np.uint8).reshape(-1, 3)
+    rows = np.empty(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                     ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    for i, axis in enumerate("xyz"):
+        rows[axis] = xyz[:, i]
+    for i, channel in enumerate(("red", "green", "blue")):
+        rows[channel] = rgb[:, i]
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {len(rows)}\n"
+              "property float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    with atomic_file(path) as tmp:
+        tmp.write_bytes(header.encode("ascii") + rows.tobytes())
 
 
 def write_text(path: str | os.PathLike, text: str) -> None:

@@ -21,6 +21,12 @@ for a third split; val only steers nothing here).
 Intrinsics are those of the undistorted pinhole frames written by ``sfm`` (``sfm.json``):
 ``camera_angle_x/y``, ``fl_x, fl_y, cx, cy, w, h``, ``camera_model: PINHOLE`` and zero
 distortion, so the JSON also loads in nerfstudio and instant-ngp.
+
+The same dataset in nerfstudio's own layout (``ns-train nerfacto --data data/<scene>``): one
+``transforms.json`` with every registered frame, the same splits as ``train_filenames`` /
+``val_filenames`` / ``test_filenames``, ``applied_transform`` (identity: poses and points are
+both in the normalised world) and ``ply_file_path: sparse_pc.ply``, the sparse points in that
+world with their colours (splatfacto starts from them).
 """
 
 from __future__ import annotations
@@ -34,10 +40,11 @@ import numpy as np
 
 from pipeline import PipelineError
 from pipeline.cameras import fov_from_focal, intrinsics_matrix, project, w2c_opencv_to_c2w_opengl
-from pipeline.io import write_json_files
+from pipeline.io import write_json_files, write_ply_points
 
 STAGE = "to_transforms"
 SPLITS = ("train", "val", "test")
+NERFSTUDIO_PLY = "sparse_pc.ply"  # the name ns-process-data gives it
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -277,11 +284,32 @@ def colmap_to_transforms(colmap_dir: str | Path, undistorted_dir: str | Path, ou
         out[split]["frames"].append(frame)
         if split == "test":
             out["val"]["frames"].append(frame)
+    colours = np.array([p.color for p in rec.points3D.values()], np.uint8).reshape(-1, 3)
+    write_ply_points(out_dir / NERFSTUDIO_PLY, points_n, colours)
     # One unit, train last: later stages look for transforms_train.json.
-    write_json_files([(out_dir / f"transforms_{name}.json", out[name]) for name in ("val", "test", "train")])
+    write_json_files([(out_dir / "transforms.json", nerfstudio_transforms(common, out)),
+                      *[(out_dir / f"transforms_{name}.json", out[name]) for name in ("val", "test", "train")]])
     print(f"[{STAGE}] {len(out['train']['frames'])} train / {len(out['test']['frames'])} test views, "
           f"near {near:.3f}, far {far:.3f}, scale {s:.4f} -> {out_dir}/transforms_*.json")
     return out
+
+
+def nerfstudio_transforms(common: dict, splits: dict[str, dict]) -> dict:
+    """nerfstudio's ``transforms.json`` (its ``nerfstudio-data`` parser; the layout
+    ``ns-process-data`` writes) for the frames of ``splits`` (our three split JSONs): OPENCV
+    intrinsics with zero distortion (the frames are undistorted), every frame once in name
+    order, the splits by file name, the sparse points beside it."""
+    frames = {f["file_path"]: f for split in splits.values() for f in split["frames"]}
+    return {
+        "camera_model": "OPENCV",
+        **{k: common[k] for k in ("w", "h", "fl_x", "fl_y", "cx", "cy", "k1", "k2", "p1", "p2")},
+        "frames": [{"file_path": path, "transform_matrix": f["transform_matrix"],
+                    "colmap_im_id": f["colmap_image_id"]} for path, f in sorted(frames.items())],
+        **{f"{name}_filenames": [f["file_path"] for f in splits[name]["frames"]] for name in SPLITS},
+        "applied_transform": np.eye(4)[:3].tolist(),
+        "ply_file_path": NERFSTUDIO_PLY,
+        "normalization": common["normalization"],
+    }
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -16,12 +16,14 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from pathlib import Path
 
 import cv2
 import imageio.v3 as iio
 import numpy as np
 import pytest
+import torch
 
 from pipeline import PipelineError, synthetic
 from pipeline.dataset import TEST_EVERY, load_split, read_split
@@ -147,6 +149,57 @@ def test_matrices_are_opengl_camera_to_world(written):
     # so its default scale 0.33 and offset 0.5 put the scene in the unit cube.
     centres = np.array([m[:3, 3] for m in by_id.values()])
     assert np.linalg.norm(centres, axis=1).mean() == pytest.approx(4.0)
+
+
+def test_the_nerfstudio_layout_is_what_its_parser_reads(written):
+    """data/<scene>/transforms.json as nerfstudio's ``nerfstudio-data`` parser reads it (keys of
+    NERFSTUDIO_FIXTURE, every path relative to the folder, all three split lists naming frames of
+    the file, applied_transform 3×4), with the same frames and poses as our split files, and
+    sparse_pc.ply (read with plyfile) holding the model's points in the poses' world: each
+    projects onto the pixels where COLMAP saw it."""
+    from plyfile import PlyData
+
+    root, out, rec = written
+    meta = json.loads((root / "transforms.json").read_text())
+    assert set(NERFSTUDIO_FIXTURE) <= set(meta) and meta["camera_model"] in NERFSTUDIO_CAMERA_MODELS
+    assert all(meta[k] == 0.0 for k in DISTORTION_KEYS)       # the frames are undistorted
+    assert np.array(meta["applied_transform"]).shape == (3, 4)
+    paths = [f["file_path"] for f in meta["frames"]]
+    assert paths == sorted(paths) and all((root / p).is_file() for p in paths)
+    ours = {f["file_path"]: f for split in ("train", "test") for f in out[split]["frames"]}
+    assert set(paths) == set(ours) and len(paths) == len(rec.images)
+    for split in ("train", "val", "test"):
+        assert meta[f"{split}_filenames"] == [f["file_path"] for f in out[split]["frames"]]
+    for f in meta["frames"]:
+        assert f["transform_matrix"] == ours[f["file_path"]]["transform_matrix"]
+        assert f["colmap_im_id"] == ours[f["file_path"]]["colmap_image_id"]
+
+    vertex = PlyData.read(str(root / meta["ply_file_path"]))["vertex"]
+    assert vertex.count == len(rec.points3D)
+    xyz = np.stack([vertex["x"], vertex["y"], vertex["z"]], -1).astype(float)
+    rgb = np.stack([vertex["red"], vertex["green"], vertex["blue"]], -1)
+    assert rgb.dtype == np.uint8
+    assert np.array_equal(rgb, np.array([p.color for p in rec.points3D.values()]))
+    point_of = dict(zip(rec.points3D, xyz))
+    by_id = {f["colmap_im_id"]: np.array(f["transform_matrix"]) for f in meta["frames"]}
+    for image in rec.images.values():
+        for p2d in list(image.points2D)[:5]:
+            uv = project_gl(point_of[p2d.point3D_id], by_id[image.image_id], meta["fl_x"], meta["fl_y"],
+                            meta["cx"], meta["cy"])
+            assert np.allclose(uv, p2d.xy, atol=1e-3)            # float32 in the file
+
+
+def test_our_loader_reads_the_nerfstudio_layout_as_the_split_files(written, tmp_path):
+    root, out, _ = written
+    alone = tmp_path / "ns"
+    alone.mkdir()
+    shutil.copy(root / "transforms.json", alone)
+    shutil.copytree(root / "images_undistorted", alone / "images_undistorted")
+    for split in ("train", "test"):
+        a, b = load_split(alone, split), load_split(root, split)
+        # (Read as a foreign dataset, its poses are re-centred: already centred, they barely move.)
+        assert a.names == b.names and torch.equal(a.images, b.images)
+        torch.testing.assert_close(a.c2w, b.c2w, atol=1e-5, rtol=0)
 
 
 def test_the_nerfstudio_fixture_itself_loads(tmp_path):

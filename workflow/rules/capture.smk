@@ -90,6 +90,8 @@ rule to_transforms:
         train="data/{scene}/transforms_train.json",
         val="data/{scene}/transforms_val.json",
         test="data/{scene}/transforms_test.json",
+        nerfstudio="data/{scene}/transforms.json",  # the same dataset for ns-train (nerfstudio's layout)
+        points="data/{scene}/sparse_pc.ply",
     params:
         cfg=lambda w: section_json(w, "transforms"),
     log:
