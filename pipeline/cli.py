@@ -21,6 +21,7 @@ STAGES: dict[str, tuple[str, str]] = {
     "to_transforms": ("pipeline.transforms", "COLMAP model -> Lego-style transforms_{train,val,test}.json"),
     "train": ("pipeline.train", "Lego-style dataset -> trained radiance field (checkpoint + log)"),
     "evaluate": ("pipeline.evaluate", "checkpoint -> PSNR/SSIM on test views, renders, depth, orbit video, report.html"),
+    "export": ("pipeline.export", "checkpoint -> coloured mesh (PLY, GLB), dense point cloud, cameras"),
     "fit_image": ("pipeline.image2d", "fit a 2D image with an MLP on encoded pixel coordinates (one variant)"),
     "report": ("pipeline.experiments", "tables and plots of the 2D-fit variants or the NeRF ablation"),
 }

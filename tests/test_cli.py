@@ -60,7 +60,8 @@ def test_every_rule_runs_a_stage_whose_parser_takes_the_rules_arguments(tmp_path
     parser accepts ARGS as given, so the command runs the same without Snakemake."""
     (tmp_path / "data" / "clip").mkdir(parents=True)
     (tmp_path / "data" / "clip" / "video.mp4").write_bytes(b"")          # a capture (not read by -n)
-    targets = ["results/clip", "results/lego", "results/demo", "results/image2d/astronaut", "results/ablation/lego"]
+    targets = ["results/clip", "results/lego", "results/demo", "results/image2d/astronaut", "results/ablation/lego",
+               "results/export/lego"]
     jobs = planned_commands(tmp_path, subprocess_env, *targets)
     listed = subprocess.run([sys.executable, "-m", "snakemake", "-s", str(REPO / "Snakefile"), "-d", str(tmp_path),
                              "--list-rules"], env=subprocess_env, capture_output=True, text=True, timeout=120)

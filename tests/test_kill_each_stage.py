@@ -111,6 +111,13 @@ STAGES = {
                                  "--out", str(w / "res"), settings=TINY),
                  "res", lambda t: "psnr" in json.loads((t / "metrics.json").read_text()),
                  lambda w: "psnr" in json.loads((w / "res" / "metrics.json").read_text())),
+    "export": ("lego_work",
+               lambda w: stage("export", "--model", str(w / "run" / "model.pt"), "--data", str(w / "lego"),
+                               "--out", str(w / "export"),
+                               settings=TINY + ["export.resolution=24", "export.density_threshold=0.3",
+                                                "export.point_stride=8"]),
+               "export", lambda t: json.loads((t / "export.json").read_text())["mesh"]["faces"] > 0,
+               lambda w: (w / "export" / "mesh.glb").is_file() and (w / "export" / "points.ply").is_file()),
 }
 
 

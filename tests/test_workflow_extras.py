@@ -106,7 +106,8 @@ def test_slurm_profile_dry_run_requests_threads_memory_time_and_gpus(tmp_path, s
     (tmp_path / "data" / "clip").mkdir(parents=True)
     (tmp_path / "data" / "clip" / "video.mp4").write_bytes(b"")
     proc = snakemake(tmp_path, subprocess_env, "--profile", str(SLURM_PROFILE), "-n", "--cores", "64",
-                     "results/clip", "results/demo", "results/lego", "results/image2d/astronaut", "results/ablation/lego")
+                     "results/clip", "results/demo", "results/lego", "results/image2d/astronaut", "results/ablation/lego",
+                     "results/export/lego")
     assert f"Using profile {SLURM_PROFILE}" in proc.stdout + proc.stderr
     jobs = planned_jobs(proc)
     rules = workflow_rules(tmp_path)

@@ -100,6 +100,13 @@ evaluate:
   video_elevation_deg: 30  # orbit: camera elevation above the scene's horizontal plane
   path: auto             # camera path of the video: orbit | capture (a smooth path through the registered cameras) | a nerfstudio camera_path.json; auto: capture for captures, orbit for Lego
 
+# Rule export (`snakemake results/export/<scene>`): a trained field as files other tools open.
+export:
+  resolution: 256        # marching-cubes steps along the scene box's longest side
+  density_threshold: auto  # density (per world unit) of the surface; auto: ln 2 / step, where one grid step turns half opaque
+  point_stride: 4        # dense point cloud: every 4th pixel of each training view, in both directions ...
+  min_opacity: 0.95      # ... where the rendered opacity reaches this
+
 # --- captures: video or photos -> frames -> COLMAP -> Lego-style dataset -------------------
 # Rules extract_frames, sfm, to_transforms (workflow/rules/capture.smk) for data/<scene>/video.mp4
 # (.mov, .m4v, any case) or data/<scene>/photos/.

@@ -39,6 +39,16 @@ class RadianceModel(nn.Module):
         """
         raise NotImplementedError
 
+    # The field at world points, for what looks at it without rays (pipeline/export.py).
+    def density_at(self, points: torch.Tensor) -> torch.Tensor:
+        """(P, 3) world points -> (P,) density per world unit."""
+        raise NotImplementedError
+
+    def colour_at(self, points: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+        """(P, 3) world points seen along (P, 3) unit directions -> (P, 3) colours in [0, 1]
+        (a test view's appearance)."""
+        raise NotImplementedError
+
     def sampling(self, num_samples: int) -> dict:
         """How this model places samples along a ray, for the metrics file: by default the
         fixed ``num_samples`` the renderer asks for."""

@@ -210,6 +210,13 @@ class Nerf(RadianceModel):
         sigma, rgb = field(x, d)
         return sigma.reshape(points.shape[:-1]), rgb.reshape(*points.shape[:-1], 3)
 
+    def density_at(self, points: torch.Tensor) -> torch.Tensor:
+        # Density comes from the position branch alone; any direction serves the colour branch.
+        return self.query(points, points.new_tensor([0.0, 0.0, -1.0]).expand_as(points))[0]
+
+    def colour_at(self, points: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+        return self.query(points, dirs)[1]
+
     def _render(self, field, origins, dirs, t, far, background):
         points = origins[:, None, :] + t[..., None] * dirs[:, None, :]  # (R, N, 3)
         view = dirs[:, None, :].expand_as(points)

@@ -493,6 +493,12 @@ class TensoRF(RadianceModel):
             self._volume = cache
         return cache[1]
 
+    def density_at(self, points: torch.Tensor) -> torch.Tensor:
+        return self.sigma(points)
+
+    def colour_at(self, points: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+        return self.rgb(points, dirs)
+
     def rgb(self, x: torch.Tensor, viewdir: torch.Tensor) -> torch.Tensor:
         """(P, 3) world points and unit view directions -> (P, 3) colours (test-view appearance)."""
         return self.rgb_norm(self.normalize(x), viewdir, self.codes_for(x.shape[0], None))

@@ -22,3 +22,4 @@ dependencies:
       - pyyaml>=6
       - jsonschema>=4.20
       - pillow-heif>=0.18
+      - trimesh>=4.0

@@ -28,12 +28,14 @@ if DeploymentMethod.CONDA in workflow.deployment_settings.deployment_method:
 # one, `--forcerun train` retrains. tests/test_workflow.py checks this with real dry runs.
 TRAIN_KEYS = ["seed", "device", "model", "downscale", "background", "near", "far", "train"]
 EVALUATE_KEYS = ["device", "downscale", "background", "near", "far", "evaluate"]
+EXPORT_KEYS = ["device", "downscale", "background", "near", "far", "evaluate", "export"]
 OPERATIONAL = {
     # device: CPU and CUDA agree to rounding; log_every/checkpoint_every: rows of train_log.csv
     # and resumable checkpoints (train.fingerprint ignores them too).
     "train": ["device", "train.log_every", "train.checkpoint_every", "train.time_budget_s"],
     # chunk: rays per forward pass; every ray is rendered on its own, so only rounding changes.
     "evaluate": ["device", "evaluate.chunk"],
+    "export": ["device", "evaluate.chunk"],
     "fit_image": ["device", "image2d.log_every"],
     "sfm": ["sfm.verbose"],  # COLMAP's own log lines
 }

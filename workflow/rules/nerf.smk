@@ -58,3 +58,28 @@ rule evaluate:
         "python -m pipeline evaluate --model {input.model:q} --data data/{wildcards.scene}"
         " --out {output:q} --train-log {input.train_log:q} --config-json {params.settings:q}"
         " {params.runtime:q} {params.capture:q} {params.benchmarks:q} 2>&1 | tee {log:q}"
+
+
+rule export:
+    # results/export/<scene>, not inside results/<scene>: that folder is evaluate's one output.
+    input:
+        unpack(lambda w: dataset_inputs(w, "train")),
+        model="results/train/{scene}/model.pt",
+    output:
+        directory("results/export/{scene}"),
+    params:
+        settings=lambda w: settings_json(w.scene, EXPORT_KEYS, "export"),
+        runtime=lambda w, threads: runtime_args(w.scene, "export"),  # no rerun trigger (common.smk)
+    log:
+        "results/logs/{scene}/export.log",
+    benchmark:
+        "results/benchmarks/{scene}/export.tsv"
+    threads: 2
+    resources:
+        mem_mb=4000,
+        runtime=30,
+    conda:
+        "../envs/pipeline.yaml"
+    shell:
+        "python -m pipeline export --model {input.model:q} --data data/{wildcards.scene} --out {output:q}"
+        " --threads {threads} --config-json {params.settings:q} {params.runtime:q} 2>&1 | tee {log:q}"

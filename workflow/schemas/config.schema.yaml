@@ -140,6 +140,17 @@ $defs:
               - {type: number, exclusiveMinimum: 0, maximum: 8}
           video_elevation_deg: {type: number, minimum: -90, maximum: 90}
           path: {type: string, minLength: 1}
+      export:
+        type: object
+        additionalProperties: false
+        properties:
+          resolution: {type: integer, minimum: 8, maximum: 2048}
+          density_threshold:
+            oneOf:
+              - {type: string, enum: [auto]}
+              - {type: number, exclusiveMinimum: 0}
+          point_stride: {$ref: "#/$defs/positive_int"}
+          min_opacity: {type: number, minimum: 0, maximum: 1}
       frames:
         type: object
         additionalProperties: false
