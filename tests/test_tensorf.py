@@ -321,14 +321,16 @@ def test_a_capture_split_chooses_the_unbounded_field(tiny_settings):
     model = TensoRF.from_settings(settings, scene.aabb, scene=scene)
     spec = model.spec()
     assert spec["unbounded"] and spec["num_images"] == 5 and spec["appearance_dim"] == 8 and model.per_image
-    assert spec["weight_threshold"] == 1e-5 and spec["distortion_weight"] > 0 and spec["tv_weight"] > 0
+    assert spec["faint_steps"] == 100 and spec["faint"] and spec["weight_threshold"] == 1e-3
+    assert spec["distortion_weight"] > 0 and spec["tv_weight"] > 0
     lo, hi = torch.tensor(spec["aabb"])
     centres = poses[:, :3, 3]
     assert (centres > lo).all() and (centres < hi).all()  # the cameras are in the inner box
     scene.unbounded = False
     bounded = TensoRF.from_settings(settings, scene.aabb, scene=scene).spec()
     assert not bounded["unbounded"] and bounded["aabb"] == BOX and bounded["appearance_dim"] == 0
-    assert bounded["weight_threshold"] == 1e-3 and bounded["distortion_weight"] == bounded["tv_weight"] == 0
+    assert bounded["weight_threshold"] == 1e-3 and bounded["faint_steps"] == 0 and not bounded["faint"]
+    assert bounded["distortion_weight"] == bounded["tv_weight"] == 0
     forced = TensoRF.from_settings(tiny_settings("model=tensorf", "tensorf.unbounded=true",
                                                  "tensorf.appearance_dim=0"), scene.aabb, scene=scene).spec()
     assert forced["unbounded"] and forced["appearance_dim"] == 0
@@ -412,6 +414,36 @@ def test_the_colour_mlp_takes_its_per_ray_inputs_once_per_ray_with_the_same_resu
     expected = torch.sigmoid(mlp.net(joined))
     torch.testing.assert_close(mlp(feat, viewdir[ray], code[ray]), expected)
     torch.testing.assert_close(mlp(feat, viewdir, code, ray), expected)
+
+
+def test_the_first_faint_steps_colour_faint_samples_and_then_training_colours_like_a_render():
+    """A scene that starts black colours samples down to FAINT_WEIGHT_THRESHOLD for its first
+    faint_steps steps; from then on weight_threshold decides, also in a model rebuilt from a
+    checkpoint's spec (a resumed run)."""
+    from pipeline.models.tensorf import FAINT_WEIGHT_THRESHOLD
+    model = box_model(weight_threshold=1e-3, faint_steps=3, early_stop=1e-4)
+    origins = torch.tensor([[0.0, 0.0, 3.0], [0.1, -0.1, 3.0]])
+    dirs = torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]])
+    n, f = torch.full((2,), 1.0), torch.full((2,), 5.0)
+    optimizer = torch.optim.Adam(model.param_groups(1e-3))
+
+    def coloured() -> tuple[int, torch.Tensor]:
+        out = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
+        return model.last_counts[1], out["weights"].detach()
+
+    for step in range(2):
+        count, weights = coloured()
+        assert count == int((weights > FAINT_WEIGHT_THRESHOLD).sum()) > int((weights > 1e-3).sum())
+        model.after_step(step, optimizer)
+        assert model.spec()["faint"]
+    model.after_step(2, optimizer)  # 3 steps done
+    assert not model.spec()["faint"]
+    count, weights = coloured()
+    assert count == int((weights > 1e-3).sum())
+    rebuilt = TensoRF(**model.spec())
+    rebuilt.load_state_dict(model.state_dict())
+    model = rebuilt
+    assert coloured()[0] == count
 
 
 def test_a_render_colours_no_sample_below_the_render_threshold_and_training_does():

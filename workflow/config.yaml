@@ -75,7 +75,9 @@ tensorf:
   density_scale: 25.0    # ... and reaches opaque within a few voxels once features grow
   step_ratio: 1.0        # sample spacing in voxel sides of the current grid
   early_stop: 1.0e-3     # stop a ray once its transmittance is below this
-  weight_threshold: auto # training colours only samples whose compositing weight exceeds this; auto: 1e-3, or 1e-5 when unbounded (a scene that starts black must colour its faint first samples to learn); a render never colours below 1e-3
+  weight_threshold: 1.0e-3 # training colours only samples whose compositing weight exceeds this (a render: never below 1e-3)
+  faint_steps: auto      # ... except in the first steps, which colour down to 1e-5: a scene that starts black must colour its faint
+                         # first samples to learn; auto: 100 when unbounded, else 0 (a bounded scene starts on its background)
   mask_threshold: 1.0e-2 # a grid point is occupied if its alpha over one step exceeds min(this, mean alpha); then dilated by 1
   grid_lr: 0.02          # Adam rate of the grids at step 0 (decays like train.lr -> train.lr_final)
   network_lr: 1.0e-3     # Adam rate of the basis and MLP at step 0 (same decay)

@@ -30,8 +30,8 @@ Two kinds of scene (``unbounded``, chosen from the dataset by default):
   instead, a third of each view stayed transparent, painted by that colour where it happened
   to match the tablecloth, and held-out views lost 1 dB.) So that colours are learnt from the
   start, when every sample is faint, unbounded scenes colour samples down to a weight of
-  ``UNBOUNDED_WEIGHT_THRESHOLD`` (``weight_threshold: auto``). The occupancy mask covers the
-  contracted cube.
+  ``FAINT_WEIGHT_THRESHOLD`` for their first ``faint_steps`` steps, then like a render. The
+  occupancy mask covers the contracted cube.
 
 Per-image appearance (``appearance_dim`` > 0): a learned code per training image (exposure,
 white balance) joins the colour MLP's input, as in NeRF-W and nerfacto; a view without an
@@ -69,11 +69,14 @@ FAR_FACTOR = 1e3
 AUTO_APPEARANCE_DIM = 8
 AUTO_DISTORTION_WEIGHT = 0.01
 AUTO_TV_WEIGHT = 1.0  # TensoRF's weight for its real forward-facing scenes
-# weight_threshold "auto": a sample gets a colour above this weight. Bounded scenes start on
-# their background colour and need colours only where the field is already visible; an
-# unbounded one starts black everywhere and must colour its faint first samples to learn.
-BOUNDED_WEIGHT_THRESHOLD = 1e-3
-UNBOUNDED_WEIGHT_THRESHOLD = 1e-5
+# Training colours a sample above weight_threshold. A bounded scene starts on its background
+# colour and needs colours only where the field is already visible; an unbounded one starts
+# black everywhere and must colour its faint first samples to learn, so for its first
+# faint_steps steps ("auto": AUTO_FAINT_STEPS) it colours them down to FAINT_WEIGHT_THRESHOLD.
+# After that its colours come from the visible samples, as in a render: colosseum at step 750
+# had 99 samples a ray above 1e-5 and 43 above 1e-3.
+FAINT_WEIGHT_THRESHOLD = 1e-5
+AUTO_FAINT_STEPS = 100
 # A render (no gradients) colours no sample at or below this weight, whatever the training
 # threshold: a colour there can move a pixel by at most its weight. Measured on kitchen (a test
 # view, trained at 1e-5): 19.763 -> 19.761 dB, 59 dB from the 1e-5 render; bench/bench_render.py:
@@ -305,6 +308,8 @@ class TensoRF(RadianceModel):
         mask_aabb, mask_resolution: box (grid space: world, or the contracted cube when
             unbounded) and size of the occupancy mask; [1, 1, 1] means no mask yet.
         final_voxels, upsample_steps, mask_steps, shrink: the training schedule (see config).
+        faint_steps, faint: training colours samples down to FAINT_WEIGHT_THRESHOLD while
+            ``faint`` (None: ``faint_steps`` > 0), until ``faint_steps`` steps are done.
         unbounded: model all of space by contraction (see the module docstring); no shrinking.
         num_images, appearance_dim: rows and size of the per-image appearance codes (0: none).
         The rest are the hyper-parameters of ``workflow/config.yaml``'s ``tensorf`` section.
@@ -318,6 +323,7 @@ class TensoRF(RadianceModel):
                  app_rank: int = 48, app_dim: int = 27, feat_pe: int = 2, view_pe: int = 2,
                  mlp_width: int = 128, decoder: str = "mlp", density_shift: float = -10.0, density_scale: float = 25.0,
                  step_ratio: float = 0.5, early_stop: float = 1e-3, weight_threshold: float = 1e-4,
+                 faint_steps: int = 0, faint: bool | None = None,
                  mask_threshold: float = 1e-4, init_voxels: int = 128 ** 3,
                  final_voxels: int = 200 ** 3, upsample_steps: list[int] | None = None,
                  mask_steps: list[int] | None = None, shrink: bool = True,
@@ -338,7 +344,9 @@ class TensoRF(RadianceModel):
             density_rank=density_rank, app_rank=app_rank, app_dim=app_dim, feat_pe=feat_pe,
             view_pe=view_pe, mlp_width=mlp_width, decoder=decoder, density_shift=density_shift,
             density_scale=density_scale, step_ratio=step_ratio, early_stop=early_stop,
-            weight_threshold=weight_threshold, mask_threshold=mask_threshold,
+            weight_threshold=weight_threshold, faint_steps=int(faint_steps),
+            faint=int(faint_steps) > 0 if faint is None else bool(faint),
+            mask_threshold=mask_threshold,
             init_voxels=init_voxels, final_voxels=final_voxels,
             upsample_steps=list(upsample_steps or []), mask_steps=list(mask_steps or []),
             shrink=shrink, grid_lr=grid_lr, network_lr=network_lr, l1_weight=l1_weight,
@@ -375,8 +383,8 @@ class TensoRF(RadianceModel):
         cfg = model_settings(settings)
         unbounded = cfg.pop("unbounded", False)
         unbounded = bool(getattr(scene, "unbounded", False)) if unbounded == "auto" else bool(unbounded)
-        if cfg.get("weight_threshold") == "auto":
-            cfg["weight_threshold"] = UNBOUNDED_WEIGHT_THRESHOLD if unbounded else BOUNDED_WEIGHT_THRESHOLD
+        if cfg.get("faint_steps") == "auto":
+            cfg["faint_steps"] = AUTO_FAINT_STEPS if unbounded else 0
         appearance_dim = cfg.pop("appearance_dim", 0)
         if appearance_dim == "auto":
             appearance_dim = AUTO_APPEARANCE_DIM if unbounded and cfg.get("decoder", "mlp") == "mlp" else 0
@@ -610,7 +618,8 @@ class TensoRF(RadianceModel):
 
         # Colour only where the weight can be seen; elsewhere it would be multiplied by ~0.
         with record_function("tensorf.colour"):
-            threshold = self._spec["weight_threshold"]
+            # "faint": the first faint_steps training steps (see FAINT_WEIGHT_THRESHOLD)
+            threshold = FAINT_WEIGHT_THRESHOLD if self._spec.get("faint") else self._spec["weight_threshold"]
             if not torch.is_grad_enabled():
                 threshold = max(threshold, RENDER_WEIGHT_THRESHOLD)
             show = weights.detach()[ray, col] > threshold
@@ -657,6 +666,8 @@ class TensoRF(RadianceModel):
 
     def _grow_on_schedule(self, step: int, optimizer: torch.optim.Optimizer) -> bool:
         done = step + 1
+        if done >= self._spec.get("faint_steps", 0):
+            self._spec["faint"] = False  # in the spec: a checkpoint rebuilds it past the faint steps
         changed = False
         old = self.grid_parameters()
         if self.estimator.due(step):

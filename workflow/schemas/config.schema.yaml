@@ -98,10 +98,11 @@ $defs:
           density_scale: {$ref: "#/$defs/positive_number"}
           step_ratio: {type: number, exclusiveMinimum: 0, maximum: 10}
           early_stop: {type: number, minimum: 0, exclusiveMaximum: 1}
-          weight_threshold:
+          weight_threshold: {type: number, minimum: 0, exclusiveMaximum: 1}
+          faint_steps:
             oneOf:
               - {type: string, enum: [auto]}
-              - {type: number, minimum: 0, exclusiveMaximum: 1}
+              - {type: integer, minimum: 0}
           mask_threshold: {type: number, minimum: 0, exclusiveMaximum: 1}
           grid_lr: {$ref: "#/$defs/positive_number"}
           network_lr: {$ref: "#/$defs/positive_number"}
