@@ -19,7 +19,10 @@ rule fit_image:
         "results/logs/image2d/{name}/{variant}.log",
     benchmark:
         "results/benchmarks/image2d/{name}/{variant}.tsv"
-    threads: 2
+    # One thread each, so `-c2` fits two variants at once: a 2048×256 MLP step keeps two
+    # threads only ~70 % busy (bench/bench_image2d.py --threads 1 vs 2: 23.0 vs 16.4 ms a
+    # baseline step), two fits side by side do ~1.4× the steps a second.
+    threads: 1
     resources:
         mem_mb=2000,
         runtime=30,
