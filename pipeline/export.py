@@ -69,8 +69,9 @@ def surface_mesh(model, lo: np.ndarray, hi: np.ndarray, resolution: int, thresho
         x = torch.from_numpy(np.ascontiguousarray(verts)).float()
         n = torch.from_numpy(np.ascontiguousarray(normals)).float()
         n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-8)
-        # Seen from just outside, looking at the surface (against its normal).
-        rgb = torch.cat([model.colour_at(x[i:i + 65536] + step * n[i:i + 65536], -n[i:i + 65536])
+        # Half a step inside, where a ray that meets the surface collects its colour, seen
+        # looking at the surface (against its normal).
+        rgb = torch.cat([model.colour_at(x[i:i + 65536] - 0.5 * step * n[i:i + 65536], -n[i:i + 65536])
                          for i in range(0, x.shape[0], 65536)])
     return {"vertices": verts, "faces": faces, "normals": normals, "level": level,
             "colours": (rgb.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)}
