@@ -355,21 +355,12 @@ def _colour_profile(image) -> tuple[object | None, str | None]:
         return None, "unreadable colour profile (taken as sRGB)"
 
 
-def exif_focal_35mm(path: Path) -> float | None:
-    """The photo's EXIF FocalLengthIn35mmFilm in mm (phones write it), or None."""
-    from PIL import Image, UnidentifiedImageError
-
-    if path.suffix.lower() in HEIF_SUFFIXES:
-        import pillow_heif
-        pillow_heif.register_heif_opener()
+def _exif_focal_35mm(image) -> float | None:
+    """An open PIL image's EXIF FocalLengthIn35mmFilm in mm (phones write it), or None."""
     try:
-        with Image.open(path) as image:
-            value = image.getexif().get_ifd(EXIF_IFD).get(EXIF_FOCAL_35MM)
-    except (UnidentifiedImageError, OSError, ValueError):
-        return None
-    try:
+        value = image.getexif().get_ifd(EXIF_IFD).get(EXIF_FOCAL_35MM)
         return float(value) if value and float(value) > 0 else None
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OSError):
         return None
 
 
@@ -386,9 +377,9 @@ def focal_prior(entries: list[dict]) -> tuple[float | None, str]:
     return float(np.median(values)), "EXIF FocalLengthIn35mmFilm of the photos (focal / 35 mm x the longer side, as COLMAP reads it)"
 
 
-def read_photo(path: Path) -> tuple[np.ndarray | None, str]:
+def read_photo(path: Path) -> tuple[np.ndarray | None, str, float | None]:
     """(8-bit BGR image upright by its EXIF orientation, in sRGB, or None if unreadable; how
-    its colours were taken). HEIC/HEIF and photos with a colour profile other than sRGB go
+    its colours were taken; its EXIF 35 mm focal length or None), from one opening. HEIC/HEIF and photos with a colour profile other than sRGB go
     through Pillow (pillow-heif, LittleCMS); the rest through OpenCV, which also turns them
     upright."""
     from PIL import Image, ImageCms, ImageOps, UnidentifiedImageError
@@ -400,18 +391,20 @@ def read_photo(path: Path) -> tuple[np.ndarray | None, str]:
     try:
         with Image.open(path) as image:
             profile, described = _colour_profile(image)
+            f35 = _exif_focal_35mm(image)
             if not heif and (profile is None or "srgb" in described.lower()):
-                return cv2.imread(str(path), cv2.IMREAD_COLOR), described or "sRGB (no profile)"
+                return cv2.imread(str(path), cv2.IMREAD_COLOR), described or "sRGB (no profile)", f35
             if image.mode not in ("1", "L", "LA", "P", "RGB", "RGBA", "CMYK", "YCbCr"):  # 16-bit, float
-                return cv2.imread(str(path), cv2.IMREAD_COLOR), f"{described} (not applied: {image.mode} pixels)"
+                return (cv2.imread(str(path), cv2.IMREAD_COLOR), f"{described} (not applied: {image.mode} pixels)",
+                        f35)
             # A JPEG's EXIF rotation; a HEIC comes rotated by libheif already (orientation 1 then).
             image = ImageOps.exif_transpose(image).convert("RGB")  # alpha means nothing to SfM
             if profile is not None and "srgb" not in described.lower():
                 image = ImageCms.profileToProfile(image, profile, ImageCms.createProfile("sRGB"), outputMode="RGB")
                 described = f"{described}, converted to sRGB"
-            return np.ascontiguousarray(np.asarray(image)[..., ::-1]), described or "sRGB (no profile)"
+            return np.ascontiguousarray(np.asarray(image)[..., ::-1]), described or "sRGB (no profile)", f35
     except (UnidentifiedImageError, OSError, ValueError):
-        return (None, "unreadable") if heif else (cv2.imread(str(path), cv2.IMREAD_COLOR), "sRGB (no profile)")
+        return (None, "unreadable", None) if heif else (cv2.imread(str(path), cv2.IMREAD_COLOR), "sRGB (no profile)", None)
 
 
 def _natural_key(name: str):
@@ -444,7 +437,7 @@ def extract_photo_frames(photos: str | Path, out_dir: str | Path, report_path: s
     sizes: dict[tuple[int, int], list[str]] = {}
     with atomic_dir(out_dir) as tmp:
         for i, p in enumerate(progress_bar(usable, desc=f"{STAGE}: photos", disable=not progress)):
-            image, colour = read_photo(p)
+            image, colour, f35 = read_photo(p)
             if image is None:
                 entries.append({"index": i, "source": p.name, "kept": False, "reason": "unreadable image"})
                 continue
@@ -453,7 +446,6 @@ def extract_photo_frames(photos: str | Path, out_dir: str | Path, report_path: s
             name = f"{p.stem}.png"
             cv2.imwrite(str(tmp / name), small, PNG_PARAMS)
             sizes.setdefault((small.shape[1], small.shape[0]), []).append(p.name)
-            f35 = exif_focal_35mm(p)
             focal = round(f35 / 35.0 * max(small.shape[:2]), 2) if f35 else None  # in the written frame's px
             entries.append({"index": i, "source": p.name, "file": name, "kept": True, "reason": "photo",
                             "colour": colour, "exif_focal_px": focal, "sharpness": round(sharp, 3),
