@@ -25,8 +25,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from pipeline import config, sfm, transforms, video  # noqa: E402
 from capture_fixtures import pose_accuracy, write_orbit_video  # noqa: E402
+
+from pipeline import config, sfm, transforms, video  # noqa: E402
 
 GOAL_S = 90.0
 

@@ -24,9 +24,12 @@ import torch  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from pipeline.checkpoint import (
+    load_state,  # noqa: E402
+    model_from_state,  # noqa: E402
+)
 from pipeline.dataset import load_split  # noqa: E402
-from pipeline.models import model_from_state  # noqa: E402
-from pipeline.train import RaySampler, load_state  # noqa: E402
+from pipeline.train import RaySampler  # noqa: E402
 
 
 def main() -> int:

@@ -22,7 +22,6 @@ import argparse
 import csv
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -136,8 +135,7 @@ def run_model(name: str, args, views: FixedViews) -> list[dict]:
     summary = train(args.data, out, settings, progress=False, on_log=on_log)
     if points or not rows or rows[-1]["iteration"] != summary["iterations"]:
         # The budget ran out between two evaluations (or iterations ended first): evaluate the end.
-        from pipeline.models import model_from_state
-        from pipeline.train import load_state
+        from pipeline.checkpoint import load_state, model_from_state
         model = model_from_state(load_state(out / "model.pt"))
         psnr = views.psnr(model, settings["evaluate"]["samples"])
         rows.append({"model": name, "seconds": round(summary["train_seconds"], 2),

@@ -32,11 +32,14 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from pipeline import config  # noqa: E402
+from pipeline.checkpoint import (  # noqa: E402
+    load_state,
+    model_from_state,  # noqa: E402
+    pick_device,
+)
 from pipeline.dataset import load_split  # noqa: E402
 from pipeline.metrics import psnr  # noqa: E402
-from pipeline.models import model_from_state  # noqa: E402
 from pipeline.render import render_image  # noqa: E402
-from pipeline.train import load_state, pick_device  # noqa: E402
 
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "nerf_synthetic" / "lego"
 

@@ -23,15 +23,14 @@ import torch
 from matplotlib import colormaps
 
 from pipeline import PipelineError, __version__, appearance, camera_path
+from pipeline.checkpoint import load_state, model_from_state, pick_device
 from pipeline.dataset import load_split, read_split
 from pipeline.io import atomic_dir, write_json
 from pipeline.metrics import psnr, ssim
-from pipeline.models import model_from_state
 from pipeline.progress import bar
 from pipeline.provenance import runtime, versions
 from pipeline.render import render_image
 from pipeline.report import StageClock, write_report
-from pipeline.train import load_state, pick_device
 
 STAGE = "evaluate"
 

@@ -27,12 +27,11 @@ import numpy as np
 import torch
 
 from pipeline import PipelineError
+from pipeline.checkpoint import load_state, model_from_state, pick_device
 from pipeline.dataset import load_split
 from pipeline.io import atomic_dir, write_json, write_ply_points
-from pipeline.models import model_from_state
 from pipeline.progress import bar
 from pipeline.rays import get_rays
-from pipeline.train import load_state, pick_device
 
 STAGE = "export"
 

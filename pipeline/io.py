@@ -25,7 +25,6 @@ from typing import Iterator
 
 import numpy as np
 
-
 # Temporaries of this module are named .<target>.<random>.partial, and a folder being replaced
 # is parked in .<target>.<random>.old until the new one is in place; only those are cleared.
 PARTIAL = ".partial"

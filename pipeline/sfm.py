@@ -610,6 +610,7 @@ def map_frames(db_path: Path, images_dir: Path, models_dir: Path, attempt: Attem
                n_frames: int, progress: bool) -> dict:
     """COLMAP's incremental (seeded) or global mapper on the database; ``{index: Reconstruction}``."""
     import pycolmap
+
     from pipeline.progress import bar as progress_bar
 
     if attempt.mapper == "global":

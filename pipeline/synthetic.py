@@ -526,9 +526,8 @@ def write_demo(video: str | Path, truth_path: str | Path, settings: dict, progre
 
     Both files are written atomically; returns the ground truth written to ``truth_path``.
     """
-    from pipeline.progress import bar as progress_bar
-
     from pipeline.io import atomic_file, write_json
+    from pipeline.progress import bar as progress_bar
 
     truth, views = render_demo(settings, workers)
     truth["fps"] = settings["fps"]

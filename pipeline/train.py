@@ -11,21 +11,22 @@ from __future__ import annotations
 import argparse
 import csv
 import hashlib
-import io
 import json
-import math
 import time
 from pathlib import Path
 
 import torch
-from torch.profiler import record_function  # labels for bench/bench_profile.py; ~free when not profiling
+from torch.profiler import (
+    record_function,  # labels for bench/bench_profile.py; ~free when not profiling
+)
 
 from pipeline import PipelineError
+from pipeline.checkpoint import load_state, model_from_state, pick_device, save_state
 from pipeline.config import model_settings, training_steps
 from pipeline.dataset import Split, load_split
 from pipeline.io import atomic_file
 from pipeline.metrics import mse_to_psnr
-from pipeline.models import RadianceModel, build_model, model_from_state
+from pipeline.models import RadianceModel, build_model
 from pipeline.progress import bar as progress_bar
 from pipeline.provenance import runtime
 from pipeline.rays import rays_from_pixels
@@ -36,14 +37,6 @@ LOG_COLUMNS = ["iteration", "seconds", "loss", "train_psnr", "lr"]
 # The settings that decide what training computes; a checkpoint made with others is not resumed.
 TRAINING_KEYS = ("seed", "model", "downscale", "background", "near", "far", "train")
 
-
-def pick_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise PipelineError(STAGE, "device: cuda was asked for but no CUDA device is visible; "
-                                   "set device: auto or cpu")
-    return torch.device(name)
 
 
 def fingerprint(settings: dict) -> str:
@@ -142,21 +135,6 @@ class RaySampler:
         return origins.to(self.device), dirs.to(self.device), self.pixels[idx].to(self.device)
 
 
-def save_state(path: Path, state: dict) -> None:
-    # Serialise in memory first so a full disk fails before the old checkpoint is replaced.
-    buffer = io.BytesIO()
-    torch.save(state, buffer)
-    with atomic_file(path) as tmp:
-        tmp.write_bytes(buffer.getvalue())
-
-
-def load_state(path: Path) -> dict:
-    """A checkpoint, loaded without running any pickled code (``weights_only=True``)."""
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise PipelineError(STAGE, f"cannot load checkpoint {path}: {exc}. A checkpoint holds "
-                                   "only tensors and plain values; delete it to start over.") from None
 
 
 def write_log(path: Path, rows: list[list[float]]) -> None:

@@ -39,7 +39,12 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import PipelineError
-from pipeline.cameras import fov_from_focal, intrinsics_matrix, project, w2c_opencv_to_c2w_opengl
+from pipeline.cameras import (
+    fov_from_focal,
+    intrinsics_matrix,
+    project,
+    w2c_opencv_to_c2w_opengl,
+)
 from pipeline.io import write_json_files, write_ply_points
 
 STAGE = "to_transforms"

@@ -14,6 +14,7 @@ import torch
 from pipeline import PipelineError
 from pipeline.appearance import PROTOCOL, fit_test_code
 from pipeline.cameras import focal_from_fov, orbit_poses
+from pipeline.checkpoint import load_state
 from pipeline.dataset import load_split
 from pipeline.evaluate import evaluate
 from pipeline.metrics import mse_to_psnr
@@ -21,7 +22,7 @@ from pipeline.models import TensoRF, build_model
 from pipeline.rays import get_rays
 from pipeline.render import render_samples
 from pipeline.sampling import stratified_samples
-from pipeline.train import load_state, train
+from pipeline.train import train
 from tests.conftest import TINY_TENSORF, write_synthetic_dataset
 
 BOX = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]

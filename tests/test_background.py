@@ -90,9 +90,9 @@ def test_a_trained_lego_field_leaves_the_background_blank(lego_subset, lego_dir,
     of a held-out view is low where the ground-truth alpha is 0 and high on the object."""
     import json
 
+    from pipeline.checkpoint import load_state, model_from_state
     from pipeline.dataset import load_split
-    from pipeline.train import load_state, train
-    from pipeline.models import model_from_state
+    from pipeline.train import train
 
     settings = tiny_settings("downscale=8", "train.iterations=300", "train.checkpoint_every=1000",
                              "train.log_every=100")

@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.contraction import contract, even_steps, inner_box, lin_disp_steps, uncontract
+from pipeline.contraction import (
+    contract,
+    even_steps,
+    inner_box,
+    lin_disp_steps,
+    uncontract,
+)
 
 
 def test_known_points():

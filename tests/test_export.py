@@ -18,10 +18,10 @@ import torch
 from plyfile import PlyData
 
 from pipeline import PipelineError, synthetic
+from pipeline.checkpoint import save_state
 from pipeline.export import export_scene, surface_mesh
 from pipeline.io import write_json
 from pipeline.models.tensorf import TensoRF
-from pipeline.train import save_state
 from tests.capture_fixtures import default_settings
 
 HALF = np.array([0.4, 0.3, 0.5])           # the box |x| <= 0.4, |y| <= 0.3, |z| <= 0.5

@@ -14,7 +14,8 @@ import pytest
 import torch
 
 from pipeline import PipelineError
-from pipeline.train import load_state, train
+from pipeline.checkpoint import load_state
+from pipeline.train import train
 from tests.conftest import REPO, TINY, TINY_TENSORF
 
 # Both models: the classic MLP, and the fast grids whose shapes and mask change while training.

@@ -18,9 +18,9 @@ from pathlib import Path
 import pytest
 from capture_fixtures import write_orbit_video
 
+from pipeline.checkpoint import load_state
 from pipeline.dataset import load_split
 from pipeline.io import PAUSE_ENV
-from pipeline.train import load_state
 from tests.conftest import TINY, make_lego_subset
 
 pytestmark = pytest.mark.slow

@@ -7,7 +7,6 @@ import argparse
 import functools
 import hashlib
 import http.server
-
 import json
 import os
 import shutil

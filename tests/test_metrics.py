@@ -75,11 +75,11 @@ def test_ssim_uses_the_mipnerf_window():
 
 def test_evaluate_averages_psnr_per_view_not_over_pooled_pixels(synthetic_dataset, tmp_path, tiny_settings):
     """metrics.json's psnr is the mean of each view's −10·log10(MSE of that view)."""
+    from pipeline.checkpoint import load_state, model_from_state
     from pipeline.dataset import load_split
     from pipeline.evaluate import evaluate
-    from pipeline.models import model_from_state
     from pipeline.render import render_image
-    from pipeline.train import load_state, train
+    from pipeline.train import train
 
     # The second test view a plain light grey: the views' errors differ, and so do the protocols.
     iio.imwrite(synthetic_dataset / "test" / "r_1.png", np.full((16, 16, 4), 200, np.uint8))

@@ -1,7 +1,8 @@
 import torch
 
+from pipeline.checkpoint import model_from_state
 from pipeline.encoding import encoded_size
-from pipeline.models import MODELS, Nerf, NerfModel, build_model, model_from_state
+from pipeline.models import MODELS, Nerf, NerfModel, build_model
 
 
 def test_nerf_model_architecture_as_in_the_seed():
@@ -61,3 +62,17 @@ def test_checkpoint_round_trip_rebuilds_an_identical_model(tmp_path):
     for a, b in zip(model.query(x), loaded.query(x)):
         assert torch.equal(a, b)
     assert "nerf" in MODELS
+
+
+def test_a_checkpoint_this_version_cannot_rebuild_says_to_retrain(tmp_path):
+    import pytest
+
+    from pipeline import PipelineError
+    model = build_model({"model": "nerf", "nerf": {"depth": 4, "width": 32, "skip": 2, "pe_freqs": 3,
+                                                    "include_input": False}}, torch.zeros(2, 3))
+    good = {"model_name": model.name, "model_spec": model.spec(), "model": model.state_dict()}
+    older = dict(good, model_spec={**model.spec(), "width": 16})  # weights of another shape
+    unknown = dict(good, model_name="mipnerf")
+    for state in (older, unknown):
+        with pytest.raises(PipelineError, match=r"old\.pt.*Retrain it"):
+            model_from_state(state, tmp_path / "old.pt")

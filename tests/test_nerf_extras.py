@@ -2,7 +2,7 @@
 
 import torch
 
-from pipeline.models.nerf import Gaussian, Nerf, NerfModel, siren_init_
+from pipeline.models.nerf import Gaussian, Nerf, siren_init_
 from pipeline.sampling import sample_pdf, stratified_samples
 
 

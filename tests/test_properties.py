@@ -16,7 +16,13 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from pipeline import PipelineError
-from pipeline.cameras import c2w_opengl_to_opencv, intrinsics_matrix, look_at, project, w2c_opencv_to_c2w_opengl
+from pipeline.cameras import (
+    c2w_opengl_to_opencv,
+    intrinsics_matrix,
+    look_at,
+    project,
+    w2c_opencv_to_c2w_opengl,
+)
 from pipeline.dataset import load_split
 from pipeline.rays import get_rays, rays_from_pixels
 

@@ -1,8 +1,15 @@
 import numpy as np
 import torch
 
-from pipeline.cameras import (c2w_opencv_to_opengl, c2w_opengl_to_opencv, focal_from_fov, intrinsics_matrix,
-                              look_at, project, w2c_opencv_to_c2w_opengl)
+from pipeline.cameras import (
+    c2w_opencv_to_opengl,
+    c2w_opengl_to_opencv,
+    focal_from_fov,
+    intrinsics_matrix,
+    look_at,
+    project,
+    w2c_opencv_to_c2w_opengl,
+)
 from pipeline.rays import get_rays, rays_from_pixels
 
 

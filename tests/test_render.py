@@ -2,7 +2,12 @@ import math
 
 import torch
 
-from pipeline.render import composite, compositing_weights, render_samples, sample_deltas
+from pipeline.render import (
+    composite,
+    compositing_weights,
+    render_samples,
+    sample_deltas,
+)
 from pipeline.sampling import stratified_samples
 
 

@@ -12,8 +12,9 @@ import torch
 from capture_fixtures import default_settings, write_orbit_photos
 
 from pipeline import sfm, video
+from pipeline.checkpoint import load_state
 from pipeline.evaluate import evaluate
-from pipeline.train import load_state, train
+from pipeline.train import train
 from tests.conftest import TINY_TENSORF
 
 MODELS = {"nerf": [], "tensorf": TINY_TENSORF}

@@ -11,11 +11,16 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import pytest
+from capture_fixtures import (
+    default_settings,
+    pose_accuracy,
+    write_failure_mode_video,
+    write_orbit_photos,
+    write_orbit_video,
+)
 
 from pipeline import PipelineError, sfm, synthetic, transforms, video
 from pipeline.dataset import load_split
-from capture_fixtures import (default_settings, pose_accuracy, write_failure_mode_video, write_orbit_photos,
-                              write_orbit_video)
 
 VIDEO_W, VIDEO_H, MAX_SIDE = 640, 360, 576      # frames are written at 576×324: K scales by 0.9
 

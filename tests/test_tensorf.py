@@ -12,14 +12,21 @@ import torch
 import torch.nn.functional as F
 
 from pipeline.cameras import focal_from_fov, orbit_poses
+from pipeline.checkpoint import load_state, model_from_state
 from pipeline.evaluate import evaluate
 from pipeline.metrics import mse_to_psnr
-from pipeline.models import MODELS, TensoRF, model_from_state
-from pipeline.models.tensorf import GRID_READ_SPLIT, grid_read, packed_to_padded, ray_box, resolution_for
+from pipeline.models import MODELS, TensoRF
+from pipeline.models.tensorf import (
+    GRID_READ_SPLIT,
+    grid_read,
+    packed_to_padded,
+    ray_box,
+    resolution_for,
+)
 from pipeline.rays import get_rays
 from pipeline.render import render_samples, transmittance
 from pipeline.sampling import stratified_samples
-from pipeline.train import load_state, train
+from pipeline.train import train
 
 SMALL = dict(density_rank=4, app_rank=4, app_dim=8, feat_pe=0, view_pe=0, mlp_width=16,
              march_block=32)

@@ -1,6 +1,5 @@
 import csv
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -10,8 +9,9 @@ import pytest
 import torch
 
 from pipeline import PipelineError
+from pipeline.checkpoint import load_state
 from pipeline.evaluate import evaluate
-from pipeline.train import learning_rate, load_state, train, training_progress
+from pipeline.train import learning_rate, train, training_progress
 from tests.conftest import TINY
 
 

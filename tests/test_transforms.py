@@ -9,15 +9,25 @@ import sys
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings as hsettings, strategies as st
+from capture_fixtures import default_settings, known_reconstruction
+from hypothesis import given
+from hypothesis import settings as hsettings
+from hypothesis import strategies as st
 
 from pipeline import PipelineError, synthetic, transforms
 from pipeline.cameras import project
 from pipeline.dataset import load_split
 from pipeline.io import write_json
-from pipeline.transforms import (apply_to_poses, colmap_to_transforms, nearest_point_to_axes, normalization,
-                                 rotation_angle_deg, rotation_between, umeyama, undo_on_poses)
-from capture_fixtures import default_settings, known_reconstruction
+from pipeline.transforms import (
+    apply_to_poses,
+    colmap_to_transforms,
+    nearest_point_to_axes,
+    normalization,
+    rotation_angle_deg,
+    rotation_between,
+    umeyama,
+    undo_on_poses,
+)
 
 
 def random_rotation(rng) -> np.ndarray:

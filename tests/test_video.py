@@ -11,9 +11,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from capture_fixtures import default_settings, write_orbit_photos, write_orbit_video
 
 from pipeline import PipelineError, synthetic, video
-from capture_fixtures import default_settings, write_orbit_photos, write_orbit_video
 
 
 def frames_settings(**overrides) -> dict:

@@ -54,7 +54,12 @@ def planned_jobs(proc: subprocess.CompletedProcess) -> list[dict]:
 def workflow_rules(workdir: Path) -> dict:
     """Snakemake's own Rule objects of the workflow (loaded through its API, nothing run)."""
     from snakemake.api import SnakemakeApi
-    from snakemake.settings.types import ConfigSettings, OutputSettings, ResourceSettings, StorageSettings
+    from snakemake.settings.types import (
+        ConfigSettings,
+        OutputSettings,
+        ResourceSettings,
+        StorageSettings,
+    )
 
     with SnakemakeApi(OutputSettings()) as api:
         wf = api.workflow(resource_settings=ResourceSettings(), config_settings=ConfigSettings(),

@@ -14,7 +14,7 @@ from pipeline.models.tensorf import TensoRF
 
 MODELS: dict[str, type[RadianceModel]] = {Nerf.name: Nerf, TensoRF.name: TensoRF}
 
-__all__ = ["MODELS", "Nerf", "NerfModel", "RadianceModel", "TensoRF", "build_model", "model_from_state"]
+__all__ = ["MODELS", "Nerf", "NerfModel", "RadianceModel", "TensoRF", "build_model"]
 
 
 def build_model(settings: dict, aabb: torch.Tensor, scene=None) -> RadianceModel:
@@ -26,9 +26,3 @@ def build_model(settings: dict, aabb: torch.Tensor, scene=None) -> RadianceModel
         return cls.from_settings(settings, aabb, scene=scene)
     return cls.from_settings(settings, aabb)
 
-
-def model_from_state(state: dict) -> RadianceModel:
-    """Rebuild the model a checkpoint dict describes (``model_name``, ``model_spec``, ``model``)."""
-    model = MODELS[state["model_name"]](**state["model_spec"])
-    model.load_state_dict(state["model"])
-    return model

@@ -43,7 +43,6 @@ and the ray's length; the ``num_samples`` argument of ``forward`` is unused.
 
 from __future__ import annotations
 
-import math
 from contextlib import contextmanager
 
 import torch
@@ -55,7 +54,13 @@ from pipeline.config import model_settings
 from pipeline.contraction import OUTER, contract, even_steps, inner_box, lin_disp_steps
 from pipeline.encoding import encoded_size, positional_encoding
 from pipeline.models.base import RadianceModel
-from pipeline.occupancy import SKIP, OccupancyGrid, dilate_mask, packed_to_padded, ray_box
+from pipeline.occupancy import (
+    SKIP,
+    OccupancyGrid,
+    dilate_mask,
+    packed_to_padded,
+    ray_box,
+)
 from pipeline.render import composite, compositing_weights
 
 # Plane i spans axes PLANE_AXES[i]; its line runs along LINE_AXES[i] (the remaining axis).
