@@ -32,8 +32,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from pipeline import config  # noqa: E402
+from pipeline.fields.mlp import Gaussian  # noqa: E402
 from pipeline.image2d import fit_image  # noqa: E402
-from pipeline.models.nerf import Gaussian  # noqa: E402
 
 
 def best_ms(fn, repeats: int = 20) -> float:

@@ -22,9 +22,9 @@ from torch import nn
 from pipeline import PipelineError
 from pipeline.checkpoint import pick_device
 from pipeline.encoding import encoded_size, positional_encoding
+from pipeline.fields.mlp import make_activation, siren_init_
 from pipeline.io import atomic_file, write_json
 from pipeline.metrics import mse_to_psnr
-from pipeline.models.nerf import make_activation, siren_init_
 from pipeline.progress import bar
 
 STAGE = "fit_image"

@@ -163,3 +163,26 @@ def render_image(model, H: int, W: int, K: torch.Tensor, c2w: torch.Tensor, near
     return {"rgb": torch.cat(parts["rgb"]).reshape(H, W, 3),
             "depth": torch.cat(parts["depth"]).reshape(H, W),
             "acc": torch.cat(parts["acc"]).reshape(H, W)}
+
+
+def distortion(weights: torch.Tensor, s: torch.Tensor, width: torch.Tensor) -> torch.Tensor:
+    """Mip-NeRF 360's distortion loss of each ray: Σ_ij w_i w_j |s_i − s_j| + ⅓ Σ_i w_i² δ_i.
+
+    Small when a ray's weight sits in one compact spot (a surface), large when it is spread
+    along the ray (floaters, fog). The double sum is 2 Σ_i w_i (s_i W_<i − (ws)_<i) over
+    samples sorted by s, O(N) with exclusive cumulative sums.
+
+    Args:
+        weights: (R, N) compositing weights (padding: 0); s: (R, N) sorted sample positions in
+            a normalised ray coordinate; width: (R, N) the width δ of each sample's interval in s.
+
+    Returns:
+        (R,) the loss per ray.
+
+    >>> distortion(torch.tensor([[0.5, 0.5]]), torch.tensor([[0.0, 1.0]]), torch.ones(1, 2))
+    tensor([0.6667])
+    """
+    ws = weights * s
+    before_w = torch.cumsum(weights, -1) - weights
+    before_ws = torch.cumsum(ws, -1) - ws
+    return 2.0 * (weights * (s * before_w - before_ws)).sum(-1) + (weights ** 2 * width).sum(-1) / 3.0

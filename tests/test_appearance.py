@@ -90,7 +90,7 @@ def test_codes_absorb_exposure_and_a_fitted_code_explains_a_held_out_view():
     psnr_codes = psnr_of(with_codes, origins[dark], dirs[dark], target[dark], index[dark])
     psnr_plain = psnr_of(without, origins[dark], dirs[dark], target[dark])
     assert psnr_codes > 24.0 and psnr_codes > psnr_plain + 3.0, (psnr_codes, psnr_plain)
-    codes = with_codes.codes.weight.detach()
+    codes = with_codes.field.codes.weight.detach()
     spread = (codes[0::2].mean(0) - codes[1::2].mean(0)).norm()
     assert spread > 10 * 0.01 * 2, spread  # far beyond the initial spread (std 0.01)
 
@@ -143,8 +143,8 @@ def test_a_capture_trains_with_codes_and_evaluate_reports_both_scores(tmp_path, 
     # (the mean code alone would move every code by the same amount).
     split = load_split(data, "train", 1, "white", 2.0, 6.0)
     torch.manual_seed(settings["seed"])
-    start = build_model(settings, split.aabb, scene=split).codes.weight.detach()
-    trained = state["model"]["codes.weight"]
+    start = build_model(settings, split.aabb, scene=split).field.codes.weight.detach()
+    trained = state["model"]["field.codes.weight"]
     assert not torch.allclose(trained - trained[0], start - start[0], atol=1e-4)
 
     metrics = evaluate(tmp_path / "run" / "model.pt", data, tmp_path / "res", settings, progress=False)

@@ -92,7 +92,7 @@ def test_garf_gaussian_matches_autograd_and_is_exactly_zero_past_the_cutoff():
     which slow a CPU ~100x) where the exponent is below the cutoff."""
     import torch
 
-    from pipeline.models.nerf import GAUSSIAN_CUTOFF, Gaussian
+    from pipeline.fields.mlp import GAUSSIAN_CUTOFF, Gaussian
     sigma = 0.1
     torch.manual_seed(0)
     x = (torch.randn(6, 5, dtype=torch.float64) * 0.3).requires_grad_()  # gradcheck: a Jacobian per element

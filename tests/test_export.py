@@ -37,13 +37,13 @@ def box_field() -> TensoRF:
     axis = torch.linspace(-1.0, 1.0, 41)
     ind = lambda half: (axis.abs() <= half + 1e-6).float()  # noqa: E731
     with torch.no_grad():
-        for p in model.density.parameters():
+        for p in model.field.density.parameters():
             p.zero_()
-        model.density.planes[0][0, 0] = 20.0 * ind(HALF[1])[:, None] * ind(HALF[0])[None, :]
-        model.density.lines[0][0, 0, :, 0] = ind(HALF[2])
-        for p in model.decoder.parameters():
+        model.field.density.planes[0][0, 0] = 20.0 * ind(HALF[1])[:, None] * ind(HALF[0])[None, :]
+        model.field.density.lines[0][0, 0, :, 0] = ind(HALF[2])
+        for p in model.field.decoder.parameters():
             p.zero_()
-        model.decoder.net[-1].bias.copy_(torch.logit(torch.tensor(COLOUR)))
+        model.field.decoder.net[-1].bias.copy_(torch.logit(torch.tensor(COLOUR)))
     return model.eval()
 
 

@@ -2,12 +2,13 @@ import torch
 
 from pipeline.checkpoint import model_from_state
 from pipeline.encoding import encoded_size
-from pipeline.models import MODELS, Nerf, NerfModel, build_model
+from pipeline.fields import MLPField
+from pipeline.models import MODELS, Nerf, build_model
 
 
 def test_nerf_model_architecture_as_in_the_seed():
     in_dim = encoded_size(3, 10)
-    field = NerfModel(in_dim)
+    field = MLPField(in_dim)
     widths = [(layer.in_features, layer.out_features) for layer in field.layers]
     assert len(widths) == 8
     assert all(out == 256 for _, out in widths)

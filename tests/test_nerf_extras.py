@@ -2,7 +2,8 @@
 
 import torch
 
-from pipeline.models.nerf import Gaussian, Nerf, siren_init_
+from pipeline.fields.mlp import Gaussian, siren_init_
+from pipeline.models.nerf import Nerf
 from pipeline.sampling import sample_pdf, stratified_samples
 
 

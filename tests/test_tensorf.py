@@ -14,15 +14,10 @@ import torch.nn.functional as F
 from pipeline.cameras import focal_from_fov, orbit_poses
 from pipeline.checkpoint import load_state, model_from_state
 from pipeline.evaluate import evaluate
+from pipeline.fields.vm import GRID_READ_SPLIT, grid_read, resolution_for
 from pipeline.metrics import mse_to_psnr
 from pipeline.models import MODELS, TensoRF
-from pipeline.models.tensorf import (
-    GRID_READ_SPLIT,
-    grid_read,
-    packed_to_padded,
-    ray_box,
-    resolution_for,
-)
+from pipeline.occupancy import packed_to_padded, ray_box
 from pipeline.rays import get_rays
 from pipeline.render import render_samples, transmittance
 from pipeline.sampling import stratified_samples
@@ -114,11 +109,11 @@ def box_model(**kw) -> TensoRF:
     axis = torch.linspace(-1.0, 1.0, 41)
     ind = lambda half: (axis.abs() <= half + 1e-6).float()  # noqa: E731
     with torch.no_grad():
-        for p in model.density.parameters():
+        for p in model.field.density.parameters():
             p.zero_()
         # Plane 0 spans (x, y), stored as (1, r, res_y, res_x); line 0 runs along z.
-        model.density.planes[0][0, 0] = 20.0 * ind(0.3)[:, None] * ind(0.4)[None, :]
-        model.density.lines[0][0, 0, :, 0] = ind(0.5)
+        model.field.density.planes[0][0, 0] = 20.0 * ind(0.3)[:, None] * ind(0.4)[None, :]
+        model.field.density.lines[0][0, 0, :, 0] = ind(0.5)
     return model
 
 
@@ -263,10 +258,10 @@ def ceiling_model(**kw) -> TensoRF:
     model = TensoRF(aabb=BOX, resolution=[res] * 3, density_scale=1.0, unbounded=True, **{**SMALL, **kw})
     axis = torch.linspace(-1.0, 1.0, res)  # grid coordinates: contracted / 2
     with torch.no_grad():
-        for p in model.density.parameters():
+        for p in model.field.density.parameters():
             p.zero_()
-        model.density.planes[0][0, 0] = 35.0
-        model.density.lines[0][0, 0, :, 0] = ((axis >= 0.8 - 1e-6) & (axis <= 0.9 + 1e-6)).float()
+        model.field.density.planes[0][0, 0] = 35.0
+        model.field.density.lines[0][0, 0, :, 0] = ((axis >= 0.8 - 1e-6) & (axis <= 0.9 + 1e-6)).float()
     return model
 
 
@@ -347,7 +342,7 @@ def test_the_regularisers_of_unbounded_scenes_add_what_they_say():
     """distortion_weight × mean distortion and tv_weight × the planes' total variation, each on
     top of the plain loss; the distortion of a ray whose weight sits in one spot is lower than
     of one whose weight is spread out."""
-    from pipeline.models.tensorf import distortion
+    from pipeline.render import distortion
 
     origins, dirs, _ = up_and_down_rays(64)
     target = torch.rand(64, 3)
@@ -365,9 +360,9 @@ def test_the_regularisers_of_unbounded_scenes_add_what_they_say():
     assert torch.allclose(loss - plain, 0.5 * out["distortion"].mean(), atol=1e-6)
     assert out["distortion"][:32].mean() > 0  # the rays up meet the ceiling
     model, out, loss = loss_with(tv_weight=2.0)
-    assert torch.allclose(loss - plain, 2.0 * (model.density.tv() + model.appearance.tv()), atol=1e-6)
+    assert torch.allclose(loss - plain, 2.0 * (model.field.density.tv() + model.field.appearance.tv()), atol=1e-6)
     # TV by hand: planes that rise by 1 per point along one axis, flat along the other.
-    from pipeline.models.tensorf import VMGrid
+    from pipeline.fields.vm import VMGrid
     grid = VMGrid([1, 1, 1], [3, 3, 3])
     with torch.no_grad():
         for p in grid.planes:
@@ -408,7 +403,7 @@ def test_the_colour_mlp_takes_its_per_ray_inputs_once_per_ray_with_the_same_resu
     per-sample term (features) equals the layer over the concatenated input, with per-sample
     rows or with per-ray rows gathered by ``ray``."""
     from pipeline.encoding import positional_encoding
-    from pipeline.models.tensorf import AppearanceMLP
+    from pipeline.fields.vm import AppearanceMLP
     torch.manual_seed(0)
     mlp = AppearanceMLP(feat_dim=5, feat_pe=1, view_pe=2, width=16, code_dim=3)
     with torch.no_grad():

@@ -9,12 +9,12 @@ from __future__ import annotations
 import torch
 
 from pipeline.models.base import RadianceModel
-from pipeline.models.nerf import Nerf, NerfModel
+from pipeline.models.nerf import Nerf
 from pipeline.models.tensorf import TensoRF
 
 MODELS: dict[str, type[RadianceModel]] = {Nerf.name: Nerf, TensoRF.name: TensoRF}
 
-__all__ = ["MODELS", "Nerf", "NerfModel", "RadianceModel", "TensoRF", "build_model"]
+__all__ = ["MODELS", "Nerf", "RadianceModel", "TensoRF", "build_model"]
 
 
 def build_model(settings: dict, aabb: torch.Tensor, scene=None) -> RadianceModel:

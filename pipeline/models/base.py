@@ -2,6 +2,7 @@
 
 As in nerfstudio, a *field* answers "what is at this point" (density, colour) and a *model*
 turns rays into pixels: it chooses where to sample and calls :mod:`pipeline.render`.
+Fields live in :mod:`pipeline.fields` (the classic MLP, TensoRF's grids); models here.
 """
 
 from __future__ import annotations

@@ -5,8 +5,9 @@ compositing code of :mod:`pipeline.render`.
 Why this design on a CPU (measured on the 2-core machine, see the issue-4 report): the
 8×256 MLP of :mod:`pipeline.models.nerf` costs ~2 s per 65,536 samples forward+backward;
 one bilinear ``grid_sample`` lookup in a 16-channel plane costs ~0.01 s, and its forward
-alone ~0.002 s. So the field is a sum of products of planes and lines (``VMGrid``), and the
-expensive backward pass only runs on the samples that can matter:
+alone ~0.002 s. So the field is a sum of products of planes and lines
+(:class:`pipeline.fields.vm.TensoRFField`), and this model — the sampling, rendering and
+loss around it — makes the expensive backward pass run only on the samples that can matter:
 
 1. candidate samples every ``step`` (``step_ratio`` voxels) are placed along each ray;
 2. the occupancy estimator (:class:`pipeline.occupancy.OccupancyGrid`, rebuilt at
@@ -46,26 +47,20 @@ from __future__ import annotations
 from contextlib import contextmanager
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 from torch.profiler import record_function  # phase labels for bench/bench_profile.py
 
 from pipeline.config import model_settings
 from pipeline.contraction import OUTER, contract, even_steps, inner_box, lin_disp_steps
-from pipeline.encoding import encoded_size, positional_encoding
+from pipeline.fields.vm import TensoRFField, resolution_for
 from pipeline.models.base import RadianceModel
 from pipeline.occupancy import (
-    SKIP,
     OccupancyGrid,
-    dilate_mask,
     packed_to_padded,
     ray_box,
 )
-from pipeline.render import composite, compositing_weights
+from pipeline.render import composite, compositing_weights, distortion
 
-# Plane i spans axes PLANE_AXES[i]; its line runs along LINE_AXES[i] (the remaining axis).
-PLANE_AXES = ((0, 1), (0, 2), (1, 2))
-LINE_AXES = (2, 1, 0)
 # Unbounded scenes: rays end this many inner-box half-sizes away (contracted radius 2 − ~1e-3).
 FAR_FACTOR = 1e3
 # Config values resolved from the dataset when "auto", for unbounded scenes (bounded: 0):
@@ -87,218 +82,10 @@ AUTO_FAINT_STEPS = 100
 # view, trained at 1e-5): 19.763 -> 19.761 dB, 59 dB from the 1e-5 render; bench/bench_render.py:
 # 12.6 -> 7.8 coloured samples a pixel.
 RENDER_WEIGHT_THRESHOLD = 1e-3
-GRID_READ_SPLIT = 4  # batch items per grid read (see grid_read)
+# Submodules of the field that older checkpoints kept on the model itself.
+FIELD_PARTS = ("density.", "appearance.", "basis.", "decoder.", "codes.")
 
-__all__ = ["SKIP", "AppearanceMLP", "AppearanceSH", "TensoRF", "VMGrid", "dilate_mask", "packed_to_padded",
-           "ray_box", "resolution_for", "sh_basis"]
-
-
-def distortion(weights: torch.Tensor, s: torch.Tensor, width: torch.Tensor) -> torch.Tensor:
-    """Mip-NeRF 360's distortion loss of each ray: Σ_ij w_i w_j |s_i − s_j| + ⅓ Σ_i w_i² δ_i.
-
-    Small when a ray's weight sits in one compact spot (a surface), large when it is spread
-    along the ray (floaters, fog). The double sum is 2 Σ_i w_i (s_i W_<i − (ws)_<i) over
-    samples sorted by s, O(N) with exclusive cumulative sums.
-
-    Args:
-        weights: (R, N) compositing weights (padding: 0); s: (R, N) sorted sample positions in
-            a normalised ray coordinate; width: (R, N) the width δ of each sample's interval in s.
-
-    Returns:
-        (R,) the loss per ray.
-
-    >>> distortion(torch.tensor([[0.5, 0.5]]), torch.tensor([[0.0, 1.0]]), torch.ones(1, 2))
-    tensor([0.6667])
-    """
-    ws = weights * s
-    before_w = torch.cumsum(weights, -1) - weights
-    before_ws = torch.cumsum(ws, -1) - ws
-    return 2.0 * (weights * (s * before_w - before_ws)).sum(-1) + (weights ** 2 * width).sum(-1) / 3.0
-
-
-def grid_read(image: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
-    """Bilinear (trilinear) reads of a (1, C, H, W) ((1, C, D, H, W)) grid at (P, 2) ((P, 3))
-    coordinates in [−1, 1] (``align_corners=True``): (C, P).
-
-    A CPU runs ``grid_sample`` (forward and backward) on one thread per batch item, so one grid
-    read at P points uses one core. The points are read as ``GRID_READ_SPLIT`` batch items of
-    the same grid (an expanded view); the values are the same, the backward's sums over points
-    come in another grouping (a fixed one: it does not depend on the thread count). Measured on
-    2 cores, a 16-channel 200² plane at 300,000 points: forward + backward 101 ms in one piece,
-    54 ms in four.
-
-    >>> grid_read(torch.arange(4.0).reshape(1, 1, 2, 2), torch.tensor([[-1.0, -1.0], [0.0, 0.0]]))
-    tensor([[0.0000, 1.5000]])
-    """
-    P, dims = coords.shape
-    n = GRID_READ_SPLIT if P >= GRID_READ_SPLIT * 256 else 1
-    pad = (-P) % n
-    if pad:  # padding points read something, but their outputs are dropped (no gradient)
-        coords = torch.cat([coords, coords.new_zeros(pad, dims)])
-    grid = coords.reshape(n, -1, *([1] * (dims - 1)), dims)
-    out = F.grid_sample(image.expand(n, *image.shape[1:]), grid, mode="bilinear", align_corners=True)
-    return out.reshape(n, image.shape[1], -1).transpose(0, 1).reshape(image.shape[1], -1)[:, :P]
-
-
-def resolution_for(voxels: int, aabb: torch.Tensor) -> list[int]:
-    """Grid points per axis so that about ``voxels`` cubic voxels fill ``aabb`` (2, 3).
-
-    >>> resolution_for(1000, torch.tensor([[0.0, 0.0, 0.0], [1.0, 2.0, 4.0]]))
-    [5, 10, 20]
-    """
-    size = aabb[1] - aabb[0]
-    side = (float(size.prod()) / voxels) ** (1.0 / 3.0)
-    return [max(2, int(round(float(s) / side))) for s in size]
-
-
-class VMGrid(nn.Module):
-    """Vector–matrix factorised feature grid over [−1, 1]³ (TensoRF's VM decomposition).
-
-    Component c of plane/line pair i gives P_i,c(x_a, x_b) · L_i,c(x_l) (bilinear and linear
-    interpolation of the grid points, ``align_corners=True``: ±1 are the outermost points).
-
-    Args:
-        ranks: components per pair (3 ints).
-        resolution: grid points along x, y, z (3 ints).
-        scale: standard deviation of the random initial values.
-    """
-
-    def __init__(self, ranks: list[int], resolution: list[int], scale: float = 0.1):
-        super().__init__()
-        self.ranks = list(ranks)
-        self.planes = nn.ParameterList()
-        self.lines = nn.ParameterList()
-        for i, (a, b) in enumerate(PLANE_AXES):
-            line = LINE_AXES[i]
-            self.planes.append(nn.Parameter(scale * torch.randn(1, ranks[i], resolution[b], resolution[a])))
-            self.lines.append(nn.Parameter(scale * torch.randn(1, ranks[i], resolution[line], 1)))
-
-    def products(self, x: torch.Tensor) -> list[torch.Tensor]:
-        """(P, 3) points in [−1, 1] -> three (r_i, P) plane·line products, one per pair."""
-        out = []
-        for i, (a, b) in enumerate(PLANE_AXES):
-            along = x[:, LINE_AXES[i]]
-            # A line is a (r, L, 1) image read at (0, x_l): grid_sample does the linear interpolation.
-            line_coords = torch.stack([torch.zeros_like(along), along], dim=-1)
-            out.append(grid_read(self.planes[i], x[:, (a, b)]) * grid_read(self.lines[i], line_coords))
-        return out
-
-    def summed(self, x: torch.Tensor) -> torch.Tensor:
-        """(P, 3) -> (P,): the sum of all components (a scalar field, e.g. density)."""
-        return sum(prod.sum(0) for prod in self.products(x))
-
-    def features(self, x: torch.Tensor) -> torch.Tensor:
-        """(P, 3) -> (P, Σ r_i): every component separately (input of a linear basis)."""
-        return torch.cat(self.products(x), dim=0).T
-
-    @torch.no_grad()
-    def resample(self, resolution: list[int], lo: list[int] | None = None,
-                 hi: list[int] | None = None) -> None:
-        """Crop to grid points ``lo[k]:hi[k]`` per axis (optional), then interpolate to
-        ``resolution``. The factors become new Parameters (a leaf whose shape changed in place
-        would clash with autograd's cached metadata); see :meth:`TensoRF.after_step`."""
-        for i, (a, b) in enumerate(PLANE_AXES):
-            line = LINE_AXES[i]
-            plane, vec = self.planes[i].data, self.lines[i].data
-            if lo is not None:
-                plane = plane[:, :, lo[b]:hi[b], lo[a]:hi[a]]
-                vec = vec[:, :, lo[line]:hi[line], :]
-            plane = F.interpolate(plane, size=(resolution[b], resolution[a]), mode="bilinear",
-                                  align_corners=True)
-            vec = F.interpolate(vec, size=(resolution[line], 1), mode="bilinear", align_corners=True)
-            self.planes[i] = nn.Parameter(plane.contiguous())
-            self.lines[i] = nn.Parameter(vec.contiguous())
-
-    @torch.no_grad()
-    def dense(self) -> torch.Tensor:
-        """The summed field at every grid point: (Z, Y, X), f[z, y, x] = Σ_i Σ_c P_i,c · L_i,c.
-
-        Each product of a bilinear plane and a linear line is trilinear inside a grid cell, so
-        trilinear interpolation of this volume reproduces :meth:`summed` exactly (to rounding).
-        """
-        (p0, p1, p2), (l0, l1, l2) = [p[0] for p in self.planes], [q[0, :, :, 0] for q in self.lines]
-        return (torch.einsum("ryx,rz->zyx", p0, l0) + torch.einsum("rzx,ry->zyx", p1, l1)
-                + torch.einsum("rzy,rx->zyx", p2, l2))
-
-    def tv(self) -> torch.Tensor:
-        """Total variation of the planes, TensoRF's smoothness prior for real scenes:
-        Σ_planes 0.02 · (mean squared difference of neighbours along each of the two axes)."""
-        total = 0.0
-        for p in self.planes:
-            total = total + 0.02 * ((p[:, :, 1:] - p[:, :, :-1]).square().mean() +
-                                    (p[:, :, :, 1:] - p[:, :, :, :-1]).square().mean())
-        return total
-
-    def l1(self) -> torch.Tensor:
-        """Mean absolute value of the factors (TensoRF's sparsity prior on density)."""
-        return sum(p.abs().mean() + q.abs().mean() for p, q in zip(self.planes, self.lines))
-
-
-class AppearanceMLP(nn.Module):
-    """Colour from appearance features and view direction (TensoRF's "MLP_Fea" decoder).
-
-    c = sigmoid(MLP([f, γ(f), d, γ(d), a])), two hidden ReLU layers of ``width``; a is the
-    optional per-image appearance code (``code_dim`` > 0; NeRF-W's and nerfacto's embedding).
-
-    The direction and the code are the same for every sample of a ray, so the first layer's
-    share of them (plus its bias) is computed once per ray and added to each sample's share of
-    the features: the same sums as one layer over the concatenated input, without building
-    that input sample by sample (with RENDER_WEIGHT_THRESHOLD, the colour stage of half a
-    kitchen view went from 6.18 to 3.24 s of CPU time under torch.profiler).
-    """
-
-    def __init__(self, feat_dim: int, feat_pe: int, view_pe: int, width: int, code_dim: int = 0):
-        super().__init__()
-        self.feat_pe, self.view_pe = feat_pe, view_pe
-        self.feat_in = encoded_size(feat_dim, feat_pe)  # columns of the first layer that see the features
-        in_dim = self.feat_in + encoded_size(3, view_pe) + code_dim
-        self.net = nn.Sequential(nn.Linear(in_dim, width), nn.ReLU(inplace=True),
-                                 nn.Linear(width, width), nn.ReLU(inplace=True),
-                                 nn.Linear(width, 3))
-        nn.init.zeros_(self.net[-1].bias)
-
-    def forward(self, feat: torch.Tensor, viewdir: torch.Tensor, code: torch.Tensor | None = None,
-                ray: torch.Tensor | None = None) -> torch.Tensor:
-        """(P, feat_dim) features -> (P, 3) colours in [0, 1].
-
-        ``viewdir`` (unit directions, 3 columns) and ``code`` (code_dim columns) have a row per
-        sample, or, with ``ray`` (P,), a row per ray, sample i then taking row ``ray[i]``.
-        """
-        first = self.net[0]
-        per_ray = [positional_encoding(viewdir, self.view_pe)] + ([code] if code is not None else [])
-        ray_term = torch.addmm(first.bias, torch.cat(per_ray, -1), first.weight[:, self.feat_in:].T)
-        if ray is not None:
-            ray_term = ray_term[ray]
-        hidden = torch.addmm(ray_term, positional_encoding(feat, self.feat_pe), first.weight[:, :self.feat_in].T)
-        return torch.sigmoid(self.net[2:](torch.relu_(hidden)))
-
-
-def sh_basis(d: torch.Tensor) -> torch.Tensor:
-    """Real spherical harmonics up to degree 2 of unit directions: (P, 3) -> (P, 9).
-
-    Y_00 = ½√(1/π); Y_1m = √(3/4π)·(−y, z, −x); Y_2m = ½√(15/π)·xy, −½√(15/π)·yz,
-    ¼√(5/π)·(3z² − 1), −½√(15/π)·xz, ¼√(15/π)·(x² − y²).
-
-    >>> [round(v, 4) for v in sh_basis(torch.tensor([[0.0, 0.0, 1.0]]))[0].tolist()]
-    [0.2821, -0.0, 0.4886, -0.0, 0.0, -0.0, 0.6308, -0.0, 0.0]
-    """
-    x, y, z = d.unbind(-1)
-    c0, c1 = 0.28209479177387814, 0.4886025119029199
-    c2, c3, c4 = 1.0925484305920792, 0.31539156525252005, 0.5462742152960396
-    return torch.stack([torch.full_like(x, c0), -c1 * y, c1 * z, -c1 * x, c2 * x * y, -c2 * y * z,
-                        c3 * (2 * z * z - x * x - y * y), -c2 * x * z, c4 * (x * x - y * y)], dim=-1)
-
-
-class AppearanceSH(nn.Module):
-    """Colour from 27 features read as 9 SH coefficients per channel (TensoRF's "SH" decoder,
-    no network): c = sigmoid(Σ_m k_{c,m} Y_m(d))."""
-
-    def forward(self, feat: torch.Tensor, viewdir: torch.Tensor, code: None = None,
-                ray: torch.Tensor | None = None) -> torch.Tensor:
-        """(P, 27) features and unit directions (P, 3), or (R, 3) with ``ray`` (P,) -> (P, 3) colours in [0, 1]."""
-        coeffs = feat.reshape(-1, 3, 9)
-        basis = sh_basis(viewdir)
-        return torch.sigmoid(torch.einsum("pcm,pm->pc", coeffs, basis if ray is None else basis[ray]))
+__all__ = ["TensoRF"]
 
 
 class TensoRF(RadianceModel):
@@ -358,22 +145,10 @@ class TensoRF(RadianceModel):
             l1_weight_masked=l1_weight_masked, march_block=march_block, unbounded=bool(unbounded),
             num_images=int(num_images), appearance_dim=appearance_dim, distortion_weight=float(distortion_weight),
             tv_weight=float(tv_weight))
-        self.density = VMGrid([density_rank] * 3, resolution)
-        self.appearance = VMGrid([app_rank] * 3, resolution)
-        self.basis = nn.Linear(3 * app_rank, app_dim, bias=False)
-        if decoder == "sh":
-            if app_dim != 27:
-                raise ValueError(f"decoder 'sh' reads 27 features (3 colours × 9 SH coefficients), not app_dim {app_dim}")
-            if appearance_dim:
-                raise ValueError("decoder 'sh' has no network to take per-image appearance codes: "
-                                 "set tensorf.appearance_dim: 0 or decoder: mlp")
-            self.decoder = AppearanceSH()
-        else:
-            self.decoder = AppearanceMLP(app_dim, feat_pe, view_pe, mlp_width, appearance_dim)
-        # Per-image codes start near zero: at first every image looks the same, as without them.
-        self.codes = nn.Embedding(num_images, appearance_dim) if appearance_dim else None
-        if self.codes is not None:
-            nn.init.normal_(self.codes.weight, std=0.01)
+        self.field = TensoRFField(resolution, density_rank=density_rank, app_rank=app_rank, app_dim=app_dim,
+                                  feat_pe=feat_pe, view_pe=view_pe, mlp_width=mlp_width, decoder=decoder,
+                                  density_shift=density_shift, density_scale=density_scale,
+                                  num_images=num_images, appearance_dim=appearance_dim)
         self.register_buffer("aabb", torch.tensor(self._spec["aabb"]), persistent=False)
         self.estimator = OccupancyGrid(self._spec["mask_aabb"], mask_resolution, contracted=bool(unbounded),
                                        steps=self._spec["mask_steps"])
@@ -413,6 +188,9 @@ class TensoRF(RadianceModel):
         # Checkpoints from before the estimator was its own module kept the mask at "occupancy".
         if prefix + "occupancy" in state_dict:
             state_dict[prefix + "estimator.occupancy"] = state_dict.pop(prefix + "occupancy")
+        # ... and, before the field was its own module (pipeline.fields.vm), its parts sat here.
+        for key in [k for k in state_dict if k.startswith(tuple(prefix + p for p in FIELD_PARTS))]:
+            state_dict[prefix + "field." + key[len(prefix):]] = state_dict.pop(key)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def param_groups(self, lr: float) -> list[dict]:
@@ -420,8 +198,7 @@ class TensoRF(RadianceModel):
         trainer's schedule multiplies each group's ``lr_scale`` by its decaying rate, so express
         both relative to ``lr``."""
         grids = self.grid_parameters()
-        nets = list(self.basis.parameters()) + list(self.decoder.parameters())
-        nets += list(self.codes.parameters()) if self.codes is not None else []
+        nets = self.field.network_parameters()
         return [{"params": grids, "lr": self._spec["grid_lr"], "lr_scale": self._spec["grid_lr"] / lr},
                 {"params": nets, "lr": self._spec["network_lr"], "lr_scale": self._spec["network_lr"] / lr}]
 
@@ -442,7 +219,7 @@ class TensoRF(RadianceModel):
     @property
     def per_image(self) -> bool:
         """Whether training rays should come with their image's index (``image_index``)."""
-        return self.codes is not None
+        return self.field.codes is not None
 
     # --- geometry ----------------------------------------------------------------------------
     def step_size(self) -> float:
@@ -487,24 +264,7 @@ class TensoRF(RadianceModel):
 
     def sigma_norm(self, xn: torch.Tensor) -> torch.Tensor:
         """:meth:`sigma` of points already in grid coordinates ([−1, 1] over the grid)."""
-        if not self.training and not torch.is_grad_enabled():
-            # Rendering a fixed model: one trilinear read of the summed density volume instead
-            # of six factor reads (same values; ~6x less work per sample, measured).
-            vol = self.density_volume()
-            f = grid_read(vol, xn)[0]
-        else:
-            f = self.density.summed(xn)
-        return F.softplus(f + self._spec["density_shift"]) * self._spec["density_scale"]
-
-    def density_volume(self) -> torch.Tensor:
-        """(1, 1, Z, Y, X) summed density features at the grid points, cached until the density
-        factors change (they change every training step: only used in eval mode)."""
-        key = tuple((p.data_ptr(), p._version) for p in self.density.parameters())
-        cache = getattr(self, "_volume", None)
-        if cache is None or cache[0] != key:
-            cache = (key, self.density.dense()[None, None].contiguous())
-            self._volume = cache
-        return cache[1]
+        return self.field.sigma(xn)
 
     def density_at(self, points: torch.Tensor) -> torch.Tensor:
         return self.sigma(points)
@@ -520,22 +280,18 @@ class TensoRF(RadianceModel):
                  ray: torch.Tensor | None = None) -> torch.Tensor:
         """:meth:`rgb` of points already in grid coordinates, with (P, appearance_dim) codes;
         with ``ray`` (P,), ``viewdir`` and ``code`` have a row per ray instead (see AppearanceMLP)."""
-        return self.decoder(self.basis(self.appearance.features(xn)), viewdir, code, ray)
+        return self.field.rgb(xn, viewdir, code, ray)
 
     # --- per-image appearance ----------------------------------------------------------------
     def codes_for(self, count: int, image_index: torch.Tensor | None) -> torch.Tensor | None:
         """(count, appearance_dim) codes of ``count`` rays: their training image's
         (``image_index`` (count,)), else the test code of :meth:`using_code`, else the mean code."""
-        if self.codes is None:
-            return None
-        if image_index is not None:
-            return self.codes(image_index)
-        code = self.test_code if self.test_code is not None else self.codes.weight.mean(0)
-        return code.expand(count, -1)
+        return self.field.codes_for(count, image_index, self.test_code)
 
     def mean_code(self) -> torch.Tensor | None:
         """(appearance_dim,) the mean of the training images' codes (None without codes)."""
-        return None if self.codes is None else self.codes.weight.detach().mean(0)
+        codes = self.field.codes
+        return None if codes is None else codes.weight.detach().mean(0)
 
     @contextmanager
     def using_code(self, code: torch.Tensor | None):
@@ -654,11 +410,11 @@ class TensoRF(RadianceModel):
         loss = torch.mean((out["rgb"] - target) ** 2)
         weight = self._spec["l1_weight_masked"] if self.has_mask else self._spec["l1_weight"]
         if weight > 0:
-            loss = loss + weight * self.density.l1()
+            loss = loss + weight * self.field.l1()
         if "distortion" in out:
             loss = loss + self._spec["distortion_weight"] * out["distortion"].mean()
         if self._spec["tv_weight"] > 0:
-            loss = loss + self._spec["tv_weight"] * (self.density.tv() + self.appearance.tv())
+            loss = loss + self._spec["tv_weight"] * self.field.tv()
         return loss
 
     def after_step(self, step: int, optimizer: torch.optim.Optimizer) -> bool:
@@ -694,13 +450,12 @@ class TensoRF(RadianceModel):
         return changed
 
     def grid_parameters(self) -> list[nn.Parameter]:
-        return list(self.density.parameters()) + list(self.appearance.parameters())
+        return self.field.grid_parameters()
 
     @torch.no_grad()
     def regrid(self, resolution: list[int], lo: list[int] | None = None, hi: list[int] | None = None) -> None:
         """Resample both grids to ``resolution`` (optionally after cropping to points lo:hi)."""
-        self.density.resample(resolution, lo, hi)
-        self.appearance.resample(resolution, lo, hi)
+        self.field.resample(resolution, lo, hi)
         self._spec["resolution"] = [int(v) for v in resolution]
 
     @torch.no_grad()
@@ -748,8 +503,7 @@ class TensoRF(RadianceModel):
     def update_contracted_mask(self) -> bool:
         """:meth:`update_mask` of an unbounded scene, from the summed density volume (exact at
         the grid points, one einsum instead of 8 million factor reads)."""
-        feat = self.density.dense().permute(2, 1, 0)  # (X, Y, Z)
-        sigma = F.softplus(feat + self._spec["density_shift"]) * self._spec["density_scale"]
+        sigma = self.field.activate(self.field.density.dense().permute(2, 1, 0))  # (X, Y, Z)
         alpha = 1.0 - torch.exp(-sigma * self.step_size())
         if self.estimator.update(alpha, self._spec["mask_threshold"]):
             self._spec["mask_resolution"] = list(self.estimator.occupancy.shape)
