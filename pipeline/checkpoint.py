@@ -59,7 +59,8 @@ def model_from_state(state: dict, path: Path | str = "the checkpoint") -> Radian
                                    f"{name!r}; known: {', '.join(MODELS)}). Retrain it: delete it "
                                    "and rerun the train stage.")
     try:
-        model = MODELS[name](**state["model_spec"])
+        cls = MODELS[name]
+        model = cls(**{**cls.legacy_spec, **state["model_spec"]})
         model.load_state_dict(state["model"])
     except (KeyError, TypeError, RuntimeError) as exc:
         detail = " ".join(str(exc).split())[:200]  # one line: load_state_dict lists mismatches on many

@@ -10,6 +10,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from model_fixtures import tensorf
 
 from pipeline import PipelineError
 from pipeline.appearance import PROTOCOL, fit_test_code
@@ -54,7 +55,7 @@ def training_views(count: int = 6):
 
 
 def small_model(appearance_dim: int, num_images: int = 6) -> TensoRF:
-    return TensoRF(aabb=BOX, resolution=[16, 16, 16], step_ratio=1.0, density_rank=8, app_rank=8, app_dim=27,
+    return tensorf(BOX, [16, 16, 16], step_ratio=1.0, density_rank=8, app_rank=8, app_dim=27,
                    feat_pe=0, view_pe=0, mlp_width=32, num_images=num_images, appearance_dim=appearance_dim)
 
 

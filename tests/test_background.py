@@ -7,6 +7,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
+from model_fixtures import nerf
 
 from pipeline.cameras import focal_from_fov, orbit_poses
 from pipeline.models import Nerf
@@ -46,7 +47,7 @@ VARIANTS = {"position only": {}, "view dependence": {"view_dependence": True},
 def test_an_empty_field_renders_exactly_the_background(variant):
     torch.manual_seed(0)
     # softplus(−200) is exactly 0 in float32: an empty field
-    model = with_density(Nerf(**SMALL, **VARIANTS[variant]), -200.0)
+    model = with_density(nerf(**SMALL, **VARIANTS[variant]), -200.0)
     for background in (1.0, 0.0):
         out = render(model, background)
         assert torch.equal(out["rgb"], torch.full((12, 12, 3), background))
@@ -58,7 +59,7 @@ def test_a_ray_through_nearly_empty_space_stays_transparent(variant):
     # softplus never reaches 0: ~4.5e-5 per unit everywhere must still leave acc ≈ 0 and the
     # background showing (an unbounded last interval made every such ray opaque).
     torch.manual_seed(0)
-    out = render(with_density(Nerf(**SMALL, **VARIANTS[variant]), -10.0), 1.0)
+    out = render(with_density(nerf(**SMALL, **VARIANTS[variant]), -10.0), 1.0)
     assert out["acc"].max() < 1e-3, out["acc"].max()
     assert torch.allclose(out["rgb"], torch.ones(12, 12, 3), atol=1e-3)
 
@@ -72,7 +73,7 @@ def test_an_untrained_classic_model_starts_nearly_empty(settings):
     # Training starts from an empty scene on a white background, not from a grey fog that must
     # first learn to be transparent (the density output's initial bias, DENSITY_BIAS).
     torch.manual_seed(0)
-    out = render(Nerf(**settings), 1.0, samples=64)
+    out = render(nerf(**settings), 1.0, samples=64)
     assert out["acc"].max() < 0.15, out["acc"].max()
     assert out["rgb"].min() > 0.9, out["rgb"].min()
 

@@ -98,3 +98,31 @@ def test_the_lego_source_keys_apply_under_scenes_lego():
     settings = resolve(overrides=["scenes.lego.resolution=100", "scenes.lego.lego_source=/x",
                                   "scenes.demo.demo.frames=10"], scene="lego")
     assert settings["resolution"] == 100 and settings["lego_source"] == "/x"
+
+
+@pytest.mark.parametrize("name", ["nerf", "tensorf"])
+def test_each_model_default_lives_in_the_config_only(name):
+    # A constructor default would be a second source that can drift from workflow/config.yaml
+    # (it did: TensoRF's app_rank 48 against the config's 16). Every hyper-parameter is a
+    # required keyword; what has a default describes a model's state or is derived.
+    import inspect
+
+    from pipeline.config import TRAINER_KEYS
+    from pipeline.models import MODELS
+
+    params = inspect.signature(MODELS[name].__init__).parameters
+    required = {p for p, v in params.items() if p != "self" and v.default is inspect.Parameter.empty}
+    optional = {p for p, v in params.items() if v.default is not inspect.Parameter.empty}
+    config_keys = set(load_defaults()[name]) - set(TRAINER_KEYS)
+    derived = {"nerf": {"input_scale"}, "tensorf": {"mask_aabb", "mask_resolution", "faint", "num_images"}}[name]
+    state = {"tensorf": {"aabb", "resolution"}}.get(name, set())
+    assert required - state == config_keys, "constructor and workflow/config.yaml disagree"
+    assert optional == derived, f"defaults in the constructor: {sorted(optional - derived)}"
+
+
+def test_the_schema_lists_the_registered_models():
+    from pipeline.config import SCHEMA, load_yaml
+    from pipeline.models import MODELS
+
+    schema = load_yaml(SCHEMA)
+    assert set(schema["$defs"]["settings"]["properties"]["model"]["enum"]) == set(MODELS)

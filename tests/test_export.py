@@ -15,6 +15,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
+from model_fixtures import tensorf
 from plyfile import PlyData
 
 from pipeline import PipelineError, synthetic
@@ -32,7 +33,7 @@ COLOUR = (0.8, 0.2, 0.4)
 def box_field() -> TensoRF:
     """σ ≈ 10 inside the box, ≈ 5e-5 outside (one rank-1 plane·line pair), and one colour
     everywhere (the colour MLP's weights zero, its output bias the logit of COLOUR)."""
-    model = TensoRF(aabb=BOX, resolution=[41, 41, 41], density_scale=1.0, density_rank=4, app_rank=4, app_dim=8,
+    model = tensorf(BOX, [41, 41, 41], density_scale=1.0, density_rank=4, app_rank=4, app_dim=8,
                     feat_pe=0, view_pe=0, mlp_width=16, march_block=32, early_stop=1e-4)
     axis = torch.linspace(-1.0, 1.0, 41)
     ind = lambda half: (axis.abs() <= half + 1e-6).float()  # noqa: E731

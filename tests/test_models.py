@@ -1,9 +1,10 @@
 import torch
+from model_fixtures import nerf
 
 from pipeline.checkpoint import model_from_state
 from pipeline.encoding import encoded_size
 from pipeline.fields import MLPField
-from pipeline.models import MODELS, Nerf, build_model
+from pipeline.models import MODELS
 
 
 def test_nerf_model_architecture_as_in_the_seed():
@@ -20,7 +21,7 @@ def test_nerf_model_architecture_as_in_the_seed():
 
 def test_density_non_negative_and_colour_in_unit_range():
     torch.manual_seed(0)
-    model = Nerf()
+    model = nerf()
     sigma, rgb = model.query(torch.randn(500, 3) * 3)
     assert sigma.shape == (500,) and rgb.shape == (500, 3)
     assert torch.all(sigma >= 0) and torch.all((rgb >= 0) & (rgb <= 1))
@@ -40,7 +41,7 @@ def test_position_only_output_does_not_depend_on_view_direction():
     dirs = torch.nn.functional.normalize(torch.tensor([[1.0, 0.5, -1.0], [-0.7, 1.0, 0.4], [0.0, -1.0, 0.2]]), dim=-1)
     for view_dependence in (False, True):
         torch.manual_seed(0)
-        model = Nerf(depth=4, width=32, pe_freqs=4, view_dependence=view_dependence)
+        model = nerf(depth=4, width=32, pe_freqs=4, view_dependence=view_dependence)
         with torch.no_grad():  # dense enough that the pixel is mostly the point's colour
             (model.field.sigma_head if view_dependence else model.field.head).bias[0] = 2.0
         rgb = pixels_through_one_point(model, point, dirs)
@@ -54,8 +55,7 @@ def test_position_only_output_does_not_depend_on_view_direction():
 
 def test_checkpoint_round_trip_rebuilds_an_identical_model(tmp_path):
     torch.manual_seed(0)
-    model = build_model({"model": "nerf", "nerf": {"depth": 4, "width": 32, "skip": 2, "pe_freqs": 3,
-                                                    "include_input": False}}, torch.zeros(2, 3))
+    model = nerf(depth=4, width=32, skip=2, pe_freqs=3, include_input=False)
     state = {"model_name": model.name, "model_spec": model.spec(), "model": model.state_dict()}
     torch.save(state, tmp_path / "m.pt")
     loaded = model_from_state(torch.load(tmp_path / "m.pt", weights_only=True))
@@ -69,8 +69,7 @@ def test_a_checkpoint_this_version_cannot_rebuild_says_to_retrain(tmp_path):
     import pytest
 
     from pipeline import PipelineError
-    model = build_model({"model": "nerf", "nerf": {"depth": 4, "width": 32, "skip": 2, "pe_freqs": 3,
-                                                    "include_input": False}}, torch.zeros(2, 3))
+    model = nerf(depth=4, width=32, skip=2, pe_freqs=3, include_input=False)
     good = {"model_name": model.name, "model_spec": model.spec(), "model": model.state_dict()}
     older = dict(good, model_spec={**model.spec(), "width": 16})  # weights of another shape
     unknown = dict(good, model_name="mipnerf")

@@ -1,9 +1,9 @@
 """The seed's extras: inverse-CDF sampling, SIREN's initialisation, view dependence, coarse+fine."""
 
 import torch
+from model_fixtures import nerf
 
 from pipeline.fields.mlp import Gaussian, siren_init_
-from pipeline.models.nerf import Nerf
 from pipeline.sampling import sample_pdf, stratified_samples
 
 
@@ -60,18 +60,18 @@ def test_view_dependent_colour_changes_with_direction_and_position_only_does_not
     pts = torch.randn(100, 3) * 0.5
     d1 = torch.nn.functional.normalize(torch.randn(100, 3), dim=-1)
     d2 = -d1
-    vd = Nerf(depth=4, width=64, pe_freqs=4, view_dependence=True)
+    vd = nerf(depth=4, width=64, pe_freqs=4, view_dependence=True)
     s1, c1 = vd.query(pts, d1)
     s2, c2 = vd.query(pts, d2)
     assert torch.equal(s1, s2)  # density never depends on the direction
     assert (c1 - c2).abs().max() > 1e-3
-    po = Nerf(depth=4, width=64, pe_freqs=4)
+    po = nerf(depth=4, width=64, pe_freqs=4)
     assert torch.equal(po.query(pts, d1)[1], po.query(pts, d2)[1])
 
 
 def test_hierarchical_model_trains_coarse_and_fine_networks():
     torch.manual_seed(0)
-    model = Nerf(depth=3, width=32, skip=2, pe_freqs=4, fine_samples=16)
+    model = nerf(depth=3, width=32, skip=2, pe_freqs=4, fine_samples=16)
     origins = torch.tensor([[0.0, 0.0, 4.0]]).expand(64, -1)
     dirs = torch.nn.functional.normalize(torch.randn(64, 3) * 0.1 + torch.tensor([0.0, 0.0, -1.0]), dim=-1)
     near, far = torch.full((64,), 2.0), torch.full((64,), 6.0)
@@ -85,7 +85,7 @@ def test_hierarchical_model_trains_coarse_and_fine_networks():
 
 def test_siren_and_garf_nerfs_render_without_positional_encoding():
     for activation in ("siren", "garf"):
-        model = Nerf(depth=3, width=32, skip=2, pe_freqs=0, activation=activation, input_scale=1 / 1.5)
+        model = nerf(depth=3, width=32, skip=2, pe_freqs=0, activation=activation, input_scale=1 / 1.5)
         assert model.field.layers[0].in_features == 3
         t = stratified_samples(torch.full((8,), 2.0), torch.full((8,), 6.0), 8, perturb=False)
         out = model(torch.zeros(8, 3), torch.randn(8, 3), t[:, 0], t[:, -1], num_samples=8,

@@ -10,6 +10,7 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
+from model_fixtures import tensorf
 
 from pipeline.cameras import focal_from_fov, orbit_poses
 from pipeline.checkpoint import load_state, model_from_state
@@ -92,7 +93,7 @@ def test_the_field_overfits_a_small_synthetic_scene(decoder):
     torch.manual_seed(0)
     origins, dirs = camera_rays(6, 16)
     target = sphere_images(origins, dirs)
-    model = TensoRF(aabb=BOX, resolution=[16, 16, 16], step_ratio=1.0, decoder=decoder,
+    model = tensorf(BOX, [16, 16, 16], step_ratio=1.0, decoder=decoder,
                     **{**SMALL, "density_rank": 8, "app_rank": 8, "app_dim": 27})
     before = mse_to_psnr(torch.mean((render(model, origins, dirs) - target) ** 2).item())
     fit(model, origins, dirs, target, steps=160)
@@ -105,7 +106,7 @@ def box_model(**kw) -> TensoRF:
     """A field that is exactly a box |x| ≤ 0.4, |y| ≤ 0.3, |z| ≤ 0.5 of σ = softplus(10) ≈ 10
     (α ≈ 0.2 per step: rays cross several samples before they turn opaque) in near-empty
     space (σ ≈ 5e-5): one rank-1 plane·line pair, indicator × indicator."""
-    model = TensoRF(aabb=BOX, resolution=[41, 41, 41], density_scale=1.0, **{**SMALL, **kw})
+    model = tensorf(BOX, [41, 41, 41], density_scale=1.0, **{**SMALL, **kw})
     axis = torch.linspace(-1.0, 1.0, 41)
     ind = lambda half: (axis.abs() <= half + 1e-6).float()  # noqa: E731
     with torch.no_grad():
@@ -175,7 +176,7 @@ def test_checkpoints_round_trip_after_growth_and_mask():
     torch.manual_seed(0)
     origins, dirs = camera_rays(4, 12)
     target = sphere_images(origins, dirs)
-    model = TensoRF(aabb=BOX, resolution=[12, 12, 12], init_voxels=12 ** 3, final_voxels=20 ** 3,
+    model = tensorf(BOX, [12, 12, 12], init_voxels=12 ** 3, final_voxels=20 ** 3,
                     upsample_steps=[6], mask_steps=[4], **SMALL)
     optimizer = fit(model, origins, dirs, target, steps=8, grow=True)
     spec = model.spec()
@@ -199,6 +200,12 @@ def test_checkpoints_round_trip_after_growth_and_mask():
     older = TensoRF(**spec)
     older.load_state_dict(old)
     assert torch.equal(older.estimator.occupancy, model.estimator.occupancy)
+    # ... and from before the field module (pipeline.fields.vm) and the faint_steps key: they
+    # rebuild as they were (keys moved under "field.", legacy_spec's faint_steps 0).
+    flat = {k.removeprefix("field."): v for k, v in old.items()}
+    legacy = {k: v for k, v in spec.items() if k not in ("faint_steps", "faint")}
+    oldest = model_from_state({"model_name": "tensorf", "model_spec": legacy, "model": flat})
+    assert torch.equal(render(oldest, origins, dirs), render(model, origins, dirs))
 
 
 def test_registered_and_built_from_settings(tiny_settings):
@@ -255,7 +262,7 @@ def ceiling_model(**kw) -> TensoRF:
     the centre is world height 1/(2 − 1.6) = 2.5 to 5, beyond the inner box. One rank-1 pair:
     a constant (x, y) plane times an indicator line along z."""
     res = 41
-    model = TensoRF(aabb=BOX, resolution=[res] * 3, density_scale=1.0, unbounded=True, **{**SMALL, **kw})
+    model = tensorf(BOX, [res] * 3, density_scale=1.0, unbounded=True, **{**SMALL, **kw})
     axis = torch.linspace(-1.0, 1.0, res)  # grid coordinates: contracted / 2
     with torch.no_grad():
         for p in model.field.density.parameters():

@@ -19,6 +19,9 @@ class RadianceModel(nn.Module):
     """
 
     name: str = ""
+    # Constructor keys added after checkpoints were first written, with the value that rebuilds
+    # an older checkpoint as it behaved (model_from_state fills them in when a spec lacks them).
+    legacy_spec: dict = {}
 
     def spec(self) -> dict:
         raise NotImplementedError

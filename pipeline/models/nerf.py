@@ -27,10 +27,11 @@ class Nerf(RadianceModel):
 
     name = "nerf"
 
-    def __init__(self, depth: int = 8, width: int = 256, skip: int = 4, pe_freqs: int = 10,
-                 include_input: bool = True, view_dependence: bool = False, dir_freqs: int = 4,
-                 fine_samples: int = 0, activation: str = "relu", siren_w0: float = 30.0,
-                 garf_sigma: float = 0.1, input_scale: float = 1.0):
+    def __init__(self, *, depth: int, width: int, skip: int, pe_freqs: int, include_input: bool,
+                 view_dependence: bool, dir_freqs: int, fine_samples: int, activation: str, siren_w0: float,
+                 garf_sigma: float, input_scale: float = 1.0):
+        # Hyper-parameters without defaults: workflow/config.yaml is their one source
+        # (input_scale is derived from the scene box by from_settings).
         super().__init__()
         self._spec = dict(depth=depth, width=width, skip=skip, pe_freqs=pe_freqs,
                           include_input=include_input, view_dependence=view_dependence,

@@ -108,21 +108,21 @@ class TensoRF(RadianceModel):
     """
 
     name = "tensorf"
+    # Keys that checkpoints from before they existed lack, with the value that reproduces how
+    # those models behaved (see pipeline.checkpoint.model_from_state).
+    legacy_spec = {"faint_steps": 0}
     uses_scene = True  # from_settings reads the training split (see pipeline.models.build_model)
 
     def __init__(self, aabb: list, resolution: list[int], *, mask_aabb: list | None = None,
-                 mask_resolution: list[int] | None = None, density_rank: int = 16,
-                 app_rank: int = 48, app_dim: int = 27, feat_pe: int = 2, view_pe: int = 2,
-                 mlp_width: int = 128, decoder: str = "mlp", density_shift: float = -10.0, density_scale: float = 25.0,
-                 step_ratio: float = 0.5, early_stop: float = 1e-3, weight_threshold: float = 1e-4,
-                 faint_steps: int = 0, faint: bool | None = None,
-                 mask_threshold: float = 1e-4, init_voxels: int = 128 ** 3,
-                 final_voxels: int = 200 ** 3, upsample_steps: list[int] | None = None,
-                 mask_steps: list[int] | None = None, shrink: bool = True,
-                 grid_lr: float = 0.02, network_lr: float = 1e-3, l1_weight: float = 8e-5,
-                 l1_weight_masked: float = 4e-5, march_block: int = 128, unbounded: bool = False,
-                 num_images: int = 0, appearance_dim: int = 0, distortion_weight: float = 0.0,
-                 tv_weight: float = 0.0):
+                 mask_resolution: list[int] | None = None, faint: bool | None = None, num_images: int = 0,
+                 density_rank: int, app_rank: int, app_dim: int, feat_pe: int, view_pe: int, mlp_width: int,
+                 decoder: str, density_shift: float, density_scale: float, step_ratio: float, early_stop: float,
+                 weight_threshold: float, faint_steps: int, mask_threshold: float, init_voxels: int,
+                 final_voxels: int, upsample_steps: list[int], mask_steps: list[int], shrink: bool, grid_lr: float,
+                 network_lr: float, l1_weight: float, l1_weight_masked: float, march_block: int, unbounded: bool,
+                 appearance_dim: int, distortion_weight: float, tv_weight: float):
+        # No hyper-parameter has a default here: they all come from workflow/config.yaml (through
+        # from_settings) or from a checkpoint's spec, so there is one source per default.
         super().__init__()
         mask_resolution = list(mask_resolution or [1, 1, 1])
         if unbounded:
