@@ -65,82 +65,106 @@ def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, 
     cfg = settings["evaluate"]
     device = pick_device(settings["device"])
     state = load_state(Path(model_path))
-    model = model_from_state(state).to(device).eval()
-    split = load_split(data_dir, "test", settings["downscale"], settings["background"],
-                       settings["near"], settings["far"])
-    if [split.height, split.width] != list(state["image_size"]):
-        print(f"[evaluate] note: trained at {state['image_size']}, evaluating at {[split.height, split.width]}")
-    background = 1.0 if settings["background"] == "white" else 0.0
-    indices = list(range(0, len(split), cfg["every"]))
-    render = dict(num_samples=cfg["samples"], background=background, chunk=cfg["chunk"], device=device)
-
+    model = model_from_state(state, model_path).to(device).eval()
+    split = load_test_split(data_dir, settings, state)
+    render = dict(num_samples=cfg["samples"], background=1.0 if settings["background"] == "white" else 0.0,
+                  chunk=cfg["chunk"], device=device)
     with atomic_dir(out_dir) as tmp:
-        (tmp / "renders").mkdir()
-        (tmp / "depth").mkdir()
-        per_view, render_seconds = [], []
-        for i in bar(indices, desc="evaluate", disable=not progress):
-            t0 = time.perf_counter()
-            out = render_image(model, split.height, split.width, split.K[i], split.c2w[i],
-                               split.near, split.far, **render)
-            render_seconds.append(time.perf_counter() - t0)
-            pred, gt = out["rgb"].numpy(), split.images[i].numpy()
-            name = view_name(split.names[i])
-            row = {"view": name, "psnr": psnr(pred, gt)}
-            if cfg["ssim"]:
-                row["ssim"] = ssim(pred, gt)
-            if appearance.has_codes(model):  # per-image codes: also score a fitted code (pipeline/appearance.py)
-                row.update(appearance.appearance_scores(model, pred, split, i, render, cfg["ssim"]))
-            per_view.append(row)
-            iio.imwrite(tmp / "renders" / f"{name}.png", to_uint8(np.concatenate([pred, gt], axis=1)))
-            iio.imwrite(tmp / "depth" / f"{name}.png",
-                        colorize_depth(out["depth"].numpy(), out["acc"].numpy(), split.near, split.far))
-
-        video = None
-        if cfg["video_frames"] > 0:
-            cameras = video_cameras(cfg, split, data_dir, settings["downscale"])
-            write_video(tmp / "video.mp4", model, split, cameras, render)
-            video = {"path": cameras["path"], "frames": len(cameras["poses"]), "fps": cameras["fps"],
-                     "size": [cameras["height"], cameras["width"]]}
+        per_view, render_seconds = score_test_views(model, split, cfg, render, tmp, progress)
+        video = render_video(model, split, cfg, render, data_dir, settings["downscale"], tmp)
         if train_log is not None and Path(train_log).exists():
             shutil.copyfile(train_log, tmp / "train_log.csv")
-
-        metrics = {
-            "psnr": float(np.mean([r["psnr"] for r in per_view])),
-            "ssim": float(np.mean([r["ssim"] for r in per_view])) if cfg["ssim"] else None,
-            "num_views": len(per_view),
-            "views": [r["view"] for r in per_view],
-            "test_views_total": len(split),
-            "every": cfg["every"],
-            "per_view": per_view,
-            "image_size": [split.height, split.width],
-            "model": state["model_name"],
-            "iterations": int(state["step"]),
-            "train_seconds": float(state["seconds"]),
-            "render_seconds_per_view": float(np.mean(render_seconds)),
-            **model.sampling(cfg["samples"]),
-            "appearance": appearance.summary(per_view),  # None without per-image codes
-            "video": video,  # which camera path video.mp4 follows (None: no video)
-            "ssim_settings": "11x11 Gaussian window, sigma 1.5 (mip-NeRF)",
-            "lpips": None,  # needs network weights from the internet; not computed
-            "pipeline_version": __version__,
-            "torch_version": torch.__version__,
-        }
+        metrics = metrics_record(per_view, render_seconds, split, cfg, state, model, video)
         write_json(tmp / "metrics.json", metrics)
-        # What this result was made with: versions and the full settings of both stages.
-        write_json(tmp / "run.json", {
-            "versions": versions(),
-            "train_settings": json.loads(state["settings"]) if "settings" in state else None,
-            "evaluate_settings": settings,
-            "model_spec": state["model_spec"],
-            # threads, device, CUDA/cuDNN: what else decides the weights' last bits (provenance.py)
-            "train_runtime": state.get("runtime"),
-            "evaluate_runtime": runtime(device),
-        })
+        write_json(tmp / "run.json", run_record(state, settings, device))
         # Written inside the same temporary folder, so the page and what it shows appear together.
         write_report(tmp, metrics, tmp / "train_log.csv" if (tmp / "train_log.csv").exists() else None,
                      data_dir=data_dir, frames_json=frames_json, sfm_json=sfm_json, points_ply=points_ply,
                      benchmarks=benchmarks, current_stage=clock.row(), title=Path(out_dir).name)
     return metrics
+
+
+def load_test_split(data_dir, settings: dict, state: dict):
+    """The test split at the settings' size (a note when the model was trained at another)."""
+    split = load_split(data_dir, "test", settings["downscale"], settings["background"],
+                       settings["near"], settings["far"])
+    if [split.height, split.width] != list(state["image_size"]):
+        print(f"[evaluate] note: trained at {state['image_size']}, evaluating at {[split.height, split.width]}")
+    return split
+
+
+def score_test_views(model, split, cfg: dict, render: dict, out: Path, progress: bool):
+    """Render every ``evaluate.every``-th test view, score it, write its render beside the
+    ground truth and its depth map under ``out``; returns (per-view rows, seconds per render)."""
+    (out / "renders").mkdir()
+    (out / "depth").mkdir()
+    per_view, render_seconds = [], []
+    for i in bar(range(0, len(split), cfg["every"]), desc="evaluate", disable=not progress):
+        t0 = time.perf_counter()
+        rendered = render_image(model, split.height, split.width, split.K[i], split.c2w[i],
+                                split.near, split.far, **render)
+        render_seconds.append(time.perf_counter() - t0)
+        pred, gt = rendered["rgb"].numpy(), split.images[i].numpy()
+        name = view_name(split.names[i])
+        row = {"view": name, "psnr": psnr(pred, gt)}
+        if cfg["ssim"]:
+            row["ssim"] = ssim(pred, gt)
+        if appearance.has_codes(model):  # per-image codes: also score a fitted code (pipeline/appearance.py)
+            row.update(appearance.appearance_scores(model, pred, split, i, render, cfg["ssim"]))
+        per_view.append(row)
+        iio.imwrite(out / "renders" / f"{name}.png", to_uint8(np.concatenate([pred, gt], axis=1)))
+        iio.imwrite(out / "depth" / f"{name}.png",
+                    colorize_depth(rendered["depth"].numpy(), rendered["acc"].numpy(), split.near, split.far))
+    return per_view, render_seconds
+
+
+def render_video(model, split, cfg: dict, render: dict, data_dir, downscale: int, out: Path) -> dict | None:
+    """video.mp4 along ``evaluate.path`` (None: ``video_frames`` is 0); returns what it shows."""
+    if cfg["video_frames"] <= 0:
+        return None
+    cameras = video_cameras(cfg, split, data_dir, downscale)
+    write_video(out / "video.mp4", model, split, cameras, render)
+    return {"path": cameras["path"], "frames": len(cameras["poses"]), "fps": cameras["fps"],
+            "size": [cameras["height"], cameras["width"]]}
+
+
+def metrics_record(per_view: list[dict], render_seconds: list[float], split, cfg: dict, state: dict, model,
+                   video: dict | None) -> dict:
+    """The contents of metrics.json."""
+    return {
+        "psnr": float(np.mean([r["psnr"] for r in per_view])),
+        "ssim": float(np.mean([r["ssim"] for r in per_view])) if cfg["ssim"] else None,
+        "num_views": len(per_view),
+        "views": [r["view"] for r in per_view],
+        "test_views_total": len(split),
+        "every": cfg["every"],
+        "per_view": per_view,
+        "image_size": [split.height, split.width],
+        "model": state["model_name"],
+        "iterations": int(state["step"]),
+        "train_seconds": float(state["seconds"]),
+        "render_seconds_per_view": float(np.mean(render_seconds)),
+        **model.sampling(cfg["samples"]),
+        "appearance": appearance.summary(per_view),  # None without per-image codes
+        "video": video,  # which camera path video.mp4 follows (None: no video)
+        "ssim_settings": "11x11 Gaussian window, sigma 1.5 (mip-NeRF)",
+        "lpips": None,  # needs network weights from the internet; not computed
+        "pipeline_version": __version__,
+        "torch_version": torch.__version__,
+    }
+
+
+def run_record(state: dict, settings: dict, device) -> dict:
+    """The contents of run.json: what this result was made with (versions, both stages' settings)."""
+    return {
+        "versions": versions(),
+        "train_settings": json.loads(state["settings"]) if "settings" in state else None,
+        "evaluate_settings": settings,
+        "model_spec": state["model_spec"],
+        # threads, device, CUDA/cuDNN: what else decides the weights' last bits (provenance.py)
+        "train_runtime": state.get("runtime"),
+        "evaluate_runtime": runtime(device),
+    }
 
 
 def video_scale(setting, downscale: int) -> float:

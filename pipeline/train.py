@@ -13,6 +13,7 @@ import csv
 import hashlib
 import json
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -135,13 +136,51 @@ class RaySampler:
         return origins.to(self.device), dirs.to(self.device), self.pixels[idx].to(self.device)
 
 
-
-
 def write_log(path: Path, rows: list[list[float]]) -> None:
     with atomic_file(path) as tmp, open(tmp, "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(LOG_COLUMNS)
         writer.writerows(rows)
+
+
+@dataclass
+class TrainingRun:
+    """What one training run carries between its phases (:func:`train`)."""
+
+    settings: dict
+    out_dir: Path
+    device: torch.device
+    split: Split
+    model: RadianceModel
+    sampler: RaySampler
+    batch_rays: int
+    depth_rays: int  # extra rays a step through the sparse points (0: no depth loss)
+    near: torch.Tensor  # (batch_rays + depth_rays,)
+    far: torch.Tensor
+    background: float
+    fingerprint: str
+    total: int  # steps to train
+    optimizer: torch.optim.Optimizer | None = None
+    start: int = 0  # first step of this process (> 0 when resumed)
+    seconds: float = 0.0  # training time so far, resumed parts included
+    rows: list = field(default_factory=list)  # train_log.csv rows
+    resumed_from: int | None = None
+
+    @property
+    def ckpt_path(self) -> Path:
+        return self.out_dir / "checkpoints" / "last.pt"
+
+    def state(self, step: int) -> dict:
+        """The checkpoint of this run after ``step`` steps (resumable: optimizer and RNG too)."""
+        model = self.model
+        return {"model_name": model.name, "model_spec": model.spec(), "model": model.state_dict(),
+                "optimizer": self.optimizer.state_dict(), **rng_state(self.device), "step": step,
+                "runtime": runtime(self.device), "resumed_from": self.resumed_from,
+                "seconds": self.seconds, "log": self.rows, "fingerprint": self.fingerprint,
+                "near": self.split.near, "far": self.split.far, "background": self.settings["background"],
+                "image_size": [self.split.height, self.split.width],
+                # the full resolved settings, as JSON text (plain data for weights_only loading)
+                "settings": json.dumps(self.settings, sort_keys=True)}
 
 
 def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress: bool = True,
@@ -151,135 +190,153 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
     ``on_log(iteration, seconds, model)``, if given, runs at every log row (e.g. to evaluate a
     benchmark's fixed views); its own time is not counted as training time.
     """
-    data_dir, out_dir = Path(data_dir), Path(out_dir)
+    run = setup_run(Path(data_dir), Path(out_dir), settings)
+    resume_or_start(run)
+    final_step = train_loop(run, progress, on_log)
+    save_results(run, final_step)
+    return {"iterations": final_step, "train_seconds": run.seconds, "model": run.model.name,
+            "resumed_from": run.resumed_from}
+
+
+def setup_run(data_dir: Path, out_dir: Path, settings: dict) -> TrainingRun:
+    """The data, a fresh model (seeded) and the ray sampler of a run."""
     cfg = settings["train"]
     device = pick_device(settings["device"])
     split = load_split(data_dir, "train", settings["downscale"], settings["background"],
                        settings["near"], settings["far"])
     torch.manual_seed(settings["seed"])
-    model: RadianceModel = build_model(settings, split.aabb, scene=split).to(device)
-    sampler = RaySampler(split, device)
-    background = 1.0 if settings["background"] == "white" else 0.0
+    model = build_model(settings, split.aabb, scene=split).to(device)
     # Sparse depth (a capture's SfM points, see pipeline.transforms.sparse_depth): that many more
     # rays a step, through the points, whose weight in front of the point is penalised.
     depth_rays = cfg["depth_rays"] if split.depth_points is not None and cfg["depth_weight"] > 0 else 0
     batch_rays = batch_size(cfg["batch_rays"], split.unbounded)
-    near = torch.full((batch_rays + depth_rays,), split.near, device=device)
-    far = torch.full((batch_rays + depth_rays,), split.far, device=device)
+    rays = batch_rays + depth_rays
+    return TrainingRun(settings=settings, out_dir=out_dir, device=device, split=split, model=model,
+                       sampler=RaySampler(split, device), batch_rays=batch_rays, depth_rays=depth_rays,
+                       near=torch.full((rays,), split.near, device=device),
+                       far=torch.full((rays,), split.far, device=device),
+                       background=1.0 if settings["background"] == "white" else 0.0,
+                       fingerprint=fingerprint(settings), total=training_steps(settings))
 
-    ckpt_path = out_dir / "checkpoints" / "last.pt"
-    fp = fingerprint(settings)
-    start, seconds, rows = 0, 0.0, []
+
+def resume_or_start(run: TrainingRun) -> None:
+    """The optimizer, and the state of a checkpoint made with the same settings, if any."""
     resumed = None
-    if ckpt_path.exists():
-        state = load_state(ckpt_path)
-        if state.get("fingerprint") == fp and state["step"] <= training_steps(settings):
+    if run.ckpt_path.exists():
+        state = load_state(run.ckpt_path)
+        if state.get("fingerprint") == run.fingerprint and state["step"] <= run.total:
             resumed = state
         else:
-            print(f"[train] {ckpt_path} was made with other settings; starting over")
+            print(f"[train] {run.ckpt_path} was made with other settings; starting over")
     if resumed is not None:
         # Rebuilt from the checkpoint's spec: a model whose grids grew has other shapes than a
         # fresh one from the settings.
-        model = model_from_state(resumed).to(device)
+        run.model = model_from_state(resumed, run.ckpt_path).to(run.device)
     # Fused Adam: one kernel over all tensors (on 2 CPU cores 1.7 ms a step for the grown
     # TensoRF's 4 million parameters, against 8.4 ms for the per-tensor loop).
-    optimizer = torch.optim.Adam(model.param_groups(cfg["lr"]), fused=True)
-    resumed_from = None
+    run.optimizer = torch.optim.Adam(run.model.param_groups(run.settings["train"]["lr"]), fused=True)
     if resumed is not None:
-        optimizer.load_state_dict(resumed["optimizer"])
-        restore_rng(resumed, device)
-        start, seconds, rows = resumed["step"], resumed["seconds"], resumed["log"]
-        resumed_from = start
-        print(f"[train] resuming from {ckpt_path} at iteration {start}")
-        warn_if_runtime_differs(resumed.get("runtime"), runtime(device))
-    keep_rays = model.keep_rays
-    sampler.restrict(keep_rays)
+        run.optimizer.load_state_dict(resumed["optimizer"])
+        restore_rng(resumed, run.device)
+        run.start, run.seconds, run.rows = resumed["step"], resumed["seconds"], resumed["log"]
+        run.resumed_from = run.start
+        print(f"[train] resuming from {run.ckpt_path} at iteration {run.start}")
+        warn_if_runtime_differs(resumed.get("runtime"), runtime(run.device))
+    run.sampler.restrict(run.model.keep_rays)
 
-    def state_dict(step: int) -> dict:
-        return {"model_name": model.name, "model_spec": model.spec(), "model": model.state_dict(),
-                "optimizer": optimizer.state_dict(), **rng_state(device), "step": step,
-                "runtime": runtime(device), "resumed_from": resumed_from,
-                "seconds": seconds, "log": rows, "fingerprint": fp,
-                "near": split.near, "far": split.far, "background": settings["background"],
-                "image_size": [split.height, split.width],
-                # the full resolved settings, as JSON text (plain data for weights_only loading)
-                "settings": json.dumps(settings, sort_keys=True)}
 
-    total = training_steps(settings)
+def train_loop(run: TrainingRun, progress: bool, on_log) -> int:
+    """Steps ``run.start`` … ``run.total`` − 1 (or until the opt-in time budget ends), with log
+    rows and checkpoints on schedule; returns the number of steps done."""
+    cfg = run.settings["train"]
     budget = cfg["time_budget_s"]
-    # Under a time cap the bar counts training seconds, so its ETA is the cap's end (an
-    # iteration bar would show the hours that a large step count would take).
-    by_time = budget is not None
-    bar = progress_bar(total=float(budget) if by_time else total,
-                       initial=min(seconds, budget) if by_time else start, desc="train",
-                       disable=not progress,
-                       bar_format=("{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s of the time budget"
-                                   " [{elapsed}<{remaining}{postfix}]") if by_time else None)
-    step = start
+    bar = training_bar(run, budget, progress)
+    step = run.start
     t_last = time.perf_counter()
-    for step in range(start, total):
-        lr = learning_rate(training_progress(step, total, seconds, budget), cfg["lr"], cfg["lr_final"])
-        for group in optimizer.param_groups:
-            group["lr"] = lr * group.get("lr_scale", 1.0)
-        with record_function("train.sample_rays"):
-            origins, dirs, target = sampler.sample(batch_rays)
-            image = sampler.last_image
-            if depth_rays:
-                d_origins, d_dirs, d_target, d_depth = sampler.sample_depth(depth_rays)
-                origins, dirs, target = torch.cat([origins, d_origins]), torch.cat([dirs, d_dirs]), \
-                    torch.cat([target, d_target])
-                image = torch.cat([image, sampler.last_image])
-        extra = {"image_index": image.to(device)} if getattr(model, "per_image", False) else {}
-        out = model(origins, dirs, near, far, num_samples=cfg["samples"], perturb=True,
-                    background=background, **extra)
-        loss = model.loss(out, target)
-        if depth_rays:
-            loss = loss + cfg["depth_weight"] * sparse_depth_loss(
-                out["weights"][-depth_rays:], out["t"][-depth_rays:], d_depth, cfg["depth_margin"]).mean()
-        if not torch.isfinite(loss):
-            raise PipelineError(STAGE, f"the loss became {loss.item()} at iteration {step + 1}; "
-                                       f"last good checkpoint: {_last_good(ckpt_path)}. "
-                                       "Lower train.lr or check the data; nothing was saved from this run.")
-        optimizer.zero_grad(set_to_none=True)
-        with record_function("train.backward"):
-            loss.backward()
-        with record_function("train.optimizer"):
-            optimizer.step()
-        if model.after_step(step, optimizer):
-            sampler.restrict(keep_rays)  # the model's box changed: re-filter the training rays
+    for step in range(run.start, run.total):
+        lr = learning_rate(training_progress(step, run.total, run.seconds, budget), cfg["lr"], cfg["lr_final"])
+        loss, mse = train_step(run, step, lr)
         now = time.perf_counter()
-        seconds += now - t_last
+        run.seconds += now - t_last
         t_last = now
         done = step + 1
-        bar.update(min(seconds, budget) - bar.n if by_time else 1)
-        if done % cfg["log_every"] == 0 or done == total:
-            mse = torch.mean((out["rgb"].detach() - target) ** 2).item()
-            rows.append([done, round(seconds, 3), loss.item(), mse_to_psnr(mse), lr])
-            bar.set_postfix(it=done, loss=f"{loss.item():.4f}", psnr=f"{mse_to_psnr(mse):.2f}")
+        bar.update(min(run.seconds, budget) - bar.n if budget is not None else 1)
+        if done % cfg["log_every"] == 0 or done == run.total:
+            run.rows.append([done, round(run.seconds, 3), loss, mse_to_psnr(mse), lr])
+            bar.set_postfix(it=done, loss=f"{loss:.4f}", psnr=f"{mse_to_psnr(mse):.2f}")
             if on_log is not None:
-                on_log(done, seconds, model)
+                on_log(done, run.seconds, run.model)
                 t_last = time.perf_counter()  # the callback's time is not training time
-        if done % cfg["checkpoint_every"] == 0 and done < total:
-            check_finite(model, done, ckpt_path)
-            save_state(ckpt_path, state_dict(done))
+        if done % cfg["checkpoint_every"] == 0 and done < run.total:
+            check_finite(run.model, done, run.ckpt_path)
+            save_state(run.ckpt_path, run.state(done))
             t_last = time.perf_counter()  # checkpoint I/O is not training time
-        if by_time and seconds >= budget:
+        if budget is not None and run.seconds >= budget:
             bar.write(f"[train] time budget of {budget} s reached at iteration {done}")
             break
     bar.close()
-    final_step = step + 1 if total > start else start
-    check_finite(model, final_step, ckpt_path)
-    final = state_dict(final_step)
-    write_log(out_dir / "train_log.csv", rows)
+    return step + 1 if run.total > run.start else run.start
+
+
+def training_bar(run: TrainingRun, budget: float | None, progress: bool):
+    """Progress by steps, or under a time cap by training seconds (so its ETA is the cap's end;
+    an iteration bar would show the hours that a large step count would take)."""
+    if budget is None:
+        return progress_bar(total=run.total, initial=run.start, desc="train", disable=not progress)
+    return progress_bar(total=float(budget), initial=min(run.seconds, budget), desc="train", disable=not progress,
+                        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s of the time budget"
+                                   " [{elapsed}<{remaining}{postfix}]")
+
+
+def train_step(run: TrainingRun, step: int, lr: float) -> tuple[float, float]:
+    """One optimizer step at learning rate ``lr``; returns (loss, batch MSE) as floats."""
+    cfg, model, sampler = run.settings["train"], run.model, run.sampler
+    for group in run.optimizer.param_groups:
+        group["lr"] = lr * group.get("lr_scale", 1.0)
+    with record_function("train.sample_rays"):
+        origins, dirs, target = sampler.sample(run.batch_rays)
+        image = sampler.last_image
+        if run.depth_rays:
+            d_origins, d_dirs, d_target, d_depth = sampler.sample_depth(run.depth_rays)
+            origins, dirs, target = torch.cat([origins, d_origins]), torch.cat([dirs, d_dirs]), \
+                torch.cat([target, d_target])
+            image = torch.cat([image, sampler.last_image])
+    extra = {"image_index": image.to(run.device)} if getattr(model, "per_image", False) else {}
+    out = model(origins, dirs, run.near, run.far, num_samples=cfg["samples"], perturb=True,
+                background=run.background, **extra)
+    loss = model.loss(out, target)
+    if run.depth_rays:
+        loss = loss + cfg["depth_weight"] * sparse_depth_loss(
+            out["weights"][-run.depth_rays:], out["t"][-run.depth_rays:], d_depth, cfg["depth_margin"]).mean()
+    if not torch.isfinite(loss):
+        raise PipelineError(STAGE, f"the loss became {loss.item()} at iteration {step + 1}; "
+                                   f"last good checkpoint: {_last_good(run.ckpt_path)}. "
+                                   "Lower train.lr or check the data; nothing was saved from this run.")
+    run.optimizer.zero_grad(set_to_none=True)
+    with record_function("train.backward"):
+        loss.backward()
+    with record_function("train.optimizer"):
+        run.optimizer.step()
+    if model.after_step(step, run.optimizer):
+        sampler.restrict(model.keep_rays)  # the model's box changed: re-filter the training rays
+    log_due = (step + 1) % cfg["log_every"] == 0 or step + 1 == run.total
+    # .item() synchronises a GPU: only when a log row needs the figures.
+    mse = torch.mean((out["rgb"].detach() - target) ** 2).item() if log_due else float("nan")
+    return (loss.item() if log_due else float("nan")), mse
+
+
+def save_results(run: TrainingRun, final_step: int) -> None:
+    """model.pt and train_log.csv; the resumable checkpoint goes."""
+    check_finite(run.model, final_step, run.ckpt_path)
+    final = run.state(final_step)
+    write_log(run.out_dir / "train_log.csv", run.rows)
     weights = {k: final[k] for k in ("model_name", "model_spec", "model", "step", "seconds", "near", "far",
-                                     "runtime", "resumed_from",
-                                     "background", "image_size", "fingerprint", "settings")}
-    save_state(out_dir / "model.pt", weights)
+                                     "runtime", "resumed_from", "background", "image_size", "fingerprint",
+                                     "settings")}
+    save_state(run.out_dir / "model.pt", weights)
     # The resumable state is for unfinished runs only: once model.pt exists it goes, so a
     # forced rerun (snakemake --forcerun train) trains afresh instead of "resuming" at the end.
-    ckpt_path.unlink(missing_ok=True)
-    return {"iterations": final_step, "train_seconds": seconds, "model": model.name,
-            "resumed_from": resumed_from}
+    run.ckpt_path.unlink(missing_ok=True)
 
 
 def rng_state(device: torch.device) -> dict:

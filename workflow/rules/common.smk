@@ -13,7 +13,9 @@ from pipeline.video import find_capture
 # With --use-conda each rule runs in workflow/envs/pipeline.yaml, which holds this package's
 # dependencies but not the package itself: `python -m pipeline` then finds it here.
 if DeploymentMethod.CONDA in workflow.deployment_settings.deployment_method:
-    os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [workflow.basedir, os.environ.get("PYTHONPATH")]))
+    # (Set, not read: update() rather than os.environ[...], which `snakemake --lint` takes for a
+    # variable the user must provide.)
+    os.environ.update(PYTHONPATH=os.pathsep.join(filter(None, [workflow.basedir, os.environ.get("PYTHONPATH")])))
 
 # The settings each stage reads, passed to it in two parts:
 #   params.settings  JSON of the settings that decide the stage's result: a change reruns the stage
