@@ -264,7 +264,7 @@ def _frame_poses(meta: dict, json_path: Path, indices) -> np.ndarray:
 
 def _derived_bounds(c2w_all: np.ndarray) -> dict:
     """Normalisation and bounds of a capture whose JSON gives none (see the module docstring)."""
-    from pipeline.transforms import normalization
+    from pipeline.geometry import normalization
 
     if len(c2w_all) < 2:
         raise PipelineError(STAGE, "a single camera cannot bound a scene: the dataset needs near, far and "
@@ -301,7 +301,7 @@ class SplitCameras:
 
 def read_split(root: str | Path, split: str) -> SplitCameras:
     """Frames, OpenGL c2w poses and bounds of one split (images are not read)."""
-    from pipeline.transforms import apply_to_poses
+    from pipeline.geometry import apply_to_poses
 
     root = Path(root)
     json_path = dataset_json(root, split)

@@ -8,6 +8,9 @@ Test hook: with ``VIDEO2NERF_PAUSE_BEFORE_RENAME=GLOB`` in the environment, a wr
 target's name matches GLOB (``fnmatch``; ``*`` matches every write) stops just before its final
 rename: it writes the temporary's path into the marker ``.<target>.paused`` beside the target
 and sleeps ``PAUSE_SECONDS``, so a test can SIGKILL it exactly there (tests/test_kill_each_stage.py).
+
+Also the one file format several stages share: PLY point clouds (:func:`write_ply_points`,
+:func:`read_ply`).
 """
 
 from __future__ import annotations
@@ -24,6 +27,8 @@ from pathlib import Path
 from typing import Iterator
 
 import numpy as np
+
+from pipeline import PipelineError
 
 # Temporaries of this module are named .<target>.<random>.partial, and a folder being replaced
 # is parked in .<target>.<random>.old until the new one is in place; only those are cleared.
@@ -98,7 +103,7 @@ def fsync_path(path: str | os.PathLike) -> None:
 
 def fsync_tree(root: Path) -> None:
     """fsync every file and folder under ``root`` (files first, then the folders naming them)."""
-    for folder, dirs, files in os.walk(root, topdown=False):
+    for folder, _dirs, files in os.walk(root, topdown=False):
         for name in files:
             if not os.path.islink(os.path.join(folder, name)):
                 fsync_path(os.path.join(folder, name))
@@ -212,6 +217,80 @@ def write_ply_points(path: str | os.PathLike, xyz: np.ndarray, rgb: np.ndarray) 
               "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
     with atomic_file(path) as tmp:
         tmp.write_bytes(header.encode("ascii") + rows.tobytes())
+
+
+# PLY scalar property types -> numpy dtype codes (byte order added per file).
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def read_ply(path: str | os.PathLike, stage: str = "io") -> tuple[np.ndarray, np.ndarray | None]:
+    """Vertices of a PLY file: positions (N, 3) float64 and colours (N, 3) uint8 or None.
+
+    Reads ASCII and binary (little/big endian) files whose ``vertex`` element has scalar
+    properties (what COLMAP's ``export_PLY``, :func:`write_ply_points` and most point-cloud
+    tools write); other elements after the vertices are ignored. A file it cannot read raises
+    PipelineError of ``stage`` (the caller's stage).
+    """
+    path = Path(path)
+    data = path.read_bytes()
+    fmt, count, props, body_start = _ply_header(data, path, stage)
+    columns = _ply_columns(data, body_start, fmt, count, props, path, stage)
+    names = [n for n, _ in props]
+    xyz = np.stack([np.asarray(columns[a], dtype=np.float64) for a in ("x", "y", "z")], axis=1)
+    rgb = None
+    if {"red", "green", "blue"} <= set(names):
+        rgb = np.stack([np.asarray(columns[c]) for c in ("red", "green", "blue")], axis=1).astype(np.uint8)
+    return xyz, rgb
+
+
+def _ply_header(data: bytes, path: Path, stage: str) -> tuple[str | None, int, list[tuple[str, str]], int]:
+    """(format, vertex count, vertex properties as (name, dtype code), offset of the body)."""
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        raise PipelineError(stage, f"{path} is not a PLY file (no 'ply' ... 'end_header' header)")
+    body_start = data.index(b"\n", end) + 1
+    fmt, count, props, in_vertex, seen_vertex = None, 0, [], False, False
+    for line in data[:end].decode("ascii", "replace").splitlines():
+        words = line.split()
+        if not words:
+            continue
+        if words[0] == "format":
+            fmt = words[1]
+        elif words[0] == "element":
+            in_vertex = words[1] == "vertex"
+            if in_vertex:
+                count, seen_vertex = int(words[2]), True
+            elif not seen_vertex:
+                raise PipelineError(stage, f"{path}: element {words[1]} before the vertices is not supported")
+        elif words[0] == "property" and in_vertex:
+            if words[1] == "list" or words[1] not in _PLY_TYPES:
+                raise PipelineError(stage, f"{path}: vertex property {' '.join(words[1:])} is not supported")
+            props.append((words[2], _PLY_TYPES[words[1]]))
+    if fmt is None or not {"x", "y", "z"} <= {n for n, _ in props}:
+        raise PipelineError(stage, f"{path}: the header names no format or no x, y, z vertex properties")
+    return fmt, count, props, body_start
+
+
+def _ply_columns(data: bytes, body_start: int, fmt: str, count: int, props: list[tuple[str, str]], path: Path,
+                 stage: str):
+    """The vertex columns of the file ``data`` by property name (a structured array, or for
+    ASCII a dict of (N,) arrays); the body starts at ``body_start``."""
+    names = [n for n, _ in props]
+    if fmt == "ascii":
+        rows = data[body_start:].decode("ascii").split("\n")[:count]
+        table = np.array([[float(v) for v in r.split()[:len(props)]] for r in rows if r.strip()])
+        if len(table) != count:
+            raise PipelineError(stage, f"{path}: {len(table)} vertex rows, the header says {count}")
+        return {n: table[:, k] for k, n in enumerate(names)}
+    if fmt in ("binary_little_endian", "binary_big_endian"):
+        order = "<" if fmt == "binary_little_endian" else ">"
+        dtype = np.dtype([(n, order + t) for n, t in props])
+        if len(data) - body_start < dtype.itemsize * count:
+            raise PipelineError(stage, f"{path} is truncated: {count} vertices announced")
+        return np.frombuffer(data, dtype=dtype, count=count, offset=body_start)
+    raise PipelineError(stage, f"{path}: unknown PLY format {fmt!r}")
 
 
 def write_text(path: str | os.PathLike, text: str) -> None:

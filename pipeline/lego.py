@@ -94,67 +94,94 @@ def prepare_lego(
     source = str(source)
     out = Path(out_dir)
     sha256 = _normalise_sha256(sha256)
-    if resolution is not None:
-        if isinstance(resolution, bool) or not isinstance(resolution, int) or resolution <= 0:
-            raise PipelineError(
-                STAGE, f"resolution must be a positive integer (pixels) or None, got {resolution!r}."
-            )
+    _check_resolution(resolution)
     out.parent.mkdir(parents=True, exist_ok=True)
-
     scratch: list[Path] = []  # temporary files and folders beside out_dir, removed in `finally`
     try:
-        digest = None
-        if re.match(r"^[a-zA-Z][a-zA-Z0-9+.-]*://", source):
-            if not source.lower().startswith(("http://", "https://")):
-                raise PipelineError(
-                    STAGE, f"unsupported URL scheme in lego_source {source!r}: use http(s)://, "
-                    f"or {_CONFIG_HINT}."
-                )
-            archive = _tmp_beside(out, "download", scratch, folder=False)
-            digest = _download(source, archive)
-            _verify(digest, sha256, source)
-            dataset, inner = _from_archive(archive, source, out, scene_subdir, scratch)
-        else:
-            path = Path(source).expanduser()
-            if path.is_dir():
-                if sha256 is not None:
-                    raise PipelineError(
-                        STAGE, f"sha256 was given but {source} is a folder; a checksum can only be "
-                        "verified for an archive or URL. Unset `lego_sha256` or point "
-                        "`lego_source` at the archive."
-                    )
-                dataset = _find_in_folder(path, scene_subdir, source)
-                inner = str(dataset.relative_to(path)) if dataset != path else "."
-            elif path.is_file():
-                digest = _sha256_file(path)
-                _verify(digest, sha256, source)
-                dataset, inner = _from_archive(path, source, out, scene_subdir, scratch)
-            else:
-                raise PipelineError(
-                    STAGE, f"source {source} does not exist; {_CONFIG_HINT}."
-                )
-
+        dataset, inner, digest = _open_source(source, out, sha256, scene_subdir, scratch)
         _refuse_overlap(dataset, out)
-        with atomic_dir(out) as tmp:
-            splits = {s: _copy_split(dataset, tmp, s, resolution) for s in SPLITS}
-            summary = {
-                "stage": STAGE,
-                "source": source,
-                "dataset": inner,
-                "sha256": digest,
-                "resolution": resolution,
-                "frames": {s: splits[s]["frames"] for s in SPLITS},
-                "splits": splits,
-            }
-            write_json(tmp / "prepare.json", summary)
-            write_checksums(tmp, CHECKSUMS)
-        return summary
+        return _write_dataset(dataset, out, source, inner, digest, resolution)
     finally:
-        for p in scratch:
-            if p.is_dir():
-                shutil.rmtree(p, ignore_errors=True)
-            else:
-                p.unlink(missing_ok=True)
+        _remove_scratch(scratch)
+
+
+def _check_resolution(resolution) -> None:
+    if resolution is not None and (isinstance(resolution, bool) or not isinstance(resolution, int)
+                                   or resolution <= 0):
+        raise PipelineError(
+            STAGE, f"resolution must be a positive integer (pixels) or None, got {resolution!r}."
+        )
+
+
+def _open_source(
+    source: str, out: Path, sha256: str | None, scene_subdir: str, scratch: list[Path]
+) -> tuple[Path, str, str | None]:
+    """(the dataset folder, its path inside the source, the archive's sha256: None for a folder)."""
+    if re.match(r"^[a-zA-Z][a-zA-Z0-9+.-]*://", source):
+        return _from_url(source, out, sha256, scene_subdir, scratch)
+    path = Path(source).expanduser()
+    if path.is_dir():
+        return _from_folder(path, source, sha256, scene_subdir)
+    if path.is_file():
+        digest = _sha256_file(path)
+        _verify(digest, sha256, source)
+        return (*_from_archive(path, source, out, scene_subdir, scratch), digest)
+    raise PipelineError(
+        STAGE, f"source {source} does not exist; {_CONFIG_HINT}."
+    )
+
+
+def _from_url(
+    source: str, out: Path, sha256: str | None, scene_subdir: str, scratch: list[Path]
+) -> tuple[Path, str, str]:
+    if not source.lower().startswith(("http://", "https://")):
+        raise PipelineError(
+            STAGE, f"unsupported URL scheme in lego_source {source!r}: use http(s)://, "
+            f"or {_CONFIG_HINT}."
+        )
+    archive = _tmp_beside(out, "download", scratch, folder=False)
+    digest = _download(source, archive)
+    _verify(digest, sha256, source)
+    return (*_from_archive(archive, source, out, scene_subdir, scratch), digest)
+
+
+def _from_folder(path: Path, source: str, sha256: str | None, scene_subdir: str) -> tuple[Path, str, None]:
+    if sha256 is not None:
+        raise PipelineError(
+            STAGE, f"sha256 was given but {source} is a folder; a checksum can only be "
+            "verified for an archive or URL. Unset `lego_sha256` or point "
+            "`lego_source` at the archive."
+        )
+    dataset = _find_in_folder(path, scene_subdir, source)
+    return dataset, (str(dataset.relative_to(path)) if dataset != path else "."), None
+
+
+def _write_dataset(
+    dataset: Path, out: Path, source: str, inner: str, digest: str | None, resolution: int | None
+) -> dict:
+    """Build the output in a temporary folder renamed onto ``out`` when whole; returns the summary."""
+    with atomic_dir(out) as tmp:
+        splits = {s: _copy_split(dataset, tmp, s, resolution) for s in SPLITS}
+        summary = {
+            "stage": STAGE,
+            "source": source,
+            "dataset": inner,
+            "sha256": digest,
+            "resolution": resolution,
+            "frames": {s: splits[s]["frames"] for s in SPLITS},
+            "splits": splits,
+        }
+        write_json(tmp / "prepare.json", summary)
+        write_checksums(tmp, CHECKSUMS)
+    return summary
+
+
+def _remove_scratch(scratch: list[Path]) -> None:
+    for p in scratch:
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -454,8 +481,8 @@ def _image_path(dataset: Path, json_path: Path, i: int, file_path: str) -> PureP
 
 
 def _copy_split(dataset: Path, dst: Path, split: str, resolution: int | None) -> dict:
-    import cv2
-
+    """One split into ``dst``: its images copied (or downscaled) under their own paths, its
+    JSON byte for byte; returns ``{"frames", "size", "source_size"}`` (sizes ``[w, h]``)."""
     json_path = dataset / f"transforms_{split}.json"
     frames = _load_split_json(json_path)
     size = None  # (width, height) shared by the split's images
@@ -464,46 +491,65 @@ def _copy_split(dataset: Path, dst: Path, split: str, resolution: int | None) ->
         rel = _image_path(dataset, json_path, i, frame["file_path"])
         src = dataset / rel
         where = f"{json_path}: frame {i}: image {src}"
-        img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise PipelineError(STAGE, f"{where} cannot be read as an image (corrupt or truncated?).")
-        if img.ndim != 3 or img.shape[2] != 4:
-            channels = 1 if img.ndim == 2 else img.shape[2]
-            raise PipelineError(STAGE, f"{where} has {channels} channel(s); expected RGBA (4), "
-                                "as in the NeRF-synthetic release.")
+        img = _read_rgba(src, where)
         h, w = img.shape[:2]
         if size is None:
             size, first = (w, h), src
-            if resolution is not None:
-                if resolution > w or resolution > h:
-                    raise PipelineError(
-                        STAGE, f"resolution {resolution} is larger than the source images "
-                        f"({w}×{h}, e.g. {src}); upscaling is refused. Use at most {min(w, h)} "
-                        "or leave resolution unset."
-                    )
-                if w != h:
-                    raise PipelineError(
-                        STAGE, f"resolution {resolution} is square but the source images are "
-                        f"{w}×{h} (e.g. {src}); leave resolution unset."
-                    )
+            _check_fits(resolution, w, h, src)
         elif (w, h) != size:
             raise PipelineError(
                 STAGE, f"{where} is {w}×{h} but {first} is {size[0]}×{size[1]}: all images of "
                 f"the {split} split must share one size."
             )
-        target = dst / rel
-        target.parent.mkdir(parents=True, exist_ok=True)
-        if resolution is None or resolution == w:
-            shutil.copyfile(src, target)  # unchanged, byte for byte
-        else:
-            # Plain area resize of all four channels, alpha not premultiplied: the same as the
-            # release's own half_res loader, so simple and comparable with published numbers.
-            small = cv2.resize(img, (resolution, resolution), interpolation=cv2.INTER_AREA)
-            if not cv2.imwrite(str(target), small):
-                raise PipelineError(STAGE, f"cannot write {target} (disk full?).")
+        _write_image(img, src, dst / rel, resolution)
     shutil.copyfile(json_path, dst / json_path.name)  # unchanged: file_path values stay as they are
     out_size = list(size) if resolution is None else [resolution, resolution]
     return {"frames": len(frames), "size": out_size, "source_size": list(size)}
+
+
+def _read_rgba(src: Path, where: str):
+    """The image (H, W, 4) uint8 BGRA, as the NeRF-synthetic release stores it."""
+    import cv2
+
+    img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise PipelineError(STAGE, f"{where} cannot be read as an image (corrupt or truncated?).")
+    if img.ndim != 3 or img.shape[2] != 4:
+        channels = 1 if img.ndim == 2 else img.shape[2]
+        raise PipelineError(STAGE, f"{where} has {channels} channel(s); expected RGBA (4), "
+                            "as in the NeRF-synthetic release.")
+    return img
+
+
+def _check_fits(resolution: int | None, w: int, h: int, src: Path) -> None:
+    """``resolution`` is a downscale of the split's w × h images (``src``: the first)."""
+    if resolution is None:
+        return
+    if resolution > w or resolution > h:
+        raise PipelineError(
+            STAGE, f"resolution {resolution} is larger than the source images "
+            f"({w}×{h}, e.g. {src}); upscaling is refused. Use at most {min(w, h)} "
+            "or leave resolution unset."
+        )
+    if w != h:
+        raise PipelineError(
+            STAGE, f"resolution {resolution} is square but the source images are "
+            f"{w}×{h} (e.g. {src}); leave resolution unset."
+        )
+
+
+def _write_image(img, src: Path, target: Path, resolution: int | None) -> None:
+    import cv2
+
+    target.parent.mkdir(parents=True, exist_ok=True)
+    if resolution is None or resolution == img.shape[1]:
+        shutil.copyfile(src, target)  # unchanged, byte for byte
+    else:
+        # Plain area resize of all four channels, alpha not premultiplied: the same as the
+        # release's own half_res loader, so simple and comparable with published numbers.
+        small = cv2.resize(img, (resolution, resolution), interpolation=cv2.INTER_AREA)
+        if not cv2.imwrite(str(target), small):
+            raise PipelineError(STAGE, f"cannot write {target} (disk full?).")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -34,7 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import PipelineError
-from pipeline.io import write_text
+from pipeline.io import read_ply, write_text
+from pipeline.records import FRAME_BLURRY, FrameRecord, FramesRecord, SfmRecord
 
 STAGE = "report"
 REPORT_NAME = "report.html"
@@ -44,67 +45,7 @@ STAGE_ORDER = ["demo_video", "prepare_lego", "extract_frames", "sfm", "to_transf
 MAX_POINTS = 5000          # sparse points drawn in the camera plot (a fixed subsample beyond this)
 THUMB_PX = 128             # renders are shown about this tall (small ones enlarged, pixelated)
 
-_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
-
-
 # ----------------------------------------------------------------------------- readers
-
-def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """Vertices of a PLY file: positions (N, 3) float64 and colours (N, 3) uint8 or None.
-
-    Reads ASCII and binary (little/big endian) files whose ``vertex`` element has scalar
-    properties (what COLMAP's ``export_PLY`` and most point-cloud tools write); other
-    elements after the vertices are ignored.
-    """
-    path = Path(path)
-    data = path.read_bytes()
-    end = data.find(b"end_header")
-    if not data.startswith(b"ply") or end < 0:
-        raise PipelineError(STAGE, f"{path} is not a PLY file (no 'ply' ... 'end_header' header)")
-    body_start = data.index(b"\n", end) + 1
-    header = data[:end].decode("ascii", "replace").splitlines()
-    fmt, count, props, in_vertex, seen_vertex = None, 0, [], False, False
-    for line in header:
-        words = line.split()
-        if not words:
-            continue
-        if words[0] == "format":
-            fmt = words[1]
-        elif words[0] == "element":
-            in_vertex = words[1] == "vertex"
-            if in_vertex:
-                count, seen_vertex = int(words[2]), True
-            elif not seen_vertex:
-                raise PipelineError(STAGE, f"{path}: element {words[1]} before the vertices is not supported")
-        elif words[0] == "property" and in_vertex:
-            if words[1] == "list" or words[1] not in _PLY_TYPES:
-                raise PipelineError(STAGE, f"{path}: vertex property {' '.join(words[1:])} is not supported")
-            props.append((words[2], _PLY_TYPES[words[1]]))
-    names = [n for n, _ in props]
-    if fmt is None or not {"x", "y", "z"} <= set(names):
-        raise PipelineError(STAGE, f"{path}: the header names no format or no x, y, z vertex properties")
-    if fmt == "ascii":
-        rows = data[body_start:].decode("ascii").split("\n")[:count]
-        table = np.array([[float(v) for v in r.split()[:len(props)]] for r in rows if r.strip()])
-        if len(table) != count:
-            raise PipelineError(STAGE, f"{path}: {len(table)} vertex rows, the header says {count}")
-        columns = {n: table[:, k] for k, n in enumerate(names)}
-    elif fmt in ("binary_little_endian", "binary_big_endian"):
-        order = "<" if fmt == "binary_little_endian" else ">"
-        dtype = np.dtype([(n, order + t) for n, t in props])
-        if len(data) - body_start < dtype.itemsize * count:
-            raise PipelineError(STAGE, f"{path} is truncated: {count} vertices announced")
-        columns = np.frombuffer(data, dtype=dtype, count=count, offset=body_start)
-    else:
-        raise PipelineError(STAGE, f"{path}: unknown PLY format {fmt!r}")
-    xyz = np.stack([np.asarray(columns[a], dtype=np.float64) for a in ("x", "y", "z")], axis=1)
-    rgb = None
-    if {"red", "green", "blue"} <= set(names):
-        rgb = np.stack([np.asarray(columns[c]) for c in ("red", "green", "blue")], axis=1).astype(np.uint8)
-    return xyz, rgb
-
 
 def read_train_log(path: Path) -> dict[str, np.ndarray]:
     """train_log.csv as columns of floats."""
@@ -125,15 +66,16 @@ def read_benchmarks(files) -> list[dict]:
             records = list(csv.DictReader(f, delimiter="\t"))
         if not records:
             continue
-
-        def mean(key):
-            values = [float(r[key]) for r in records if r.get(key) not in (None, "", "NA", "-")]
-            return float(np.mean(values)) if values else None
-
-        rows.append({"stage": tsv.stem, "s": mean("s"), "max_rss_mb": mean("max_rss"),
-                     "cpu_time_s": mean("cpu_time"), "repeats": len(records)})
+        rows.append({"stage": tsv.stem, "s": _mean(records, "s"), "max_rss_mb": _mean(records, "max_rss"),
+                     "cpu_time_s": _mean(records, "cpu_time"), "repeats": len(records)})
     rank = {name: k for k, name in enumerate(STAGE_ORDER)}
     return sorted(rows, key=lambda r: (rank.get(r["stage"], len(rank)), r["stage"]))
+
+
+def _mean(records: list[dict], key: str) -> float | None:
+    """Mean of a benchmark column over its repeats (Snakemake writes NA or - where unknown)."""
+    values = [float(r[key]) for r in records if r.get(key) not in (None, "", "NA", "-")]
+    return float(np.mean(values)) if values else None
 
 
 def _read_json(path: Path, what: str) -> dict:
@@ -230,19 +172,20 @@ def camera_plot(cameras: dict[str, tuple[np.ndarray, np.ndarray]], width: int, h
     return _png_data_uri(fig)
 
 
-def sharpness_plot(frames: list[dict]) -> str | None:
-    """Sharpness of every candidate video frame against time, kept frames marked."""
-    rows = [f for f in frames if "sharpness" in f and "time_s" in f]
+def sharpness_plot(frames: list[FrameRecord]) -> str | None:
+    """Sharpness of every candidate video frame against time, kept frames marked, blurry
+    (reason code ``blurry``) ones crossed."""
+    rows = [f for f in frames if f.sharpness is not None and f.time_s is not None]
     if not rows:
         return None
     fig = _figure(10, 2.8)
     ax = fig.add_subplot()
-    t = np.array([f["time_s"] for f in rows])
-    s = np.array([f["sharpness"] for f in rows])
-    kept = np.array([bool(f.get("kept")) for f in rows])
+    t = np.array([f.time_s for f in rows])
+    s = np.array([f.sharpness for f in rows])
+    kept = np.array([f.kept for f in rows])
     ax.plot(t, s, color="0.7", linewidth=0.8, label="all decoded frames")
     ax.scatter(t[kept], s[kept], color="tab:green", s=10, zorder=3, label="kept")
-    blurry = np.array(["blurry" in str(f.get("reason", "")) for f in rows])
+    blurry = np.array([f.reason_code == FRAME_BLURRY for f in rows])
     if blurry.any():
         ax.scatter(t[blurry], s[blurry], color="tab:red", marker="x", s=18, zorder=3, label="dropped: blurry")
     ax.set(xlabel="video time (s)", ylabel="sharpness (Laplacian variance)")
@@ -342,7 +285,8 @@ def _metrics_section(metrics: dict) -> str:
         ("training time (s)", metrics.get("train_seconds")), ("image size", f"{w}×{h}"),
         ("render time per view (s)", metrics.get("render_seconds_per_view")),
         ("samples per ray", metrics.get("samples_per_ray") if metrics.get("samples_per_ray") is not None
-         else f'steps of {metrics.get("step_size", 0):.4g} through the occupied grid'), ("SSIM", metrics.get("ssim_settings")),
+         else f'steps of {metrics.get("step_size", 0):.4g} through the occupied grid'),
+        ("SSIM", metrics.get("ssim_settings")),
         ("LPIPS", "not computed (its network weights come from the internet)"),
     ])
     links = ('<p class="note">Raw files: <a href="metrics.json">metrics.json</a> · '
@@ -404,7 +348,7 @@ def _camera_section(data_dir: Path | None, image_size: list[int], points_ply: Pa
     points = colours = None
     note = "The dataset's cameras (no sparse points: a synthetic or prepared dataset)."
     if points_ply is not None and Path(points_ply).exists():
-        points, colours = read_ply(points_ply)
+        points, colours = read_ply(points_ply, STAGE)
         transform = (meta or {}).get("normalization", {}).get("transform")
         if transform is not None:  # the points live in COLMAP's world; the cameras were normalised
             T = np.asarray(transform, dtype=np.float64)
@@ -420,57 +364,63 @@ def _camera_section(data_dir: Path | None, image_size: list[int], points_ply: Pa
 def _capture_section(frames_json: Path | None, sfm_json: Path | None) -> str:
     parts = []
     if frames_json is not None and Path(frames_json).exists():
-        rep = _read_json(frames_json, "frame report")
-        src, summary = rep.get("source", {}), rep.get("summary", {})
-        pairs = [(f"source {k}", v) for k, v in src.items()] + [(k.replace("_", " "), v) for k, v in summary.items()]
-        frames = rep.get("frames", [])
-        reasons: dict[str, int] = {}
-        for f in frames:
-            if not f.get("kept"):
-                reasons[f.get("reason", "?")] = reasons.get(f.get("reason", "?"), 0) + 1
-        pairs += [(f"not kept: {r}", n) for r, n in reasons.items()]
-        plot = sharpness_plot(frames)
-        parts.append("<h3>Frame selection</h3>" + _kv_table(pairs)
-                     + (f'<img class="plot" alt="frame sharpness" src="{plot}">' if plot else ""))
+        frames = FramesRecord.from_json(_read_json(frames_json, "frame report"), frames_json, STAGE)
+        parts.append(_frames_part(frames))
     if sfm_json is not None and Path(sfm_json).exists():
-        sfm = _read_json(sfm_json, "SfM report")
-        cam, und, match = sfm.get("camera", {}), sfm.get("undistorted_camera", {}), sfm.get("matching", {})
-        params = ", ".join(f"{n}={p:.4g}" for n, p in zip(str(cam.get("params_info", "")).split(", "),
-                                                          cam.get("params", [])))
-        dropped = sfm.get("dropped", [])
-        pairs = [
-            ("registered frames", f'{sfm.get("registered")} of {sfm.get("total")} '
-                                  f'({100 * sfm.get("registered_ratio", 0):.1f} %)'),
-            ("sparse points", sfm.get("points3D")),
-            ("mean reprojection error (px)", sfm.get("mean_reprojection_error_px")),
-            ("mean track length", sfm.get("mean_track_length")),
-            ("models (registered frames each)", sfm.get("models")),
-            ("matcher", match.get("method")), ("loop detection", match.get("loop_detection")),
-            ("verified pairs", match.get("verified_pairs")), ("median inliers per pair", match.get("median_inliers")),
-            ("camera", f'{cam.get("model")} {cam.get("width")}×{cam.get("height")}: {params}'),
-            ("undistorted to", f'{und.get("camera_model")}, border pixels {100 * und.get("border_fraction", 0):.2f} %'),
-            ("phase timings (s)", sfm.get("timings_s")),
-            ("auto settings", {k: v.get("value") for k, v in sfm.get("auto", {}).items()} or None),
-            ("repeatable (threads)", f'{_fmt(sfm.get("repeatable"))} ({sfm.get("threads")})' if "threads" in sfm else None),
-            ("not registered", ", ".join(dropped[:20]) + (f" … ({len(dropped)} in all)" if len(dropped) > 20 else "")
-             if dropped else "none"),
-        ]
-        parts.append("<h3>Structure from motion (COLMAP)</h3>" + _kv_table(pairs) + _attempts_table(sfm))
+        parts.append(_sfm_part(SfmRecord.from_json(_read_json(sfm_json, "SfM report"), sfm_json, STAGE)))
     if not parts:
         return ""
     return _section("capture", "Capture", "\n".join(parts))
 
 
-def _attempts_table(sfm: dict) -> str:
+def _frames_part(rep: FramesRecord) -> str:
+    """Frame selection: the source and summary of frames.json, dropped frames by reason, the sharpness plot."""
+    pairs = ([(f"source {k}", v) for k, v in rep.source.items()]
+             + [(k.replace("_", " "), v) for k, v in rep.summary.items()])
+    # Counted by reason code, each shown with the sentence of its first frame.
+    reasons: dict[str, tuple[str, int]] = {}
+    for f in rep.frames:
+        if not f.kept:
+            sentence, n = reasons.get(f.reason_code, (f.reason, 0))
+            reasons[f.reason_code] = (sentence, n + 1)
+    pairs += [(f"not kept: {r}", n) for r, n in reasons.values()]
+    plot = sharpness_plot(rep.frames)
+    return ("<h3>Frame selection</h3>" + _kv_table(pairs)
+            + (f'<img class="plot" alt="frame sharpness" src="{plot}">' if plot else ""))
+
+
+def _sfm_part(sfm: SfmRecord) -> str:
+    """Structure from motion: the kept model's numbers from sfm.json, then every attempt."""
+    cam, und, match = sfm.camera, sfm.undistorted_camera, sfm.matching
+    params = ", ".join(f"{n}={p:.4g}" for n, p in zip(str(cam["params_info"]).split(", "), cam["params"]))
+    dropped = sfm.dropped
+    pairs = [
+        ("registered frames", f"{sfm.registered} of {sfm.total} ({100 * sfm.registered_ratio:.1f} %)"),
+        ("sparse points", sfm.points3D),
+        ("mean reprojection error (px)", sfm.mean_reprojection_error_px),
+        ("mean track length", sfm.mean_track_length),
+        ("models (registered frames each)", sfm.models),
+        ("matcher", match["method"]), ("loop detection", match.get("loop_detection")),
+        ("verified pairs", match["verified_pairs"]), ("median inliers per pair", match["median_inliers"]),
+        ("camera", f'{cam["model"]} {cam["width"]}×{cam["height"]}: {params}'),
+        ("undistorted to", f'{und["camera_model"]}, border pixels {100 * und["border_fraction"]:.2f} %'),
+        ("phase timings (s)", sfm.timings_s),
+        ("auto settings", {k: v["value"] for k, v in sfm.auto.items()} or None),
+        ("repeatable (threads)", f"{_fmt(sfm.repeatable)} ({sfm.threads})"),
+        ("not registered", ", ".join(dropped[:20]) + (f" … ({len(dropped)} in all)" if len(dropped) > 20 else "")
+         if dropped else "none"),
+    ]
+    return "<h3>Structure from motion (COLMAP)</h3>" + _kv_table(pairs) + _attempts_table(sfm)
+
+
+def _attempts_table(sfm: SfmRecord) -> str:
     """One row per attempt of the sfm stage's ladder: what it changed, its settings, time and result."""
-    attempts = sfm.get("attempts") or []
-    if not attempts:
+    if not sfm.attempts:
         return ""
-    rows = [[a.get("attempt", i + 1), a.get("change"), a.get("described", ""),
-             "; ".join(f"{k} {v:.1f}" for k, v in (a.get("seconds") or {}).items()),
-             f'{a.get("registered")} of {a.get("total", sfm.get("total"))}', a.get("models"),
-             a.get("mean_reprojection_error_px"), a.get("camera_problem") or "", "kept" if a.get("kept") else ""]
-            for i, a in enumerate(attempts)]
+    rows = [[a.attempt, a.change, a.described, "; ".join(f"{k} {v:.1f}" for k, v in a.seconds.items()),
+             f"{a.registered} of {a.total}", a.models, a.mean_reprojection_error_px, a.camera_problem or "",
+             "kept" if a.kept else ""]
+            for a in sfm.attempts]
     return ("<h4>Attempts (the sfm stage changes one setting at a time until a model is good; see sfm.attempts)</h4>"
             + _table(["#", "change", "settings", "seconds", "registered", "models", "error (px)", "problem", ""],
                      rows, "attempts"))
@@ -522,7 +472,8 @@ def _renders_section(out_dir: Path, metrics: dict) -> str:
             imgs.append(f'<img src="depth/{_e(view)}.png" alt="{_e(view)} depth" '
                         f'width="{round(w * scale)}" height="{round(h * scale)}">')
         cards.append(f"<figure>{' '.join(imgs)}<figcaption>{_e(caption)}</figcaption></figure>")
-    legend = '<p class="note">Each view: prediction | ground truth, then depth (near: warm, far: cool; empty: white).</p>'
+    legend = ('<p class="note">Each view: prediction | ground truth, then depth (near: warm, far: cool; '
+              'empty: white).</p>')
     return _section("renders", "Test renders", legend + f'<div class="grid">{"".join(cards)}</div>')
 
 
@@ -554,7 +505,8 @@ def _video_section(out_dir: Path, metrics: dict) -> str:
     scale = _display_height(h, 2 * THUMB_PX) / h
     poster = f' poster="{POSTER_NAME}"' if _write_poster(video, out_dir / POSTER_NAME) else ""
     return _section("video", title,
-                    f'<video controls loop muted playsinline width="{round(w * scale)}" height="{round(h * scale)}"{poster} '
+                    f'<video controls loop muted playsinline width="{round(w * scale)}" '
+                    f'height="{round(h * scale)}"{poster} '
                     f'src="video.mp4">Your browser cannot play <a href="video.mp4">video.mp4</a>.</video>'
                     f'<p class="note">{what} (evaluate.path; <a href="video.mp4">video.mp4</a>).</p>')
 
@@ -589,8 +541,17 @@ def write_report(out_dir: str | Path, metrics: dict, train_log: str | Path | Non
         _renders_section(out_dir, metrics),
         _video_section(out_dir, metrics),
     ]
+    path = out_dir / REPORT_NAME
+    write_text(path, _page(title, metrics, body))
+    return path
+
+
+def _page(title: str, metrics: dict, sections: list[str]) -> str:
+    """The whole HTML page around its sections (empty ones left out)."""
     stamp = _dt.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
-    page = f"""<!DOCTYPE html>
+    versions = (f'video2nerf {_e(metrics.get("pipeline_version", ""))} · torch {_e(metrics.get("torch_version", ""))}'
+                f" · written {_e(stamp)}")
+    return f"""<!DOCTYPE html>
 <html lang="en">
 <head>
 <meta charset="utf-8">
@@ -600,11 +561,8 @@ def write_report(out_dir: str | Path, metrics: dict, train_log: str | Path | Non
 </head>
 <body>
 <h1>{_e(title)}</h1>
-<p class="sub">video2nerf {_e(metrics.get("pipeline_version", ""))} · torch {_e(metrics.get("torch_version", ""))} · written {_e(stamp)}</p>
-{"".join(part + chr(10) for part in body if part)}
+<p class="sub">{versions}</p>
+{"".join(part + chr(10) for part in sections if part)}
 </body>
 </html>
 """
-    path = out_dir / REPORT_NAME
-    write_text(path, page)
-    return path

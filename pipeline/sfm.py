@@ -45,7 +45,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import json
 import os
 import shutil
 import time
@@ -57,6 +56,17 @@ import numpy as np
 
 from pipeline import PipelineError
 from pipeline.io import atomic_dir, write_json
+from pipeline.records import (
+    CAMERA_FOCAL_DISAGREE,
+    CAMERA_IMPLAUSIBLE,
+    IMAGE_FEW_FEATURES,
+    IMAGE_NO_MATCH,
+    IMAGE_NO_POSE,
+    IMAGE_SEPARATE_MODEL,
+    FrameRecord,
+    FramesRecord,
+    SfmRecord,
+)
 
 STAGE = "sfm"
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -223,13 +233,25 @@ def choose_camera_model(setting: str, n_frames: int) -> tuple[str, str]:
 def camera_problem(camera) -> str | None:
     """Why a reconstructed camera cannot be right, or None: focal lengths that disagree
     (forward motion or a flat scene leave them unconstrained) or COLMAP's bogus bounds."""
+    check = camera_check(camera)
+    return None if check is None else check[1]
+
+
+def camera_check(camera) -> tuple[str, str] | None:
+    """(reason code of pipeline.records.CAMERA_PROBLEMS, sentence) of :func:`camera_problem`, or None."""
     fx, fy = float(camera.focal_length_x), float(camera.focal_length_y)
     if max(fx, fy) > MAX_FOCAL_ASPECT * min(fx, fy):
-        return f"its focal lengths disagree (fx {fx:.0f} px, fy {fy:.0f} px)"
+        return CAMERA_FOCAL_DISAGREE, f"its focal lengths disagree (fx {fx:.0f} px, fy {fy:.0f} px)"
     if camera.has_bogus_params(BOGUS_FOCAL_RATIO[0], BOGUS_FOCAL_RATIO[1], BOGUS_EXTRA_PARAM):
-        return (f"its parameters are implausible ({camera.model.name} "
-                + ", ".join(f"{p:.3g}" for p in camera.params) + ")")
+        return CAMERA_IMPLAUSIBLE, (f"its parameters are implausible ({camera.model.name} "
+                                    + ", ".join(f"{p:.3g}" for p in camera.params) + ")")
     return None
+
+
+# Reason codes of a failed reconstruction (:func:`diagnosis`; the stage's error carries it as
+# ``reason_code``): nearly blank frames, blurred frames, too few features otherwise, too little
+# overlap, or frames that match but do not chain into one model.
+DIAGNOSES = ("blank_frames", "blurred_frames", "few_features", "little_overlap", "no_single_model")
 
 
 def diagnose(n_images: int, n_registered: int, features: list[int], verified_pairs: list[int],
@@ -241,34 +263,45 @@ def diagnose(n_images: int, n_registered: int, features: list[int], verified_pai
     ``contrast``/``sharp``: per frame grey std and Laplacian variance (from frames.json);
     ``tried``: what the ladder already did ("upsampled", "exhaustive", "global"), not suggested again.
     """
+    return diagnosis(n_images, n_registered, features, verified_pairs, contrast, sharp, tried)[1:]
+
+
+def diagnosis(n_images: int, n_registered: int, features: list[int], verified_pairs: list[int],
+              contrast: list[float] | None = None, sharp: list[float] | None = None,
+              tried: frozenset[str] = frozenset()) -> tuple[str, str, str]:
+    """(reason code of DIAGNOSES, what went wrong, what to try): :func:`diagnose` with its code."""
     med_features = float(np.median(features)) if features else 0.0
     connected = float(np.mean([p > 0 for p in verified_pairs])) if verified_pairs else 0.0
     med_contrast = float(np.median(contrast)) if contrast else None
     med_sharp = float(np.median(sharp)) if sharp else None
     if med_features < FEW_FEATURES:
         if med_contrast is not None and med_contrast < LOW_CONTRAST:
-            return (f"too few features: the frames are nearly blank (median {med_features:.0f} SIFT features "
+            return ("blank_frames",
+                    f"too few features: the frames are nearly blank (median {med_features:.0f} SIFT features "
                     f"per frame, grey-level contrast {med_contrast:.1f})",
                     "film a textured subject in even, bright light; avoid plain walls, sky, glossy or "
                     "transparent surfaces, and keep the lens clean")
         if med_sharp is not None and med_sharp < BLURRY:
-            return (f"too few features because the frames are blurred (median {med_features:.0f} SIFT "
+            return ("blurred_frames",
+                    f"too few features because the frames are blurred (median {med_features:.0f} SIFT "
                     f"features per frame, sharpness {med_sharp:.1f})",
                     "move the camera more slowly, add light (a shorter exposure blurs less) and keep the "
                     "subject in focus")
-        return (f"too few features (median {med_features:.0f} SIFT features per frame)",
+        return ("few_features", f"too few features (median {med_features:.0f} SIFT features per frame)",
                 "film a textured subject in even light; avoid blank or shiny surfaces"
                 + ("" if "upsampled" in tried else "; or lower sfm.first_octave to -1 to find finer detail"))
     if connected < 0.5:
         blur = (f" or motion blur (median sharpness {med_sharp:.1f})"
                 if med_sharp is not None and med_sharp < BLURRY else "")
-        return (f"too little overlap between frames{blur}: {connected:.0%} of the frames share a verified "
+        return ("little_overlap",
+                f"too little overlap between frames{blur}: {connected:.0%} of the frames share a verified "
                 f"match with any other frame, although they have features (median {med_features:.0f})",
                 "extract more frames (raise frames.target), move more slowly so that consecutive views "
                 "overlap" + ("" if "exhaustive" in tried else ", or set sfm.matcher: exhaustive"))
     others = [s for s, t in (("sfm.mapper: global", "global"), ("sfm.matcher: exhaustive", "exhaustive"))
               if t not in tried]
-    return (f"the frames match ({connected:.0%} have a verified pair) but COLMAP could not chain them into "
+    return ("no_single_model",
+            f"the frames match ({connected:.0%} have a verified pair) but COLMAP could not chain them into "
             f"one model: too little parallax (turning on the spot) or repeated texture",
             "walk around the subject instead of panning from one place, add frames from in between"
             + (", or try " + " or ".join(others) if others else ""))
@@ -335,19 +368,20 @@ def _configure_loop_detection(pairing, settings: dict, db_path: Path, work: Path
     return {"loop_detection": True, "loop_period": LOOP_PERIOD, "loop_num_images": LOOP_NUM_IMAGES, **info}
 
 
-def _read_frames_report(path: Path | None) -> dict:
+def _read_frames_report(path: Path | None) -> FramesRecord | None:
+    """extract_frames' frames.json, checked; None when there is none (the frames came from elsewhere)."""
     if path is None or not Path(path).exists():
-        return {}
-    return json.loads(Path(path).read_text())
+        return None
+    return FramesRecord.read(path, STAGE)
 
 
-def _focal_prior(frames_report: dict) -> tuple[float | None, str]:
+def _focal_prior(frames: FramesRecord | None) -> tuple[float | None, str]:
     """(initial focal length in px, why) from extract_frames' report: the photos' EXIF focal
     length (see pipeline.video.focal_prior), else None and COLMAP's own start."""
-    summary = frames_report.get("summary", {})
+    summary = frames.summary if frames is not None else {}
     if "focal_prior" in summary:
         return summary.get("focal_prior_px"), summary["focal_prior"]
-    kind = frames_report.get("source", {}).get("kind")
+    kind = frames.kind if frames is not None else None
     return None, (f"{'a video carries' if kind == 'video' else 'no frames.json with'} no focal length: "
                   "COLMAP starts from 1.2 x the longer side")
 
@@ -416,6 +450,7 @@ class Attempt:
     camera_model: str
     mapper: str               # incremental | global
     relaxed: bool = False     # RELAXED_MAPPER thresholds (incremental)
+    change_code: str = "as_configured"  # ``change`` as a code of pipeline.records.ATTEMPT_CHANGES
 
     @property
     def features_key(self) -> tuple[int, int]:
@@ -429,7 +464,7 @@ class Attempt:
                 f"{self.camera_model}, {self.mapper}{' (relaxed thresholds)' if self.relaxed else ''}")
 
     def as_dict(self) -> dict:
-        return {k: v for k, v in dataclasses.asdict(self).items() if k != "change"}
+        return {k: v for k, v in dataclasses.asdict(self).items() if k not in ("change", "change_code")}
 
 
 # Each ladder step: (the previous attempt, the frame count, the previous outcome) -> the next
@@ -438,40 +473,45 @@ class Attempt:
 def _simpler_camera(a: Attempt, n_frames: int, last: Outcome) -> Attempt | None:
     if a.camera_model in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
         return None
-    return dataclasses.replace(a, camera_model="SIMPLE_RADIAL",
+    return dataclasses.replace(a, camera_model="SIMPLE_RADIAL", change_code="simple_radial",
                                change="SIMPLE_RADIAL camera (one focal length, one distortion term)")
 
 
 def _relaxed_thresholds(a: Attempt, n_frames: int, last: Outcome) -> Attempt | None:
     if a.relaxed or a.mapper != "incremental":
         return None
-    return dataclasses.replace(a, relaxed=True, change="relaxed initial-pair and registration thresholds")
+    return dataclasses.replace(a, relaxed=True, change_code="relaxed_thresholds",
+                               change="relaxed initial-pair and registration thresholds")
 
 
 def _more_pairs(a: Attempt, n_frames: int, last: Outcome) -> Attempt | None:
     if a.matcher == "exhaustive":
         return None
     if n_frames <= EXHAUSTIVE_LADDER_MAX_FRAMES:
-        return dataclasses.replace(a, matcher="exhaustive", change="exhaustive matching (every pair)")
-    return dataclasses.replace(a, overlap=2 * a.overlap, quadratic=True,
+        return dataclasses.replace(a, matcher="exhaustive", change_code="exhaustive",
+                                   change="exhaustive matching (every pair)")
+    return dataclasses.replace(a, overlap=2 * a.overlap, quadratic=True, change_code="wider_sequential",
                                change=f"wider sequential matching (overlap {2 * a.overlap}, quadratic)")
 
 
 def _finer_features(a: Attempt, n_frames: int, last: Outcome) -> Attempt | None:
     if a.first_octave > -1:
-        return dataclasses.replace(a, first_octave=-1, change="upsampled SIFT (first_octave -1)")
+        return dataclasses.replace(a, first_octave=-1, change_code="upsampled",
+                                   change="upsampled SIFT (first_octave -1)")
     # More features only help when the extraction was cut off at the cap.
     capped = np.median(list(last.features.values()) or [0]) >= 0.9 * a.max_num_features
     if capped and a.max_num_features < 16384:
-        return dataclasses.replace(a, max_num_features=2 * a.max_num_features,
+        return dataclasses.replace(a, max_num_features=2 * a.max_num_features, change_code="more_features",
                                    change=f"more SIFT features ({2 * a.max_num_features})")
     return None
 
 
 def _other_mapper(a: Attempt, n_frames: int, last: Outcome) -> Attempt | None:
     if a.mapper == "global":
-        return dataclasses.replace(a, mapper="incremental", change="incremental mapper (COLMAP)")
-    return dataclasses.replace(a, mapper="global", relaxed=False, change="global mapper (GLOMAP)")
+        return dataclasses.replace(a, mapper="incremental", change_code="incremental_mapper",
+                                   change="incremental mapper (COLMAP)")
+    return dataclasses.replace(a, mapper="global", relaxed=False, change_code="global_mapper",
+                               change="global mapper (GLOMAP)")
 
 
 # Cheapest first: the first two only map again, the third adds pairs, the fourth extracts again.
@@ -492,6 +532,7 @@ class Outcome:
     matching: dict
     database: Path
     problem: str | None = None          # why its camera cannot be right (camera_problem)
+    problem_code: str | None = None     # the same as a code (camera_check)
     error: float = float("inf")         # mean reprojection error (px) of the model
     camera: dict | None = None          # its camera model and parameters
 
@@ -663,7 +704,7 @@ def try_attempt(attempt: Attempt, workspace: Workspace, seconds: dict, seed: int
                       dict(workspace.matching.get(attempt.features_key, {})), db_path)
     if rec is not None:
         cam = next(iter(rec.cameras.values()))
-        outcome.problem = camera_problem(cam)
+        outcome.problem_code, outcome.problem = camera_check(cam) or (None, None)
         outcome.error = float(rec.compute_mean_reprojection_error())
         outcome.camera = {"model": cam.model.name, "params": [round(float(p), 6) for p in cam.params]}
     return outcome
@@ -676,11 +717,12 @@ def attempt_record(i: int, outcome: Outcome, total: int, kept: bool) -> dict:
     summary = (f"{i}. {a.change}: {len(outcome.registered)}/{total} in {spent:.0f} s"
                + (f", models {outcome.models}" if len(outcome.models) > 1 else "")
                + (f"; rejected: {outcome.problem}" if outcome.problem else ""))
-    return {"attempt": i, "change": a.change, "settings": a.as_dict(), "described": a.describe(),
-            "seconds": outcome.seconds,
+    return {"attempt": i, "change": a.change, "change_code": a.change_code, "settings": a.as_dict(),
+            "described": a.describe(), "seconds": outcome.seconds,
             "registered": len(outcome.registered), "total": total, "models": outcome.models,
             "mean_reprojection_error_px": round(outcome.error, 4) if np.isfinite(outcome.error) else None,
-            "camera": outcome.camera, "camera_problem": outcome.problem, "kept": kept, "summary": summary}
+            "camera": outcome.camera, "camera_problem": outcome.problem, "camera_problem_code": outcome.problem_code,
+            "kept": kept, "summary": summary}
 
 
 def next_attempt(previous: Attempt, steps: list, n_frames: int, last: Outcome) -> Attempt | None:
@@ -745,22 +787,23 @@ def _first_attempt(settings: dict, tmp: Path, images_dir: Path, names: list[str]
 
 
 def _failure(images_dir: Path, names: list[str], best: Outcome, tried: list[Outcome], settings: dict,
-             by_file: dict) -> PipelineError:
-    """The error when no attempt is good enough: the numbers, a diagnosis, the attempts."""
+             by_file: dict[str, FrameRecord]) -> PipelineError:
+    """The error when no attempt is good enough: the numbers, a diagnosis, the attempts. The
+    error's ``reason_code`` is the diagnosis's (one of DIAGNOSES)."""
     last = tried[-1]                              # the widest settings: its statistics say most
     done = frozenset(t for o in tried for t, hit in (("upsampled", o.attempt.first_octave < 0),
                                                    ("exhaustive", o.attempt.matcher == "exhaustive"),
                                                    ("global", o.attempt.mapper == "global")) if hit)
-    what, todo = diagnose(
+    code, what, todo = diagnosis(
         len(names), len(best.registered), [last.features.get(n, 0) for n in names],
         [last.pairs_per_image.get(n, 0) for n in names],
-        [by_file[n]["contrast"] for n in names if n in by_file and "contrast" in by_file[n]] or None,
-        [by_file[n]["sharpness"] for n in names if n in by_file and "sharpness" in by_file[n]] or None, done)
+        [by_file[n].contrast for n in names if n in by_file and by_file[n].contrast is not None] or None,
+        [by_file[n].sharpness for n in names if n in by_file and by_file[n].sharpness is not None] or None, done)
     ratio = len(best.registered) / len(names)
     camera = (f" but {best.problem}, so its poses cannot be trusted"
               if best.problem and ratio >= settings["min_registered_ratio"] else "")
     listing = "; ".join(attempt_record(i, o, len(names), False)["summary"] for i, o in enumerate(tried, 1))
-    return PipelineError(
+    error = PipelineError(
         STAGE, f"COLMAP registered {len(best.registered)} of the {len(names)} frames in {images_dir} "
                f"({ratio:.0%}; sfm.min_registered_ratio is {settings['min_registered_ratio']:.0%}){camera}. "
                f"Likely cause: {what}. What to try: {todo}. "
@@ -769,6 +812,8 @@ def _failure(images_dir: Path, names: list[str], best: Outcome, tried: list[Outc
                f"{np.median(last.pair_inliers) if last.pair_inliers else 0:.0f}, models {best.models}.) "
                f"Tried {len(tried)} attempt{'s' if len(tried) > 1 else ''} (sfm.attempts is {settings['attempts']}): "
                f"{listing}")
+    error.reason_code = code
+    return error
 
 
 def write_model(rec, tmp: Path, seconds: dict) -> None:
@@ -811,6 +856,17 @@ def undistort_frames(camera, pinhole, images_dir: Path, undistorted_dir: Path, r
     return blank
 
 
+def _why_not_registered(features: int, verified_pairs: int, models: list[int]) -> tuple[str, str]:
+    """(reason code of pipeline.records.IMAGE_REASONS, sentence) for a frame the model left out."""
+    if features < FEW_FEATURES:
+        return IMAGE_FEW_FEATURES, f"not registered: too few features ({features})"
+    if verified_pairs == 0:
+        return IMAGE_NO_MATCH, "not registered: no verified match with any other frame"
+    if len(models) > 1:
+        return IMAGE_SEPARATE_MODEL, "not registered: matched, but in a smaller separate model"
+    return IMAGE_NO_POSE, "not registered: matched, but its pose could not be estimated"
+
+
 def image_entries(rec, names: list[str], best: Outcome) -> list[dict]:
     """Per frame: features, verified pairs, and either its points and error or why it is missing."""
     registered = best.registered
@@ -824,11 +880,8 @@ def image_entries(rec, names: list[str], best: Outcome) -> list[dict]:
             err = errors.get(name)
             entry.update(points3D=points[name], reprojection_error_px=None if err is None else round(err, 4))
         else:
-            entry["status"] = "not registered: " + (
-                f"too few features ({entry['features']})" if entry["features"] < FEW_FEATURES
-                else "no verified match with any other frame" if entry["verified_pairs"] == 0
-                else "matched, but in a smaller separate model" if len(best.models) > 1
-                else "matched, but its pose could not be estimated")
+            code, why = _why_not_registered(entry["features"], entry["verified_pairs"], best.models)
+            entry.update(status=why, reason_code=code)
         entries.append(entry)
     return entries
 
@@ -841,94 +894,143 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
     extract_frames) tells video from photos, and gives contrast/sharpness for the diagnosis.
     ``threads``: CPU threads for COLMAP; None: ``sfm.threads`` (-1: all cores).
     """
-    import pycolmap
-
     images_dir, out_dir, undistorted_dir = Path(images_dir), Path(out_dir), Path(undistorted_dir)
+    names = _frame_names(images_dir)
+    frames = _read_frames_report(frames_report)
+    run = _configure_colmap(images_dir, undistorted_dir, names, settings, frames, threads)
+    with atomic_dir(out_dir) as tmp:
+        with _phase(run.seconds, "settings (auto)"):
+            first, resolved = _first_attempt(settings, tmp, images_dir, names, run.source_kind, run.threads,
+                                             run.device)
+        prior = _focal_prior(frames)
+        workspace = Workspace(tmp / "work", images_dir, names, settings, run.threads, run.device, prior[0])
+        best, tried = run_ladder(first, workspace, run.seconds, settings, progress)
+        _require_good(run, best, tried)
+        camera, pinhole, blank = _keep_best(run, best, workspace, tmp, progress)
+        report = _sfm_report(run, resolved, prior, best, tried, camera, pinhole, blank)
+        SfmRecord.from_json(report, out_dir / "sfm.json", STAGE, writing=True)
+        write_json(tmp / "sfm.json", report)
+    _print_outcome(report, len(tried), out_dir)
+    return report
+
+
+@dataclasses.dataclass
+class _Run:
+    """What one run of the stage was given and set up: its frames, settings, COLMAP threads
+    and device, and the clocks sfm.json reports."""
+    images_dir: Path
+    undistorted_dir: Path
+    names: list[str]
+    settings: dict
+    frames: FramesRecord | None       # extract_frames' report, if given
+    threads: int
+    device: object                    # pycolmap.Device
+    seconds: dict[str, float] = dataclasses.field(default_factory=dict)    # phase -> wall seconds
+    # CPU seconds of all threads at the start: on a busy machine the wall time says less.
+    cpu0: float = dataclasses.field(default_factory=time.process_time)
+
+    @property
+    def source_kind(self) -> str | None:
+        return self.frames.kind if self.frames is not None else None
+
+    @property
+    def repeatable(self) -> bool:
+        return self.threads == 1
+
+
+def _frame_names(images_dir: Path) -> list[str]:
     if not images_dir.is_dir():
         raise PipelineError(STAGE, f"frame folder {images_dir} does not exist: run extract_frames first")
     names = list_images(images_dir)
     if len(names) < 2:
         raise PipelineError(STAGE, f"{images_dir} holds {len(names)} frames; SfM needs many overlapping "
                                    "views: run extract_frames on a longer video or more photos")
-    report_in = _read_frames_report(frames_report)
-    source_kind = report_in.get("source", {}).get("kind")
-    by_file = {f["file"]: f for f in report_in.get("frames", []) if f.get("file")}
+    return names
+
+
+def _configure_colmap(images_dir: Path, undistorted_dir: Path, names: list[str], settings: dict,
+                      frames: FramesRecord | None, threads: int | None) -> _Run:
+    """COLMAP's logging, threads, device and seed for this run."""
+    import pycolmap
+
     if not settings["verbose"]:
         pycolmap.logging.minloglevel = 2  # COLMAP's INFO/WARNING lines; errors still show
     threads = settings["threads"] if threads is None else threads
-    repeatable = threads == 1
     # One CPU thread is repeatable; a GPU's SIFT and matching need not be.
-    device = pycolmap.Device.cpu if repeatable else pycolmap.Device.auto
+    device = pycolmap.Device.cpu if threads == 1 else pycolmap.Device.auto
     pycolmap.set_random_seed(settings["seed"])
-    seconds: dict[str, float] = {}
-    cpu0 = time.process_time()     # all threads: on a busy machine the wall time says less
+    return _Run(images_dir, undistorted_dir, names, settings, frames, threads, device)
 
-    with atomic_dir(out_dir) as tmp:
-        with _phase(seconds, "settings (auto)"):
-            first, resolved = _first_attempt(settings, tmp, images_dir, names, source_kind, threads, device)
-        prior, prior_why = _focal_prior(report_in)
-        workspace = Workspace(tmp / "work", images_dir, names, settings, threads, device, prior)
-        best, tried = run_ladder(first, workspace, seconds, settings, progress)
-        ratio = len(best.registered) / len(names)
-        if best.rec is None or best.problem or ratio < settings["min_registered_ratio"]:
-            raise _failure(images_dir, names, best, tried, settings, by_file)
 
-        rec = best.rec
-        # The kept attempt's database (and vocabulary tree) are the ones the model came from.
-        for item in best.database.parent.iterdir():
-            item.rename(tmp / item.name)
-        shutil.rmtree(workspace.root)
-        write_model(rec, tmp, seconds)
-        camera = next(iter(rec.cameras.values()))
-        pinhole = pinhole_camera(camera)
-        blank = undistort_frames(camera, pinhole, images_dir, undistorted_dir, best.registered, threads, seconds,
-                                 progress)
-        dropped = [n for n in names if n not in best.registered]
-        report = {
-            "stage": STAGE,
-            "images_dir": str(images_dir),
-            "undistorted_dir": str(undistorted_dir),
-            "source_kind": source_kind,
-            "settings": dict(settings),
-            "auto": resolved,
-            "threads": threads,
-            "repeatable": repeatable,
-            "repeatable_note": ("one COLMAP thread on the CPU: the same frames and settings give the same poses"
-                                if repeatable else
-                                f"{'all cores' if threads < 0 else f'{threads} threads'}: multi-threaded "
-                                "matching and bundle adjustment vary slightly run to run (sfm.threads: 1 "
-                                "repeats exactly)"),
-            "registered": len(best.registered),
-            "total": len(names),
-            "registered_ratio": round(ratio, 4),
-            "dropped": dropped,
-            "models": best.models,
-            "points3D": int(rec.num_points3D()),
-            "mean_reprojection_error_px": round(float(rec.compute_mean_reprojection_error()), 4),
-            "mean_track_length": round(float(rec.compute_mean_track_length()), 3),
-            "attempt_kept": tried.index(best) + 1,
-            "attempts": [attempt_record(i, o, len(names), o is best) for i, o in enumerate(tried, 1)],
-            "matching": {**best.matching, "verified_pairs": len(best.pair_inliers),
-                         "median_inliers": float(np.median(best.pair_inliers)) if best.pair_inliers else 0.0},
-            "camera": {"model": camera.model.name, "width": int(camera.width), "height": int(camera.height),
-                       "params": [float(p) for p in camera.params], "params_info": camera.params_info},
-            "focal_prior": {"px": prior, "why": prior_why},
-            "undistorted_camera": {"camera_model": "PINHOLE", **pinhole_intrinsics(pinhole),
-                                   "border_fraction": round(blank, 5)},
-            "timings_s": seconds,
-            "cpu_s": round(time.process_time() - cpu0, 1),
-            "images": image_entries(rec, names, best),
-        }
-        write_json(tmp / "sfm.json", report)
+def _require_good(run: _Run, best: Outcome, tried: list[Outcome]) -> None:
+    """Fail (with a diagnosis) unless the best model is plausible and registers enough frames."""
+    ratio = len(best.registered) / len(run.names)
+    if best.rec is None or best.problem or ratio < run.settings["min_registered_ratio"]:
+        by_file = run.frames.by_file() if run.frames is not None else {}
+        raise _failure(run.images_dir, run.names, best, tried, run.settings, by_file)
 
+
+def _keep_best(run: _Run, best: Outcome, workspace: Workspace, tmp: Path, progress: bool):
+    """Move the best attempt's database into ``tmp``, write its model and the undistorted
+    frames; returns (its camera, the pinhole camera undistorted to, the border fraction)."""
+    # The kept attempt's database (and vocabulary tree) are the ones the model came from.
+    for item in best.database.parent.iterdir():
+        item.rename(tmp / item.name)
+    shutil.rmtree(workspace.root)
+    write_model(best.rec, tmp, run.seconds)
+    camera = next(iter(best.rec.cameras.values()))
+    pinhole = pinhole_camera(camera)
+    blank = undistort_frames(camera, pinhole, run.images_dir, run.undistorted_dir, best.registered, run.threads,
+                             run.seconds, progress)
+    return camera, pinhole, blank
+
+
+def _repeatable_note(threads: int) -> str:
+    if threads == 1:
+        return "one COLMAP thread on the CPU: the same frames and settings give the same poses"
+    return (f"{'all cores' if threads < 0 else f'{threads} threads'}: multi-threaded matching and bundle "
+            "adjustment vary slightly run to run (sfm.threads: 1 repeats exactly)")
+
+
+def _sfm_report(run: _Run, resolved: dict, prior: tuple[float | None, str], best: Outcome, tried: list[Outcome],
+                camera, pinhole, blank: float) -> dict:
+    """sfm.json (the keys of pipeline.records.SfmRecord)."""
+    rec, names = best.rec, run.names
+    return {
+        "stage": STAGE, "images_dir": str(run.images_dir), "undistorted_dir": str(run.undistorted_dir),
+        "source_kind": run.source_kind, "settings": dict(run.settings), "auto": resolved,
+        "threads": run.threads, "repeatable": run.repeatable, "repeatable_note": _repeatable_note(run.threads),
+        "registered": len(best.registered), "total": len(names),
+        "registered_ratio": round(len(best.registered) / len(names), 4),
+        "dropped": [n for n in names if n not in best.registered],
+        "models": best.models,
+        "points3D": int(rec.num_points3D()),
+        "mean_reprojection_error_px": round(float(rec.compute_mean_reprojection_error()), 4),
+        "mean_track_length": round(float(rec.compute_mean_track_length()), 3),
+        "attempt_kept": tried.index(best) + 1,
+        "attempts": [attempt_record(i, o, len(names), o is best) for i, o in enumerate(tried, 1)],
+        "matching": {**best.matching, "verified_pairs": len(best.pair_inliers),
+                     "median_inliers": float(np.median(best.pair_inliers)) if best.pair_inliers else 0.0},
+        "camera": {"model": camera.model.name, "width": int(camera.width), "height": int(camera.height),
+                   "params": [float(p) for p in camera.params], "params_info": camera.params_info},
+        "focal_prior": {"px": prior[0], "why": prior[1]},
+        "undistorted_camera": {"camera_model": "PINHOLE", **pinhole_intrinsics(pinhole),
+                               "border_fraction": round(blank, 5)},
+        "timings_s": run.seconds,
+        "cpu_s": round(time.process_time() - run.cpu0, 1),
+        "images": image_entries(rec, names, best),
+    }
+
+
+def _print_outcome(report: dict, attempts: int, out_dir: Path) -> None:
+    dropped, total = report["dropped"], report["total"]
     if dropped:
         shown = ", ".join(dropped[:20]) + (f" ... ({len(dropped)} in all)" if len(dropped) > 20 else "")
-        print(f"[{STAGE}] warning: {len(dropped)} of {len(names)} frames not registered, continuing without "
+        print(f"[{STAGE}] warning: {len(dropped)} of {total} frames not registered, continuing without "
               f"them: {shown}")
-    print(f"[{STAGE}] registered {len(best.registered)}/{len(names)} frames (attempt {report['attempt_kept']} of "
-          f"{len(tried)}), {report['points3D']} points, mean reprojection error "
+    print(f"[{STAGE}] registered {report['registered']}/{total} frames (attempt {report['attempt_kept']} of "
+          f"{attempts}), {report['points3D']} points, mean reprojection error "
           f"{report['mean_reprojection_error_px']:.3f} px -> {out_dir}")
-    return report
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

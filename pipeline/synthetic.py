@@ -293,7 +293,8 @@ def _intersect_room(o: np.ndarray, d: np.ndarray, room: Room):
     return t_exit[rows, axis], normal
 
 
-def pixel_directions(K: np.ndarray, width: int, height: int, distortion: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+def pixel_directions(K: np.ndarray, width: int, height: int,
+                     distortion: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
     """(H·W, 3) OpenCV camera-frame directions (z = 1) of the pixel centres of a camera with
     intrinsics K and radial distortion (k1, k2) (OpenCV's, as COLMAP's OPENCV model)."""
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)

@@ -22,6 +22,7 @@ kept or why not). Both are written atomically; the report last.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import io
 import math
 import re
@@ -35,6 +36,14 @@ import numpy as np
 
 from pipeline import PipelineError
 from pipeline.io import atomic_dir, write_json
+from pipeline.records import (
+    FRAME_BLURRY,
+    FRAME_PHOTO,
+    FRAME_SHARPER_IN_WINDOW,
+    FRAME_SHARPEST,
+    FRAME_UNREADABLE,
+    FramesRecord,
+)
 
 STAGE = "extract_frames"
 
@@ -225,118 +234,171 @@ def extract_video_frames(video: str | Path, out_dir: str | Path, report_path: st
                               {**colour, "tone_mapped": "mobius 0.9, BT.709"}, rotation, t0)
 
 
+@dataclasses.dataclass
+class _Decoded:
+    """What one pass over a clip gave (:func:`_pick_sharpest`)."""
+    header_count: int                  # the container's frame count (0: it does not say)
+    fps: float
+    candidates: list[dict] = dataclasses.field(default_factory=list)      # per decoded frame: frames.json's "frames"
+    window_best: dict[int, dict] = dataclasses.field(default_factory=dict)  # window -> its sharpest candidate (a copy)
+    size: tuple[int, int] | None = None  # (w, h) of the frames as written
+
+    @property
+    def frames_read(self) -> int:
+        return len(self.candidates)
+
+    @property
+    def truncated(self) -> bool:
+        """Far fewer frames decoded than the header says (a clip cut off while copying)."""
+        return self.header_count > 0 and self.frames_read < self.header_count - max(2, self.header_count // 100)
+
+
 def _select_frames(decoded: Path, video: Path, out_dir: Path, report_path: Path, settings: dict,
                    progress: bool, colour: dict, rotation: float, t0: float) -> dict:
     """The frame selection of :func:`extract_video_frames` on ``decoded`` (``video`` itself, or
     its SDR copy); messages and the report name ``video``."""
-    from pipeline.progress import bar as progress_bar
+    cap, clip, total = _open_counted(decoded)
+    windows = max(1, min(settings["target"], total))
+    with atomic_dir(out_dir) as tmp:
+        _pick_sharpest(cap, clip, tmp, settings["max_side"], windows, total, progress)
+        _check_decoded(video, clip)
+        names, dropped_blurry = _drop_blurry_windows(tmp, clip.window_best, settings)
+        _label_candidates(clip, names, settings["blur_ratio"])
+        _require_frames(video, clip, len(names), settings["min_frames"])
+        report = _video_report(video, clip, len(names), len(dropped_blurry), rotation, colour, settings, windows, t0)
+        FramesRecord.from_json(report, report_path, STAGE, writing=True)
+    write_json(report_path, report)
+    if clip.truncated:
+        print(f"[{STAGE}] warning: {video} is truncated ({clip.frames_read} of {clip.header_count} frames decoded); "
+              f"using what could be read")
+    print(f"[{STAGE}] {len(names)} frames of {clip.frames_read} -> {out_dir} ({len(dropped_blurry)} blurry windows "
+          "dropped)")
+    return report
 
+
+def _open_counted(decoded: Path) -> tuple[cv2.VideoCapture, _Decoded, int]:
+    """The opened clip, its header facts, and its frame count (decoded when the header has none)."""
     cap = _open_video(decoded)
     header_count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     fps = float(cap.get(cv2.CAP_PROP_FPS)) or 0.0
     total = header_count if header_count > 0 else _count_frames(decoded)
-    target = settings["target"]
-    windows = max(1, min(target, total))
+    return cap, _Decoded(header_count, fps), total
 
-    candidates: list[dict] = []
-    best: dict[str, object] | None = None   # sharpest frame of the current window, with its pixels
-    window_best: dict[int, dict] = {}       # window -> its chosen candidate
-    size = None
 
-    def close_window(tmp: Path) -> None:
-        w = best["window"]
-        cv2.imwrite(str(tmp / f"w_{w:05d}.png"), best.pop("image"), PNG_PARAMS)
-        best.pop("raw_sharpness")
-        window_best[w] = best
+def _decoded_frames(cap: cv2.VideoCapture, fps: float):
+    """(index, BGR frame (H, W, 3), seconds) of each frame, until the clip ends or a frame is
+    not colour."""
+    index = 0
+    while True:
+        ok, frame = cap.read()
+        if not ok or frame is None or frame.ndim != 3:
+            return
+        # Container timestamps follow variable frame rates; some backends report 0: use fps.
+        timestamp = cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+        if timestamp <= 0 and index > 0 and fps > 0:
+            timestamp = index / fps
+        yield index, frame, timestamp
+        index += 1
 
-    with atomic_dir(out_dir) as tmp:
-        decoding = progress_bar(total=total, desc=f"{STAGE}: decode", unit="frame", disable=not progress)
-        index = 0
-        while True:
-            ok, frame = cap.read()
-            if not ok:
-                break
-            if frame is None or frame.ndim != 3:
-                break
-            # Container timestamps follow variable frame rates; some backends report 0: use fps.
-            timestamp = cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
-            if timestamp <= 0 and index > 0 and fps > 0:
-                timestamp = index / fps
-            if index >= total:  # the header undercounted: later frames join the last window
-                total = index + 1
-            small = resize_to_max_side(frame, settings["max_side"])
-            size = small.shape[1], small.shape[0]
-            sharp, contrast = _measure(small)
-            window = min(windows - 1, index * windows // max(total, 1))
-            cand = {"index": index, "time_s": round(timestamp, 4), "window": window,
-                    "sharpness": round(sharp, 3), "contrast": round(contrast, 3)}
-            candidates.append(cand)
-            if best is not None and best["window"] != window:
-                close_window(tmp)
-                best = None
-            if best is None or sharp > best["raw_sharpness"]:  # ties keep the earlier frame
-                best = {**cand, "image": small, "raw_sharpness": sharp}
-            index += 1
-            decoding.update(1)
-        decoding.close()
-        cap.release()
-        if best is not None:
-            close_window(tmp)
-        frames_read = index
 
-        if frames_read == 0:
-            raise PipelineError(STAGE, f"{video} contains no decodable frames (an empty or damaged clip): "
-                                       "record or export it again")
-        truncated = header_count > 0 and frames_read < header_count - max(2, header_count // 100)
+def _pick_sharpest(cap: cv2.VideoCapture, clip: _Decoded, tmp: Path, max_side: int, windows: int, total: int,
+                   progress: bool) -> None:
+    """Stream the clip once into ``clip``: every frame measured, and per window its sharpest
+    (ties: the earlier) written to ``tmp/w_<window>.png`` as soon as the window closes, so
+    only the current frame and one window's best are in memory."""
+    from pipeline.progress import bar as progress_bar
 
-        order = sorted(window_best)
-        blurry = blurry_windows([window_best[w]["sharpness"] for w in order],
-                                settings["blur_ratio"], settings["blur_neighbours"])
-        kept_windows = [w for w, b in zip(order, blurry) if not b]
-        dropped_blurry = {w for w, b in zip(order, blurry) if b}
-        names = {}
-        for k, w in enumerate(kept_windows):
-            names[w] = f"frame_{k:05d}.png"
-            (tmp / f"w_{w:05d}.png").rename(tmp / names[w])
-        for w in dropped_blurry:
-            (tmp / f"w_{w:05d}.png").unlink()
+    best = None   # the current window's sharpest so far: (candidate, pixels, unrounded sharpness)
+    decoding = progress_bar(total=total, desc=f"{STAGE}: decode", unit="frame", disable=not progress)
+    for index, frame, timestamp in _decoded_frames(cap, clip.fps):
+        if index >= total:  # the header undercounted: later frames join the last window
+            total = index + 1
+        small = resize_to_max_side(frame, max_side)
+        clip.size = small.shape[1], small.shape[0]
+        sharp, contrast = _measure(small)
+        window = min(windows - 1, index * windows // max(total, 1))
+        cand = {"index": index, "time_s": round(timestamp, 4), "window": window,
+                "sharpness": round(sharp, 3), "contrast": round(contrast, 3)}
+        clip.candidates.append(cand)
+        if best is not None and best[0]["window"] != window:
+            _close_window(tmp, best, clip.window_best)
+            best = None
+        if best is None or sharp > best[2]:
+            best = (cand, small, sharp)
+        decoding.update(1)
+    decoding.close()
+    cap.release()
+    if best is not None:
+        _close_window(tmp, best, clip.window_best)
 
-        chosen = {window_best[w]["index"]: w for w in order}
-        for cand in candidates:
-            w = cand["window"]
-            if chosen.get(cand["index"]) == w and w in names:
-                cand.update(kept=True, file=names[w], reason="sharpest in its window")
-            elif chosen.get(cand["index"]) == w:
-                cand.update(kept=False, reason=f"sharpest in its window but blurry: below "
-                                               f"{settings['blur_ratio']} x the median of its neighbours")
-            else:
-                cand.update(kept=False, reason="a sharper frame in the same window was kept")
 
-        kept = len(kept_windows)
-        least, reason = minimum_frames(settings["min_frames"])
-        if kept < least:
-            why = (f"{video} is truncated: only {frames_read} of its {header_count} frames could be decoded"
-                   if truncated else f"{video} has {frames_read} frames")
-            raise PipelineError(STAGE, f"{why}, giving {kept} usable frames; at least {least} are needed "
-                                       f"({reason}). Record a longer clip (or re-copy a damaged one)")
+def _close_window(tmp: Path, best: tuple[dict, np.ndarray, float], window_best: dict[int, dict]) -> None:
+    cand, image, _ = best
+    cv2.imwrite(str(tmp / f"w_{cand['window']:05d}.png"), image, PNG_PARAMS)
+    window_best[cand["window"]] = dict(cand)  # as it was measured, before the labels are added
 
-        report = {
-            "stage": STAGE,
-            "source": {"kind": "video", "path": str(video), "fps": fps, "header_frame_count": header_count,
-                       "frames_read": frames_read, "truncated": truncated, "rotation_deg": rotation,
-                       "colour": colour},
-            "settings": dict(settings),
-            "summary": {"windows": windows, "kept": kept, "dropped_blurry": len(dropped_blurry),
-                        "empty_windows": windows - len(window_best), "size": list(size),
-                        "seconds": round(time.perf_counter() - t0, 3)},
-            "frames": candidates,
-        }
-    write_json(report_path, report)
-    if truncated:
-        print(f"[{STAGE}] warning: {video} is truncated ({frames_read} of {header_count} frames decoded); "
-              f"using what could be read")
-    print(f"[{STAGE}] {kept} frames of {frames_read} -> {out_dir} ({len(dropped_blurry)} blurry windows dropped)")
-    return report
+
+def _check_decoded(video: Path, clip: _Decoded) -> None:
+    if clip.frames_read == 0:
+        raise PipelineError(STAGE, f"{video} contains no decodable frames (an empty or damaged clip): "
+                                   "record or export it again")
+
+
+def _drop_blurry_windows(tmp: Path, window_best: dict[int, dict], settings: dict) -> tuple[dict[int, str], set[int]]:
+    """Name the kept windows' frames ``frame_<k>.png`` in order and delete the blurry ones;
+    returns (window -> file name of the kept, the dropped windows)."""
+    order = sorted(window_best)
+    blurry = blurry_windows([window_best[w]["sharpness"] for w in order],
+                            settings["blur_ratio"], settings["blur_neighbours"])
+    kept_windows = [w for w, b in zip(order, blurry) if not b]
+    dropped_blurry = {w for w, b in zip(order, blurry) if b}
+    names = {}
+    for k, w in enumerate(kept_windows):
+        names[w] = f"frame_{k:05d}.png"
+        (tmp / f"w_{w:05d}.png").rename(tmp / names[w])
+    for w in dropped_blurry:
+        (tmp / f"w_{w:05d}.png").unlink()
+    return names, dropped_blurry
+
+
+def _label_candidates(clip: _Decoded, names: dict[int, str], blur_ratio: float) -> None:
+    """Add to each candidate whether it was kept, its file, and why (sentence and code)."""
+    chosen = {clip.window_best[w]["index"]: w for w in sorted(clip.window_best)}
+    for cand in clip.candidates:
+        w = cand["window"]
+        if chosen.get(cand["index"]) == w and w in names:
+            cand.update(kept=True, file=names[w], reason="sharpest in its window", reason_code=FRAME_SHARPEST)
+        elif chosen.get(cand["index"]) == w:
+            cand.update(kept=False, reason=f"sharpest in its window but blurry: below "
+                                           f"{blur_ratio} x the median of its neighbours", reason_code=FRAME_BLURRY)
+        else:
+            cand.update(kept=False, reason="a sharper frame in the same window was kept",
+                        reason_code=FRAME_SHARPER_IN_WINDOW)
+
+
+def _require_frames(video: Path, clip: _Decoded, kept: int, min_frames) -> None:
+    least, reason = minimum_frames(min_frames)
+    if kept < least:
+        why = (f"{video} is truncated: only {clip.frames_read} of its {clip.header_count} frames could be decoded"
+               if clip.truncated else f"{video} has {clip.frames_read} frames")
+        raise PipelineError(STAGE, f"{why}, giving {kept} usable frames; at least {least} are needed "
+                                   f"({reason}). Record a longer clip (or re-copy a damaged one)")
+
+
+def _video_report(video: Path, clip: _Decoded, kept: int, dropped_blurry: int, rotation: float, colour: dict,
+                  settings: dict, windows: int, t0: float) -> dict:
+    """frames.json of a video (the keys of pipeline.records.FramesRecord)."""
+    return {
+        "stage": STAGE,
+        "source": {"kind": "video", "path": str(video), "fps": clip.fps, "header_frame_count": clip.header_count,
+                   "frames_read": clip.frames_read, "truncated": clip.truncated, "rotation_deg": rotation,
+                   "colour": colour},
+        "settings": dict(settings),
+        "summary": {"windows": windows, "kept": kept, "dropped_blurry": dropped_blurry,
+                    "empty_windows": windows - len(clip.window_best), "size": list(clip.size),
+                    "seconds": round(time.perf_counter() - t0, 3)},
+        "frames": clip.candidates,
+    }
 
 
 # ----------------------------------------------------------------------------- photos
@@ -374,14 +436,15 @@ def focal_prior(entries: list[dict]) -> tuple[float | None, str]:
     if max(values) > min(values) * (1 + FOCAL_AGREEMENT):
         return None, (f"the photos' EXIF focal lengths differ ({min(values):.0f}-{max(values):.0f} px: zoomed): "
                       "COLMAP starts from 1.2 x the longer side")
-    return float(np.median(values)), "EXIF FocalLengthIn35mmFilm of the photos (focal / 35 mm x the longer side, as COLMAP reads it)"
+    return float(np.median(values)), ("EXIF FocalLengthIn35mmFilm of the photos (focal / 35 mm x the longer side, "
+                                      "as COLMAP reads it)")
 
 
 def read_photo(path: Path) -> tuple[np.ndarray | None, str, float | None]:
     """(8-bit BGR image upright by its EXIF orientation, in sRGB, or None if unreadable; how
-    its colours were taken; its EXIF 35 mm focal length or None), from one opening. HEIC/HEIF and photos with a colour profile other than sRGB go
-    through Pillow (pillow-heif, LittleCMS); the rest through OpenCV, which also turns them
-    upright."""
+    its colours were taken; its EXIF 35 mm focal length or None), from one opening. HEIC/HEIF
+    and photos with a colour profile other than sRGB go through Pillow (pillow-heif,
+    LittleCMS); the rest through OpenCV, which also turns them upright."""
     from PIL import Image, ImageCms, ImageOps, UnidentifiedImageError
 
     heif = path.suffix.lower() in HEIF_SUFFIXES
@@ -404,7 +467,9 @@ def read_photo(path: Path) -> tuple[np.ndarray | None, str, float | None]:
                 described = f"{described}, converted to sRGB"
             return np.ascontiguousarray(np.asarray(image)[..., ::-1]), described or "sRGB (no profile)", f35
     except (UnidentifiedImageError, OSError, ValueError):
-        return (None, "unreadable", None) if heif else (cv2.imread(str(path), cv2.IMREAD_COLOR), "sRGB (no profile)", None)
+        if heif:
+            return None, "unreadable", None
+        return cv2.imread(str(path), cv2.IMREAD_COLOR), "sRGB (no profile)", None
 
 
 def _natural_key(name: str):
@@ -415,10 +480,23 @@ def _natural_key(name: str):
 def extract_photo_frames(photos: str | Path, out_dir: str | Path, report_path: str | Path,
                          settings: dict, progress: bool = True) -> dict:
     """Copy the photos of ``photos`` (EXIF-upright, resized) as PNGs named by their stems."""
-    from pipeline.progress import bar as progress_bar
-
     photos, out_dir = Path(photos), Path(out_dir)
     t0 = time.perf_counter()
+    files, usable, unsupported = _list_photos(photos)
+    with atomic_dir(out_dir) as tmp:
+        entries, sizes = _convert_photos(usable, tmp, settings["max_side"], progress)
+        kept = sum(e["kept"] for e in entries)
+        _require_photos(photos, kept, unsupported, settings["min_frames"])
+        size = _one_size(photos, sizes)
+        report = _photos_report(photos, files, unsupported, settings, entries, kept, size, t0)
+        FramesRecord.from_json(report, report_path, STAGE, writing=True)
+    write_json(report_path, report)
+    print(f"[{STAGE}] {kept} photos -> {out_dir}")
+    return report
+
+
+def _list_photos(photos: Path) -> tuple[list[Path], list[Path], list[str]]:
+    """(every file, in natural name order; those read as photos; names of raw files not read)."""
     if not photos.is_dir():
         raise PipelineError(STAGE, f"photo folder {photos} does not exist: put your photos in "
                                    "data/<scene>/photos/ (or a video at data/<scene>/video.mp4)")
@@ -432,51 +510,68 @@ def extract_photo_frames(photos: str | Path, out_dir: str | Path, report_path: s
             raise PipelineError(STAGE, f"{photos} holds {stems[p.stem]} and {p.name}: two photos with one "
                                        "name would become one frame; rename one of them")
         stems[p.stem] = p.name
+    return files, usable, unsupported
+
+
+def _convert_photos(usable: list[Path], tmp: Path, max_side: int,
+                    progress: bool) -> tuple[list[dict], dict[tuple[int, int], list[str]]]:
+    """Write each readable photo as ``tmp/<stem>.png``; returns the frames.json entries and
+    the photo names by written size (w, h)."""
+    from pipeline.progress import bar as progress_bar
 
     entries = []
     sizes: dict[tuple[int, int], list[str]] = {}
-    with atomic_dir(out_dir) as tmp:
-        for i, p in enumerate(progress_bar(usable, desc=f"{STAGE}: photos", disable=not progress)):
-            image, colour, f35 = read_photo(p)
-            if image is None:
-                entries.append({"index": i, "source": p.name, "kept": False, "reason": "unreadable image"})
-                continue
-            small = resize_to_max_side(image, settings["max_side"])
-            sharp, contrast = _measure(small)
-            name = f"{p.stem}.png"
-            cv2.imwrite(str(tmp / name), small, PNG_PARAMS)
-            sizes.setdefault((small.shape[1], small.shape[0]), []).append(p.name)
-            focal = round(f35 / 35.0 * max(small.shape[:2]), 2) if f35 else None  # in the written frame's px
-            entries.append({"index": i, "source": p.name, "file": name, "kept": True, "reason": "photo",
-                            "colour": colour, "exif_focal_px": focal, "sharpness": round(sharp, 3),
-                            "contrast": round(contrast, 3)})
-        kept = sum(e["kept"] for e in entries)
-        least, reason = minimum_frames(settings["min_frames"])
-        if kept < least:
-            extra = (f"; {len(unsupported)} are raw files, which are not read ({', '.join(unsupported[:5])}): "
-                     "convert them to JPEG" if unsupported else "")
-            raise PipelineError(STAGE, f"{photos} has {kept} readable photos{extra}; at least {least} are "
-                                       f"needed ({reason}): take more photos around the subject")
-        if len(sizes) > 1:
-            listing = "; ".join(f"{w}x{h}: {', '.join(n[:3])}{' ...' if len(n) > 3 else ''}"
-                                for (w, h), n in sizes.items())
-            raise PipelineError(STAGE, f"the photos in {photos} differ in size or orientation ({listing}); "
-                                       "one shared camera needs one size: keep photos from one camera in "
-                                       "one orientation")
-        size = next(iter(sizes))
-        prior, prior_why = focal_prior(entries)
-        report = {
-            "stage": STAGE,
-            "source": {"kind": "photos", "path": str(photos), "files": len(files),
-                       "unsupported": unsupported},
-            "settings": dict(settings),
-            "summary": {"kept": kept, "size": list(size), "focal_prior_px": prior, "focal_prior": prior_why,
-                        "seconds": round(time.perf_counter() - t0, 3)},
-            "frames": entries,
-        }
-    write_json(report_path, report)
-    print(f"[{STAGE}] {kept} photos -> {out_dir}")
-    return report
+    for i, p in enumerate(progress_bar(usable, desc=f"{STAGE}: photos", disable=not progress)):
+        image, colour, f35 = read_photo(p)
+        if image is None:
+            entries.append({"index": i, "source": p.name, "kept": False, "reason": "unreadable image",
+                            "reason_code": FRAME_UNREADABLE})
+            continue
+        small = resize_to_max_side(image, max_side)
+        sharp, contrast = _measure(small)
+        name = f"{p.stem}.png"
+        cv2.imwrite(str(tmp / name), small, PNG_PARAMS)
+        sizes.setdefault((small.shape[1], small.shape[0]), []).append(p.name)
+        focal = round(f35 / 35.0 * max(small.shape[:2]), 2) if f35 else None  # in the written frame's px
+        entries.append({"index": i, "source": p.name, "file": name, "kept": True, "reason": "photo",
+                        "reason_code": FRAME_PHOTO, "colour": colour, "exif_focal_px": focal,
+                        "sharpness": round(sharp, 3), "contrast": round(contrast, 3)})
+    return entries, sizes
+
+
+def _require_photos(photos: Path, kept: int, unsupported: list[str], min_frames) -> None:
+    least, reason = minimum_frames(min_frames)
+    if kept < least:
+        extra = (f"; {len(unsupported)} are raw files, which are not read ({', '.join(unsupported[:5])}): "
+                 "convert them to JPEG" if unsupported else "")
+        raise PipelineError(STAGE, f"{photos} has {kept} readable photos{extra}; at least {least} are "
+                                   f"needed ({reason}): take more photos around the subject")
+
+
+def _one_size(photos: Path, sizes: dict[tuple[int, int], list[str]]) -> tuple[int, int]:
+    """The one size (w, h) all photos share; several are an error (one shared camera)."""
+    if len(sizes) > 1:
+        listing = "; ".join(f"{w}x{h}: {', '.join(n[:3])}{' ...' if len(n) > 3 else ''}"
+                            for (w, h), n in sizes.items())
+        raise PipelineError(STAGE, f"the photos in {photos} differ in size or orientation ({listing}); "
+                                   "one shared camera needs one size: keep photos from one camera in "
+                                   "one orientation")
+    return next(iter(sizes))
+
+
+def _photos_report(photos: Path, files: list[Path], unsupported: list[str], settings: dict, entries: list[dict],
+                   kept: int, size: tuple[int, int], t0: float) -> dict:
+    """frames.json of a photo folder (the keys of pipeline.records.FramesRecord)."""
+    prior, prior_why = focal_prior(entries)
+    return {
+        "stage": STAGE,
+        "source": {"kind": "photos", "path": str(photos), "files": len(files),
+                   "unsupported": unsupported},
+        "settings": dict(settings),
+        "summary": {"kept": kept, "size": list(size), "focal_prior_px": prior, "focal_prior": prior_why,
+                    "seconds": round(time.perf_counter() - t0, 3)},
+        "frames": entries,
+    }
 
 
 def extract_frames(source: str | Path, out_dir: str | Path, report_path: str | Path, settings: dict,

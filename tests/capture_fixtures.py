@@ -13,7 +13,7 @@ import numpy as np
 
 from pipeline import config, synthetic
 from pipeline.cameras import c2w_opengl_to_opencv, project
-from pipeline.transforms import rotation_angle_deg, umeyama
+from pipeline.geometry import rotation_angle_deg, umeyama
 
 
 def default_settings() -> dict:
@@ -69,6 +69,36 @@ def known_reconstruction(c2ws: np.ndarray, K: np.ndarray, width: int, height: in
     return rec
 
 
+def sfm_record(K: np.ndarray, width: int, height: int, names: list[str], dropped=()) -> dict:
+    """A complete sfm.json (every key of pipeline.records.SfmRecord) for a hand-built PINHOLE
+    model (K, width × height) that registered ``names`` and not ``dropped``: what
+    to_transforms reads from it is exact, the rest plausible filler."""
+    fx, fy, cx, cy = (float(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    n, total = len(names), len(names) + len(dropped)
+    images = [{"name": name, "registered": True, "features": 0, "verified_pairs": 0, "points3D": 0,
+               "reprojection_error_px": 0.0} for name in names]
+    images += [{"name": name, "registered": False, "features": 0, "verified_pairs": 0,
+                "status": "not registered: no verified match with any other frame", "reason_code": "no_match"}
+               for name in dropped]
+    attempt = {"attempt": 1, "change": "as configured", "change_code": "as_configured", "settings": {},
+               "described": "hand-built", "seconds": {}, "registered": n, "total": total, "models": [n],
+               "mean_reprojection_error_px": 0.0, "camera": None, "camera_problem": None,
+               "camera_problem_code": None, "kept": True, "summary": f"1. hand-built: {n}/{total}"}
+    return {
+        "stage": "sfm", "images_dir": "images", "undistorted_dir": "images_undistorted", "source_kind": None,
+        "settings": {}, "auto": {}, "threads": 1, "repeatable": True, "repeatable_note": "hand-built",
+        "registered": n, "total": total, "registered_ratio": n / total, "dropped": list(dropped), "models": [n],
+        "points3D": 0, "mean_reprojection_error_px": 0.0, "mean_track_length": 0.0, "attempt_kept": 1,
+        "attempts": [attempt], "matching": {"method": "exhaustive", "verified_pairs": 0, "median_inliers": 0.0},
+        "camera": {"model": "PINHOLE", "width": width, "height": height, "params": [fx, fy, cx, cy],
+                   "params_info": "fx, fy, cx, cy"},
+        "focal_prior": {"px": None, "why": "hand-built"},
+        "undistorted_camera": {"camera_model": "PINHOLE", "fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy, "w": width,
+                               "h": height, "border_fraction": 0.0},
+        "timings_s": {}, "cpu_s": 0.0, "images": images,
+    }
+
+
 def frame_truth(dataset_dir: Path, frames_json: Path, truth: dict, split_names=("train", "test")):
     """Pairs (transforms frame, ground-truth c2w) for every frame of the given splits, in capture order."""
     report = json.loads(frames_json.read_text())
@@ -78,7 +108,8 @@ def frame_truth(dataset_dir: Path, frames_json: Path, truth: dict, split_names=(
         meta = json.loads((dataset_dir / f"transforms_{split}.json").read_text())
         for fr in meta["frames"]:
             index = source[Path(fr["file_path"]).name]
-            pairs.append((index, np.array(fr["transform_matrix"]), np.array(truth["frames"][index]["transform_matrix"])))
+            pairs.append((index, np.array(fr["transform_matrix"]),
+                          np.array(truth["frames"][index]["transform_matrix"])))
     return meta, [pair[1:] for pair in sorted(pairs, key=lambda pair: pair[0])]   # in capture order
 
 

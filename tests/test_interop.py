@@ -27,9 +27,10 @@ import torch
 
 from pipeline import PipelineError, synthetic
 from pipeline.dataset import TEST_EVERY, load_split, read_split
+from pipeline.geometry import apply_to_poses
 from pipeline.io import write_json
-from pipeline.transforms import apply_to_poses, colmap_to_transforms
-from tests.capture_fixtures import default_settings, known_reconstruction
+from pipeline.transforms import colmap_to_transforms
+from tests.capture_fixtures import default_settings, known_reconstruction, sfm_record
 
 # ns-process-data: OPENCV intrinsics at the top, distorted images in images/, OpenGL c2w in
 # COLMAP's (axis-swapped) world, `applied_transform` (3×4) recording that swap, frame ids.
@@ -82,8 +83,7 @@ def written(tmp_path_factory):
     rec = known_reconstruction(c2ws, K, w, h, points, names)
     (root / "colmap" / "sparse" / "0").mkdir(parents=True)
     rec.write_binary(root / "colmap" / "sparse" / "0")
-    write_json(root / "colmap" / "sfm.json", {"total": 16, "dropped": [], "undistorted_camera": {
-        "camera_model": "PINHOLE", "fl_x": K[0, 0], "fl_y": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "w": w, "h": h}})
+    write_json(root / "colmap" / "sfm.json", sfm_record(K, w, h, names))
     (root / "images_undistorted").mkdir()
     for name, c2w in zip(names, c2ws):
         cv2.imwrite(str(root / "images_undistorted" / name), synthetic.render_view(c2w, K, w, h)[:, :, ::-1])
@@ -113,7 +113,7 @@ def test_intrinsics_keys_and_types_are_those_nerfstudio_and_instant_ngp_read(wri
 
 def test_frames_have_relative_paths_to_existing_images_and_4x4_matrices(written):
     root, out, _ = written
-    for split, meta in out.items():
+    for meta in out.values():
         json_dir = root  # the JSONs sit in the dataset folder
         for frame in meta["frames"]:
             assert set(NERFSTUDIO_FIXTURE["frames"][0]) - {"colmap_im_id"} <= set(frame)
@@ -217,7 +217,8 @@ def test_the_nerfstudio_fixture_itself_loads(tmp_path):
     flat = dict(NERFSTUDIO_FIXTURE, near=0.1, far=9.0, aabb=[[-3, -3, -3], [3, 3, 3]], k1=0.0, k2=0.0, p1=0.0, p2=0.0)
     (tmp_path / "transforms.json").write_text(json.dumps(flat))
     split = load_split(tmp_path, "test")
-    assert split.K[0, 0, 0].item() == pytest.approx(1400.5 / 20) and split.K[0, 1, 2].item() == pytest.approx(539.8 / 20)
+    assert split.K[0, 0, 0].item() == pytest.approx(1400.5 / 20)
+    assert split.K[0, 1, 2].item() == pytest.approx(539.8 / 20)
 
 
 # ----------------------------------------------------------------------------- 2. what we read

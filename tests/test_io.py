@@ -5,9 +5,19 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from pipeline.io import PAUSE_ENV, atomic_dir, atomic_file, write_json, write_text
+from pipeline import PipelineError
+from pipeline.io import (
+    PAUSE_ENV,
+    atomic_dir,
+    atomic_file,
+    read_ply,
+    write_json,
+    write_ply_points,
+    write_text,
+)
 from tests.conftest import REPO
 
 
@@ -131,3 +141,46 @@ def test_the_pause_hook_stops_a_write_just_before_its_rename(tmp_path, subproces
     assert not target.exists() and tmp.read_text() == "whole" * 1000 and tmp.name.endswith(".partial")
     write_text(target, "again")
     assert target.read_text() == "again" and not tmp.exists()
+
+
+# ----------------------------------------------------------------------------- PLY
+
+
+def test_ply_reader_reads_ascii_and_refuses_lists(tmp_path):
+    path = tmp_path / "a.ply"
+    path.write_text("ply\nformat ascii 1.0\nelement vertex 2\nproperty double x\nproperty double y\n"
+                    "property double z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+                    "0 1 2\n3.5 4 5\n3 0 1 1\n")
+    xyz, rgb = read_ply(path)
+    assert xyz.tolist() == [[0, 1, 2], [3.5, 4, 5]] and rgb is None
+    path.write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty list uchar float x\nend_header\n1 0\n")
+    with pytest.raises(PipelineError, match="not supported"):
+        read_ply(path)
+
+
+def test_ply_reader_reads_back_what_write_ply_points_writes_and_big_endian_files(tmp_path):
+    rng = np.random.default_rng(0)
+    xyz, rgb = rng.normal(size=(50, 3)).astype(np.float32), rng.integers(0, 256, (50, 3)).astype(np.uint8)
+    write_ply_points(tmp_path / "points.ply", xyz, rgb)
+    back, colours = read_ply(tmp_path / "points.ply")
+    assert back.dtype == np.float64 and np.array_equal(back, xyz.astype(np.float64)) and np.array_equal(colours, rgb)
+    rows = np.zeros(2, dtype=[("x", ">f8"), ("y", ">f8"), ("z", ">f8"), ("red", "u1"), ("green", "u1"),
+                              ("blue", "u1"), ("alpha", "u1")])
+    rows["x"], rows["y"], rows["z"], rows["green"] = [1.5, -2.0], [0.25, 3.0], [7.0, 8.0], [9, 200]
+    header = ("ply\nformat binary_big_endian 1.0\ncomment any tool\nelement vertex 2\nproperty double x\n"
+              "property double y\nproperty double z\nproperty uchar red\nproperty uchar green\n"
+              "property uchar blue\nproperty uchar alpha\nend_header\n")
+    (tmp_path / "big.ply").write_bytes(header.encode() + rows.tobytes())
+    back, colours = read_ply(tmp_path / "big.ply")
+    assert back.tolist() == [[1.5, 0.25, 7.0], [-2.0, 3.0, 8.0]] and colours[:, 1].tolist() == [9, 200]
+
+
+def test_ply_reader_names_the_file_and_the_callers_stage_when_it_cannot_read_it(tmp_path):
+    write_ply_points(tmp_path / "points.ply", np.zeros((10, 3)), np.zeros((10, 3)))
+    cut = tmp_path / "cut.ply"
+    cut.write_bytes((tmp_path / "points.ply").read_bytes()[:-5])
+    with pytest.raises(PipelineError, match=r"^\[report\] .*cut\.ply is truncated: 10 vertices announced"):
+        read_ply(cut, "report")
+    (tmp_path / "no.ply").write_text("not a ply")
+    with pytest.raises(PipelineError, match=r"no\.ply is not a PLY file"):
+        read_ply(tmp_path / "no.ply")

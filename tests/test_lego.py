@@ -89,7 +89,7 @@ def no_temp_left(parent: Path) -> bool:
 
 def make_archive(tmp_path: Path, kind: str, extra=None) -> Path:
     """An archive holding ``outer/nerf_synthetic/lego/...`` (two levels above the dataset)."""
-    src = make_dataset(tmp_path / "srcdata" / "outer" / "nerf_synthetic" / "lego")
+    make_dataset(tmp_path / "srcdata" / "outer" / "nerf_synthetic" / "lego")
     base = tmp_path / "srcdata"
     if kind == "zip":
         path = tmp_path / "data.zip"

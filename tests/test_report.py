@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 from pipeline.evaluate import evaluate
-from pipeline.report import read_benchmarks, read_ply
+from pipeline.io import read_ply
+from pipeline.report import read_benchmarks
 from pipeline.train import train
 from tests.capture_fixtures import default_settings, write_orbit_video
 
@@ -181,17 +182,21 @@ def test_sfm_writes_the_model_as_colmap_text_and_the_points_as_ply(capture):
     assert np.all(nearest <= 1e-6 * (1 + np.linalg.norm(xyz, axis=1)))   # the same points, as float32
 
 
-def test_ply_reader_reads_ascii_and_refuses_lists(tmp_path):
-    path = tmp_path / "a.ply"
-    path.write_text("ply\nformat ascii 1.0\nelement vertex 2\nproperty double x\nproperty double y\n"
-                    "property double z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
-                    "0 1 2\n3.5 4 5\n3 0 1 1\n")
-    xyz, rgb = read_ply(path)
-    assert xyz.tolist() == [[0, 1, 2], [3.5, 4, 5]] and rgb is None
-    from pipeline import PipelineError
-    path.write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty list uchar float x\nend_header\n1 0\n")
-    with pytest.raises(PipelineError, match="not supported"):
-        read_ply(path)
+def test_the_sharpness_plot_marks_blurry_frames_by_their_code_not_their_sentence():
+    from pipeline.records import FrameRecord
+    from pipeline.report import sharpness_plot
+
+    def plot(reason: str, code: str) -> str:
+        frames = [FrameRecord(i, i % 3 == 1, "sharpest in its window" if i % 3 == 1 else "a sharper frame in the "
+                              "same window was kept", "sharpest" if i % 3 == 1 else "sharper_in_window",
+                              time_s=i / 10, window=i // 3, sharpness=100.0 + 10 * (i % 3 == 1), contrast=20.0)
+                  for i in range(12)]
+        frames[7] = FrameRecord(7, False, reason, code, time_s=0.7, window=2, sharpness=12.0, contrast=20.0)
+        return sharpness_plot(frames)
+
+    blurry = plot("sharpest in its window but blurry: below 0.35 x the median of its neighbours", "blurry")
+    assert plot("dropped: far softer than its neighbours", "blurry") == blurry        # reworded: still crossed
+    assert plot("sharpest in its window but blurry", "sharper_in_window") != blurry   # the word alone: not
 
 
 def test_capture_report_shows_frames_sfm_attempts_appearance_and_sparse_points(capture, tiny_settings, tmp_path):

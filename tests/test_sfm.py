@@ -30,8 +30,9 @@ VIDEO_W, VIDEO_H, MAX_SIDE = 640, 360, 576      # frames are written at 576×324
 def test_choose_matcher_follows_the_input_kind_and_the_frame_count():
     few, many = sfm.EXHAUSTIVE_MAX_FRAMES, sfm.EXHAUSTIVE_MAX_FRAMES + 1
     assert sfm.choose_matcher("auto", "video", many)[0] == "sequential"
-    assert sfm.choose_matcher("auto", "video", few) == ("exhaustive", f"{few} video frames <= {few}: every pair "
-                                                        "costs no more than sequential matching (bench/bench_matching.py)")
+    assert sfm.choose_matcher("auto", "video", few) == (
+        "exhaustive", f"{few} video frames <= {few}: every pair costs no more than sequential matching "
+                      "(bench/bench_matching.py)")
     assert sfm.choose_matcher("auto", "photos", 500)[0] == "exhaustive"
     assert sfm.choose_matcher("auto", None, 500)[0] == "exhaustive"
     assert sfm.choose_matcher("exhaustive", "video", many) == ("exhaustive", "as configured")
@@ -84,7 +85,8 @@ def test_the_ladder_adds_one_change_at_a_time_cheapest_first():
         "relaxed initial-pair and registration thresholds", "exhaustive matching (every pair)",
         "upsampled SIFT (first_octave -1)", "global mapper (GLOMAP)"]
     last = attempts[-1]
-    assert (last.camera_model, last.matcher, last.first_octave, last.mapper) == ("SIMPLE_RADIAL", "exhaustive", -1, "global")
+    assert (last.camera_model, last.matcher, last.first_octave, last.mapper) == ("SIMPLE_RADIAL", "exhaustive", -1,
+                                                                                 "global")
     # Each attempt differs from the one before in exactly one setting (relaxed goes with incremental).
     for a, b in zip(attempts, attempts[1:]):
         changed = {k for k, v in a.as_dict().items() if b.as_dict()[k] != v} - {"relaxed"}
@@ -135,17 +137,21 @@ def test_diagnosis_does_not_suggest_what_the_ladder_tried():
         "walk around the subject instead of panning from one place, add frames from in between")
 
 
-@pytest.mark.parametrize("features, pairs, contrast, sharp, expect", [
-    ([3, 0, 5, 2], [0, 0, 0, 0], [1.0] * 4, [0.5] * 4, "nearly blank"),
-    ([40, 60, 50, 30], [0, 1, 0, 0], [40.0] * 4, [5.0] * 4, "blurred"),
-    ([40, 60, 50, 30], [0, 1, 0, 0], None, None, "too few features"),
-    ([900, 800, 1000, 700], [0, 0, 0, 1], [40.0] * 4, [300.0] * 4, "too little overlap between frames:"),
-    ([900, 800, 1000, 700], [0, 0, 1, 0], [40.0] * 4, [10.0] * 4, "overlap between frames or motion blur"),
-    ([900, 800, 1000, 700], [3, 2, 3, 2], [40.0] * 4, [300.0] * 4, "too little parallax"),
+@pytest.mark.parametrize("features, pairs, contrast, sharp, expect, code", [
+    ([3, 0, 5, 2], [0, 0, 0, 0], [1.0] * 4, [0.5] * 4, "nearly blank", "blank_frames"),
+    ([40, 60, 50, 30], [0, 1, 0, 0], [40.0] * 4, [5.0] * 4, "blurred", "blurred_frames"),
+    ([40, 60, 50, 30], [0, 1, 0, 0], None, None, "too few features", "few_features"),
+    ([900, 800, 1000, 700], [0, 0, 0, 1], [40.0] * 4, [300.0] * 4, "too little overlap between frames:",
+     "little_overlap"),
+    ([900, 800, 1000, 700], [0, 0, 1, 0], [40.0] * 4, [10.0] * 4, "overlap between frames or motion blur",
+     "little_overlap"),
+    ([900, 800, 1000, 700], [3, 2, 3, 2], [40.0] * 4, [300.0] * 4, "too little parallax", "no_single_model"),
 ])
-def test_diagnosis_is_chosen_from_the_numbers(features, pairs, contrast, sharp, expect):
+def test_diagnosis_is_chosen_from_the_numbers(features, pairs, contrast, sharp, expect, code):
     what, todo = sfm.diagnose(len(features), 0, features, pairs, contrast, sharp)
     assert expect in what and todo
+    assert sfm.diagnosis(len(features), 0, features, pairs, contrast, sharp) == (code, what, todo)
+    assert code in sfm.DIAGNOSES
 
 
 def test_undistortion_maps_shift_only_without_distortion_and_invert_it_with():
@@ -437,6 +443,7 @@ def test_blank_video_fails_with_the_featureless_diagnosis(tmp_path):
     assert "4. global mapper (GLOMAP): 0/24" in message and "first_octave" not in message.split("Tried")[0]
     assert str(tmp_path / "images") in message
     assert "too few features: the frames are nearly blank" in message and "textured subject" in message
+    assert err.value.reason_code == "blank_frames"                 # the diagnosis as a code, for programs
     assert not (tmp_path / "colmap").exists() and not (tmp_path / "und").exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
@@ -487,7 +494,7 @@ def test_partial_registration_continues_and_lists_the_dropped_frames(two_scene_r
     on_disk = json.loads((root / "colmap" / "sfm.json").read_text())
     assert [e["name"] for e in on_disk["images"] if not e["registered"]] == dropped
     assert all(e["status"] == "not registered: matched, but in a smaller separate model"
-               for e in on_disk["images"] if not e["registered"])
+               and e["reason_code"] == "separate_model" for e in on_disk["images"] if not e["registered"])
     assert sorted(p.name for p in (root / "und").iterdir()) == [f"A_{i:03d}.png" for i in range(20)]
     # Photo names survive into the dataset; the dropped ones are listed there too.
     out = transforms.colmap_to_transforms(root / "colmap", root / "und", tmp_path, default_settings()["transforms"])

@@ -9,7 +9,7 @@ import sys
 import cv2
 import numpy as np
 import pytest
-from capture_fixtures import default_settings, known_reconstruction
+from capture_fixtures import default_settings, known_reconstruction, sfm_record
 from hypothesis import given
 from hypothesis import settings as hsettings
 from hypothesis import strategies as st
@@ -17,10 +17,8 @@ from hypothesis import strategies as st
 from pipeline import PipelineError, synthetic, transforms
 from pipeline.cameras import project
 from pipeline.dataset import load_split
-from pipeline.io import write_json
-from pipeline.transforms import (
+from pipeline.geometry import (
     apply_to_poses,
-    colmap_to_transforms,
     nearest_point_to_axes,
     normalization,
     rotation_angle_deg,
@@ -28,6 +26,8 @@ from pipeline.transforms import (
     umeyama,
     undo_on_poses,
 )
+from pipeline.io import write_json
+from pipeline.transforms import colmap_to_transforms
 
 
 def random_rotation(rng) -> np.ndarray:
@@ -116,10 +116,7 @@ def fake_sfm_output(root, c2ws, K, width, height, points, names):
     rec = known_reconstruction(c2ws, K, width, height, points, names)
     (root / "colmap" / "sparse" / "0").mkdir(parents=True)
     rec.write_binary(root / "colmap" / "sparse" / "0")
-    write_json(root / "colmap" / "sfm.json", {
-        "total": len(names) + 1, "dropped": ["frame_99999.png"],
-        "undistorted_camera": {"camera_model": "PINHOLE", "fl_x": K[0, 0], "fl_y": K[1, 1], "cx": K[0, 2],
-                               "cy": K[1, 2], "w": width, "h": height}})
+    write_json(root / "colmap" / "sfm.json", sfm_record(K, width, height, names, dropped=["frame_99999.png"]))
     (root / "images_undistorted").mkdir()
     for name, c2w in zip(names, c2ws):
         cv2.imwrite(str(root / "images_undistorted" / name),
@@ -257,6 +254,21 @@ def test_missing_model_is_a_clear_error(tmp_path):
         colmap_to_transforms(tmp_path / "colmap", tmp_path / "images_undistorted", tmp_path,
                              default_settings()["transforms"])
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_stale_sfm_json_is_refused_naming_it_and_the_stage_to_rerun(converted, tmp_path):
+    import shutil
+
+    root = converted["root"]
+    shutil.copytree(root / "colmap", tmp_path / "colmap")
+    report = json.loads((tmp_path / "colmap" / "sfm.json").read_text())
+    del report["undistorted_camera"]                 # what an sfm.json of an older version may lack
+    write_json(tmp_path / "colmap" / "sfm.json", report)
+    with pytest.raises(PipelineError, match=r"^\[to_transforms\] .*colmap/sfm\.json is not a sfm\.json as sfm writes "
+                                            r"it: the file has no 'undistorted_camera'\. .*rerun the sfm stage"):
+        colmap_to_transforms(tmp_path / "colmap", root / "images_undistorted", tmp_path / "out",
+                             default_settings()["transforms"])
+    assert not (tmp_path / "out").exists()
 
 
 def test_cli_writes_the_three_files(converted, tmp_path, subprocess_env):

@@ -63,6 +63,10 @@ def test_keeps_the_sharpest_frame_per_window_and_drops_a_blurry_window(blurry_vi
     assert [f["file"] for f in kept] == [f"frame_{k:05d}.png" for k in range(9)]
     dropped = [f for f in report["frames"] if f["window"] == 4 and "blurry" in f["reason"]]
     assert len(dropped) == 1 and not dropped[0]["kept"]
+    # Beside each sentence, its code: what programs (the report) match.
+    assert [f["index"] for f in report["frames"] if f["reason_code"] == "blurry"] == [dropped[0]["index"]]
+    assert all(f["reason_code"] == ("sharpest" if f["kept"] else "sharper_in_window")
+               for f in report["frames"] if f is not dropped[0])
     assert report["summary"] == {**report["summary"], "windows": 10, "kept": 9, "dropped_blurry": 1}
     assert report["frames"][3]["time_s"] == pytest.approx(0.3, abs=1e-3)
     on_disk = json.loads((tmp_path / "frames.json").read_text())
@@ -131,6 +135,7 @@ def test_photo_folder_names_survive(tmp_path):
                                                                     for i in range(4)]
     assert cv2.imread(str(tmp_path / "images" / "IMG_000.png")).shape == (43, 64, 3)
     assert report["source"]["kind"] == "photos"
+    assert {f["reason_code"] for f in report["frames"]} == {"photo"}
 
 
 def test_exif_orientation_is_applied(tmp_path):
@@ -347,7 +352,8 @@ def test_truncated_video_uses_what_it_can_then_fails_below_the_minimum(tmp_path,
     shutil.rmtree(tmp_path / "images")
     (tmp_path / "frames.json").unlink()
     with pytest.raises(PipelineError, match=r"\[extract_frames\] .*video.mp4 is truncated: only \d+ of its 30 "
-                                            r"frames could be decoded.*at least 28 are needed \(frames.min_frames is 28\)"):
+                                            r"frames could be decoded.*at least 28 are needed "
+                                            r"\(frames.min_frames is 28\)"):
         video.extract_frames(cut, tmp_path / "images", tmp_path / "frames.json",
                              frames_settings(target=30, min_frames=28), progress=False)
     assert _no_outputs(tmp_path)
