@@ -24,10 +24,7 @@ import torch  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from pipeline.checkpoint import (
-    load_state,  # noqa: E402
-    model_from_state,  # noqa: E402
-)
+from pipeline.checkpoint import load_state, model_from_state  # noqa: E402
 from pipeline.dataset import load_split  # noqa: E402
 from pipeline.train import RaySampler  # noqa: E402
 
@@ -55,8 +52,15 @@ def main() -> int:
             model._spec.update(weight_threshold=threshold, faint=False)
             origins, dirs, target = sampler.sample(args.rays)
             t0 = time.perf_counter()
-            out = model(origins, dirs, near, far, perturb=True, background=1.0,
-                        image_index=sampler.last_image if model.per_image else None)
+            out = model(
+                origins,
+                dirs,
+                near,
+                far,
+                perturb=True,
+                background=1.0,
+                image_index=sampler.last_image if model.per_image else None,
+            )
             loss = model.loss(out, target)
             optimizer.zero_grad()
             loss.backward()
@@ -67,8 +71,10 @@ def main() -> int:
     print(f"{args.model}: {args.rays} rays a step, {args.threads} threads, median of {args.rounds - 1} steps")
     for threshold, ts in times.items():
         density, coloured, rays = counts[threshold]
-        print(f"  threshold {threshold:g}: {sorted(ts)[len(ts) // 2]:.3f} s a step, "
-              f"{density / rays:.0f} density / {coloured / rays:.0f} coloured samples a ray")
+        print(
+            f"  threshold {threshold:g}: {sorted(ts)[len(ts) // 2]:.3f} s a step, "
+            f"{density / rays:.0f} density / {coloured / rays:.0f} coloured samples a ray"
+        )
     return 0
 
 

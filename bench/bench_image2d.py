@@ -60,11 +60,13 @@ def activation_timings(batch: int, width: int, sigma: float) -> dict[str, float]
     grad = torch.randn(batch, width)
     act = Gaussian(sigma)
     const = torch.full((batch, width), -1.0)
-    return {"exp(-1)": best_ms(lambda: torch.exp(const)),
-            "gaussian forward": best_ms(lambda: act(x.detach())),
-            "gaussian forward+backward": best_ms(lambda: act(x).backward(grad)),
-            "before: forward": best_ms(lambda: autograd_chain_gaussian(x.detach(), sigma)),
-            "before: forward+backward": best_ms(lambda: autograd_chain_gaussian(x, sigma).backward(grad))}
+    return {
+        "exp(-1)": best_ms(lambda: torch.exp(const)),
+        "gaussian forward": best_ms(lambda: act(x.detach())),
+        "gaussian forward+backward": best_ms(lambda: act(x).backward(grad)),
+        "before: forward": best_ms(lambda: autograd_chain_gaussian(x.detach(), sigma)),
+        "before: forward+backward": best_ms(lambda: autograd_chain_gaussian(x, sigma).backward(grad)),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -81,10 +83,11 @@ def main(argv: list[str] | None = None) -> int:
     cfg = settings["image2d"]
     planned = cfg["iterations"]
     variants = args.variants or list(cfg["variants"])
-    run_settings = config.deep_merge(settings, {"image2d": {"iterations": args.steps,
-                                                            "log_every": max(args.steps, 1)}})
-    print(f"{cfg['size']}x{cfg['size']} target, batch {cfg['batch']}, {args.steps} steps per variant, "
-          f"{torch.get_num_threads()} torch threads")
+    run_settings = config.deep_merge(settings, {"image2d": {"iterations": args.steps, "log_every": max(args.steps, 1)}})
+    print(
+        f"{cfg['size']}x{cfg['size']} target, batch {cfg['batch']}, {args.steps} steps per variant, "
+        f"{torch.get_num_threads()} torch threads"
+    )
     print(f"{'variant':<14}{'steps/s':>10}{'ms/step':>10}{'CPU ms/step':>13}{f'{planned} steps (s)':>20}")
     with tempfile.TemporaryDirectory() as tmp:
         for variant in variants:

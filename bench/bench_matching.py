@@ -83,33 +83,58 @@ def main() -> int:
     for n in sorted(args.frames):
         run = work / f"n{n}"
         run.mkdir()
-        base = sfm.Attempt("bench", first_octave, settings["max_num_features"], "exhaustive",
-                           settings["sequential_overlap"], settings["quadratic_overlap"], settings["camera_model"],
-                           "incremental")
+        base = sfm.Attempt(
+            "bench",
+            first_octave,
+            settings["max_num_features"],
+            "exhaustive",
+            settings["sequential_overlap"],
+            settings["quadratic_overlap"],
+            settings["camera_model"],
+            "incremental",
+        )
         sfm.extract_features(run / "features.db", images, names[:n], base, args.threads, pycolmap.Device.auto)
         exhaustive = time_matching(run / "features.db", run, base, settings, args.threads)
-        sequential = time_matching(run / "features.db", run, dataclasses.replace(base, matcher="sequential"),
-                                   settings, args.threads)
-        rows.append({"frames": n, "exhaustive_s": round(exhaustive, 2), "sequential_loop_s": round(sequential, 2),
-                     "ratio": round(exhaustive / sequential, 3)})
-        print(f"  {n:4d} frames: exhaustive {exhaustive:7.2f} s, sequential + loop {sequential:7.2f} s "
-              f"(x{exhaustive / sequential:.2f})", flush=True)
+        sequential = time_matching(
+            run / "features.db", run, dataclasses.replace(base, matcher="sequential"), settings, args.threads
+        )
+        rows.append(
+            {
+                "frames": n,
+                "exhaustive_s": round(exhaustive, 2),
+                "sequential_loop_s": round(sequential, 2),
+                "ratio": round(exhaustive / sequential, 3),
+            }
+        )
+        print(
+            f"  {n:4d} frames: exhaustive {exhaustive:7.2f} s, sequential + loop {sequential:7.2f} s "
+            f"(x{exhaustive / sequential:.2f})",
+            flush=True,
+        )
         shutil.rmtree(run)
     crossover = crossover_frames(rows)
-    result = {"frames": rows, "crossover_frames": crossover, "size": [args.width, args.height],
-              "first_octave": first_octave, "first_octave_why": why,
-              "settings": {k: settings[k] for k in ("max_num_features", "sequential_overlap", "quadratic_overlap",
-                                                    "loop_detection")},
-              "current_EXHAUSTIVE_MAX_FRAMES": sfm.EXHAUSTIVE_MAX_FRAMES,
-              "machine": {"cpus": os.cpu_count(), "load_avg_1min": round(os.getloadavg()[0], 2)}}
+    result = {
+        "frames": rows,
+        "crossover_frames": crossover,
+        "size": [args.width, args.height],
+        "first_octave": first_octave,
+        "first_octave_why": why,
+        "settings": {
+            k: settings[k] for k in ("max_num_features", "sequential_overlap", "quadratic_overlap", "loop_detection")
+        },
+        "current_EXHAUSTIVE_MAX_FRAMES": sfm.EXHAUSTIVE_MAX_FRAMES,
+        "machine": {"cpus": os.cpu_count(), "load_avg_1min": round(os.getloadavg()[0], 2)},
+    }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
     shutil.rmtree(work)
-    print(f"matching benchmark, {args.width}x{args.height} frames, first_octave {first_octave}: exhaustive is "
-          f"no dearer than sequential + loop detection up to {crossover} frames (interpolated) "
-          f"(sfm.EXHAUSTIVE_MAX_FRAMES is {sfm.EXHAUSTIVE_MAX_FRAMES}; 1-min load average "
-          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs) -> {out}")
+    print(
+        f"matching benchmark, {args.width}x{args.height} frames, first_octave {first_octave}: exhaustive is "
+        f"no dearer than sequential + loop detection up to {crossover} frames (interpolated) "
+        f"(sfm.EXHAUSTIVE_MAX_FRAMES is {sfm.EXHAUSTIVE_MAX_FRAMES}; 1-min load average "
+        f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs) -> {out}"
+    )
     return 0
 
 

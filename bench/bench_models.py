@@ -6,7 +6,8 @@
 
 Each model trains with its config defaults (``model=<name>``, plus ``--set`` overrides) and
 ``train.time_budget_s`` = its budget (a benchmark measures time, so here, unlike in the
-pipeline, the clock ends training). Run it alone on the machine: other load slows both models. At fixed training times (log-spaced, evaluation time
+pipeline, the clock ends training). Run it alone on the machine: other load slows both models.
+At fixed training times (log-spaced, evaluation time
 excluded from the budget) the model is evaluated on the same fixed pixels of the same fixed
 test views: ``--pixels`` random pixels (seed 0) of every ``--every``-th test view, PSNR per view
 from those pixels, averaged over the views (``--pixels 0``: whole images, slow for NeRF).
@@ -45,8 +46,9 @@ class FixedViews:
     """The evaluation set: fixed pixels of fixed test views, rays ready on the CPU."""
 
     def __init__(self, data: Path, every: int, pixels: int, settings: dict):
-        split = load_split(data, "test", settings["downscale"], settings["background"],
-                           settings["near"], settings["far"])
+        split = load_split(
+            data, "test", settings["downscale"], settings["background"], settings["near"], settings["far"]
+        )
         self.near, self.far = split.near, split.far
         self.background = 1.0 if settings["background"] == "white" else 0.0
         gen = torch.Generator().manual_seed(0)
@@ -68,11 +70,12 @@ class FixedViews:
         for o, d, target in self.views:
             preds = []
             for j in range(0, o.shape[0], chunk):
-                oo, dd = o[j:j + chunk].to(device), d[j:j + chunk].to(device)
+                oo, dd = o[j : j + chunk].to(device), d[j : j + chunk].to(device)
                 n = torch.full((oo.shape[0],), self.near, device=device)
                 f = torch.full((oo.shape[0],), self.far, device=device)
-                preds.append(model(oo, dd, n, f, num_samples=num_samples, perturb=False,
-                                   background=self.background)["rgb"].cpu())
+                preds.append(
+                    model(oo, dd, n, f, num_samples=num_samples, perturb=False, background=self.background)["rgb"].cpu()
+                )
             scores.append(mse_to_psnr(torch.mean((torch.cat(preds) - target) ** 2).item()))
         return float(np.mean(scores))
 
@@ -112,9 +115,14 @@ def time_to_reach(rows: list[dict], target: float) -> float | None:
 def run_model(name: str, args, views: FixedViews) -> list[dict]:
     budget = args.budget[name]
     # The step count only has to be out of the budget's reach: the clock ends this run.
-    overrides = [f"model={name}", f"downscale={args.downscale}", f"train.time_budget_s={budget}",
-                 "train.iterations=10000000", "train.log_every=1", "train.checkpoint_every=1000000"
-                 ] + args.set.get(name, [])
+    overrides = [
+        f"model={name}",
+        f"downscale={args.downscale}",
+        f"train.time_budget_s={budget}",
+        "train.iterations=10000000",
+        "train.log_every=1",
+        "train.checkpoint_every=1000000",
+    ] + args.set.get(name, [])
     settings = config.resolve(overrides=overrides)
     points = time_points(budget, args.first)
     rows: list[dict] = []
@@ -136,19 +144,33 @@ def run_model(name: str, args, views: FixedViews) -> list[dict]:
     if points or not rows or rows[-1]["iteration"] != summary["iterations"]:
         # The budget ran out between two evaluations (or iterations ended first): evaluate the end.
         from pipeline.checkpoint import load_state, model_from_state
+
         model = model_from_state(load_state(out / "model.pt"))
         psnr = views.psnr(model, settings["evaluate"]["samples"])
-        rows.append({"model": name, "seconds": round(summary["train_seconds"], 2),
-                     "iteration": summary["iterations"], "psnr": round(psnr, 3)})
-        print(f"[bench] {name:8s} {summary['train_seconds']:7.1f} s  it {summary['iterations']:6d}  "
-              f"PSNR {psnr:6.2f} dB (end)", flush=True)
-    print(f"[bench] {name}: {summary['iterations']} iterations in {summary['train_seconds']:.0f} s "
-          f"of training; {eval_seconds[0]:.0f} s of evaluation not counted", flush=True)
+        rows.append(
+            {
+                "model": name,
+                "seconds": round(summary["train_seconds"], 2),
+                "iteration": summary["iterations"],
+                "psnr": round(psnr, 3),
+            }
+        )
+        print(
+            f"[bench] {name:8s} {summary['train_seconds']:7.1f} s  it {summary['iterations']:6d}  "
+            f"PSNR {psnr:6.2f} dB (end)",
+            flush=True,
+        )
+    print(
+        f"[bench] {name}: {summary['iterations']} iterations in {summary['train_seconds']:.0f} s "
+        f"of training; {eval_seconds[0]:.0f} s of evaluation not counted",
+        flush=True,
+    )
     return rows
 
 
 def plot(rows: list[dict], path: Path, target: float) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -177,7 +199,7 @@ def parse_budgets(items: list[str], names: list[str]) -> dict[str, float]:
     budgets = dict.fromkeys(names, 600.0)
     for item in items:
         name, sep, value = item.rpartition("=")
-        for n in ([name] if sep else names):
+        for n in [name] if sep else names:
             budgets[n] = float(value)
     return budgets
 
@@ -195,16 +217,26 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, default=DEFAULT_DATA, help="Lego-style dataset folder")
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
-    p.add_argument("--budget", action="append", default=[], metavar="[MODEL=]SECONDS",
-                   help="training seconds of every model, or of one (repeatable; default 600)")
+    p.add_argument(
+        "--budget",
+        action="append",
+        default=[],
+        metavar="[MODEL=]SECONDS",
+        help="training seconds of every model, or of one (repeatable; default 600)",
+    )
     p.add_argument("--models", default="tensorf,nerf", help="comma-separated model names")
     p.add_argument("--every", type=int, default=25, help="evaluate every k-th test view (25: 8 views)")
     p.add_argument("--pixels", type=int, default=4096, help="random pixels per view (0: all)")
     p.add_argument("--first", type=float, default=5.0, help="first evaluation time (s)")
     p.add_argument("--target", type=float, default=25.0, help="PSNR whose time to reach is compared")
     p.add_argument("--downscale", type=int, default=1)
-    p.add_argument("--set", action="append", default=[], metavar="MODEL:KEY=VALUE",
-                   help="config override for one model, e.g. nerf:train.batch_rays=2048")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="MODEL:KEY=VALUE",
+        help="config override for one model, e.g. nerf:train.batch_rays=2048",
+    )
     args = p.parse_args(argv)
     # The classic model keeps the seed's batch of 1024 rays (the config's 4096 suit the fast
     # model; at 4096 the 8x256 MLP manages a step every ~8 s here); --set nerf:... overrides.
@@ -225,10 +257,14 @@ def main(argv: list[str] | None = None) -> int:
     plot(rows, args.out / "models.png", args.target)
 
     reach = {n: time_to_reach([r for r in rows if r["model"] == n], args.target) for n in names}
-    summary = {"budget_s": args.budget, "target_psnr": args.target, "time_to_target_s": reach,
-               "final_psnr": {n: [r for r in rows if r["model"] == n][-1]["psnr"] for n in names},
-               "views": f"every {args.every}th test view, {args.pixels or 'all'} pixels each",
-               "torch_threads": torch.get_num_threads()}
+    summary = {
+        "budget_s": args.budget,
+        "target_psnr": args.target,
+        "time_to_target_s": reach,
+        "final_psnr": {n: [r for r in rows if r["model"] == n][-1]["psnr"] for n in names},
+        "views": f"every {args.every}th test view, {args.pixels or 'all'} pixels each",
+        "torch_threads": torch.get_num_threads(),
+    }
     if "nerf" in reach and "tensorf" in reach:
         # A second, always measurable comparison: how long each took to reach the PSNR the
         # classic model ends with.
@@ -239,16 +275,20 @@ def main(argv: list[str] | None = None) -> int:
         summary["time_to_classic_best_s"] = {"nerf": t_classic, "tensorf": t_fast}
         if t_fast:
             summary["ratio_at_classic_best"] = t_classic / t_fast
-            print(f"[bench] to reach nerf's best {classic_best:.2f} dB: nerf {t_classic:.0f} s, "
-                  f"tensorf {t_fast:.1f} s ({t_classic / t_fast:.0f}x sooner)")
+            print(
+                f"[bench] to reach nerf's best {classic_best:.2f} dB: nerf {t_classic:.0f} s, "
+                f"tensorf {t_fast:.1f} s ({t_classic / t_fast:.0f}x sooner)"
+            )
     if "nerf" in reach and "tensorf" in reach and reach["tensorf"]:
         if reach["nerf"] is not None:
             summary["ratio"] = reach["nerf"] / reach["tensorf"]
             text = f"tensorf reaches {args.target} dB {summary['ratio']:.0f}x sooner"
         else:
             summary["ratio_lower_bound"] = args.budget["nerf"] / reach["tensorf"]
-            text = (f"nerf never reached {args.target} dB in {args.budget['nerf']:.0f} s: tensorf is at least "
-                    f"{summary['ratio_lower_bound']:.0f}x sooner")
+            text = (
+                f"nerf never reached {args.target} dB in {args.budget['nerf']:.0f} s: tensorf is at least "
+                f"{summary['ratio_lower_bound']:.0f}x sooner"
+            )
         summary["verdict"] = text
         print(f"[bench] {text}")
     (args.out / "models.json").write_text(json.dumps(summary, indent=2) + "\n")

@@ -38,8 +38,16 @@ from pipeline.train import train  # noqa: E402
 
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "nerf_synthetic" / "lego"
 # Phases are the record_function labels of pipeline/models/tensorf.py and pipeline/train.py.
-PHASES = ("train.sample_rays", "tensorf.march", "tensorf.density", "tensorf.colour", "tensorf.composite",
-          "train.backward", "train.optimizer", "tensorf.after_step")
+PHASES = (
+    "train.sample_rays",
+    "tensorf.march",
+    "tensorf.density",
+    "tensorf.colour",
+    "tensorf.composite",
+    "train.backward",
+    "train.optimizer",
+    "tensorf.after_step",
+)
 
 
 def cpu_seconds() -> float:
@@ -54,8 +62,13 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=30, help="profiled steps")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--top", type=int, default=15, help="operators to list")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="settings override, as for python -m pipeline train")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="settings override, as for python -m pipeline train",
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
     args = parser.parse_args()
     if not (args.data / "transforms_train.json").exists():
@@ -63,8 +76,16 @@ def main() -> int:
 
     torch.set_num_threads(args.threads)
     total = args.after + args.steps
-    settings = config.resolve(overrides=["model=tensorf", f"train.iterations={total}", "train.log_every=1",
-                                               f"train.checkpoint_every={total + 1}", "device=cpu", *args.set])
+    settings = config.resolve(
+        overrides=[
+            "model=tensorf",
+            f"train.iterations={total}",
+            "train.log_every=1",
+            f"train.checkpoint_every={total + 1}",
+            "device=cpu",
+            *args.set,
+        ]
+    )
     window = {}
 
     def on_log(done, seconds, model):
@@ -84,8 +105,10 @@ def main() -> int:
     events = prof.key_averages()
     by_name = {e.key: e for e in events}
     profiled_us = sum(by_name[p].cpu_time_total for p in PHASES if p in by_name)
-    print(f"profiled steps {args.after + 1}-{total}: {args.steps / (s1 - s0):.2f} steps/s (training clock), "
-          f"{(c1 - c0) / (w1 - w0):.2f} CPU cores used, {args.threads} threads")
+    print(
+        f"profiled steps {args.after + 1}-{total}: {args.steps / (s1 - s0):.2f} steps/s (training clock), "
+        f"{(c1 - c0) / (w1 - w0):.2f} CPU cores used, {args.threads} threads"
+    )
     print(f"\n{'phase':<22}{'ms/step':>10}{'share':>8}")
     phases = {}
     for p in PHASES:
@@ -94,8 +117,11 @@ def main() -> int:
         print(f"{p:<22}{ms:>10.1f}{ms * 1e3 * args.steps / max(profiled_us, 1):>8.1%}")
     step_ms = 1e3 * (s1 - s0) / args.steps
     print(f"{'(whole step)':<22}{step_ms:>10.1f}")
-    ops = sorted((e for e in events if e.key.startswith("aten::") or "Backward" in e.key),
-                 key=lambda e: e.self_cpu_time_total, reverse=True)[:args.top]
+    ops = sorted(
+        (e for e in events if e.key.startswith("aten::") or "Backward" in e.key),
+        key=lambda e: e.self_cpu_time_total,
+        reverse=True,
+    )[: args.top]
     print(f"\n{'operator (self time)':<44}{'ms/step':>10}{'calls/step':>12}")
     top = []
     for e in ops:
@@ -103,10 +129,19 @@ def main() -> int:
         top.append({"op": e.key, "ms_per_step": round(ms, 2), "calls_per_step": e.count / args.steps})
         print(f"{e.key[:43]:<44}{ms:>10.1f}{e.count / args.steps:>12.1f}")
     args.out.mkdir(parents=True, exist_ok=True)
-    result = {"after": args.after, "steps": args.steps, "threads": args.threads, "overrides": args.set,
-              "steps_per_s": args.steps / (s1 - s0), "cores_used": (c1 - c0) / (w1 - w0),
-              "step_ms": step_ms, "phases_ms": phases, "top_ops": top, "torch": torch.__version__,
-              "cpu_count": os.cpu_count()}
+    result = {
+        "after": args.after,
+        "steps": args.steps,
+        "threads": args.threads,
+        "overrides": args.set,
+        "steps_per_s": args.steps / (s1 - s0),
+        "cores_used": (c1 - c0) / (w1 - w0),
+        "step_ms": step_ms,
+        "phases_ms": phases,
+        "top_ops": top,
+        "torch": torch.__version__,
+        "cpu_count": os.cpu_count(),
+    }
     (args.out / "profile.json").write_text(json.dumps(result, indent=2))
     print(f"\nwrote {args.out / 'profile.json'}")
     return 0

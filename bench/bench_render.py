@@ -74,33 +74,55 @@ def main(argv: list[str] | None = None) -> int:
     device = pick_device(settings["device"])
     state = load_state(args.model)
     model = Counted(model_from_state(state).to(device).eval())
-    split = load_split(args.data, "test", settings["downscale"], settings["background"],
-                       settings["near"], settings["far"])
+    split = load_split(
+        args.data, "test", settings["downscale"], settings["background"], settings["near"], settings["far"]
+    )
     background = 1.0 if settings["background"] == "white" else 0.0
     cfg = settings["evaluate"]
     indices = np.linspace(0, len(split) - 1, min(args.views, len(split))).round().astype(int).tolist()
     seconds, scores = [], []
     for i in indices:
         t0 = time.perf_counter()
-        out = render_image(model, split.height, split.width, split.K[i], split.c2w[i], split.near,
-                           split.far, num_samples=cfg["samples"], background=background,
-                           chunk=cfg["chunk"], device=device)
+        out = render_image(
+            model,
+            split.height,
+            split.width,
+            split.K[i],
+            split.c2w[i],
+            split.near,
+            split.far,
+            num_samples=cfg["samples"],
+            background=background,
+            chunk=cfg["chunk"],
+            device=device,
+        )
         seconds.append(time.perf_counter() - t0)
         scores.append(psnr(out["rgb"].numpy(), split.images[i].numpy()))
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     rays = max(model.counts[2], 1)
-    result = {"model": state["model_name"], "views": len(indices), "image_size": [split.height, split.width],
-              "seconds_per_view": float(np.mean(seconds)), "min_s": float(np.min(seconds)),
-              "max_s": float(np.max(seconds)), "psnr": float(np.mean(scores)), "peak_rss_mb": rss_mb,
-              "density_samples_per_pixel": model.counts[0] / rays, "colour_samples_per_pixel": model.counts[1] / rays,
-              "unbounded": bool(state["model_spec"].get("unbounded", False)),
-              "threads": torch.get_num_threads(), "device": str(device)}
-    print(f"[bench_render] {result['model']}: {result['seconds_per_view']:.2f} s/view "
-          f"(min {result['min_s']:.2f}, max {result['max_s']:.2f}) over {len(indices)} views of "
-          f"{split.width}x{split.height}, PSNR {result['psnr']:.2f} dB, peak RSS {rss_mb:.0f} MB, "
-          f"{result['threads']} threads on {device}; per pixel {result['density_samples_per_pixel']:.1f} "
-          f"density / {result['colour_samples_per_pixel']:.1f} colour samples"
-          f"{' (unbounded)' if result['unbounded'] else ''}")
+    result = {
+        "model": state["model_name"],
+        "views": len(indices),
+        "image_size": [split.height, split.width],
+        "seconds_per_view": float(np.mean(seconds)),
+        "min_s": float(np.min(seconds)),
+        "max_s": float(np.max(seconds)),
+        "psnr": float(np.mean(scores)),
+        "peak_rss_mb": rss_mb,
+        "density_samples_per_pixel": model.counts[0] / rays,
+        "colour_samples_per_pixel": model.counts[1] / rays,
+        "unbounded": bool(state["model_spec"].get("unbounded", False)),
+        "threads": torch.get_num_threads(),
+        "device": str(device),
+    }
+    print(
+        f"[bench_render] {result['model']}: {result['seconds_per_view']:.2f} s/view "
+        f"(min {result['min_s']:.2f}, max {result['max_s']:.2f}) over {len(indices)} views of "
+        f"{split.width}x{split.height}, PSNR {result['psnr']:.2f} dB, peak RSS {rss_mb:.0f} MB, "
+        f"{result['threads']} threads on {device}; per pixel {result['density_samples_per_pixel']:.1f} "
+        f"density / {result['colour_samples_per_pixel']:.1f} colour samples"
+        f"{' (unbounded)' if result['unbounded'] else ''}"
+    )
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
     return 0

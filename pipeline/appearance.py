@@ -28,9 +28,11 @@ from pipeline.render import render_image
 FIT_STEPS = 100
 FIT_RAYS = 1024
 FIT_LR = 0.05
-PROTOCOL = (f"mean: every test view rendered with the mean of the training images' codes (psnr, ssim: "
-            f"whole image); fitted: a code optimised on the left half of the test view ({FIT_STEPS} Adam "
-            f"steps of {FIT_RAYS} pixels, rate {FIT_LR}, model frozen), both scored on the right half")
+PROTOCOL = (
+    f"mean: every test view rendered with the mean of the training images' codes (psnr, ssim: "
+    f"whole image); fitted: a code optimised on the left half of the test view ({FIT_STEPS} Adam "
+    f"steps of {FIT_RAYS} pixels, rate {FIT_LR}, model frozen), both scored on the right half"
+)
 
 
 def has_codes(model) -> bool:
@@ -40,13 +42,24 @@ def has_codes(model) -> bool:
 
 def left_half_rays(H: int, W: int, K: torch.Tensor, c2w: torch.Tensor):
     """Rays (P, 3), (P, 3) of the pixels in columns 0 … W//2 − 1, row-major."""
-    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32) + 0.5,
-                          torch.arange(W // 2, dtype=torch.float32) + 0.5, indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(H, dtype=torch.float32) + 0.5, torch.arange(W // 2, dtype=torch.float32) + 0.5, indexing="ij"
+    )
     return rays_from_pixels(u.reshape(-1), v.reshape(-1), K, c2w)
 
 
-def fit_test_code(model, image: torch.Tensor, K: torch.Tensor, c2w: torch.Tensor, near: float, far: float,
-                  *, background: float, device, seed: int = 0) -> torch.Tensor:
+def fit_test_code(
+    model,
+    image: torch.Tensor,
+    K: torch.Tensor,
+    c2w: torch.Tensor,
+    near: float,
+    far: float,
+    *,
+    background: float,
+    device,
+    seed: int = 0,
+) -> torch.Tensor:
     """The code (appearance_dim,) that best explains the left half of ``image`` (H, W, 3),
     the model's weights untouched (see the module docstring)."""
     H, W = image.shape[:2]
@@ -82,11 +95,20 @@ def appearance_scores(model, pred: np.ndarray, split, i: int, render: dict, with
     ssim_right_mean, ssim_right_fitted}`` (SSIM only if ``with_ssim``)."""
     gt = split.images[i]
     W = split.width
-    code = fit_test_code(model, gt, split.K[i], split.c2w[i], split.near, split.far,
-                         background=render["background"], device=render["device"])
+    code = fit_test_code(
+        model,
+        gt,
+        split.K[i],
+        split.c2w[i],
+        split.near,
+        split.far,
+        background=render["background"],
+        device=render["device"],
+    )
     with model.using_code(code):
-        fitted = render_image(model, split.height, W, split.K[i], split.c2w[i], split.near, split.far,
-                              **render)["rgb"].numpy()
+        fitted = render_image(model, split.height, W, split.K[i], split.c2w[i], split.near, split.far, **render)[
+            "rgb"
+        ].numpy()
     right = (slice(None), slice(W // 2, None))
     gt = gt.numpy()
     row = {"psnr_right_mean": psnr(pred[right], gt[right]), "psnr_right_fitted": psnr(fitted[right], gt[right])}
@@ -98,8 +120,11 @@ def appearance_scores(model, pred: np.ndarray, split, i: int, render: dict, with
 
 def summary(per_view: list[dict]) -> dict | None:
     """Means of the per-view appearance scores and the protocol; None when there are none."""
-    keys = [k for k in ("psnr_right_mean", "psnr_right_fitted", "ssim_right_mean", "ssim_right_fitted")
-            if per_view and k in per_view[0]]
+    keys = [
+        k
+        for k in ("psnr_right_mean", "psnr_right_fitted", "ssim_right_mean", "ssim_right_fitted")
+        if per_view and k in per_view[0]
+    ]
     if not keys:
         return None
     return {"protocol": PROTOCOL, **{k: float(np.mean([r[k] for r in per_view])) for k in keys}}

@@ -47,8 +47,9 @@ def orbit(centres: np.ndarray, K: np.ndarray, frames: int, elevation_deg: float)
     return poses, np.repeat(K[None], len(poses), axis=0)
 
 
-def along_capture(c2w: np.ndarray, K: np.ndarray, frames: int,
-                  keyframes: int = KEYFRAMES) -> tuple[np.ndarray, np.ndarray]:
+def along_capture(
+    c2w: np.ndarray, K: np.ndarray, frames: int, keyframes: int = KEYFRAMES
+) -> tuple[np.ndarray, np.ndarray]:
     """A smooth path through the capture's cameras ``c2w`` (N, 4, 4), in capture order.
 
     Keyframes: ``keyframes`` cameras evenly spaced in index, first and last included (all of
@@ -67,8 +68,9 @@ def along_capture(c2w: np.ndarray, K: np.ndarray, frames: int,
 
     c2w = np.asarray(c2w, dtype=np.float64)
     if len(c2w) < 2:
-        raise PipelineError(STAGE, "evaluate.path capture needs at least 2 registered cameras; "
-                                   "use evaluate.path: orbit")
+        raise PipelineError(
+            STAGE, "evaluate.path capture needs at least 2 registered cameras; use evaluate.path: orbit"
+        )
     picks = np.unique(np.round(np.linspace(0, len(c2w) - 1, min(keyframes, len(c2w)))).astype(int))
     keys = c2w[picks]
     steps = np.linalg.norm(np.diff(keys[:, :3, 3], axis=0), axis=1)
@@ -107,11 +109,13 @@ def read_camera_path(path: str | Path, height: int) -> tuple[np.ndarray, np.ndar
             fov = float(entry["fov"])
             aspect = float(entry.get("aspect", 0.0))
         except (KeyError, TypeError, ValueError, AttributeError):
-            raise PipelineError(STAGE, f"{where}: camera_path[{i}] needs camera_to_world (16 numbers) and fov "
-                                       "(vertical, degrees)") from None
+            raise PipelineError(
+                STAGE, f"{where}: camera_path[{i}] needs camera_to_world (16 numbers) and fov (vertical, degrees)"
+            ) from None
         if not (np.all(np.isfinite(c2w)) and 0.0 < fov < 180.0):
-            raise PipelineError(STAGE, f"{where}: camera_path[{i}] has a non-finite pose or a fov outside "
-                                       "(0, 180) degrees")
+            raise PipelineError(
+                STAGE, f"{where}: camera_path[{i}] has a non-finite pose or a fov outside (0, 180) degrees"
+            )
         poses.append(c2w)
         fovs.append(fov)
         aspects.append(aspect)
@@ -122,7 +126,9 @@ def read_camera_path(path: str | Path, height: int) -> tuple[np.ndarray, np.ndar
     if not aspect > 0.0:
         raise PipelineError(STAGE, f"{where}: no render_width/render_height and no aspect in camera_path[0]")
     width = max(2, int(round(height * aspect)))
-    Ks = [np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
-          for f in (focal_from_fov(height, math.radians(fov)) for fov in fovs)]
+    Ks = [
+        np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
+        for f in (focal_from_fov(height, math.radians(fov)) for fov in fovs)
+    ]
     fps = meta.get("fps")
     return np.stack(poses), np.stack(Ks), width, float(fps) if isinstance(fps, (int, float)) and fps > 0 else None

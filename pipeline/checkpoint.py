@@ -25,8 +25,7 @@ def pick_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
-        raise PipelineError(STAGE, "device: cuda was asked for but no CUDA device is visible; "
-                                   "set device: auto or cpu")
+        raise PipelineError(STAGE, "device: cuda was asked for but no CUDA device is visible; set device: auto or cpu")
     return torch.device(name)
 
 
@@ -44,8 +43,11 @@ def load_state(path: Path) -> dict:
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise PipelineError(STAGE, f"cannot load checkpoint {path}: {exc}. A checkpoint holds "
-                                   "only tensors and plain values; delete it to start over.") from None
+        raise PipelineError(
+            STAGE,
+            f"cannot load checkpoint {path}: {exc}. A checkpoint holds "
+            "only tensors and plain values; delete it to start over.",
+        ) from None
 
 
 def model_from_state(state: dict, path: Path | str = "the checkpoint") -> RadianceModel:
@@ -55,18 +57,24 @@ def model_from_state(state: dict, path: Path | str = "the checkpoint") -> Radian
     names it and says to retrain, instead of a bare KeyError or a size mismatch."""
     name = state.get("model_name")
     if name not in MODELS:
-        raise PipelineError(STAGE, f"{path} is not a model this version can load (model "
-                                   f"{name!r}; known: {', '.join(MODELS)}). Retrain it: delete it "
-                                   "and rerun the train stage.")
+        raise PipelineError(
+            STAGE,
+            f"{path} is not a model this version can load (model "
+            f"{name!r}; known: {', '.join(MODELS)}). Retrain it: delete it "
+            "and rerun the train stage.",
+        )
     try:
         cls = MODELS[name]
         model = cls(**{**cls.legacy_spec, **state["model_spec"]})
         model.load_state_dict(state["model"])
     except (KeyError, TypeError, RuntimeError) as exc:
         detail = " ".join(str(exc).split())[:200]  # one line: load_state_dict lists mismatches on many
-        raise PipelineError(STAGE, f"{path} was written by an older version of the {name} model "
-                                   f"and cannot be loaded ({type(exc).__name__}: {detail}). "
-                                   "Retrain it: delete it and rerun the train stage.") from None
+        raise PipelineError(
+            STAGE,
+            f"{path} was written by an older version of the {name} model "
+            f"and cannot be loaded ({type(exc).__name__}: {detail}). "
+            "Retrain it: delete it and rerun the train stage.",
+        ) from None
     return model
 
 

@@ -20,7 +20,10 @@ STAGES: dict[str, tuple[str, str]] = {
     "sfm": ("pipeline.sfm", "frames -> COLMAP sparse model (pycolmap): intrinsics and poses"),
     "to_transforms": ("pipeline.transforms", "COLMAP model -> Lego-style transforms_{train,val,test}.json"),
     "train": ("pipeline.train", "Lego-style dataset -> trained radiance field (checkpoint + log)"),
-    "evaluate": ("pipeline.evaluate", "checkpoint -> PSNR/SSIM on test views, renders, depth, orbit video, report.html"),
+    "evaluate": (
+        "pipeline.evaluate",
+        "checkpoint -> PSNR/SSIM on test views, renders, depth, orbit video, report.html",
+    ),
     "export": ("pipeline.export", "checkpoint -> coloured mesh (PLY, GLB), dense point cloud, cameras"),
     "fit_image": ("pipeline.image2d", "fit a 2D image with an MLP on encoded pixel coordinates (one variant)"),
     "report": ("pipeline.experiments", "tables and plots of the 2D-fit variants or the NeRF ablation"),
@@ -30,16 +33,24 @@ STAGES: dict[str, tuple[str, str]] = {
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     """The config flags every stage that reads settings shares."""
     group = parser.add_argument_group("configuration")
-    group.add_argument("--config", dest="config_file", metavar="FILE",
-                       help="YAML file merged over workflow/config.yaml")
+    group.add_argument(
+        "--config", dest="config_file", metavar="FILE", help="YAML file merged over workflow/config.yaml"
+    )
     group.add_argument("--config-json", metavar="JSON", help="settings as JSON (what the rules pass)")
-    group.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                       help="override one key, e.g. --set train.iterations=100 (repeatable)")
+    group.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one key, e.g. --set train.iterations=100 (repeatable)",
+    )
     group.add_argument("--scene", default=None, help="apply the `scenes:` overrides of this scene")
 
 
 def settings_from_args(args: argparse.Namespace) -> dict:
     from pipeline import config
+
     return config.resolve(args.config_file, args.config_json, args.overrides, args.scene)
 
 
@@ -83,7 +94,10 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         # Disk full, permissions, a path that is a file: one line, not a traceback from deep down.
         where = f" {exc.filename}" if exc.filename else ""
-        print(f"error: [{stage}] cannot access{where}: {exc.strerror or exc}. Check that the folder "
-              "exists, is writable and the disk has space.", file=sys.stderr)
+        print(
+            f"error: [{stage}] cannot access{where}: {exc.strerror or exc}. Check that the folder "
+            "exists, is writable and the disk has space.",
+            file=sys.stderr,
+        )
         return 1
     return 0

@@ -44,8 +44,10 @@ def validate(config: dict, source: str = "config") -> None:
             key = ".".join(str(p) for p in err.absolute_path) or "(top level)"
             lines.append(f"  {key}: {err.message}")
         raise PipelineError(
-            "config", f"{source} is invalid:\n" + "\n".join(lines)
-            + f"\nSee {DEFAULT_CONFIG.relative_to(ROOT)} for every key and its meaning."
+            "config",
+            f"{source} is invalid:\n"
+            + "\n".join(lines)
+            + f"\nSee {DEFAULT_CONFIG.relative_to(ROOT)} for every key and its meaning.",
         )
 
 
@@ -119,8 +121,12 @@ def _mapping_without_duplicates(loader: _StrictLoader, node: yaml.MappingNode, d
         key = loader.construct_object(key_node, deep=True)
         if key in seen:
             raise yaml.constructor.ConstructorError(
-                None, None, f"key {key!r} appears twice (first on line {seen[key] + 1}); YAML would keep "
-                            "only the last, silently dropping the first: merge the two", key_node.start_mark)
+                None,
+                None,
+                f"key {key!r} appears twice (first on line {seen[key] + 1}); YAML would keep "
+                "only the last, silently dropping the first: merge the two",
+                key_node.start_mark,
+            )
         seen[key] = key_node.start_mark.line
     return loader.construct_mapping(node, deep=deep)
 
@@ -165,13 +171,16 @@ def parse_override(item: str) -> dict:
 
 def scene_config(config: dict, scene: str) -> dict:
     """The settings for one scene: the top level with ``scenes[scene]`` merged over it."""
-    merged = deep_merge({k: v for k, v in config.items() if k != "scenes"},
-                       config.get("scenes", {}).get(scene, {}))
+    merged = deep_merge({k: v for k, v in config.items() if k != "scenes"}, config.get("scenes", {}).get(scene, {}))
     return merged
 
 
-def resolve(config_file: str | None = None, config_json: str | None = None,
-            overrides: list[str] | None = None, scene: str | None = None) -> dict:
+def resolve(
+    config_file: str | None = None,
+    config_json: str | None = None,
+    overrides: list[str] | None = None,
+    scene: str | None = None,
+) -> dict:
     """Defaults <- config file <- JSON (what a Snakemake rule passes) <- --set overrides.
 
     Returns the validated settings for ``scene`` (scene overrides applied, ``scenes`` removed).
@@ -217,9 +226,12 @@ def variant_settings(settings: dict, variant: str) -> dict:
     (steps, an optional time cap, resolution, views) and then the variant's own overrides."""
     ablation = settings["ablation"]
     if variant not in ablation["variants"]:
-        raise PipelineError("config", f"no ablation variant {variant!r} (ablation.variants has "
-                                      f"{', '.join(ablation['variants'])})")
-    shared = {"downscale": ablation["downscale"],
-              "train": {"iterations": ablation["iterations"], "time_budget_s": ablation["time_budget_s"]},
-              "evaluate": {"every": ablation["evaluate_every"], "video_frames": 0}}
+        raise PipelineError(
+            "config", f"no ablation variant {variant!r} (ablation.variants has {', '.join(ablation['variants'])})"
+        )
+    shared = {
+        "downscale": ablation["downscale"],
+        "train": {"iterations": ablation["iterations"], "time_budget_s": ablation["time_budget_s"]},
+        "evaluate": {"every": ablation["evaluate_every"], "video_frames": 0},
+    }
     return deep_merge(deep_merge(settings, shared), ablation["variants"][variant])

@@ -59,8 +59,11 @@ def contract(x: torch.Tensor, ord: float = math.inf) -> torch.Tensor:
 
 def _norm(x: torch.Tensor, ord: float) -> torch.Tensor:
     # The max of |x_i| directly: linalg.vector_norm(ord=inf) is several times slower on a CPU.
-    return x.abs().amax(dim=-1, keepdim=True) if ord == math.inf else torch.linalg.vector_norm(x, ord=ord, dim=-1,
-                                                                                              keepdim=True)
+    return (
+        x.abs().amax(dim=-1, keepdim=True)
+        if ord == math.inf
+        else torch.linalg.vector_norm(x, ord=ord, dim=-1, keepdim=True)
+    )
 
 
 def uncontract(y: torch.Tensor, ord: float = math.inf) -> torch.Tensor:
@@ -120,12 +123,12 @@ class RaySteps:
 
     def rows(self, idx: torch.Tensor) -> "RaySteps":
         """The plan of the rays ``idx`` only."""
-        pick = (lambda v: None if v is None else v[idx])  # noqa: E731
+        pick = lambda v: None if v is None else v[idx]  # noqa: E731
         return RaySteps(*(pick(getattr(self, f)) for f in ("t0", "step_t", "n_lin", "n", "rate", "du", "u_far")))
 
     def t_at(self, kf: torch.Tensor) -> torch.Tensor:
         """Ray parameter at fractional bin index ``kf`` ((R,) or (R, K), one row per ray)."""
-        col = (lambda v: v if kf.dim() == 1 else v[:, None])  # noqa: E731
+        col = lambda v: v if kf.dim() == 1 else v[:, None]  # noqa: E731
         t = col(self.t0) + kf * col(self.step_t)  # the even part
         if not self.outer:
             return t
@@ -141,8 +144,9 @@ def even_steps(t0: torch.Tensor, t1: torch.Tensor, step_t: torch.Tensor) -> RayS
     return RaySteps(t0, step_t, n, n)
 
 
-def lin_disp_steps(t0: torch.Tensor, far: torch.Tensor, step_t: torch.Tensor, origins_n: torch.Tensor,
-                   dirs_n: torch.Tensor) -> RaySteps:
+def lin_disp_steps(
+    t0: torch.Tensor, far: torch.Tensor, step_t: torch.Tensor, origins_n: torch.Tensor, dirs_n: torch.Tensor
+) -> RaySteps:
     """The unbounded scene's plan: even bins of ``step_t`` from t0 until the ray crosses the
     inner box's face across its fastest axis, then bins even in disparity up to ``far``.
 

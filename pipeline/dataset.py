@@ -17,7 +17,8 @@ instant-ngp's ``colmap2nerf.py`` write) loads too:
 * Cameras: per-frame intrinsics override the top-level ones; ``camera_model`` PINHOLE /
   SIMPLE_PINHOLE (or none, with zero distortion) load as they are; OPENCV, SIMPLE_RADIAL and
   RADIAL frames (``k1, k2, k3, p1, p2``) are undistorted on loading to a pinhole camera of
-  the same size whose K (OpenCV's optimal one, alpha 0) has no pixel outside the frame; fisheye and other models are refused with a message. ``applied_transform``,
+  the same size whose K (OpenCV's optimal one, alpha 0) has no pixel outside the frame; fisheye and
+  other models are refused with a message. ``applied_transform``,
   ``applied_scale``, ``ply_file_path`` and instant-ngp's ``aabb_scale``/``scale``/``offset``
   describe the JSON's world for those tools and do not change the poses read here.
 * Bounds: such a capture is not scaled like Lego (nerfstudio keeps COLMAP's arbitrary scale).
@@ -55,9 +56,9 @@ STAGE = "load dataset"
 # Lego (Blender) scenes fit in this box; used when a dataset gives no aabb.
 DEFAULT_AABB = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
-SINGLE_JSON = "transforms.json"   # nerfstudio / instant-ngp: one file for all frames
-TEST_EVERY = 8                    # ... of which every 8th (sorted by file_path) is a test view
-SCENE_RADIUS = 4.0                # ... normalised to this mean camera distance when unbounded
+SINGLE_JSON = "transforms.json"  # nerfstudio / instant-ngp: one file for all frames
+TEST_EVERY = 8  # ... of which every 8th (sorted by file_path) is a test view
+SCENE_RADIUS = 4.0  # ... normalised to this mean camera distance when unbounded
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
 # Brown-Conrady models: k1, k2 (k3) radial, p1, p2 tangential; undistorted on loading.
 UNDISTORTED_MODELS = ("OPENCV", "SIMPLE_RADIAL", "RADIAL")
@@ -107,8 +108,11 @@ def read_transforms(path: Path) -> dict:
     try:
         meta = json.loads(path.read_text())
     except FileNotFoundError:
-        raise PipelineError(STAGE, f"{path} does not exist: is this a Lego-style dataset folder "
-                                   "(transforms_train.json, transforms_test.json, ...)?") from None
+        raise PipelineError(
+            STAGE,
+            f"{path} does not exist: is this a Lego-style dataset folder "
+            "(transforms_train.json, transforms_test.json, ...)?",
+        ) from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise PipelineError(STAGE, f"{path} is not valid JSON: {exc}") from None
     if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list) or not meta["frames"]:
@@ -121,8 +125,11 @@ def resolve_image(root: Path, file_path, json_path: Path, index: int) -> Path:
     folder, directly or through a symbolic link."""
     if not isinstance(file_path, str) or not file_path.strip() or "\x00" in file_path:
         raise PipelineError(STAGE, f"{json_path}: frame {index} has no usable file_path ({file_path!r})")
-    outside = PipelineError(STAGE, f"{json_path}: frame {index} file_path {file_path!r} points outside "
-                                   f"the dataset folder {root}; refused (paths must be relative and inside it)")
+    outside = PipelineError(
+        STAGE,
+        f"{json_path}: frame {index} file_path {file_path!r} points outside "
+        f"the dataset folder {root}; refused (paths must be relative and inside it)",
+    )
     if Path(file_path).is_absolute():
         raise outside
     root = root.resolve()
@@ -135,8 +142,11 @@ def resolve_image(root: Path, file_path, json_path: Path, index: int) -> Path:
             raise outside
         if real.is_file():
             return real
-    raise PipelineError(STAGE, f"{json_path}: frame {index}: image {file_path!r} not found "
-                               f"under {root} (tried with extensions {', '.join(IMAGE_EXTENSIONS[:3])})")
+    raise PipelineError(
+        STAGE,
+        f"{json_path}: frame {index}: image {file_path!r} not found "
+        f"under {root} (tried with extensions {', '.join(IMAGE_EXTENSIONS[:3])})",
+    )
 
 
 def load_image(path: Path, background: str) -> np.ndarray:
@@ -168,14 +178,19 @@ def read_image(path: Path, background: str) -> tuple[np.ndarray, bool]:
 
 def _number(value, what: str, where: str, low: float = 0.0, high: float = math.inf) -> float:
     """``value`` as a float in (low, high), or a PipelineError saying which key of which frame."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
-            or not low < value < high:
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float))
+        or not math.isfinite(value)
+        or not low < value < high
+    ):
         raise PipelineError(STAGE, f"{where}: {what} must be a number in ({low:g}, {high:g}), got {value!r}")
     return float(value)
 
 
 def frame_intrinsics(meta: dict, frame: dict, width: int, height: int, where: str = "") -> np.ndarray:
     """K of one frame at the stored image size, from per-frame keys, fl_x/…, or camera_angle_x."""
+
     def get(key):
         return frame.get(key, meta.get(key))
 
@@ -210,8 +225,11 @@ def check_pose(matrix, json_path: Path, index: int) -> np.ndarray:
         raise PipelineError(STAGE, f"{json_path}: frame {index}: transform_matrix must be a finite 4×4 matrix")
     rot = m[:3, :3]
     if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-3) or np.linalg.det(rot) < 0:
-        raise PipelineError(STAGE, f"{json_path}: frame {index}: transform_matrix is not a rigid "
-                                   "camera-to-world transform (its rotation is not orthonormal)")
+        raise PipelineError(
+            STAGE,
+            f"{json_path}: frame {index}: transform_matrix is not a rigid "
+            "camera-to-world transform (its rotation is not orthonormal)",
+        )
     return m
 
 
@@ -231,21 +249,29 @@ def _norm_path(file_path) -> str:
 def _single_split(meta: dict, json_path: Path, split: str) -> list[int]:
     """Indices (into ``meta["frames"]``, sorted by file_path) of one split of a single-file dataset."""
     frames = meta["frames"]
-    order = sorted(range(len(frames)), key=lambda i: _norm_path(frames[i].get("file_path")
-                                                                 if isinstance(frames[i], dict) else None))
+    order = sorted(
+        range(len(frames)),
+        key=lambda i: _norm_path(frames[i].get("file_path") if isinstance(frames[i], dict) else None),
+    )
     lists = {s: meta.get(f"{s}_filenames") for s in ("train", "val", "test")}
     if any(v is not None for v in lists.values()):
         wanted = lists[split] if lists[split] is not None else (lists["test"] if split == "val" else None)
         if not isinstance(wanted, list):
-            raise PipelineError(STAGE, f"{json_path} lists files for some splits (train_filenames, ...) but "
-                                       f"has no {split}_filenames list: add it, or remove all the lists")
+            raise PipelineError(
+                STAGE,
+                f"{json_path} lists files for some splits (train_filenames, ...) but "
+                f"has no {split}_filenames list: add it, or remove all the lists",
+            )
         names = {_norm_path(x) for x in wanted}
         picked = [i for i in order if _norm_path(frames[i].get("file_path")) in names]
         if len(picked) != len(names):
             found = {_norm_path(frames[i].get("file_path")) for i in picked}
             missing = sorted(names - found)
-            raise PipelineError(STAGE, f"{json_path}: {split}_filenames names {len(missing)} files that are not "
-                                       f"frames of the JSON (e.g. {missing[0]!r})")
+            raise PipelineError(
+                STAGE,
+                f"{json_path}: {split}_filenames names {len(missing)} files that are not "
+                f"frames of the JSON (e.g. {missing[0]!r})",
+            )
         return picked
     if split in ("val", "test"):
         return [i for k, i in enumerate(order) if k % TEST_EVERY == 0]
@@ -267,17 +293,22 @@ def _derived_bounds(c2w_all: np.ndarray) -> dict:
     from pipeline.geometry import normalization
 
     if len(c2w_all) < 2:
-        raise PipelineError(STAGE, "a single camera cannot bound a scene: the dataset needs near, far and "
-                                   "aabb in its JSON, or more frames")
+        raise PipelineError(
+            STAGE,
+            "a single camera cannot bound a scene: the dataset needs near, far and aabb in its JSON, or more frames",
+        )
     norm = normalization(c2w_all, "focus", SCENE_RADIUS)
     dist = np.linalg.norm(c2w_all[:, :3, 3] - norm["center"], axis=1) * norm["scale"]
     half = SCENE_RADIUS / 2.0
     reach = half * math.sqrt(3.0)  # centre to a corner of the box
-    return {"transform": norm["transform"], "scale": norm["scale"],
-            "near": max(float(dist.min()) - reach, 0.02 * SCENE_RADIUS),
-            "far": float(dist.max()) + reach,
-            "aabb": np.array([[-half] * 3, [half] * 3], dtype=np.float32),
-            "center_method": norm["center_method"]}
+    return {
+        "transform": norm["transform"],
+        "scale": norm["scale"],
+        "near": max(float(dist.min()) - reach, 0.02 * SCENE_RADIUS),
+        "far": float(dist.max()) + reach,
+        "aabb": np.array([[-half] * 3, [half] * 3], dtype=np.float32),
+        "center_method": norm["center_method"],
+    }
 
 
 @dataclass
@@ -309,8 +340,11 @@ def read_split(root: str | Path, split: str) -> SplitCameras:
     single = json_path.name == SINGLE_JSON
     indices = _single_split(meta, json_path, split) if single else list(range(len(meta["frames"])))
     if not indices:
-        raise PipelineError(STAGE, f"{json_path}: the {split} split has no frames "
-                                   f"({len(meta['frames'])} frames in all; every {TEST_EVERY}th is a test view)")
+        raise PipelineError(
+            STAGE,
+            f"{json_path}: the {split} split has no frames "
+            f"({len(meta['frames'])} frames in all; every {TEST_EVERY}th is a test view)",
+        )
     c2w = _frame_poses(meta, json_path, indices)
     near = _number(meta["near"], "near", str(json_path), -math.inf) if "near" in meta else None
     far = _number(meta["far"], "far", str(json_path), -math.inf) if "far" in meta else None
@@ -321,8 +355,9 @@ def read_split(root: str | Path, split: str) -> SplitCameras:
         except (TypeError, ValueError):
             aabb = np.zeros(0)
         if aabb.shape != (2, 3) or not np.all(np.isfinite(aabb)) or not np.all(aabb[0] < aabb[1]):
-            raise PipelineError(STAGE, f"{json_path}: aabb must be [[xmin, ymin, zmin], [xmax, ymax, zmax]] "
-                                       "with min < max")
+            raise PipelineError(
+                STAGE, f"{json_path}: aabb must be [[xmin, ymin, zmin], [xmax, ymax, zmax]] with min < max"
+            )
     normalization = None
     if single and near is None and far is None and aabb is None:
         normalization = _derived_bounds(_frame_poses(meta, json_path, range(len(meta["frames"]))))
@@ -335,6 +370,7 @@ def read_split(root: str | Path, split: str) -> SplitCameras:
 def camera_model(meta: dict, frame: dict, where: str) -> tuple[str, np.ndarray | None]:
     """The frame's camera model and, when its images need undistorting, OpenCV's
     distortion coefficients ``[k1, k2, p1, p2, k3]``; refuses models it cannot undistort."""
+
     def get(key):
         return frame.get(key, meta.get(key))
 
@@ -351,18 +387,25 @@ def camera_model(meta: dict, frame: dict, where: str) -> tuple[str, np.ndarray |
         raise PipelineError(STAGE, f"{where}: camera_model must be a string, got {model!r}")
     if model in PINHOLE_MODELS or (model in UNDISTORTED_MODELS and not distorted):
         if distorted:
-            raise PipelineError(STAGE, f"{where}: camera_model {model} has no distortion, yet the JSON gives "
-                                       f"{', '.join(k for k, v in coeffs.items() if v)}; fix the JSON")
+            raise PipelineError(
+                STAGE,
+                f"{where}: camera_model {model} has no distortion, yet the JSON gives "
+                f"{', '.join(k for k, v in coeffs.items() if v)}; fix the JSON",
+            )
         return model, None
     if model in UNDISTORTED_MODELS:
         if coeffs["k4"] != 0.0:
-            raise PipelineError(STAGE, f"{where}: k4 is not part of camera_model {model}; "
-                                       "undistort the images first or fix the JSON")
+            raise PipelineError(
+                STAGE, f"{where}: k4 is not part of camera_model {model}; undistort the images first or fix the JSON"
+            )
         return model, np.array([coeffs["k1"], coeffs["k2"], coeffs["p1"], coeffs["p2"], coeffs["k3"]])
-    raise PipelineError(STAGE, f"{where}: camera_model {model} is not supported: this loader undistorts "
-                               f"{', '.join(UNDISTORTED_MODELS)} and reads {', '.join(PINHOLE_MODELS)}. "
-                               "Undistort the images to a pinhole camera first (COLMAP image_undistorter, or "
-                               "ns-process-data with a perspective camera type) and set camera_model PINHOLE")
+    raise PipelineError(
+        STAGE,
+        f"{where}: camera_model {model} is not supported: this loader undistorts "
+        f"{', '.join(UNDISTORTED_MODELS)} and reads {', '.join(PINHOLE_MODELS)}. "
+        "Undistort the images to a pinhole camera first (COLMAP image_undistorter, or "
+        "ns-process-data with a perspective camera type) and set camera_model PINHOLE",
+    )
 
 
 def undistort(img: np.ndarray, K: np.ndarray, coeffs: np.ndarray, cache: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -389,8 +432,9 @@ def undistort(img: np.ndarray, K: np.ndarray, coeffs: np.ndarray, cache: dict) -
     return flat, new.copy()
 
 
-def load_split(root: str | Path, split: str, downscale: int = 1, background: str = "white",
-               near: float = 2.0, far: float = 6.0) -> Split:
+def load_split(
+    root: str | Path, split: str, downscale: int = 1, background: str = "white", near: float = 2.0, far: float = 6.0
+) -> Split:
     """Load ``root/transforms_{split}.json`` (or the split of ``root/transforms.json``) and its images.
 
     Args:
@@ -414,8 +458,11 @@ def load_split(root: str | Path, split: str, downscale: int = 1, background: str
         if size is None:
             size = img.shape[:2]
         elif img.shape[:2] != size:
-            raise PipelineError(STAGE, f"{json_path}: frame {i} ({path.name}) is {img.shape[1]}×{img.shape[0]}, "
-                                       f"the first frame {size[1]}×{size[0]}: all images must share one size")
+            raise PipelineError(
+                STAGE,
+                f"{json_path}: frame {i} ({path.name}) is {img.shape[1]}×{img.shape[0]}, "
+                f"the first frame {size[1]}×{size[0]}: all images must share one size",
+            )
         K = frame_intrinsics(meta, frame, img.shape[1], img.shape[0], where)
         if coeffs is not None:
             img, K = undistort(img, K, coeffs, maps)
@@ -438,7 +485,10 @@ def load_split(root: str | Path, split: str, downscale: int = 1, background: str
         images=torch.from_numpy(np.stack(images)),
         c2w=torch.from_numpy(cams.c2w.astype(np.float32)),
         K=torch.from_numpy(np.stack(Ks).astype(np.float32)),
-        names=names, near=near, far=far, aabb=torch.from_numpy(np.asarray(aabb, dtype=np.float32)),
+        names=names,
+        near=near,
+        far=far,
+        aabb=torch.from_numpy(np.asarray(aabb, dtype=np.float32)),
         unbounded=is_unbounded(meta, json_path, any_alpha, cams.normalization is not None),
         depth_points=torch.from_numpy(np.concatenate(depth_points)) if any(len(d) for d in depth_points) else None,
     )

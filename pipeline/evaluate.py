@@ -51,10 +51,19 @@ def view_name(file_path: str) -> str:
     return Path(file_path).stem
 
 
-def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, settings: dict,
-             *, train_log: str | Path | None = None, progress: bool = True,
-             frames_json: str | Path | None = None, sfm_json: str | Path | None = None,
-             points_ply: str | Path | None = None, benchmarks: list[str | Path] | None = None) -> dict:
+def evaluate(
+    model_path: str | Path,
+    data_dir: str | Path,
+    out_dir: str | Path,
+    settings: dict,
+    *,
+    train_log: str | Path | None = None,
+    progress: bool = True,
+    frames_json: str | Path | None = None,
+    sfm_json: str | Path | None = None,
+    points_ply: str | Path | None = None,
+    benchmarks: list[str | Path] | None = None,
+) -> dict:
     """Render the test split's every ``evaluate.every``-th view; write ``out_dir`` atomically.
 
     ``frames_json``, ``sfm_json``, ``points_ply`` (a capture's extract_frames and sfm outputs)
@@ -67,8 +76,12 @@ def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, 
     state = load_state(Path(model_path))
     model = model_from_state(state, model_path).to(device).eval()
     split = load_test_split(data_dir, settings, state)
-    render = dict(num_samples=cfg["samples"], background=1.0 if settings["background"] == "white" else 0.0,
-                  chunk=cfg["chunk"], device=device)
+    render = dict(
+        num_samples=cfg["samples"],
+        background=1.0 if settings["background"] == "white" else 0.0,
+        chunk=cfg["chunk"],
+        device=device,
+    )
     with atomic_dir(out_dir) as tmp:
         per_view, render_seconds = score_test_views(model, split, cfg, render, tmp, progress)
         video = render_video(model, split, cfg, render, data_dir, settings["downscale"], tmp)
@@ -78,16 +91,26 @@ def evaluate(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, 
         write_json(tmp / "metrics.json", metrics)
         write_json(tmp / "run.json", run_record(state, settings, device))
         # Written inside the same temporary folder, so the page and what it shows appear together.
-        write_report(tmp, metrics, tmp / "train_log.csv" if (tmp / "train_log.csv").exists() else None,
-                     data_dir=data_dir, frames_json=frames_json, sfm_json=sfm_json, points_ply=points_ply,
-                     benchmarks=benchmarks, current_stage=clock.row(), title=Path(out_dir).name)
+        write_report(
+            tmp,
+            metrics,
+            tmp / "train_log.csv" if (tmp / "train_log.csv").exists() else None,
+            data_dir=data_dir,
+            frames_json=frames_json,
+            sfm_json=sfm_json,
+            points_ply=points_ply,
+            benchmarks=benchmarks,
+            current_stage=clock.row(),
+            title=Path(out_dir).name,
+        )
     return metrics
 
 
 def load_test_split(data_dir, settings: dict, state: dict):
     """The test split at the settings' size (a note when the model was trained at another)."""
-    split = load_split(data_dir, "test", settings["downscale"], settings["background"],
-                       settings["near"], settings["far"])
+    split = load_split(
+        data_dir, "test", settings["downscale"], settings["background"], settings["near"], settings["far"]
+    )
     if [split.height, split.width] != list(state["image_size"]):
         print(f"[evaluate] note: trained at {state['image_size']}, evaluating at {[split.height, split.width]}")
     return split
@@ -101,8 +124,9 @@ def score_test_views(model, split, cfg: dict, render: dict, out: Path, progress:
     per_view, render_seconds = [], []
     for i in bar(range(0, len(split), cfg["every"]), desc="evaluate", disable=not progress):
         t0 = time.perf_counter()
-        rendered = render_image(model, split.height, split.width, split.K[i], split.c2w[i],
-                                split.near, split.far, **render)
+        rendered = render_image(
+            model, split.height, split.width, split.K[i], split.c2w[i], split.near, split.far, **render
+        )
         render_seconds.append(time.perf_counter() - t0)
         pred, gt = rendered["rgb"].numpy(), split.images[i].numpy()
         name = view_name(split.names[i])
@@ -113,8 +137,10 @@ def score_test_views(model, split, cfg: dict, render: dict, out: Path, progress:
             row.update(appearance.appearance_scores(model, pred, split, i, render, cfg["ssim"]))
         per_view.append(row)
         iio.imwrite(out / "renders" / f"{name}.png", to_uint8(np.concatenate([pred, gt], axis=1)))
-        iio.imwrite(out / "depth" / f"{name}.png",
-                    colorize_depth(rendered["depth"].numpy(), rendered["acc"].numpy(), split.near, split.far))
+        iio.imwrite(
+            out / "depth" / f"{name}.png",
+            colorize_depth(rendered["depth"].numpy(), rendered["acc"].numpy(), split.near, split.far),
+        )
     return per_view, render_seconds
 
 
@@ -124,12 +150,17 @@ def render_video(model, split, cfg: dict, render: dict, data_dir, downscale: int
         return None
     cameras = video_cameras(cfg, split, data_dir, downscale)
     write_video(out / "video.mp4", model, split, cameras, render)
-    return {"path": cameras["path"], "frames": len(cameras["poses"]), "fps": cameras["fps"],
-            "size": [cameras["height"], cameras["width"]]}
+    return {
+        "path": cameras["path"],
+        "frames": len(cameras["poses"]),
+        "fps": cameras["fps"],
+        "size": [cameras["height"], cameras["width"]],
+    }
 
 
-def metrics_record(per_view: list[dict], render_seconds: list[float], split, cfg: dict, state: dict, model,
-                   video: dict | None) -> dict:
+def metrics_record(
+    per_view: list[dict], render_seconds: list[float], split, cfg: dict, state: dict, model, video: dict | None
+) -> dict:
     """The contents of metrics.json."""
     return {
         "psnr": float(np.mean([r["psnr"] for r in per_view])),
@@ -209,8 +240,16 @@ def write_video(path: Path, model, split, cameras: dict, render: dict) -> None:
     """Render ``cameras`` (:func:`video_cameras`) into an H.264 video."""
     frames = []
     for c2w, K in bar(list(zip(cameras["poses"], cameras["K"])), desc="video", leave=False):
-        out = render_image(model, cameras["height"], cameras["width"], torch.from_numpy(K).float(),
-                           torch.from_numpy(c2w).float(), split.near, split.far, **render)
+        out = render_image(
+            model,
+            cameras["height"],
+            cameras["width"],
+            torch.from_numpy(K).float(),
+            torch.from_numpy(c2w).float(),
+            split.near,
+            split.far,
+            **render,
+        )
         frames.append(to_uint8(out["rgb"].numpy()))
     # H.264 wants even sizes; pad by edge replication rather than resample.
     h, w = frames[0].shape[:2]
@@ -221,6 +260,7 @@ def write_video(path: Path, model, split, cameras: dict, render: dict) -> None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from pipeline.cli import add_config_arguments
+
     parser.add_argument("--model", required=True, help="model.pt written by the train stage")
     parser.add_argument("--data", required=True, help="Lego-style dataset folder (transforms_test.json)")
     parser.add_argument("--out", required=True, help="results folder to write (replaced as a whole)")
@@ -229,19 +269,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     report.add_argument("--frames-json", default=None, help="a capture's frames.json (extract_frames)")
     report.add_argument("--sfm-json", default=None, help="a capture's colmap/sfm.json (sfm)")
     report.add_argument("--points-ply", default=None, help="a capture's sparse points, colmap/points3D.ply")
-    report.add_argument("--benchmark", dest="benchmarks", action="append", default=[], metavar="TSV",
-                        help="a Snakemake benchmark file of an earlier stage of the scene (repeatable)")
+    report.add_argument(
+        "--benchmark",
+        dest="benchmarks",
+        action="append",
+        default=[],
+        metavar="TSV",
+        help="a Snakemake benchmark file of an earlier stage of the scene (repeatable)",
+    )
     parser.add_argument("--no-progress", action="store_true")
     add_config_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> None:
     from pipeline.cli import settings_from_args
+
     if not Path(args.model).exists():
         raise PipelineError(STAGE, f"{args.model} does not exist: run the train stage first")
-    metrics = evaluate(args.model, args.data, args.out, settings_from_args(args),
-                       train_log=args.train_log, progress=not args.no_progress,
-                       frames_json=args.frames_json, sfm_json=args.sfm_json, points_ply=args.points_ply,
-                       benchmarks=args.benchmarks)
-    print(f"[evaluate] PSNR {metrics['psnr']:.2f} dB, SSIM {metrics['ssim']}, "
-          f"{metrics['num_views']} views -> {args.out}")
+    metrics = evaluate(
+        args.model,
+        args.data,
+        args.out,
+        settings_from_args(args),
+        train_log=args.train_log,
+        progress=not args.no_progress,
+        frames_json=args.frames_json,
+        sfm_json=args.sfm_json,
+        points_ply=args.points_ply,
+        benchmarks=args.benchmarks,
+    )
+    print(
+        f"[evaluate] PSNR {metrics['psnr']:.2f} dB, SSIM {metrics['ssim']}, {metrics['num_views']} views -> {args.out}"
+    )

@@ -38,7 +38,10 @@ def read_csv(path: Path) -> list[dict]:
 def write_table(out_dir: Path, columns: list[str], rows: list[list], title: str) -> None:
     with open(out_dir / "table.csv", "w", newline="") as fh:
         csv.writer(fh).writerows([columns, *rows])
-    fmt = lambda v: f"{v:.2f}" if isinstance(v, float) else str(v)
+
+    def fmt(v) -> str:
+        return f"{v:.2f}" if isinstance(v, float) else str(v)
+
     lines = [f"# {title}", "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     lines += ["| " + " | ".join(fmt(v) for v in row) + " |" for row in rows]
     (out_dir / "table.md").write_text("\n".join(lines) + "\n")
@@ -52,15 +55,40 @@ def image2d_report(runs: list[Path], out_dir: Path) -> dict:
     metrics = [read_json(r / "metrics.json", stage) for r in runs]
     source = metrics[0]["source"]
     from pipeline.image2d import load_target
+
     size = int(np.asarray(iio.imread(runs[0] / "reconstruction.png")).shape[0])
     target = load_target(source, size)
     with atomic_dir(out_dir) as tmp:
-        rows = [[m["variant"], m["psnr"], m["iterations"], m["train_seconds"], m["parameters"],
-                 m["settings"]["activation"], m["settings"]["pe_freqs"], m["settings"]["hidden"],
-                 m["settings"]["width"]] for m in metrics]
-        write_table(tmp, ["variant", "psnr_db", "iterations", "train_seconds", "parameters",
-                          "activation", "pe_freqs", "hidden_layers", "width"], rows,
-                    f"2D image fit: {source} at {size}×{size}")
+        rows = [
+            [
+                m["variant"],
+                m["psnr"],
+                m["iterations"],
+                m["train_seconds"],
+                m["parameters"],
+                m["settings"]["activation"],
+                m["settings"]["pe_freqs"],
+                m["settings"]["hidden"],
+                m["settings"]["width"],
+            ]
+            for m in metrics
+        ]
+        write_table(
+            tmp,
+            [
+                "variant",
+                "psnr_db",
+                "iterations",
+                "train_seconds",
+                "parameters",
+                "activation",
+                "pe_freqs",
+                "hidden_layers",
+                "width",
+            ],
+            rows,
+            f"2D image fit: {source} at {size}×{size}",
+        )
         fig, ax = plt.subplots(figsize=(7, 4.5))
         for run, m in zip(runs, metrics):
             log = read_csv(run / "log.csv")
@@ -97,23 +125,48 @@ def ablation_report(runs: list[tuple[str, Path, Path]], out_dir: Path) -> dict:
     for variant, train_dir, eval_dir in runs:
         m = read_json(Path(eval_dir) / "metrics.json", stage)
         log = read_csv(Path(train_dir) / "train_log.csv")
-        summary[variant] = {k: m[k] for k in ("psnr", "ssim", "num_views", "iterations", "train_seconds",
-                                              "render_seconds_per_view", "image_size", "model")}
-        rows.append([variant, m["model"], m["psnr"], m["ssim"], m["iterations"], m["train_seconds"],
-                     m["render_seconds_per_view"]])
+        summary[variant] = {
+            k: m[k]
+            for k in (
+                "psnr",
+                "ssim",
+                "num_views",
+                "iterations",
+                "train_seconds",
+                "render_seconds_per_view",
+                "image_size",
+                "model",
+            )
+        }
+        rows.append(
+            [
+                variant,
+                m["model"],
+                m["psnr"],
+                m["ssim"],
+                m["iterations"],
+                m["train_seconds"],
+                m["render_seconds_per_view"],
+            ]
+        )
         curves.append((variant, log))
     size = runs and summary[runs[0][0]]["image_size"]
     views = runs and summary[runs[0][0]]["num_views"]
     steps = sorted({s["iterations"] for s in summary.values()})
     steps_text = f"{steps[0]:,} steps each" if len(steps) == 1 else "steps as listed"
     with atomic_dir(out_dir) as tmp:
-        write_table(tmp, ["variant", "model", "test_psnr_db", "test_ssim", "iterations", "train_seconds",
-                          "render_s_per_view"], rows,
-                    f"NeRF ablation: {steps_text}, {size[1]}×{size[0]} images, {views} test views")
+        write_table(
+            tmp,
+            ["variant", "model", "test_psnr_db", "test_ssim", "iterations", "train_seconds", "render_s_per_view"],
+            rows,
+            f"NeRF ablation: {steps_text}, {size[1]}×{size[0]} images, {views} test views",
+        )
         # The same curves against seconds (what each variant costs) and against steps (what it
         # learns per step, the same on any machine).
-        for axis, name, label in (("seconds", "psnr_vs_time.png", "training seconds"),
-                                  ("iteration", "psnr_vs_steps.png", "training step")):
+        for axis, name, label in (
+            ("seconds", "psnr_vs_time.png", "training seconds"),
+            ("iteration", "psnr_vs_steps.png", "training step"),
+        ):
             plot_curves(curves, axis, label, tmp / name)
         first = sorted((Path(runs[0][2]) / "renders").glob("*.png"))[0].name
         strip = [iio.imread(Path(e) / "renders" / first) for _, _, e in runs]
@@ -144,8 +197,13 @@ def plot_curves(curves: list[tuple[str, list[dict]]], axis: str, label: str, pat
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="report folder (replaced as a whole)")
-    parser.add_argument("--run", action="append", default=[], required=True,
-                        help="image2d: a fit_image folder; ablation: VARIANT=TRAIN_DIR,EVAL_DIR (repeat)")
+    parser.add_argument(
+        "--run",
+        action="append",
+        default=[],
+        required=True,
+        help="image2d: a fit_image folder; ablation: VARIANT=TRAIN_DIR,EVAL_DIR (repeat)",
+    )
     parser.add_argument("--kind", choices=["image2d", "ablation"], required=True)
 
 

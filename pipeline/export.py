@@ -40,11 +40,13 @@ def density_grid(model, lo: np.ndarray, hi: np.ndarray, resolution: int, chunk: 
     """(n_x, n_y, n_z) density per world unit at the corners of a grid over the box lo..hi whose
     longest side has ``resolution`` steps (cubic cells)."""
     step = float(np.max(hi - lo)) / resolution
-    axes = [torch.linspace(float(a), float(a) + step * n, n + 1) for a, n in
-            zip(lo, np.maximum(np.ceil((hi - lo) / step).astype(int), 1))]
+    axes = [
+        torch.linspace(float(a), float(a) + step * n, n + 1)
+        for a, n in zip(lo, np.maximum(np.ceil((hi - lo) / step).astype(int), 1))
+    ]
     grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     with torch.no_grad():
-        sigma = torch.cat([model.density_at(grid[i:i + chunk]) for i in range(0, grid.shape[0], chunk)])
+        sigma = torch.cat([model.density_at(grid[i : i + chunk]) for i in range(0, grid.shape[0], chunk)])
     return sigma.reshape(*[len(a) for a in axes]).numpy()
 
 
@@ -57,9 +59,12 @@ def surface_mesh(model, lo: np.ndarray, hi: np.ndarray, resolution: int, thresho
     level = math.log(2.0) / step if threshold == "auto" else float(threshold)
     sigma = density_grid(model, lo, hi, resolution)
     if not sigma.min() < level < sigma.max():
-        raise PipelineError(STAGE, f"the field's density never crosses the surface level {level:.3g} inside the "
-                                   f"scene box (it ranges {sigma.min():.3g}-{sigma.max():.3g}): nothing to mesh. "
-                                   "Train longer, or set export.density_threshold")
+        raise PipelineError(
+            STAGE,
+            f"the field's density never crosses the surface level {level:.3g} inside the "
+            f"scene box (it ranges {sigma.min():.3g}-{sigma.max():.3g}): nothing to mesh. "
+            "Train longer, or set export.density_threshold",
+        )
     # Density grows into the object: "ascent" winds the faces counter-clockwise seen from outside,
     # with normals pointing out.
     verts, faces, normals, _ = marching_cubes(sigma, level, spacing=(step,) * 3, gradient_direction="ascent")
@@ -70,14 +75,24 @@ def surface_mesh(model, lo: np.ndarray, hi: np.ndarray, resolution: int, thresho
         n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-8)
         # Half a step inside, where a ray that meets the surface collects its colour, seen
         # looking at the surface (against its normal).
-        rgb = torch.cat([model.colour_at(x[i:i + 65536] - 0.5 * step * n[i:i + 65536], -n[i:i + 65536])
-                         for i in range(0, x.shape[0], 65536)])
-    return {"vertices": verts, "faces": faces, "normals": normals, "level": level,
-            "colours": (rgb.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)}
+        rgb = torch.cat(
+            [
+                model.colour_at(x[i : i + 65536] - 0.5 * step * n[i : i + 65536], -n[i : i + 65536])
+                for i in range(0, x.shape[0], 65536)
+            ]
+        )
+    return {
+        "vertices": verts,
+        "faces": faces,
+        "normals": normals,
+        "level": level,
+        "colours": (rgb.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8),
+    }
 
 
-def dense_points(model, split, stride: int, min_opacity: float, chunk: int, samples: int,
-                 progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def dense_points(
+    model, split, stride: int, min_opacity: float, chunk: int, samples: int, progress: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
     """Points (P, 3) and colours (P, 3) uint8: the expected depth of every ``stride``-th pixel
     of each view of ``split`` where the rendered opacity reaches ``min_opacity``, within far."""
     xyz, rgb = [], []
@@ -85,9 +100,18 @@ def dense_points(model, split, stride: int, min_opacity: float, chunk: int, samp
         o, d = get_rays(split.height, split.width, split.K[i], split.c2w[i])
         o, d = o[::stride, ::stride].reshape(-1, 3), d[::stride, ::stride].reshape(-1, 3)
         with torch.no_grad():
-            outs = [model(o[j:j + chunk], d[j:j + chunk], torch.full((len(o[j:j + chunk]),), split.near),
-                          torch.full((len(o[j:j + chunk]),), split.far), num_samples=samples, perturb=False,
-                          background=None) for j in range(0, o.shape[0], chunk)]
+            outs = [
+                model(
+                    o[j : j + chunk],
+                    d[j : j + chunk],
+                    torch.full((len(o[j : j + chunk]),), split.near),
+                    torch.full((len(o[j : j + chunk]),), split.far),
+                    num_samples=samples,
+                    perturb=False,
+                    background=None,
+                )
+                for j in range(0, o.shape[0], chunk)
+            ]
         depth = torch.cat([r["depth"] for r in outs])
         acc = torch.cat([r["acc"] for r in outs])
         colour = torch.cat([r["rgb"] for r in outs])
@@ -100,57 +124,87 @@ def dense_points(model, split, stride: int, min_opacity: float, chunk: int, samp
 
 
 def camera_records(split) -> list[dict]:
-    return [{"name": name, "camera_to_world": c2w.tolist(), "K": K.tolist(), "w": split.width, "h": split.height}
-            for name, c2w, K in zip(split.names, split.c2w.numpy(), split.K.numpy())]
+    return [
+        {"name": name, "camera_to_world": c2w.tolist(), "K": K.tolist(), "w": split.width, "h": split.height}
+        for name, c2w, K in zip(split.names, split.c2w.numpy(), split.K.numpy())
+    ]
 
 
 def write_mesh(mesh: dict, folder: Path) -> None:
     """``mesh.ply`` and ``mesh.glb`` (vertex colours) into ``folder``."""
     import trimesh
 
-    tm = trimesh.Trimesh(mesh["vertices"], mesh["faces"], vertex_normals=mesh["normals"],
-                         vertex_colors=np.concatenate([mesh["colours"], np.full((len(mesh["colours"]), 1), 255,
-                                                                                np.uint8)], 1), process=False)
+    tm = trimesh.Trimesh(
+        mesh["vertices"],
+        mesh["faces"],
+        vertex_normals=mesh["normals"],
+        vertex_colors=np.concatenate([mesh["colours"], np.full((len(mesh["colours"]), 1), 255, np.uint8)], 1),
+        process=False,
+    )
     tm.export(folder / "mesh.ply", encoding="binary")
     tm.export(folder / "mesh.glb")
 
 
-def export_scene(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, settings: dict,
-                 *, progress: bool = True) -> dict:
+def export_scene(
+    model_path: str | Path, data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress: bool = True
+) -> dict:
     """Mesh, dense points and cameras of a trained model (see the module docstring)."""
     t0 = time.perf_counter()
     cfg = settings["export"]
     device = pick_device(settings["device"])
     model = model_from_state(load_state(Path(model_path))).to(device).eval()
-    split = load_split(data_dir, "train", settings["downscale"], settings["background"],
-                       settings["near"], settings["far"])
+    split = load_split(
+        data_dir, "train", settings["downscale"], settings["background"], settings["near"], settings["far"]
+    )
     lo, hi = split.aabb.double().numpy()
     mesh = surface_mesh(model, lo, hi, cfg["resolution"], cfg["density_threshold"])
-    points, colours = dense_points(model, split, cfg["point_stride"], cfg["min_opacity"],
-                                   settings["evaluate"]["chunk"], settings["evaluate"]["samples"], progress)
+    points, colours = dense_points(
+        model,
+        split,
+        cfg["point_stride"],
+        cfg["min_opacity"],
+        settings["evaluate"]["chunk"],
+        settings["evaluate"]["samples"],
+        progress,
+    )
     summary = {
-        "stage": STAGE, "model": str(model_path), "data": str(data_dir),
-        "mesh": {"vertices": int(len(mesh["vertices"])), "faces": int(len(mesh["faces"])),
-                 "density_level": mesh["level"], "resolution": cfg["resolution"],
-                 "box": [lo.tolist(), hi.tolist()]},
-        "points": {"count": int(len(points)), "stride": cfg["point_stride"], "min_opacity": cfg["min_opacity"],
-                   "views": len(split)},
+        "stage": STAGE,
+        "model": str(model_path),
+        "data": str(data_dir),
+        "mesh": {
+            "vertices": int(len(mesh["vertices"])),
+            "faces": int(len(mesh["faces"])),
+            "density_level": mesh["level"],
+            "resolution": cfg["resolution"],
+            "box": [lo.tolist(), hi.tolist()],
+        },
+        "points": {
+            "count": int(len(points)),
+            "stride": cfg["point_stride"],
+            "min_opacity": cfg["min_opacity"],
+            "views": len(split),
+        },
         "cameras": len(split),
     }
     with atomic_dir(out_dir) as tmp:
         write_mesh(mesh, tmp)
         write_ply_points(tmp / "points.ply", points, colours)
-        write_json(tmp / "cameras.json", {"convention": "OpenGL camera-to-world (x right, y up, z back)",
-                                          "cameras": camera_records(split)})
+        write_json(
+            tmp / "cameras.json",
+            {"convention": "OpenGL camera-to-world (x right, y up, z back)", "cameras": camera_records(split)},
+        )
         summary["seconds"] = round(time.perf_counter() - t0, 3)
         write_json(tmp / "export.json", summary)
-    print(f"[{STAGE}] mesh {summary['mesh']['vertices']} vertices / {summary['mesh']['faces']} faces, "
-          f"{summary['points']['count']} points, {len(split)} cameras -> {out_dir}")
+    print(
+        f"[{STAGE}] mesh {summary['mesh']['vertices']} vertices / {summary['mesh']['faces']} faces, "
+        f"{summary['points']['count']} points, {len(split)} cameras -> {out_dir}"
+    )
     return summary
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from pipeline.cli import add_config_arguments
+
     parser.add_argument("--model", required=True, help="model.pt of the train stage")
     parser.add_argument("--data", required=True, help="the dataset it was trained on (data/<scene>)")
     parser.add_argument("--out", required=True, help="output folder, e.g. results/export/<scene>")
@@ -161,6 +215,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> None:
     from pipeline.cli import settings_from_args
+
     if args.threads:
         torch.set_num_threads(args.threads)
     export_scene(args.model, args.data, args.out, settings_from_args(args), progress=not args.no_progress)

@@ -35,7 +35,7 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> tuple[
     if np.linalg.det(U) * np.linalg.det(Vt) < 0:
         D[2, 2] = -1.0  # a reflection is not a rotation
     R = U @ D @ Vt
-    s = float(np.trace(np.diag(S) @ D) / (xs ** 2).sum(1).mean()) if with_scale else 1.0
+    s = float(np.trace(np.diag(S) @ D) / (xs**2).sum(1).mean()) if with_scale else 1.0
     return s, R, mu_d - s * R @ mu_s
 
 
@@ -65,15 +65,16 @@ def nearest_point_to_axes(origins: np.ndarray, dirs: np.ndarray) -> tuple[np.nda
     axes are parallel, as in a forward-facing capture)."""
     d = np.asarray(dirs, float)
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
-    P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]   # projectors onto each line's normal plane
+    P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]  # projectors onto each line's normal plane
     A = P.sum(0)
     b = (P @ np.asarray(origins, float)[:, :, None]).sum(0)[:, 0]
     eig = np.linalg.eigvalsh(A)
     return np.linalg.lstsq(A, b, rcond=None)[0], float(eig[0] / eig[-1])  # lstsq: parallel axes are singular
 
 
-def normalization(c2w: np.ndarray, center: str = "focus", radius: float = 4.0,
-                  points: np.ndarray | None = None) -> dict:
+def normalization(
+    c2w: np.ndarray, center: str = "focus", radius: float = 4.0, points: np.ndarray | None = None
+) -> dict:
     """The similarity that normalises a set of OpenGL c2w poses (N, 4, 4).
 
     Returns ``{"transform": T (4×4), "scale": s, "rotation": R, "center": c, "center_method"}``
@@ -85,7 +86,7 @@ def normalization(c2w: np.ndarray, center: str = "focus", radius: float = 4.0,
     the cameras at ``radius`` from the scene rather than the scene at ten times that.
     """
     origins = c2w[:, :3, 3]
-    forward = -c2w[:, :3, 2]        # OpenGL cameras look down -z
+    forward = -c2w[:, :3, 2]  # OpenGL cameras look down -z
     method = center
     c = origins.mean(0)
     if center == "focus":
@@ -98,7 +99,7 @@ def normalization(c2w: np.ndarray, center: str = "focus", radius: float = 4.0,
             method = "points (focus ill-posed)"
         else:
             method = "poses (focus ill-posed)"
-    up = c2w[:, :3, 1].mean(0)      # OpenGL camera up is +y
+    up = c2w[:, :3, 1].mean(0)  # OpenGL camera up is +y
     R = rotation_between(up, [0.0, 0.0, 1.0])
     dist = np.linalg.norm(origins - c, axis=1).mean()
     if not dist > 0:

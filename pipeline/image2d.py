@@ -35,6 +35,7 @@ def load_target(source: str, size: int) -> np.ndarray:
     image that ships with scikit-image, e.g. ``skimage:astronaut``), centre-cropped square."""
     if source.startswith("skimage:"):
         from skimage import data
+
         name = source.split(":", 1)[1]
         loader = getattr(data, name, None)
         if loader is None or not callable(loader):
@@ -54,7 +55,7 @@ def load_target(source: str, size: int) -> np.ndarray:
     img = img[..., :3].astype(np.float32) / (65535.0 if img.dtype == np.uint16 else 255.0)
     h, w = img.shape[:2]
     side = min(h, w)
-    img = img[(h - side) // 2:(h - side) // 2 + side, (w - side) // 2:(w - side) // 2 + side]
+    img = img[(h - side) // 2 : (h - side) // 2 + side, (w - side) // 2 : (w - side) // 2 + side]
     if side < size:
         raise PipelineError(STAGE, f"target {source} is {side}px after cropping, smaller than image2d.size={size}")
     return cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
@@ -63,8 +64,16 @@ def load_target(source: str, size: int) -> np.ndarray:
 class ImageMLP(nn.Module):
     """(P, 2) coordinates in [−1, 1] -> (P, 3) colours: encoding, ``hidden`` hidden layers."""
 
-    def __init__(self, pe_freqs: int = 6, include_input: bool = True, hidden: int = 1, width: int = 256,
-                 activation: str = "relu", siren_w0: float = 30.0, garf_sigma: float = 0.1):
+    def __init__(
+        self,
+        pe_freqs: int = 6,
+        include_input: bool = True,
+        hidden: int = 1,
+        width: int = 256,
+        activation: str = "relu",
+        siren_w0: float = 30.0,
+        garf_sigma: float = 0.1,
+    ):
         super().__init__()
         self.pe_freqs, self.include_input = pe_freqs, include_input
         dims = [encoded_size(2, pe_freqs, include_input)] + [width] * (hidden + 1)
@@ -90,7 +99,7 @@ def pixel_grid(size: int) -> torch.Tensor:
 
 @torch.no_grad()
 def predict(model: ImageMLP, coords: torch.Tensor, size: int, chunk: int = 65536) -> torch.Tensor:
-    return torch.cat([model(coords[i:i + chunk]) for i in range(0, coords.shape[0], chunk)]).reshape(size, size, 3)
+    return torch.cat([model(coords[i : i + chunk]) for i in range(0, coords.shape[0], chunk)]).reshape(size, size, 3)
 
 
 def fit_image(source: str, out_dir: str | Path, settings: dict, variant: str, *, progress: bool = True) -> dict:
@@ -105,8 +114,9 @@ def fit_image(source: str, out_dir: str | Path, settings: dict, variant: str, *,
     torch.manual_seed(settings["seed"])
     target = torch.from_numpy(load_target(source, cfg["size"])).to(device)
     coords, colours = pixel_grid(cfg["size"]).to(device), target.reshape(-1, 3)
-    model = ImageMLP(v["pe_freqs"], v["include_input"], v["hidden"], v["width"], v["activation"],
-                     v["siren_w0"], v["garf_sigma"]).to(device)
+    model = ImageMLP(
+        v["pe_freqs"], v["include_input"], v["hidden"], v["width"], v["activation"], v["siren_w0"], v["garf_sigma"]
+    ).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=v["lr"])
     iterations, batch = cfg["iterations"], min(cfg["batch"], coords.shape[0])
     rows, seconds = [], 0.0
@@ -128,9 +138,15 @@ def fit_image(source: str, out_dir: str | Path, settings: dict, variant: str, *,
             full = torch.mean((predict(model, coords, cfg["size"]) - target) ** 2).item()
             rows.append([done, round(seconds, 3), loss.item(), mse_to_psnr(full)])
     image = predict(model, coords, cfg["size"]).cpu().numpy()
-    metrics = {"variant": variant, "source": source, "psnr": mse_to_psnr(float(np.mean((image - target.cpu().numpy()) ** 2))),
-               "iterations": iterations, "train_seconds": seconds, "settings": v,
-               "parameters": sum(p.numel() for p in model.parameters())}
+    metrics = {
+        "variant": variant,
+        "source": source,
+        "psnr": mse_to_psnr(float(np.mean((image - target.cpu().numpy()) ** 2))),
+        "iterations": iterations,
+        "train_seconds": seconds,
+        "settings": v,
+        "parameters": sum(p.numel() for p in model.parameters()),
+    }
     out_dir.mkdir(parents=True, exist_ok=True)
     with atomic_file(out_dir / "reconstruction.png") as tmp:
         iio.imwrite(tmp, (np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8), extension=".png")
@@ -142,19 +158,27 @@ def fit_image(source: str, out_dir: str | Path, settings: dict, variant: str, *,
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from pipeline.cli import add_config_arguments
+
     parser.add_argument("--image", required=True, help="image file, or skimage:<name> (e.g. skimage:astronaut)")
     parser.add_argument("--variant", required=True, help="a key of image2d.variants")
     parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument("--threads", type=int, default=None,
-                        help="CPU threads for torch (the workflow passes its rule's threads; default: torch's own)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="CPU threads for torch (the workflow passes its rule's threads; default: torch's own)",
+    )
     parser.add_argument("--no-progress", action="store_true")
     add_config_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> None:
     from pipeline.cli import settings_from_args
+
     if args.threads:
         torch.set_num_threads(args.threads)  # several fits at once must not each take every core
     m = fit_image(args.image, args.out, settings_from_args(args), args.variant, progress=not args.no_progress)
-    print(f"[fit_image] {m['variant']}: PSNR {m['psnr']:.2f} dB after {m['iterations']} iterations "
-          f"in {m['train_seconds']:.1f} s")
+    print(
+        f"[fit_image] {m['variant']}: PSNR {m['psnr']:.2f} dB after {m['iterations']} iterations "
+        f"in {m['train_seconds']:.1f} s"
+    )

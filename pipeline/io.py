@@ -66,8 +66,12 @@ def _clear_stale(path: Path) -> None:
     for stale in path.parent.iterdir():
         if partial.fullmatch(stale.name):
             _remove(stale)
-        elif (old.fullmatch(stale.name) and stale.is_dir() and not stale.is_symlink()
-              and {p.name for p in stale.iterdir()} <= {_PARKED}):
+        elif (
+            old.fullmatch(stale.name)
+            and stale.is_dir()
+            and not stale.is_symlink()
+            and {p.name for p in stale.iterdir()} <= {_PARKED}
+        ):
             shutil.rmtree(stale, ignore_errors=True)
 
 
@@ -205,24 +209,42 @@ def write_ply_points(path: str | os.PathLike, xyz: np.ndarray, rgb: np.ndarray) 
     """A binary little-endian PLY of points (N, 3) float with colours (N, 3) uint8, atomically:
     the vertex layout (x y z, red green blue) that Open3D, MeshLab and Blender read."""
     xyz, rgb = np.asarray(xyz, np.float32).reshape(-1, 3), np.asarray(rgb, np.uint8).reshape(-1, 3)
-    rows = np.empty(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
-                                     ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    rows = np.empty(
+        len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    )
     for i, axis in enumerate("xyz"):
         rows[axis] = xyz[:, i]
     for i, channel in enumerate(("red", "green", "blue")):
         rows[channel] = rgb[:, i]
-    header = ("ply\nformat binary_little_endian 1.0\n"
-              f"element vertex {len(rows)}\n"
-              "property float x\nproperty float y\nproperty float z\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {len(rows)}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
     with atomic_file(path) as tmp:
         tmp.write_bytes(header.encode("ascii") + rows.tobytes())
 
 
 # PLY scalar property types -> numpy dtype codes (byte order added per file).
-_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+_PLY_TYPES = {
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
+}
 
 
 def read_ply(path: str | os.PathLike, stage: str = "io") -> tuple[np.ndarray, np.ndarray | None]:
@@ -273,14 +295,15 @@ def _ply_header(data: bytes, path: Path, stage: str) -> tuple[str | None, int, l
     return fmt, count, props, body_start
 
 
-def _ply_columns(data: bytes, body_start: int, fmt: str, count: int, props: list[tuple[str, str]], path: Path,
-                 stage: str):
+def _ply_columns(
+    data: bytes, body_start: int, fmt: str, count: int, props: list[tuple[str, str]], path: Path, stage: str
+):
     """The vertex columns of the file ``data`` by property name (a structured array, or for
     ASCII a dict of (N,) arrays); the body starts at ``body_start``."""
     names = [n for n, _ in props]
     if fmt == "ascii":
         rows = data[body_start:].decode("ascii").split("\n")[:count]
-        table = np.array([[float(v) for v in r.split()[:len(props)]] for r in rows if r.strip()])
+        table = np.array([[float(v) for v in r.split()[: len(props)]] for r in rows if r.strip()])
         if len(table) != count:
             raise PipelineError(stage, f"{path}: {len(table)} vertex rows, the header says {count}")
         return {n: table[:, k] for k, n in enumerate(names)}

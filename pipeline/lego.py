@@ -106,11 +106,8 @@ def prepare_lego(
 
 
 def _check_resolution(resolution) -> None:
-    if resolution is not None and (isinstance(resolution, bool) or not isinstance(resolution, int)
-                                   or resolution <= 0):
-        raise PipelineError(
-            STAGE, f"resolution must be a positive integer (pixels) or None, got {resolution!r}."
-        )
+    if resolution is not None and (isinstance(resolution, bool) or not isinstance(resolution, int) or resolution <= 0):
+        raise PipelineError(STAGE, f"resolution must be a positive integer (pixels) or None, got {resolution!r}.")
 
 
 def _open_source(
@@ -126,9 +123,7 @@ def _open_source(
         digest = _sha256_file(path)
         _verify(digest, sha256, source)
         return (*_from_archive(path, source, out, scene_subdir, scratch), digest)
-    raise PipelineError(
-        STAGE, f"source {source} does not exist; {_CONFIG_HINT}."
-    )
+    raise PipelineError(STAGE, f"source {source} does not exist; {_CONFIG_HINT}.")
 
 
 def _from_url(
@@ -136,8 +131,7 @@ def _from_url(
 ) -> tuple[Path, str, str]:
     if not source.lower().startswith(("http://", "https://")):
         raise PipelineError(
-            STAGE, f"unsupported URL scheme in lego_source {source!r}: use http(s)://, "
-            f"or {_CONFIG_HINT}."
+            STAGE, f"unsupported URL scheme in lego_source {source!r}: use http(s)://, or {_CONFIG_HINT}."
         )
     archive = _tmp_beside(out, "download", scratch, folder=False)
     digest = _download(source, archive)
@@ -148,9 +142,10 @@ def _from_url(
 def _from_folder(path: Path, source: str, sha256: str | None, scene_subdir: str) -> tuple[Path, str, None]:
     if sha256 is not None:
         raise PipelineError(
-            STAGE, f"sha256 was given but {source} is a folder; a checksum can only be "
+            STAGE,
+            f"sha256 was given but {source} is a folder; a checksum can only be "
             "verified for an archive or URL. Unset `lego_sha256` or point "
-            "`lego_source` at the archive."
+            "`lego_source` at the archive.",
         )
     dataset = _find_in_folder(path, scene_subdir, source)
     return dataset, (str(dataset.relative_to(path)) if dataset != path else "."), None
@@ -224,13 +219,11 @@ def _normalise_sha256(sha256: str | None) -> str | None:
         return None
     s = str(sha256).strip().lower()
     if s.startswith("sha256:"):
-        s = s[len("sha256:"):]
+        s = s[len("sha256:") :]
     if not s:
         return None
     if not re.fullmatch(r"[0-9a-f]{64}", s):
-        raise PipelineError(
-            STAGE, f"sha256 {sha256!r} is not a sha256 digest (64 hex digits); fix `lego_sha256`."
-        )
+        raise PipelineError(STAGE, f"sha256 {sha256!r} is not a sha256 digest (64 hex digits); fix `lego_sha256`.")
     return s
 
 
@@ -247,9 +240,7 @@ def _tmp_beside(out: Path, kind: str, scratch: list[Path], *, folder: bool) -> P
 
 
 def _unreachable(url: str, why: str) -> PipelineError:
-    return PipelineError(
-        STAGE, f"this machine cannot reach {url} ({why}). Download it elsewhere, or {_CONFIG_HINT}."
-    )
+    return PipelineError(STAGE, f"this machine cannot reach {url} ({why}). Download it elsewhere, or {_CONFIG_HINT}.")
 
 
 def _download(url: str, dest: Path) -> str:
@@ -270,9 +261,10 @@ def _download(url: str, dest: Path) -> str:
         length = response.headers.get("Content-Length")
         total = int(length) if length and length.isdigit() else None
         name = posixpath.basename(urllib.request.urlparse(url).path) or url
-        with open(dest, "wb") as f, progress_bar(
-            total=total, unit="B", unit_scale=True, unit_divisor=1024, desc=f"download {name}"
-        ) as bar:
+        with (
+            open(dest, "wb") as f,
+            progress_bar(total=total, unit="B", unit_scale=True, unit_divisor=1024, desc=f"download {name}") as bar,
+        ):
             while True:
                 try:
                     chunk = response.read(_CHUNK)
@@ -302,9 +294,10 @@ def _sha256_file(path: Path) -> str:
 def _verify(actual: str, expected: str | None, source: str) -> None:
     if expected is not None and actual != expected:
         raise PipelineError(
-            STAGE, f"checksum mismatch for {source}: expected sha256 {expected}, got {actual}. "
+            STAGE,
+            f"checksum mismatch for {source}: expected sha256 {expected}, got {actual}. "
             "The file is corrupt, truncated or a different release; fetch it again or fix "
-            "`lego_sha256`."
+            "`lego_sha256`.",
         )
 
 
@@ -314,9 +307,10 @@ def _find_in_folder(path: Path, scene_subdir: str, source: str) -> Path:
     if (path / scene_subdir / "transforms_train.json").is_file():
         return path / scene_subdir
     raise PipelineError(
-        STAGE, f"{source} is not a Lego-style dataset: it holds neither transforms_train.json nor "
+        STAGE,
+        f"{source} is not a Lego-style dataset: it holds neither transforms_train.json nor "
         f"{scene_subdir}/transforms_train.json. Point `lego_source` at the dataset folder "
-        "(e.g. .../nerf_synthetic/lego), its parent, or an archive of it."
+        "(e.g. .../nerf_synthetic/lego), its parent, or an archive of it.",
     )
 
 
@@ -328,13 +322,15 @@ def _pick_dataset(json_paths: list[str], scene_subdir: str, source: str) -> str:
         if len(named) == 1:
             return named[0]
         raise PipelineError(
-            STAGE, f"{source} holds several datasets ({', '.join(d or '.' for d in folders)}) and "
-            f"{'several' if named else 'none'} named {scene_subdir!r}; point `lego_source` at one."
+            STAGE,
+            f"{source} holds several datasets ({', '.join(d or '.' for d in folders)}) and "
+            f"{'several' if named else 'none'} named {scene_subdir!r}; point `lego_source` at one.",
         )
     if not folders:
         raise PipelineError(
-            STAGE, f"{source} holds no transforms_train.json at any depth: it is not an archive "
-            "of a Lego-style dataset (expected e.g. nerf_synthetic/lego/transforms_train.json)."
+            STAGE,
+            f"{source} holds no transforms_train.json at any depth: it is not an archive "
+            "of a Lego-style dataset (expected e.g. nerf_synthetic/lego/transforms_train.json).",
         )
     return folders[0]
 
@@ -344,9 +340,7 @@ def _norm_member(name: str) -> str:
     return "" if n == "." else n
 
 
-def _from_archive(
-    archive: Path, source: str, out: Path, scene_subdir: str, scratch: list[Path]
-) -> tuple[Path, str]:
+def _from_archive(archive: Path, source: str, out: Path, scene_subdir: str, scratch: list[Path]) -> tuple[Path, str]:
     """Safely extract the dataset folder of a zip or tar archive; return (folder, inner path)."""
     dest = _tmp_beside(out, "extract", scratch, folder=True)
     if zipfile.is_zipfile(archive):
@@ -355,16 +349,18 @@ def _from_archive(
         inner = _extract_tar(archive, dest, source, scene_subdir)
     else:
         raise PipelineError(
-            STAGE, f"{source} is neither a folder nor a .zip/.tar/.tar.gz archive "
-            "(a download that returned an HTML page looks like this too)."
+            STAGE,
+            f"{source} is neither a folder nor a .zip/.tar/.tar.gz archive "
+            "(a download that returned an HTML page looks like this too).",
         )
     return (dest / inner if inner else dest), (inner or ".")
 
 
 def _unsafe(source: str, member: str, why: str) -> PipelineError:
     return PipelineError(
-        STAGE, f"refusing to extract {source}: member {member!r} {why}. The archive is damaged or "
-        "malicious; use the official release."
+        STAGE,
+        f"refusing to extract {source}: member {member!r} {why}. The archive is damaged or "
+        "malicious; use the official release.",
     )
 
 
@@ -382,7 +378,8 @@ def _extract_zip(archive: Path, dest: Path, source: str, scene_subdir: str) -> s
             names = {_norm_member(i.filename): i for i in infos if not i.is_dir()}
             inner = _pick_dataset(
                 [n for n in names if posixpath.basename(n) == "transforms_train.json"],
-                scene_subdir, source,
+                scene_subdir,
+                source,
             )
             prefix = inner + "/" if inner else ""
             for n, info in names.items():
@@ -404,9 +401,13 @@ def _extract_tar(archive: Path, dest: Path, source: str, scene_subdir: str) -> s
                     raise _unsafe(source, m.name, f"is refused by the 'data' filter ({e})") from None
             files = [m for m in members if m.isfile()]
             inner = _pick_dataset(
-                [_norm_member(m.name) for m in files
-                 if posixpath.basename(_norm_member(m.name)) == "transforms_train.json"],
-                scene_subdir, source,
+                [
+                    _norm_member(m.name)
+                    for m in files
+                    if posixpath.basename(_norm_member(m.name)) == "transforms_train.json"
+                ],
+                scene_subdir,
+                source,
             )
             prefix = inner + "/" if inner else ""
             wanted = [m for m in members if not m.isdir() and _norm_member(m.name).startswith(prefix)]
@@ -420,8 +421,9 @@ def _refuse_overlap(dataset: Path, out: Path) -> None:
     d, o = dataset.resolve(), out.resolve()
     if d == o or d in o.parents or o in d.parents:
         raise PipelineError(
-            STAGE, f"the output {out} and the source dataset {dataset} overlap; write the output "
-            "elsewhere (replacing it would destroy the source)."
+            STAGE,
+            f"the output {out} and the source dataset {dataset} overlap; write the output "
+            "elsewhere (replacing it would destroy the source).",
         )
 
 
@@ -431,8 +433,11 @@ def _refuse_overlap(dataset: Path, out: Path) -> None:
 
 def _load_split_json(path: Path) -> list[dict]:
     if not path.is_file():
-        raise PipelineError(STAGE, f"{path} is missing: a Lego-style dataset needs all of "
-                            f"{', '.join(f'transforms_{s}.json' for s in SPLITS)}.")
+        raise PipelineError(
+            STAGE,
+            f"{path} is missing: a Lego-style dataset needs all of "
+            f"{', '.join(f'transforms_{s}.json' for s in SPLITS)}.",
+        )
     try:
         meta = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -453,14 +458,15 @@ def _load_split_json(path: Path) -> list[dict]:
             raise PipelineError(STAGE, f"{where} has no file_path string.")
         m = frame.get("transform_matrix")
         ok = (
-            isinstance(m, list) and len(m) == 4
+            isinstance(m, list)
+            and len(m) == 4
             and all(isinstance(r, list) and len(r) == 4 for r in m)
-            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                    for r in m for v in r)
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for r in m for v in r)
         )
         if not ok:
-            raise PipelineError(STAGE, f"{where} ({frame['file_path']!r}): transform_matrix must be "
-                                "a 4×4 list of finite numbers.")
+            raise PipelineError(
+                STAGE, f"{where} ({frame['file_path']!r}): transform_matrix must be a 4×4 list of finite numbers."
+            )
     return frames
 
 
@@ -475,8 +481,9 @@ def _image_path(dataset: Path, json_path: Path, i: int, file_path: str) -> PureP
         if (dataset / cand).is_file():
             return cand
     raise PipelineError(
-        STAGE, f"{json_path}: frame {i}: image {dataset / rel}.png (file_path {file_path!r}) is "
-        "missing. The dataset is incomplete; fetch it again."
+        STAGE,
+        f"{json_path}: frame {i}: image {dataset / rel}.png (file_path {file_path!r}) is "
+        "missing. The dataset is incomplete; fetch it again.",
     )
 
 
@@ -498,8 +505,9 @@ def _copy_split(dataset: Path, dst: Path, split: str, resolution: int | None) ->
             _check_fits(resolution, w, h, src)
         elif (w, h) != size:
             raise PipelineError(
-                STAGE, f"{where} is {w}×{h} but {first} is {size[0]}×{size[1]}: all images of "
-                f"the {split} split must share one size."
+                STAGE,
+                f"{where} is {w}×{h} but {first} is {size[0]}×{size[1]}: all images of "
+                f"the {split} split must share one size.",
             )
         _write_image(img, src, dst / rel, resolution)
     shutil.copyfile(json_path, dst / json_path.name)  # unchanged: file_path values stay as they are
@@ -516,8 +524,9 @@ def _read_rgba(src: Path, where: str):
         raise PipelineError(STAGE, f"{where} cannot be read as an image (corrupt or truncated?).")
     if img.ndim != 3 or img.shape[2] != 4:
         channels = 1 if img.ndim == 2 else img.shape[2]
-        raise PipelineError(STAGE, f"{where} has {channels} channel(s); expected RGBA (4), "
-                            "as in the NeRF-synthetic release.")
+        raise PipelineError(
+            STAGE, f"{where} has {channels} channel(s); expected RGBA (4), as in the NeRF-synthetic release."
+        )
     return img
 
 
@@ -527,14 +536,16 @@ def _check_fits(resolution: int | None, w: int, h: int, src: Path) -> None:
         return
     if resolution > w or resolution > h:
         raise PipelineError(
-            STAGE, f"resolution {resolution} is larger than the source images "
+            STAGE,
+            f"resolution {resolution} is larger than the source images "
             f"({w}×{h}, e.g. {src}); upscaling is refused. Use at most {min(w, h)} "
-            "or leave resolution unset."
+            "or leave resolution unset.",
         )
     if w != h:
         raise PipelineError(
-            STAGE, f"resolution {resolution} is square but the source images are "
-            f"{w}×{h} (e.g. {src}); leave resolution unset."
+            STAGE,
+            f"resolution {resolution} is square but the source images are "
+            f"{w}×{h} (e.g. {src}); leave resolution unset.",
         )
 
 
@@ -557,15 +568,20 @@ def _write_image(img, src: Path, target: Path, resolution: int | None) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--source", required=True,
-                        help="dataset folder, its parent, a .zip/.tar/.tar.gz archive, or an "
-                        f"http(s) URL of one (the release: {LEGO_URL})")
+    parser.add_argument(
+        "--source",
+        required=True,
+        help="dataset folder, its parent, a .zip/.tar/.tar.gz archive, or an "
+        f"http(s) URL of one (the release: {LEGO_URL})",
+    )
     parser.add_argument("--out", required=True, help="output dataset folder (replaced if present)")
     parser.add_argument("--sha256", default=None, help="expected sha256 of the archive (optional)")
-    parser.add_argument("--resolution", type=int, default=None,
-                        help="square output size in pixels (area downscale); default: keep")
-    parser.add_argument("--scene", default="lego",
-                        help="scene folder to take when the source holds several (default: lego)")
+    parser.add_argument(
+        "--resolution", type=int, default=None, help="square output size in pixels (area downscale); default: keep"
+    )
+    parser.add_argument(
+        "--scene", default="lego", help="scene folder to take when the source holds several (default: lego)"
+    )
 
 
 def run(args: argparse.Namespace) -> None:
@@ -578,5 +594,7 @@ def run(args: argparse.Namespace) -> None:
     )
     f = summary["frames"]
     w, h = summary["splits"]["train"]["size"]
-    print(f"prepare_lego: {args.out}: {f['train']}/{f['val']}/{f['test']} train/val/test frames, "
-          f"{w}×{h}, from {summary['source']}")
+    print(
+        f"prepare_lego: {args.out}: {f['train']}/{f['val']}/{f['test']} train/val/test frames, "
+        f"{w}×{h}, from {summary['source']}"
+    )

@@ -27,7 +27,16 @@ def ssim(pred: np.ndarray, target: np.ndarray) -> float:
 
     skimage's Gaussian window with truncate 3.5 and σ 1.5 has radius 5, i.e. 11×11.
     """
-    return float(structural_similarity(
-        np.asarray(pred, np.float64), np.asarray(target, np.float64), data_range=1.0,
-        channel_axis=-1, gaussian_weights=True, sigma=1.5, use_sample_covariance=False,
-        K1=0.01, K2=0.03))
+    return float(
+        structural_similarity(
+            np.asarray(pred, np.float64),
+            np.asarray(target, np.float64),
+            data_range=1.0,
+            channel_axis=-1,
+            gaussian_weights=True,
+            sigma=1.5,
+            use_sample_covariance=False,
+            K1=0.01,
+            K2=0.03,
+        )
+    )

@@ -107,14 +107,20 @@ class OccupancyGrid(nn.Module):
     box[0] + (i, j, l) · (box[1] − box[0]) / (resolution − 1).
     """
 
-    def __init__(self, box, resolution: list[int] | None = None, *, contracted: bool = False,
-                 steps: list[int] | None = None, every: int = 0):
+    def __init__(
+        self,
+        box,
+        resolution: list[int] | None = None,
+        *,
+        contracted: bool = False,
+        steps: list[int] | None = None,
+        every: int = 0,
+    ):
         super().__init__()
         self.contracted = contracted
         self.steps, self.every = list(steps or []), int(every)
         self.register_buffer("occupancy", torch.ones(list(resolution or [1, 1, 1]), dtype=torch.bool))
-        self.register_buffer("box", torch.as_tensor(box, dtype=torch.float32).reshape(2, 3).clone(),
-                             persistent=False)
+        self.register_buffer("box", torch.as_tensor(box, dtype=torch.float32).reshape(2, 3).clone(), persistent=False)
 
     @property
     def has_mask(self) -> bool:
@@ -128,8 +134,12 @@ class OccupancyGrid(nn.Module):
 
     def grid_points(self) -> torch.Tensor:
         """(X, Y, Z, 3) grid-space positions of the mask points."""
-        axes = [torch.linspace(float(self.box[0, d]), float(self.box[1, d]), self.occupancy.shape[d],
-                               device=self.box.device) for d in range(3)]
+        axes = [
+            torch.linspace(
+                float(self.box[0, d]), float(self.box[1, d]), self.occupancy.shape[d], device=self.box.device
+            )
+            for d in range(3)
+        ]
         return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1)
 
     def padded_mask(self, dilate: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -142,8 +152,11 @@ class OccupancyGrid(nn.Module):
             occ = dilate_mask(self.occupancy, dilate) if dilate else self.occupancy
             padded = F.pad(occ, (1, 1, 1, 1, 1, 1))
             n = padded.shape
-            strides = torch.tensor([n[1] * n[2], n[2], 1], dtype=torch.float64 if padded.numel() >= (1 << 24)
-                                   else torch.float32, device=padded.device)
+            strides = torch.tensor(
+                [n[1] * n[2], n[2], 1],
+                dtype=torch.float64 if padded.numel() >= (1 << 24) else torch.float32,
+                device=padded.device,
+            )
             cache = {k: v for k, v in cache.items() if k[:3] == key[:3]}  # drop stale masks
             cache[key] = (padded.reshape(-1), strides)
             self._padded = cache
@@ -192,8 +205,13 @@ class OccupancyGrid(nn.Module):
             self.box = torch.as_tensor(box, dtype=torch.float32, device=self.box.device).reshape(2, 3).clone()
         return True
 
-    def update_every_n_steps(self, step: int, occ_eval_fn: Callable[[torch.Tensor], torch.Tensor],
-                             threshold: float, resolution: list[int] | None = None) -> bool:
+    def update_every_n_steps(
+        self,
+        step: int,
+        occ_eval_fn: Callable[[torch.Tensor], torch.Tensor],
+        threshold: float,
+        resolution: list[int] | None = None,
+    ) -> bool:
         """nerfacc's entry point: when the schedule says so (:meth:`due`), evaluate
         ``occ_eval_fn`` ((P, 3) grid-space points -> (P,) opacity of one step) at every point of
         a ``resolution`` grid over the box (default: the current mask's) and :meth:`update`.
@@ -221,9 +239,19 @@ class OccupancyGrid(nn.Module):
         return ((contract(x) if self.contracted else x) - lo) * scale
 
     @torch.no_grad()
-    def sampling(self, rays_o: torch.Tensor, rays_d: torch.Tensor, steps: RaySteps, offset: torch.Tensor,
-                 sigma_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], *, step_world: float,
-                 t_end: torch.Tensor, early_stop_eps: float, block: int = 32) -> Samples:
+    def sampling(
+        self,
+        rays_o: torch.Tensor,
+        rays_d: torch.Tensor,
+        steps: RaySteps,
+        offset: torch.Tensor,
+        sigma_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        *,
+        step_world: float,
+        t_end: torch.Tensor,
+        early_stop_eps: float,
+        block: int = 32,
+    ) -> Samples:
         """The gradient-free march: which samples can contribute to each ray.
 
         The sample of bin k sits at t_k = ``steps.t_at(k + offset)``, k = 0 … n − 1, t_k < t_end.
@@ -265,8 +293,9 @@ class OccupancyGrid(nn.Module):
             t = sub.t_at(k + offset[alive, None])
             valid = (k < n[alive, None]) & (t < t_end[alive, None])
             if self.has_mask:
-                valid &= self.lookup(self.sample_mask_coords(g_rays[alive], rays_o[alive], rays_d[alive], t,
-                                                             t_end[alive]), clamp=False)
+                valid &= self.lookup(
+                    self.sample_mask_coords(g_rays[alive], rays_o[alive], rays_d[alive], t, t_end[alive]), clamp=False
+                )
             r_idx, k_idx = torch.nonzero(valid, as_tuple=True)
             sigma = torch.zeros(t.shape, device=device)
             if r_idx.numel():
@@ -295,8 +324,15 @@ class OccupancyGrid(nn.Module):
         return self.to_mask(x)  # contracted: always inside [−2, 2]³
 
     @torch.no_grad()
-    def skip_empty(self, g_rays: torch.Tensor, rays_o: torch.Tensor, rays_d: torch.Tensor, steps: RaySteps,
-                   offset: torch.Tensor, t_end: torch.Tensor):
+    def skip_empty(
+        self,
+        g_rays: torch.Tensor,
+        rays_o: torch.Tensor,
+        rays_d: torch.Tensor,
+        steps: RaySteps,
+        offset: torch.Tensor,
+        t_end: torch.Tensor,
+    ):
         """Empty-space skipping over each ray's evenly spaced bins: the first bin worth marching
         and one past the last.
 

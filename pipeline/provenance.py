@@ -23,8 +23,14 @@ def versions() -> dict[str, str]:
 
     import pipeline
 
-    out = {"pipeline": pipeline.__version__, "python": sys.version.split()[0], "torch": torch.__version__,
-           "numpy": numpy.__version__, "opencv": cv2.__version__, "platform": platform.platform()}
+    out = {
+        "pipeline": pipeline.__version__,
+        "python": sys.version.split()[0],
+        "torch": torch.__version__,
+        "numpy": numpy.__version__,
+        "opencv": cv2.__version__,
+        "platform": platform.platform(),
+    }
     for dist in ("pycolmap", "snakemake", "scikit-image", "imageio-ffmpeg"):
         try:
             out[dist] = metadata.version(dist)

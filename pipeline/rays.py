@@ -51,8 +51,10 @@ def get_rays(H: int, W: int, K: torch.Tensor, c2w: torch.Tensor):
     """
     K = K.to(torch.float32)
     c2w = c2w.to(torch.float32)
-    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32, device=c2w.device) + 0.5,
-                          torch.arange(W, dtype=torch.float32, device=c2w.device) + 0.5,
-                          indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(H, dtype=torch.float32, device=c2w.device) + 0.5,
+        torch.arange(W, dtype=torch.float32, device=c2w.device) + 0.5,
+        indexing="ij",
+    )
     origins, dirs = rays_from_pixels(u.reshape(-1), v.reshape(-1), K, c2w)
     return origins.reshape(H, W, 3), dirs.reshape(H, W, 3)

@@ -45,11 +45,11 @@ FRAME_SHARPER_IN_WINDOW = "sharper_in_window"
 FRAME_PHOTO = "photo"
 FRAME_UNREADABLE = "unreadable"
 FRAME_REASONS = {
-    FRAME_BLURRY: "sharpest in its window but blurry",            # dropped: far blurrier than its neighbours
-    FRAME_SHARPEST: "sharpest in its window",                     # kept
+    FRAME_BLURRY: "sharpest in its window but blurry",  # dropped: far blurrier than its neighbours
+    FRAME_SHARPEST: "sharpest in its window",  # kept
     FRAME_SHARPER_IN_WINDOW: "a sharper frame in the same window",  # dropped: another frame of its window won
-    FRAME_PHOTO: "photo",                                          # kept: every readable photo is
-    FRAME_UNREADABLE: "unreadable image",                          # dropped: the photo could not be decoded
+    FRAME_PHOTO: "photo",  # kept: every readable photo is
+    FRAME_UNREADABLE: "unreadable image",  # dropped: the photo could not be decoded
 }
 
 IMAGE_FEW_FEATURES = "few_features"
@@ -122,8 +122,7 @@ def either(a: Kind, b: Kind) -> Kind:
 
 def list_of(kind: Kind, length: int | None = None) -> Kind:
     what = f"a list of {length} ({kind[0]})" if length else f"a list ({kind[0]} each)"
-    return (what, lambda v: isinstance(v, list) and (length is None or len(v) == length)
-            and all(kind[1](x) for x in v))
+    return (what, lambda v: isinstance(v, list) and (length is None or len(v) == length) and all(kind[1](x) for x in v))
 
 
 def object_of(kind: Kind) -> Kind:
@@ -134,44 +133,110 @@ def object_of(kind: Kind) -> Kind:
 # Every key the writers write (pipeline/video.py, pipeline/sfm.py), by part of the file.
 
 FRAMES_KEYS = {"stage": STR, "source": OBJECT, "settings": OBJECT, "summary": OBJECT, "frames": list_of(OBJECT)}
-VIDEO_COLOUR_KEYS = {"pix_fmt": optional(STR), "range": optional(STR), "matrix": optional(STR),
-                     "primaries": optional(STR), "transfer": optional(STR), "hdr": BOOL,
-                     "tone_mapped": either(BOOL, STR)}
+VIDEO_COLOUR_KEYS = {
+    "pix_fmt": optional(STR),
+    "range": optional(STR),
+    "matrix": optional(STR),
+    "primaries": optional(STR),
+    "transfer": optional(STR),
+    "hdr": BOOL,
+    "tone_mapped": either(BOOL, STR),
+}
 SOURCE_KEYS = {
-    "video": {"kind": STR, "path": STR, "fps": NUMBER, "header_frame_count": INT, "frames_read": INT,
-              "truncated": BOOL, "rotation_deg": NUMBER, "colour": OBJECT},
+    "video": {
+        "kind": STR,
+        "path": STR,
+        "fps": NUMBER,
+        "header_frame_count": INT,
+        "frames_read": INT,
+        "truncated": BOOL,
+        "rotation_deg": NUMBER,
+        "colour": OBJECT,
+    },
     "photos": {"kind": STR, "path": STR, "files": INT, "unsupported": list_of(STR)},
 }
 SUMMARY_KEYS = {
-    "video": {"windows": INT, "kept": INT, "dropped_blurry": INT, "empty_windows": INT, "size": list_of(INT, 2),
-              "seconds": NUMBER},
-    "photos": {"kept": INT, "size": list_of(INT, 2), "focal_prior_px": optional(NUMBER), "focal_prior": STR,
-               "seconds": NUMBER},
+    "video": {
+        "windows": INT,
+        "kept": INT,
+        "dropped_blurry": INT,
+        "empty_windows": INT,
+        "size": list_of(INT, 2),
+        "seconds": NUMBER,
+    },
+    "photos": {
+        "kept": INT,
+        "size": list_of(INT, 2),
+        "focal_prior_px": optional(NUMBER),
+        "focal_prior": STR,
+        "seconds": NUMBER,
+    },
 }
 FRAME_KEYS = {"index": INT, "kept": BOOL, "reason": STR}
-FRAME_KIND_KEYS = {"video": {"time_s": NUMBER, "window": INT, "sharpness": NUMBER, "contrast": NUMBER},
-                   "photos": {"source": STR}}
+FRAME_KIND_KEYS = {
+    "video": {"time_s": NUMBER, "window": INT, "sharpness": NUMBER, "contrast": NUMBER},
+    "photos": {"source": STR},
+}
 KEPT_FRAME_KEYS = {"file": STR}
 KEPT_PHOTO_KEYS = {"colour": STR, "exif_focal_px": optional(NUMBER), "sharpness": NUMBER, "contrast": NUMBER}
 
 SFM_KEYS = {
-    "stage": STR, "images_dir": STR, "undistorted_dir": STR, "source_kind": optional(STR), "settings": OBJECT,
-    "auto": object_of(OBJECT), "threads": INT, "repeatable": BOOL, "repeatable_note": STR, "registered": INT,
-    "total": INT, "registered_ratio": NUMBER, "dropped": list_of(STR), "models": list_of(INT), "points3D": INT,
-    "mean_reprojection_error_px": NUMBER, "mean_track_length": NUMBER, "attempt_kept": INT,
-    "attempts": list_of(OBJECT), "matching": OBJECT, "camera": OBJECT, "focal_prior": OBJECT,
-    "undistorted_camera": OBJECT, "timings_s": object_of(NUMBER), "cpu_s": NUMBER, "images": list_of(OBJECT),
+    "stage": STR,
+    "images_dir": STR,
+    "undistorted_dir": STR,
+    "source_kind": optional(STR),
+    "settings": OBJECT,
+    "auto": object_of(OBJECT),
+    "threads": INT,
+    "repeatable": BOOL,
+    "repeatable_note": STR,
+    "registered": INT,
+    "total": INT,
+    "registered_ratio": NUMBER,
+    "dropped": list_of(STR),
+    "models": list_of(INT),
+    "points3D": INT,
+    "mean_reprojection_error_px": NUMBER,
+    "mean_track_length": NUMBER,
+    "attempt_kept": INT,
+    "attempts": list_of(OBJECT),
+    "matching": OBJECT,
+    "camera": OBJECT,
+    "focal_prior": OBJECT,
+    "undistorted_camera": OBJECT,
+    "timings_s": object_of(NUMBER),
+    "cpu_s": NUMBER,
+    "images": list_of(OBJECT),
 }
 AUTO_KEYS = {"setting": ANY, "value": ANY, "why": STR}
 MATCHING_KEYS = {"method": STR, "verified_pairs": INT, "median_inliers": NUMBER}
 CAMERA_KEYS = {"model": STR, "width": INT, "height": INT, "params": list_of(NUMBER), "params_info": STR}
 FOCAL_PRIOR_KEYS = {"px": optional(NUMBER), "why": STR}
-UNDISTORTED_KEYS = {"camera_model": STR, "fl_x": NUMBER, "fl_y": NUMBER, "cx": NUMBER, "cy": NUMBER, "w": INT,
-                    "h": INT, "border_fraction": NUMBER}
-ATTEMPT_KEYS = {"attempt": INT, "change": STR, "settings": OBJECT, "described": STR, "seconds": object_of(NUMBER),
-                "registered": INT, "total": INT, "models": list_of(INT),
-                "mean_reprojection_error_px": optional(NUMBER), "camera": optional(OBJECT),
-                "camera_problem": optional(STR), "kept": BOOL, "summary": STR}
+UNDISTORTED_KEYS = {
+    "camera_model": STR,
+    "fl_x": NUMBER,
+    "fl_y": NUMBER,
+    "cx": NUMBER,
+    "cy": NUMBER,
+    "w": INT,
+    "h": INT,
+    "border_fraction": NUMBER,
+}
+ATTEMPT_KEYS = {
+    "attempt": INT,
+    "change": STR,
+    "settings": OBJECT,
+    "described": STR,
+    "seconds": object_of(NUMBER),
+    "registered": INT,
+    "total": INT,
+    "models": list_of(INT),
+    "mean_reprojection_error_px": optional(NUMBER),
+    "camera": optional(OBJECT),
+    "camera_problem": optional(STR),
+    "kept": BOOL,
+    "summary": STR,
+}
 IMAGE_KEYS = {"name": STR, "registered": BOOL, "features": INT, "verified_pairs": INT}
 REGISTERED_IMAGE_KEYS = {"points3D": INT, "reprojection_error_px": optional(NUMBER)}
 DROPPED_IMAGE_KEYS = {"status": STR}
@@ -179,10 +244,12 @@ DROPPED_IMAGE_KEYS = {"status": STR}
 
 # ----------------------------------------------------------------------------- checking
 
+
 @dataclasses.dataclass(frozen=True)
 class _Check:
     """Where a check runs, for its message: the file, the checking stage, the file's writer,
     and whether the dict is about to be written (a bug) or was read (a stale or edited file)."""
+
     path: Path
     stage: str
     writer: str
@@ -191,12 +258,18 @@ class _Check:
     def fail(self, what: str) -> PipelineError:
         name = self.path.name
         if self.writing:
-            return PipelineError(self.stage, f"{self.writer} was about to write {self.path} with {what}, which the "
-                                             f"stages reading {name} would refuse: a bug in {self.writer}; nothing "
-                                             "was written, please report it")
-        return PipelineError(self.stage, f"{self.path} is not a {name} as {self.writer} writes it: {what}. It comes "
-                                         f"from another version of the pipeline or was edited: rerun the "
-                                         f"{self.writer} stage to write it again")
+            return PipelineError(
+                self.stage,
+                f"{self.writer} was about to write {self.path} with {what}, which the "
+                f"stages reading {name} would refuse: a bug in {self.writer}; nothing "
+                "was written, please report it",
+            )
+        return PipelineError(
+            self.stage,
+            f"{self.path} is not a {name} as {self.writer} writes it: {what}. It comes "
+            f"from another version of the pipeline or was edited: rerun the "
+            f"{self.writer} stage to write it again",
+        )
 
     def keys(self, obj: dict, spec: dict[str, Kind], where: str) -> None:
         """Every key of ``spec`` is in ``obj`` with a value of its kind."""
@@ -222,8 +295,9 @@ class _Check:
             return None
         code = code_of(sentence, table)
         if code is None:
-            raise self.fail(f"{where} has no {key!r} and its {sentence_key} {sentence[:60]!r} is not one this "
-                            "version knows")
+            raise self.fail(
+                f"{where} has no {key!r} and its {sentence_key} {sentence[:60]!r} is not one this version knows"
+            )
         return code
 
     def stage_is(self, obj: dict) -> None:
@@ -235,8 +309,9 @@ def _load(path: Path, check: _Check) -> dict:
     try:
         obj = json.loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise PipelineError(check.stage, f"cannot read {path} ({exc}): rerun the {check.writer} stage to write it "
-                                         "again") from None
+        raise PipelineError(
+            check.stage, f"cannot read {path} ({exc}): rerun the {check.writer} stage to write it again"
+        ) from None
     if not isinstance(obj, dict):
         raise check.fail("it is not a JSON object")
     return obj
@@ -251,6 +326,7 @@ def _fields(cls, obj: dict, **given) -> dict:
 
 # ----------------------------------------------------------------------------- frames.json
 
+
 @dataclasses.dataclass(frozen=True)
 class FrameRecord:
     """One candidate frame of frames.json: a decoded video frame, or a photo.
@@ -259,10 +335,11 @@ class FrameRecord:
     ``window``, ``sharpness``, ``contrast``; photos ``source`` (the photo's name) and, kept,
     ``colour``, ``exif_focal_px``, ``sharpness``, ``contrast``; the rest is None.
     """
+
     index: int
     kept: bool
-    reason: str                        # for people
-    reason_code: str                   # a key of FRAME_REASONS, for programs
+    reason: str  # for people
+    reason_code: str  # a key of FRAME_REASONS, for programs
     file: str | None = None
     time_s: float | None = None
     window: int | None = None
@@ -278,6 +355,7 @@ class FramesRecord:
     """frames.json of extract_frames. ``source`` and ``summary`` are the file's objects as
     written (their keys: SOURCE_KEYS / SUMMARY_KEYS of the source kind); ``settings`` the
     ``frames`` config section it ran with."""
+
     stage: str
     source: dict
     settings: dict
@@ -331,22 +409,24 @@ def _frame(check: _Check, obj: dict, kind: str, where: str) -> FrameRecord:
 
 # ----------------------------------------------------------------------------- sfm.json
 
+
 @dataclasses.dataclass(frozen=True)
 class SfmAttempt:
     """One attempt of the sfm stage's ladder, as sfm.json lists it."""
-    attempt: int                       # 1, 2, ...
-    change: str                        # what it changed, for people
-    change_code: str                   # a key of ATTEMPT_CHANGES
-    settings: dict                     # pipeline.sfm.Attempt.as_dict()
+
+    attempt: int  # 1, 2, ...
+    change: str  # what it changed, for people
+    change_code: str  # a key of ATTEMPT_CHANGES
+    settings: dict  # pipeline.sfm.Attempt.as_dict()
     described: str
-    seconds: dict                      # phase -> seconds
+    seconds: dict  # phase -> seconds
     registered: int
     total: int
-    models: list[int]                  # registered frames per model, largest first
+    models: list[int]  # registered frames per model, largest first
     mean_reprojection_error_px: float | None
-    camera: dict | None                # {"model", "params"} of its largest model
-    camera_problem: str | None         # why its camera cannot be right, for people
-    camera_problem_code: str | None    # a key of CAMERA_PROBLEMS
+    camera: dict | None  # {"model", "params"} of its largest model
+    camera_problem: str | None  # why its camera cannot be right, for people
+    camera_problem_code: str | None  # a key of CAMERA_PROBLEMS
     kept: bool
     summary: str
 
@@ -354,14 +434,15 @@ class SfmAttempt:
 @dataclasses.dataclass(frozen=True)
 class SfmImage:
     """One frame of sfm.json's ``images``: registered with its points and error, or why not."""
+
     name: str
     registered: bool
     features: int
     verified_pairs: int
     points3D: int | None = None
     reprojection_error_px: float | None = None
-    status: str | None = None          # why it is not registered, for people
-    reason_code: str | None = None     # a key of IMAGE_REASONS (not registered only)
+    status: str | None = None  # why it is not registered, for people
+    reason_code: str | None = None  # a key of IMAGE_REASONS (not registered only)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -370,6 +451,7 @@ class SfmRecord:
     ``matching``, ``camera``, ``focal_prior``, ``undistorted_camera`` are as written, with
     the keys of AUTO_KEYS (each entry), MATCHING_KEYS, CAMERA_KEYS, FOCAL_PRIOR_KEYS and
     UNDISTORTED_KEYS at least."""
+
     stage: str
     images_dir: str
     undistorted_dir: str
@@ -407,8 +489,12 @@ class SfmRecord:
         check.stage_is(obj)
         for name, entry in obj["auto"].items():
             check.keys(entry, AUTO_KEYS, f"'auto' {name!r}")
-        for key, spec in (("matching", MATCHING_KEYS), ("camera", CAMERA_KEYS), ("focal_prior", FOCAL_PRIOR_KEYS),
-                          ("undistorted_camera", UNDISTORTED_KEYS)):
+        for key, spec in (
+            ("matching", MATCHING_KEYS),
+            ("camera", CAMERA_KEYS),
+            ("focal_prior", FOCAL_PRIOR_KEYS),
+            ("undistorted_camera", UNDISTORTED_KEYS),
+        ):
             check.keys(obj[key], spec, f"{key!r}")
         attempts = [_attempt(check, a, f"attempt {i + 1}") for i, a in enumerate(obj["attempts"])]
         images = [_image(check, im, f"image {i}") for i, im in enumerate(obj["images"])]
@@ -433,5 +519,6 @@ def _image(check: _Check, obj: dict, where: str) -> SfmImage:
         check.keys(obj, REGISTERED_IMAGE_KEYS, where)
         return SfmImage(**_fields(SfmImage, obj))
     check.keys(obj, DROPPED_IMAGE_KEYS, where)
-    return SfmImage(**_fields(SfmImage, obj, reason_code=check.code(obj, "reason_code", "status", IMAGE_REASONS,
-                                                                   where)))
+    return SfmImage(
+        **_fields(SfmImage, obj, reason_code=check.code(obj, "reason_code", "status", IMAGE_REASONS, where))
+    )

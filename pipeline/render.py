@@ -9,8 +9,7 @@ from __future__ import annotations
 import torch
 
 
-def sample_deltas(t: torch.Tensor, far: torch.Tensor | float,
-                  dirs: torch.Tensor | None = None) -> torch.Tensor:
+def sample_deltas(t: torch.Tensor, far: torch.Tensor | float, dirs: torch.Tensor | None = None) -> torch.Tensor:
     """Interval lengths δ_i = t_{i+1} − t_i, the last one far − t_N, in world units if ``dirs`` given.
 
     Sample i stands for the segment from t_i to the next sample, and the last for the rest of
@@ -74,8 +73,9 @@ def compositing_weights(sigma: torch.Tensor, deltas: torch.Tensor) -> torch.Tens
     return transmittance(sigma, deltas) * alpha
 
 
-def composite(weights: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor,
-              background: torch.Tensor | float | None = None) -> dict[str, torch.Tensor]:
+def composite(
+    weights: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, background: torch.Tensor | float | None = None
+) -> dict[str, torch.Tensor]:
     """Pixel colour Σ w_i c_i, depth Σ w_i t_i and opacity Σ w_i of each ray.
 
     Args:
@@ -97,8 +97,7 @@ def composite(weights: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor,
     return {"rgb": color, "depth": depth, "acc": acc, "weights": weights, "t": t}
 
 
-def sparse_depth_loss(weights: torch.Tensor, t: torch.Tensor, depth: torch.Tensor,
-                      margin: float = 0.1) -> torch.Tensor:
+def sparse_depth_loss(weights: torch.Tensor, t: torch.Tensor, depth: torch.Tensor, margin: float = 0.1) -> torch.Tensor:
     """Per-ray loss (R,) of rays through pixels where structure from motion saw a point at
     ``depth`` (R,): the weight the ray puts in front of the point, closer than (1 − ``margin``)
     × depth (free space, as in URF's line-of-sight loss; the fog a few views paint near their
@@ -119,9 +118,14 @@ def sparse_depth_loss(weights: torch.Tensor, t: torch.Tensor, depth: torch.Tenso
     return in_front + ((weights * t).sum(-1) - depth).abs() / depth
 
 
-def render_samples(sigma: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, dirs: torch.Tensor,
-                   far: torch.Tensor | float,
-                   background: torch.Tensor | float | None = None) -> dict[str, torch.Tensor]:
+def render_samples(
+    sigma: torch.Tensor,
+    rgb: torch.Tensor,
+    t: torch.Tensor,
+    dirs: torch.Tensor,
+    far: torch.Tensor | float,
+    background: torch.Tensor | float | None = None,
+) -> dict[str, torch.Tensor]:
     """Densities (R, N) and colours (R, N, 3) at parameters t (R, N) of rays with directions (R, 3)
     that end at ``far`` ((R,) or scalar) -> pixels: ``rgb`` (R, 3), ``depth`` (R,), ``acc`` (R,)
     and the ``weights`` (R, N).
@@ -138,9 +142,20 @@ def render_samples(sigma: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, dirs
 
 
 @torch.no_grad()
-def render_image(model, H: int, W: int, K: torch.Tensor, c2w: torch.Tensor, near: float, far: float,
-                 *, num_samples: int, background: float | None, chunk: int = 4096,
-                 device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+def render_image(
+    model,
+    H: int,
+    W: int,
+    K: torch.Tensor,
+    c2w: torch.Tensor,
+    near: float,
+    far: float,
+    *,
+    num_samples: int,
+    background: float | None,
+    chunk: int = 4096,
+    device: torch.device | str = "cpu",
+) -> dict[str, torch.Tensor]:
     """Render a whole H×W view with ``model`` (a :class:`pipeline.models.RadianceModel`).
 
     Rays go through the model ``chunk`` at a time, deterministically (bin midpoints).
@@ -154,15 +169,17 @@ def render_image(model, H: int, W: int, K: torch.Tensor, c2w: torch.Tensor, near
     origins, dirs = origins.reshape(-1, 3), dirs.reshape(-1, 3)
     parts: dict[str, list[torch.Tensor]] = {"rgb": [], "depth": [], "acc": []}
     for i in range(0, origins.shape[0], chunk):
-        o, d = origins[i:i + chunk].to(device), dirs[i:i + chunk].to(device)
+        o, d = origins[i : i + chunk].to(device), dirs[i : i + chunk].to(device)
         n = torch.full((o.shape[0],), near, device=device)
         f = torch.full((o.shape[0],), far, device=device)
         out = model(o, d, n, f, num_samples=num_samples, perturb=False, background=background)
         for key in parts:
             parts[key].append(out[key].cpu())
-    return {"rgb": torch.cat(parts["rgb"]).reshape(H, W, 3),
-            "depth": torch.cat(parts["depth"]).reshape(H, W),
-            "acc": torch.cat(parts["acc"]).reshape(H, W)}
+    return {
+        "rgb": torch.cat(parts["rgb"]).reshape(H, W, 3),
+        "depth": torch.cat(parts["depth"]).reshape(H, W),
+        "acc": torch.cat(parts["acc"]).reshape(H, W),
+    }
 
 
 def distortion(weights: torch.Tensor, s: torch.Tensor, width: torch.Tensor) -> torch.Tensor:
@@ -185,4 +202,4 @@ def distortion(weights: torch.Tensor, s: torch.Tensor, width: torch.Tensor) -> t
     ws = weights * s
     before_w = torch.cumsum(weights, -1) - weights
     before_ws = torch.cumsum(ws, -1) - ws
-    return 2.0 * (weights * (s * before_w - before_ws)).sum(-1) + (weights ** 2 * width).sum(-1) / 3.0
+    return 2.0 * (weights * (s * before_w - before_ws)).sum(-1) + (weights**2 * width).sum(-1) / 3.0

@@ -42,10 +42,11 @@ REPORT_NAME = "report.html"
 POSTER_NAME = "video_poster.png"
 # Stage order of the pipeline, for the benchmark table (others follow alphabetically).
 STAGE_ORDER = ["demo_video", "prepare_lego", "extract_frames", "sfm", "to_transforms", "train", "evaluate"]
-MAX_POINTS = 5000          # sparse points drawn in the camera plot (a fixed subsample beyond this)
-THUMB_PX = 128             # renders are shown about this tall (small ones enlarged, pixelated)
+MAX_POINTS = 5000  # sparse points drawn in the camera plot (a fixed subsample beyond this)
+THUMB_PX = 128  # renders are shown about this tall (small ones enlarged, pixelated)
 
 # ----------------------------------------------------------------------------- readers
+
 
 def read_train_log(path: Path) -> dict[str, np.ndarray]:
     """train_log.csv as columns of floats."""
@@ -66,8 +67,15 @@ def read_benchmarks(files) -> list[dict]:
             records = list(csv.DictReader(f, delimiter="\t"))
         if not records:
             continue
-        rows.append({"stage": tsv.stem, "s": _mean(records, "s"), "max_rss_mb": _mean(records, "max_rss"),
-                     "cpu_time_s": _mean(records, "cpu_time"), "repeats": len(records)})
+        rows.append(
+            {
+                "stage": tsv.stem,
+                "s": _mean(records, "s"),
+                "max_rss_mb": _mean(records, "max_rss"),
+                "cpu_time_s": _mean(records, "cpu_time"),
+                "repeats": len(records),
+            }
+        )
     rank = {name: k for k, name in enumerate(STAGE_ORDER)}
     return sorted(rows, key=lambda r: (rank.get(r["stage"], len(rank)), r["stage"]))
 
@@ -82,11 +90,13 @@ def _read_json(path: Path, what: str) -> dict:
     try:
         return json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as exc:
-        raise PipelineError(STAGE, f"cannot read the {what} {path}: {exc}; rerun the stage that wrote it "
-                                   "or leave it out") from None
+        raise PipelineError(
+            STAGE, f"cannot read the {what} {path}: {exc}; rerun the stage that wrote it or leave it out"
+        ) from None
 
 
 # ----------------------------------------------------------------------------- plots
+
 
 def _figure(width: float, height: float):
     # Figure + Agg canvas directly: no pyplot, so no global backend or figure state is touched.
@@ -132,8 +142,13 @@ def _frustum_lines(c2w: np.ndarray, K: np.ndarray, width: int, height: int, size
     return lines
 
 
-def camera_plot(cameras: dict[str, tuple[np.ndarray, np.ndarray]], width: int, height: int,
-                points: np.ndarray | None = None, colours: np.ndarray | None = None) -> str:
+def camera_plot(
+    cameras: dict[str, tuple[np.ndarray, np.ndarray]],
+    width: int,
+    height: int,
+    points: np.ndarray | None = None,
+    colours: np.ndarray | None = None,
+) -> str:
     """3D plot of camera pyramids per split (``{split: (c2w (N, 4, 4), K (3, 3))}``) and points."""
     import mpl_toolkits.mplot3d  # noqa: F401  (registers the 3d projection)
 
@@ -159,13 +174,20 @@ def camera_plot(cameras: dict[str, tuple[np.ndarray, np.ndarray]], width: int, h
         inside = np.all((pts >= lo - 0.1 * (hi - lo)) & (pts <= hi + 0.1 * (hi - lo)), axis=1)
         pts = pts[inside]
         c = colours[keep][inside] / 255.0 if colours is not None else "0.4"
-        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], c=c, s=1.5, depthshade=False,
-                   label=f"sparse points ({len(points)})")
+        ax.scatter(
+            pts[:, 0], pts[:, 1], pts[:, 2], c=c, s=1.5, depthshade=False, label=f"sparse points ({len(points)})"
+        )
         shown = np.concatenate([shown, pts])
     mid = (shown.min(0) + shown.max(0)) / 2
     half = float(np.ptp(shown, axis=0).max()) / 2 * 1.05 or 1.0
-    ax.set(xlim=(mid[0] - half, mid[0] + half), ylim=(mid[1] - half, mid[1] + half),
-           zlim=(mid[2] - half, mid[2] + half), xlabel="x", ylabel="y", zlabel="z")
+    ax.set(
+        xlim=(mid[0] - half, mid[0] + half),
+        ylim=(mid[1] - half, mid[1] + half),
+        zlim=(mid[2] - half, mid[2] + half),
+        xlabel="x",
+        ylabel="y",
+        zlabel="z",
+    )
     ax.set_box_aspect((1, 1, 1))
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
@@ -196,6 +218,7 @@ def sharpness_plot(frames: list[FrameRecord]) -> str | None:
 
 
 # ----------------------------------------------------------------------------- HTML pieces
+
 
 def _e(value) -> str:
     return html.escape(str(value), quote=True)
@@ -256,6 +279,7 @@ video { max-width: 100%; background: #000; image-rendering: pixelated; }
 
 # ----------------------------------------------------------------------------- sections
 
+
 def _every(k: int) -> str:
     if k == 1:
         return "all of them"
@@ -271,28 +295,44 @@ def _display_height(h: int, small: int) -> int:
 
 def _metrics_section(metrics: dict) -> str:
     ssim = metrics.get("ssim")
-    headline = (f'<p class="headline">PSNR <b>{metrics["psnr"]:.2f} dB</b>'
-                + (f" &nbsp; SSIM <b>{ssim:.4f}</b>" if ssim is not None else "")
-                + f' &nbsp; on {metrics["num_views"]} of {metrics["test_views_total"]} test views'
-                  f' ({_every(metrics["every"])})</p>')
+    headline = (
+        f'<p class="headline">PSNR <b>{metrics["psnr"]:.2f} dB</b>'
+        + (f" &nbsp; SSIM <b>{ssim:.4f}</b>" if ssim is not None else "")
+        + f" &nbsp; on {metrics['num_views']} of {metrics['test_views_total']} test views"
+        f" ({_every(metrics['every'])})</p>"
+    )
     has_ssim = any("ssim" in r for r in metrics["per_view"])
     rows = [[r["view"], r["psnr"]] + ([r.get("ssim")] if has_ssim else []) for r in metrics["per_view"]]
     rows.append(["mean", metrics["psnr"]] + ([ssim] if has_ssim else []))
     per_view = _table(["view", "PSNR (dB)"] + (["SSIM"] if has_ssim else []), rows, "metrics")
     h, w = metrics["image_size"]
-    facts = _kv_table([
-        ("model", metrics.get("model")), ("iterations", metrics.get("iterations")),
-        ("training time (s)", metrics.get("train_seconds")), ("image size", f"{w}×{h}"),
-        ("render time per view (s)", metrics.get("render_seconds_per_view")),
-        ("samples per ray", metrics.get("samples_per_ray") if metrics.get("samples_per_ray") is not None
-         else f'steps of {metrics.get("step_size", 0):.4g} through the occupied grid'),
-        ("SSIM", metrics.get("ssim_settings")),
-        ("LPIPS", "not computed (its network weights come from the internet)"),
-    ])
-    links = ('<p class="note">Raw files: <a href="metrics.json">metrics.json</a> · '
-             '<a href="run.json">run.json</a> (versions and settings)</p>')
-    return _section("metrics", "Metrics", headline + f'<div class="cols"><div class="scroll">{per_view}</div>'
-                                          f"<div>{facts}{links}</div></div>" + _appearance_table(metrics))
+    facts = _kv_table(
+        [
+            ("model", metrics.get("model")),
+            ("iterations", metrics.get("iterations")),
+            ("training time (s)", metrics.get("train_seconds")),
+            ("image size", f"{w}×{h}"),
+            ("render time per view (s)", metrics.get("render_seconds_per_view")),
+            (
+                "samples per ray",
+                metrics.get("samples_per_ray")
+                if metrics.get("samples_per_ray") is not None
+                else f"steps of {metrics.get('step_size', 0):.4g} through the occupied grid",
+            ),
+            ("SSIM", metrics.get("ssim_settings")),
+            ("LPIPS", "not computed (its network weights come from the internet)"),
+        ]
+    )
+    links = (
+        '<p class="note">Raw files: <a href="metrics.json">metrics.json</a> · '
+        '<a href="run.json">run.json</a> (versions and settings)</p>'
+    )
+    return _section(
+        "metrics",
+        "Metrics",
+        headline + f'<div class="cols"><div class="scroll">{per_view}</div>'
+        f"<div>{facts}{links}</div></div>" + _appearance_table(metrics),
+    )
 
 
 def _appearance_table(metrics: dict) -> str:
@@ -302,15 +342,22 @@ def _appearance_table(metrics: dict) -> str:
     if not app:
         return ""
     has_ssim = "ssim_right_mean" in app
-    rows = [[r["view"], r.get("psnr_right_mean"), r.get("psnr_right_fitted")]
-            + ([r.get("ssim_right_mean"), r.get("ssim_right_fitted")] if has_ssim else [])
-            for r in metrics["per_view"]]
-    rows.append(["mean", app.get("psnr_right_mean"), app.get("psnr_right_fitted")]
-                + ([app.get("ssim_right_mean"), app.get("ssim_right_fitted")] if has_ssim else []))
-    header = ["view", "PSNR, mean code", "PSNR, fitted code"] + (["SSIM, mean code", "SSIM, fitted code"]
-                                                                 if has_ssim else [])
-    return (f'<h3>Per-image appearance (right half of each test view)</h3>{_table(header, rows, "appearance")}'
-            f'<p class="note">Protocol: {_e(app.get("protocol", ""))}.</p>')
+    rows = [
+        [r["view"], r.get("psnr_right_mean"), r.get("psnr_right_fitted")]
+        + ([r.get("ssim_right_mean"), r.get("ssim_right_fitted")] if has_ssim else [])
+        for r in metrics["per_view"]
+    ]
+    rows.append(
+        ["mean", app.get("psnr_right_mean"), app.get("psnr_right_fitted")]
+        + ([app.get("ssim_right_mean"), app.get("ssim_right_fitted")] if has_ssim else [])
+    )
+    header = ["view", "PSNR, mean code", "PSNR, fitted code"] + (
+        ["SSIM, mean code", "SSIM, fitted code"] if has_ssim else []
+    )
+    return (
+        f"<h3>Per-image appearance (right half of each test view)</h3>{_table(header, rows, 'appearance')}"
+        f'<p class="note">Protocol: {_e(app.get("protocol", ""))}.</p>'
+    )
 
 
 def _training_section(log_path: Path | None, linked: bool) -> str:
@@ -320,12 +367,15 @@ def _training_section(log_path: Path | None, linked: bool) -> str:
     if not log or len(log.get("seconds", [])) == 0:
         return _section("training", "Training", '<p class="note">The training log is empty.</p>')
     last = {k: float(v[-1]) for k, v in log.items()}
-    text = (f'<p>{int(last["iteration"])} iterations in {last["seconds"]:.1f} s; last logged train-batch PSNR '
-            f'{last["train_psnr"]:.2f} dB, loss {last["loss"]:.5f}.'
-            + (' <a href="train_log.csv">train_log.csv</a>' if log_path.name == "train_log.csv" and linked else "")
-            + "</p>")
-    return _section("training", "Training", text + f'<img class="plot" alt="training curves" '
-                                                   f'src="{training_plot(log)}">')
+    text = (
+        f"<p>{int(last['iteration'])} iterations in {last['seconds']:.1f} s; last logged train-batch PSNR "
+        f"{last['train_psnr']:.2f} dB, loss {last['loss']:.5f}."
+        + (' <a href="train_log.csv">train_log.csv</a>' if log_path.name == "train_log.csv" and linked else "")
+        + "</p>"
+    )
+    return _section(
+        "training", "Training", text + f'<img class="plot" alt="training curves" src="{training_plot(log)}">'
+    )
 
 
 def _camera_section(data_dir: Path | None, image_size: list[int], points_ply: Path | None) -> str:
@@ -353,12 +403,15 @@ def _camera_section(data_dir: Path | None, image_size: list[int], points_ply: Pa
         if transform is not None:  # the points live in COLMAP's world; the cameras were normalised
             T = np.asarray(transform, dtype=np.float64)
             points = points @ T[:3, :3].T + T[:3, 3]
-        note = (f"Recovered camera poses (COLMAP, normalised as in the transforms JSON) and "
-                f"{len(points)} sparse points, coloured as seen.")
+        note = (
+            f"Recovered camera poses (COLMAP, normalised as in the transforms JSON) and "
+            f"{len(points)} sparse points, coloured as seen."
+        )
     plot = camera_plot(cameras, w, h, points, colours)
     counts = ", ".join(f"{len(c2w)} {split}" for split, (c2w, _) in cameras.items())
-    return _section("cameras", "Cameras", f"<p>{_e(note)} {counts} views.</p>"
-                                          f'<img class="plot" alt="camera poses" src="{plot}">')
+    return _section(
+        "cameras", "Cameras", f'<p>{_e(note)} {counts} views.</p><img class="plot" alt="camera poses" src="{plot}">'
+    )
 
 
 def _capture_section(frames_json: Path | None, sfm_json: Path | None) -> str:
@@ -375,8 +428,9 @@ def _capture_section(frames_json: Path | None, sfm_json: Path | None) -> str:
 
 def _frames_part(rep: FramesRecord) -> str:
     """Frame selection: the source and summary of frames.json, dropped frames by reason, the sharpness plot."""
-    pairs = ([(f"source {k}", v) for k, v in rep.source.items()]
-             + [(k.replace("_", " "), v) for k, v in rep.summary.items()])
+    pairs = [(f"source {k}", v) for k, v in rep.source.items()] + [
+        (k.replace("_", " "), v) for k, v in rep.summary.items()
+    ]
     # Counted by reason code, each shown with the sentence of its first frame.
     reasons: dict[str, tuple[str, int]] = {}
     for f in rep.frames:
@@ -385,8 +439,11 @@ def _frames_part(rep: FramesRecord) -> str:
             reasons[f.reason_code] = (sentence, n + 1)
     pairs += [(f"not kept: {r}", n) for r, n in reasons.values()]
     plot = sharpness_plot(rep.frames)
-    return ("<h3>Frame selection</h3>" + _kv_table(pairs)
-            + (f'<img class="plot" alt="frame sharpness" src="{plot}">' if plot else ""))
+    return (
+        "<h3>Frame selection</h3>"
+        + _kv_table(pairs)
+        + (f'<img class="plot" alt="frame sharpness" src="{plot}">' if plot else "")
+    )
 
 
 def _sfm_part(sfm: SfmRecord) -> str:
@@ -400,15 +457,21 @@ def _sfm_part(sfm: SfmRecord) -> str:
         ("mean reprojection error (px)", sfm.mean_reprojection_error_px),
         ("mean track length", sfm.mean_track_length),
         ("models (registered frames each)", sfm.models),
-        ("matcher", match["method"]), ("loop detection", match.get("loop_detection")),
-        ("verified pairs", match["verified_pairs"]), ("median inliers per pair", match["median_inliers"]),
-        ("camera", f'{cam["model"]} {cam["width"]}×{cam["height"]}: {params}'),
-        ("undistorted to", f'{und["camera_model"]}, border pixels {100 * und["border_fraction"]:.2f} %'),
+        ("matcher", match["method"]),
+        ("loop detection", match.get("loop_detection")),
+        ("verified pairs", match["verified_pairs"]),
+        ("median inliers per pair", match["median_inliers"]),
+        ("camera", f"{cam['model']} {cam['width']}×{cam['height']}: {params}"),
+        ("undistorted to", f"{und['camera_model']}, border pixels {100 * und['border_fraction']:.2f} %"),
         ("phase timings (s)", sfm.timings_s),
         ("auto settings", {k: v["value"] for k, v in sfm.auto.items()} or None),
         ("repeatable (threads)", f"{_fmt(sfm.repeatable)} ({sfm.threads})"),
-        ("not registered", ", ".join(dropped[:20]) + (f" … ({len(dropped)} in all)" if len(dropped) > 20 else "")
-         if dropped else "none"),
+        (
+            "not registered",
+            ", ".join(dropped[:20]) + (f" … ({len(dropped)} in all)" if len(dropped) > 20 else "")
+            if dropped
+            else "none",
+        ),
     ]
     return "<h3>Structure from motion (COLMAP)</h3>" + _kv_table(pairs) + _attempts_table(sfm)
 
@@ -417,13 +480,28 @@ def _attempts_table(sfm: SfmRecord) -> str:
     """One row per attempt of the sfm stage's ladder: what it changed, its settings, time and result."""
     if not sfm.attempts:
         return ""
-    rows = [[a.attempt, a.change, a.described, "; ".join(f"{k} {v:.1f}" for k, v in a.seconds.items()),
-             f"{a.registered} of {a.total}", a.models, a.mean_reprojection_error_px, a.camera_problem or "",
-             "kept" if a.kept else ""]
-            for a in sfm.attempts]
-    return ("<h4>Attempts (the sfm stage changes one setting at a time until a model is good; see sfm.attempts)</h4>"
-            + _table(["#", "change", "settings", "seconds", "registered", "models", "error (px)", "problem", ""],
-                     rows, "attempts"))
+    rows = [
+        [
+            a.attempt,
+            a.change,
+            a.described,
+            "; ".join(f"{k} {v:.1f}" for k, v in a.seconds.items()),
+            f"{a.registered} of {a.total}",
+            a.models,
+            a.mean_reprojection_error_px,
+            a.camera_problem or "",
+            "kept" if a.kept else "",
+        ]
+        for a in sfm.attempts
+    ]
+    return (
+        "<h4>Attempts (the sfm stage changes one setting at a time until a model is good; see sfm.attempts)</h4>"
+        + _table(
+            ["#", "change", "settings", "seconds", "registered", "models", "error (px)", "problem", ""],
+            rows,
+            "attempts",
+        )
+    )
 
 
 class StageClock:
@@ -437,9 +515,14 @@ class StageClock:
     def row(self) -> dict:
         """A row like :func:`read_benchmarks`' for the stage so far (peak memory of the whole
         process; ``ru_maxrss`` is KiB on Linux, bytes on macOS)."""
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / (2 ** 20 if sys.platform == "darwin" else 2 ** 10)
-        return {"stage": self.stage, "s": time.perf_counter() - self.wall, "max_rss_mb": peak,
-                "cpu_time_s": time.process_time() - self.cpu, "repeats": 1}
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / (2**20 if sys.platform == "darwin" else 2**10)
+        return {
+            "stage": self.stage,
+            "s": time.perf_counter() - self.wall,
+            "max_rss_mb": peak,
+            "cpu_time_s": time.process_time() - self.cpu,
+            "repeats": 1,
+        }
 
 
 def _benchmark_section(files, current: dict | None) -> str:
@@ -452,8 +535,11 @@ def _benchmark_section(files, current: dict | None) -> str:
     if current is not None:
         rows.append(current)
         notes.append(f"{_e(current['stage'])}: measured inside the stage, up to writing this page.")
-    table = _table(["stage", "wall time (s)", "peak memory (MB)", "CPU time (s)"],
-                   [[r["stage"], r["s"], r["max_rss_mb"], r["cpu_time_s"]] for r in rows], "benchmarks")
+    table = _table(
+        ["stage", "wall time (s)", "peak memory (MB)", "CPU time (s)"],
+        [[r["stage"], r["s"], r["max_rss_mb"], r["cpu_time_s"]] for r in rows],
+        "benchmarks",
+    )
     return _section("stages", "Stages", table + f'<p class="note">{" ".join(notes)}</p>')
 
 
@@ -463,17 +549,22 @@ def _renders_section(out_dir: Path, metrics: dict) -> str:
     cards = []
     for row in metrics["per_view"]:
         view = row["view"]
-        caption = f'{view}: PSNR {row["psnr"]:.2f} dB' + (f', SSIM {row["ssim"]:.3f}' if "ssim" in row else "")
+        caption = f"{view}: PSNR {row['psnr']:.2f} dB" + (f", SSIM {row['ssim']:.3f}" if "ssim" in row else "")
         imgs = []
         if (out_dir / "renders" / f"{view}.png").exists():
-            imgs.append(f'<img src="renders/{_e(view)}.png" alt="{_e(view)} prediction and ground truth" '
-                        f'width="{round(2 * w * scale)}" height="{round(h * scale)}">')
+            imgs.append(
+                f'<img src="renders/{_e(view)}.png" alt="{_e(view)} prediction and ground truth" '
+                f'width="{round(2 * w * scale)}" height="{round(h * scale)}">'
+            )
         if (out_dir / "depth" / f"{view}.png").exists():
-            imgs.append(f'<img src="depth/{_e(view)}.png" alt="{_e(view)} depth" '
-                        f'width="{round(w * scale)}" height="{round(h * scale)}">')
+            imgs.append(
+                f'<img src="depth/{_e(view)}.png" alt="{_e(view)} depth" '
+                f'width="{round(w * scale)}" height="{round(h * scale)}">'
+            )
         cards.append(f"<figure>{' '.join(imgs)}<figcaption>{_e(caption)}</figcaption></figure>")
-    legend = ('<p class="note">Each view: prediction | ground truth, then depth (near: warm, far: cool; '
-              'empty: white).</p>')
+    legend = (
+        '<p class="note">Each view: prediction | ground truth, then depth (near: warm, far: cool; empty: white).</p>'
+    )
     return _section("renders", "Test renders", legend + f'<div class="grid">{"".join(cards)}</div>')
 
 
@@ -489,9 +580,13 @@ def _write_poster(video: Path, poster: Path) -> bool:
     return True
 
 
-VIDEO_PATHS = {"orbit": ("Orbit video", "Novel views on a circle around the scene"),
-               "capture": ("Video along the capture", "Novel views on a smooth path through the registered "
-                                                    "cameras, at the capture's own height and distance")}
+VIDEO_PATHS = {
+    "orbit": ("Orbit video", "Novel views on a circle around the scene"),
+    "capture": (
+        "Video along the capture",
+        "Novel views on a smooth path through the registered cameras, at the capture's own height and distance",
+    ),
+}
 
 
 def _video_section(out_dir: Path, metrics: dict) -> str:
@@ -499,24 +594,39 @@ def _video_section(out_dir: Path, metrics: dict) -> str:
     if not video.exists():
         return _section("video", "Video", '<p class="note">No video was rendered (evaluate.video_frames: 0).</p>')
     info = metrics.get("video") or {"path": "orbit", "size": metrics["image_size"]}
-    title, what = VIDEO_PATHS.get(info["path"], ("Video along a camera path",
-                                                 f"Novel views along the camera path {html.escape(str(info['path']))}"))
+    title, what = VIDEO_PATHS.get(
+        info["path"],
+        ("Video along a camera path", f"Novel views along the camera path {html.escape(str(info['path']))}"),
+    )
     h, w = info.get("size", metrics["image_size"])
     scale = _display_height(h, 2 * THUMB_PX) / h
     poster = f' poster="{POSTER_NAME}"' if _write_poster(video, out_dir / POSTER_NAME) else ""
-    return _section("video", title,
-                    f'<video controls loop muted playsinline width="{round(w * scale)}" '
-                    f'height="{round(h * scale)}"{poster} '
-                    f'src="video.mp4">Your browser cannot play <a href="video.mp4">video.mp4</a>.</video>'
-                    f'<p class="note">{what} (evaluate.path; <a href="video.mp4">video.mp4</a>).</p>')
+    return _section(
+        "video",
+        title,
+        f'<video controls loop muted playsinline width="{round(w * scale)}" '
+        f'height="{round(h * scale)}"{poster} '
+        f'src="video.mp4">Your browser cannot play <a href="video.mp4">video.mp4</a>.</video>'
+        f'<p class="note">{what} (evaluate.path; <a href="video.mp4">video.mp4</a>).</p>',
+    )
 
 
 # ----------------------------------------------------------------------------- the page
 
-def write_report(out_dir: str | Path, metrics: dict, train_log: str | Path | None = None, *,
-                 data_dir: str | Path | None = None, frames_json: str | Path | None = None,
-                 sfm_json: str | Path | None = None, points_ply: str | Path | None = None,
-                 benchmarks=None, current_stage: dict | None = None, title: str | None = None) -> Path:
+
+def write_report(
+    out_dir: str | Path,
+    metrics: dict,
+    train_log: str | Path | None = None,
+    *,
+    data_dir: str | Path | None = None,
+    frames_json: str | Path | None = None,
+    sfm_json: str | Path | None = None,
+    points_ply: str | Path | None = None,
+    benchmarks=None,
+    current_stage: dict | None = None,
+    title: str | None = None,
+) -> Path:
     """Write ``out_dir/report.html`` for a finished evaluation; returns its path.
 
     ``out_dir`` already holds what the page links to (renders/, depth/, video.mp4, metrics.json,
@@ -549,8 +659,10 @@ def write_report(out_dir: str | Path, metrics: dict, train_log: str | Path | Non
 def _page(title: str, metrics: dict, sections: list[str]) -> str:
     """The whole HTML page around its sections (empty ones left out)."""
     stamp = _dt.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
-    versions = (f'video2nerf {_e(metrics.get("pipeline_version", ""))} · torch {_e(metrics.get("torch_version", ""))}'
-                f" · written {_e(stamp)}")
+    versions = (
+        f"video2nerf {_e(metrics.get('pipeline_version', ''))} · torch {_e(metrics.get('torch_version', ''))}"
+        f" · written {_e(stamp)}"
+    )
     return f"""<!DOCTYPE html>
 <html lang="en">
 <head>

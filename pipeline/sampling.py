@@ -5,8 +5,13 @@ from __future__ import annotations
 import torch
 
 
-def stratified_samples(near: torch.Tensor, far: torch.Tensor, num_samples: int,
-                       perturb: bool = True, generator: torch.Generator | None = None) -> torch.Tensor:
+def stratified_samples(
+    near: torch.Tensor,
+    far: torch.Tensor,
+    num_samples: int,
+    perturb: bool = True,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
     """Ray parameters t: one per equal bin of [near, far], uniform within it (midpoint if not perturb).
 
     Args:
@@ -24,16 +29,20 @@ def stratified_samples(near: torch.Tensor, far: torch.Tensor, num_samples: int,
     edges = torch.linspace(0.0, 1.0, num_samples + 1, device=near.device, dtype=near.dtype)
     lower, width = edges[:-1], edges[1] - edges[0]
     if perturb:
-        u = torch.rand((near.shape[0], num_samples), generator=generator,
-                       device=near.device, dtype=near.dtype)
+        u = torch.rand((near.shape[0], num_samples), generator=generator, device=near.device, dtype=near.dtype)
     else:
         u = torch.full((near.shape[0], num_samples), 0.5, device=near.device, dtype=near.dtype)
     frac = lower + width * u  # (R, N) in [0, 1]
     return near[:, None] + (far - near)[:, None] * frac
 
 
-def sample_pdf(bins: torch.Tensor, weights: torch.Tensor, num_samples: int,
-               perturb: bool = True, generator: torch.Generator | None = None) -> torch.Tensor:
+def sample_pdf(
+    bins: torch.Tensor,
+    weights: torch.Tensor,
+    num_samples: int,
+    perturb: bool = True,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
     """Inverse-CDF sampling of the piecewise-constant density ``weights`` over ``bins``.
 
     The hierarchical sampling of NeRF: fine samples go where the coarse pass put its weight.

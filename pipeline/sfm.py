@@ -74,16 +74,16 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
 
 # Diagnosis thresholds (COLMAP needs roughly 100+ good matches for an initial pair).
-FEW_FEATURES = 150          # median SIFT features per frame below this: "too few features"
-LOW_CONTRAST = 6.0          # grey-level standard deviation below this: a flat, blank frame
-BLURRY = 20.0               # variance of the Laplacian below this (with contrast): blurred
-MIN_PAIR_INLIERS = 15       # a verified pair needs this many inliers (COLMAP's min_num_matches)
+FEW_FEATURES = 150  # median SIFT features per frame below this: "too few features"
+LOW_CONTRAST = 6.0  # grey-level standard deviation below this: a flat, blank frame
+BLURRY = 20.0  # variance of the Laplacian below this (with contrast): blurred
+MIN_PAIR_INLIERS = 15  # a verified pair needs this many inliers (COLMAP's min_num_matches)
 
 # Loop detection (sequential matching): every LOOP_PERIOD-th frame retrieves its LOOP_NUM_IMAGES
 # most similar frames, using at most LOOP_MAX_FEATURES features each. The vocabulary built from
 # the capture has up to VOCAB_WORDS words clustered from up to VOCAB_MAX_DESCRIPTORS descriptors
 # (a few seconds on 2 cores; COLMAP's pretrained trees have 32K-1M words for large collections).
-LOOP_PERIOD = 10          # COLMAP's default period
+LOOP_PERIOD = 10  # COLMAP's default period
 LOOP_NUM_IMAGES = 10
 LOOP_MAX_FEATURES = 1024
 VOCAB_WORDS = 1024
@@ -128,22 +128,35 @@ MAPPER_SPEED = {"ba_global_max_num_iterations": 20, "ba_local_max_num_iterations
 # Relaxed initial pair and registration (COLMAP's defaults: 100 inliers, 16 deg triangulation
 # angle, forward motion <= 0.95, 30 inliers to register a frame): for wide baselines between
 # few frames, and for a camera moving forward (its parallax is small near the direction of motion).
-RELAXED_MAPPER = {"init_min_num_inliers": 50, "init_min_tri_angle": 8.0, "init_max_forward_motion": 0.99,
-                  "abs_pose_min_num_inliers": 15}
+RELAXED_MAPPER = {
+    "init_min_num_inliers": 50,
+    "init_min_tri_angle": 8.0,
+    "init_max_forward_motion": 0.99,
+    "abs_pose_min_num_inliers": 15,
+}
 
 
 # ----------------------------------------------------------------------------- helpers
 
+
 def list_images(images_dir: Path) -> list[str]:
-    return sorted(p.name for p in images_dir.iterdir()
-                  if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."))
+    return sorted(
+        p.name
+        for p in images_dir.iterdir()
+        if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")
+    )
 
 
 def pinhole_intrinsics(camera) -> dict:
     """K and size of a pinhole camera, as the transforms JSON writes them."""
-    return {"fl_x": float(camera.focal_length_x), "fl_y": float(camera.focal_length_y),
-            "cx": float(camera.principal_point_x), "cy": float(camera.principal_point_y),
-            "w": int(camera.width), "h": int(camera.height)}
+    return {
+        "fl_x": float(camera.focal_length_x),
+        "fl_y": float(camera.focal_length_y),
+        "cx": float(camera.principal_point_x),
+        "cy": float(camera.principal_point_y),
+        "w": int(camera.width),
+        "h": int(camera.height),
+    }
 
 
 def pinhole_camera(camera):
@@ -175,8 +188,7 @@ def undistortion_maps(camera, pinhole) -> tuple[np.ndarray, np.ndarray, float]:
     rays = np.stack([(u - k["cx"]) / k["fl_x"], (v - k["cy"]) / k["fl_y"], np.ones_like(u)], -1)
     src = camera.img_from_cam(rays.reshape(-1, 3), check_cheirality=False).reshape(h, w, 2) - 0.5
     w_in, h_in = int(camera.width), int(camera.height)
-    outside = ((src[..., 0] < -0.5) | (src[..., 0] > w_in - 0.5) | (src[..., 1] < -0.5)
-               | (src[..., 1] > h_in - 0.5))
+    outside = (src[..., 0] < -0.5) | (src[..., 0] > w_in - 0.5) | (src[..., 1] < -0.5) | (src[..., 1] > h_in - 0.5)
     return src[..., 0].astype(np.float32), src[..., 1].astype(np.float32), float(outside.mean())
 
 
@@ -189,8 +201,10 @@ def choose_matcher(setting: str, source_kind: str | None, n_frames: int = 0) -> 
     if source_kind != "video":
         return "exhaustive", "photos: their order means nothing"
     if n_frames <= EXHAUSTIVE_MAX_FRAMES:
-        return "exhaustive", (f"{n_frames} video frames <= {EXHAUSTIVE_MAX_FRAMES}: every pair costs no more "
-                              "than sequential matching (bench/bench_matching.py)")
+        return "exhaustive", (
+            f"{n_frames} video frames <= {EXHAUSTIVE_MAX_FRAMES}: every pair costs no more "
+            "than sequential matching (bench/bench_matching.py)"
+        )
     return "sequential", f"{n_frames} video frames > {EXHAUSTIVE_MAX_FRAMES}: consecutive frames and loop closures"
 
 
@@ -201,8 +215,10 @@ def choose_first_octave(setting, probe_median: float | None) -> tuple[int, str]:
     if setting != "auto":
         return int(setting), "as configured"
     if probe_median is not None and probe_median < UPSAMPLE_BELOW:
-        return -1, (f"{probe_median:.0f} median features at full size < {UPSAMPLE_BELOW}: small or plain "
-                    "frames, first octave upsampled")
+        return -1, (
+            f"{probe_median:.0f} median features at full size < {UPSAMPLE_BELOW}: small or plain "
+            "frames, first octave upsampled"
+        )
     return 0, f"{probe_median:.0f} median features at full size >= {UPSAMPLE_BELOW}: enough without upsampling"
 
 
@@ -243,8 +259,9 @@ def camera_check(camera) -> tuple[str, str] | None:
     if max(fx, fy) > MAX_FOCAL_ASPECT * min(fx, fy):
         return CAMERA_FOCAL_DISAGREE, f"its focal lengths disagree (fx {fx:.0f} px, fy {fy:.0f} px)"
     if camera.has_bogus_params(BOGUS_FOCAL_RATIO[0], BOGUS_FOCAL_RATIO[1], BOGUS_EXTRA_PARAM):
-        return CAMERA_IMPLAUSIBLE, (f"its parameters are implausible ({camera.model.name} "
-                                    + ", ".join(f"{p:.3g}" for p in camera.params) + ")")
+        return CAMERA_IMPLAUSIBLE, (
+            f"its parameters are implausible ({camera.model.name} " + ", ".join(f"{p:.3g}" for p in camera.params) + ")"
+        )
     return None
 
 
@@ -254,9 +271,15 @@ def camera_check(camera) -> tuple[str, str] | None:
 DIAGNOSES = ("blank_frames", "blurred_frames", "few_features", "little_overlap", "no_single_model")
 
 
-def diagnose(n_images: int, n_registered: int, features: list[int], verified_pairs: list[int],
-             contrast: list[float] | None = None, sharp: list[float] | None = None,
-             tried: frozenset[str] = frozenset()) -> tuple[str, str]:
+def diagnose(
+    n_images: int,
+    n_registered: int,
+    features: list[int],
+    verified_pairs: list[int],
+    contrast: list[float] | None = None,
+    sharp: list[float] | None = None,
+    tried: frozenset[str] = frozenset(),
+) -> tuple[str, str]:
     """(what went wrong, what to try), chosen from the numbers of a failed reconstruction.
 
     ``features``/``verified_pairs``: per frame, SIFT features and verified image pairs;
@@ -266,9 +289,15 @@ def diagnose(n_images: int, n_registered: int, features: list[int], verified_pai
     return diagnosis(n_images, n_registered, features, verified_pairs, contrast, sharp, tried)[1:]
 
 
-def diagnosis(n_images: int, n_registered: int, features: list[int], verified_pairs: list[int],
-              contrast: list[float] | None = None, sharp: list[float] | None = None,
-              tried: frozenset[str] = frozenset()) -> tuple[str, str, str]:
+def diagnosis(
+    n_images: int,
+    n_registered: int,
+    features: list[int],
+    verified_pairs: list[int],
+    contrast: list[float] | None = None,
+    sharp: list[float] | None = None,
+    tried: frozenset[str] = frozenset(),
+) -> tuple[str, str, str]:
     """(reason code of DIAGNOSES, what went wrong, what to try): :func:`diagnose` with its code."""
     med_features = float(np.median(features)) if features else 0.0
     connected = float(np.mean([p > 0 for p in verified_pairs])) if verified_pairs else 0.0
@@ -276,35 +305,49 @@ def diagnosis(n_images: int, n_registered: int, features: list[int], verified_pa
     med_sharp = float(np.median(sharp)) if sharp else None
     if med_features < FEW_FEATURES:
         if med_contrast is not None and med_contrast < LOW_CONTRAST:
-            return ("blank_frames",
-                    f"too few features: the frames are nearly blank (median {med_features:.0f} SIFT features "
-                    f"per frame, grey-level contrast {med_contrast:.1f})",
-                    "film a textured subject in even, bright light; avoid plain walls, sky, glossy or "
-                    "transparent surfaces, and keep the lens clean")
+            return (
+                "blank_frames",
+                f"too few features: the frames are nearly blank (median {med_features:.0f} SIFT features "
+                f"per frame, grey-level contrast {med_contrast:.1f})",
+                "film a textured subject in even, bright light; avoid plain walls, sky, glossy or "
+                "transparent surfaces, and keep the lens clean",
+            )
         if med_sharp is not None and med_sharp < BLURRY:
-            return ("blurred_frames",
-                    f"too few features because the frames are blurred (median {med_features:.0f} SIFT "
-                    f"features per frame, sharpness {med_sharp:.1f})",
-                    "move the camera more slowly, add light (a shorter exposure blurs less) and keep the "
-                    "subject in focus")
-        return ("few_features", f"too few features (median {med_features:.0f} SIFT features per frame)",
-                "film a textured subject in even light; avoid blank or shiny surfaces"
-                + ("" if "upsampled" in tried else "; or lower sfm.first_octave to -1 to find finer detail"))
+            return (
+                "blurred_frames",
+                f"too few features because the frames are blurred (median {med_features:.0f} SIFT "
+                f"features per frame, sharpness {med_sharp:.1f})",
+                "move the camera more slowly, add light (a shorter exposure blurs less) and keep the subject in focus",
+            )
+        return (
+            "few_features",
+            f"too few features (median {med_features:.0f} SIFT features per frame)",
+            "film a textured subject in even light; avoid blank or shiny surfaces"
+            + ("" if "upsampled" in tried else "; or lower sfm.first_octave to -1 to find finer detail"),
+        )
     if connected < 0.5:
-        blur = (f" or motion blur (median sharpness {med_sharp:.1f})"
-                if med_sharp is not None and med_sharp < BLURRY else "")
-        return ("little_overlap",
-                f"too little overlap between frames{blur}: {connected:.0%} of the frames share a verified "
-                f"match with any other frame, although they have features (median {med_features:.0f})",
-                "extract more frames (raise frames.target), move more slowly so that consecutive views "
-                "overlap" + ("" if "exhaustive" in tried else ", or set sfm.matcher: exhaustive"))
-    others = [s for s, t in (("sfm.mapper: global", "global"), ("sfm.matcher: exhaustive", "exhaustive"))
-              if t not in tried]
-    return ("no_single_model",
-            f"the frames match ({connected:.0%} have a verified pair) but COLMAP could not chain them into "
-            f"one model: too little parallax (turning on the spot) or repeated texture",
-            "walk around the subject instead of panning from one place, add frames from in between"
-            + (", or try " + " or ".join(others) if others else ""))
+        blur = (
+            f" or motion blur (median sharpness {med_sharp:.1f})"
+            if med_sharp is not None and med_sharp < BLURRY
+            else ""
+        )
+        return (
+            "little_overlap",
+            f"too little overlap between frames{blur}: {connected:.0%} of the frames share a verified "
+            f"match with any other frame, although they have features (median {med_features:.0f})",
+            "extract more frames (raise frames.target), move more slowly so that consecutive views "
+            "overlap" + ("" if "exhaustive" in tried else ", or set sfm.matcher: exhaustive"),
+        )
+    others = [
+        s for s, t in (("sfm.mapper: global", "global"), ("sfm.matcher: exhaustive", "exhaustive")) if t not in tried
+    ]
+    return (
+        "no_single_model",
+        f"the frames match ({connected:.0%} have a verified pair) but COLMAP could not chain them into "
+        f"one model: too little parallax (turning on the spot) or repeated texture",
+        "walk around the subject instead of panning from one place, add frames from in between"
+        + (", or try " + " or ".join(others) if others else ""),
+    )
 
 
 def build_vocab_tree(db_path: Path, out_path: Path, threads: int = -1) -> dict | None:
@@ -325,7 +368,7 @@ def build_vocab_tree(db_path: Path, out_path: Path, threads: int = -1) -> dict |
     descs = [d for d in descs if len(d.data)]
     if not descs:
         return None
-    rng = np.random.default_rng(0)           # a fixed subsample: the same tree every run
+    rng = np.random.default_rng(0)  # a fixed subsample: the same tree every run
     per_image = max(1, VOCAB_MAX_DESCRIPTORS // len(descs))
     sample = np.concatenate([d.data[np.sort(rng.permutation(len(d.data))[:per_image])] for d in descs])
     words = int(min(VOCAB_WORDS, len(sample) // 40))
@@ -344,21 +387,28 @@ def _configure_loop_detection(pairing, settings: dict, db_path: Path, work: Path
     """Turn on loop detection in ``pairing`` (SequentialPairingOptions) if possible; returns
     what was done, for sfm.json."""
     if not settings["loop_detection"]:
-        return {"loop_detection": False,
-                "note": f"sfm.loop_detection is off: only the sequential overlap of {settings['sequential_overlap']} "
-                        "frames links the frames; a path that returns to an earlier view does not close"}
+        return {
+            "loop_detection": False,
+            "note": f"sfm.loop_detection is off: only the sequential overlap of {settings['sequential_overlap']} "
+            "frames links the frames; a path that returns to an earlier view does not close",
+        }
     vocab = settings["vocab_tree_path"]
     if vocab:
         if not Path(vocab).is_file():
-            raise PipelineError(STAGE, f"sfm.vocab_tree_path {vocab} does not exist: download a COLMAP "
-                                       "vocabulary tree there, or set it to null to build one from the capture")
+            raise PipelineError(
+                STAGE,
+                f"sfm.vocab_tree_path {vocab} does not exist: download a COLMAP "
+                "vocabulary tree there, or set it to null to build one from the capture",
+            )
         info = {"vocab_tree": str(vocab)}
     else:
         vocab = work / "vocab_tree.bin"
         built = build_vocab_tree(db_path, vocab, threads)
         if built is None:
-            return {"loop_detection": False,
-                    "note": "too few features to build a vocabulary tree: loop detection is off"}
+            return {
+                "loop_detection": False,
+                "note": "too few features to build a vocabulary tree: loop detection is off",
+            }
         info = {"vocab_tree": "built from this capture's features (no pretrained tree offline)", **built}
     pairing.loop_detection = True
     pairing.vocab_tree_path = str(vocab)
@@ -382,8 +432,10 @@ def _focal_prior(frames: FramesRecord | None) -> tuple[float | None, str]:
     if "focal_prior" in summary:
         return summary.get("focal_prior_px"), summary["focal_prior"]
     kind = frames.kind if frames is not None else None
-    return None, (f"{'a video carries' if kind == 'video' else 'no frames.json with'} no focal length: "
-                  "COLMAP starts from 1.2 x the longer side")
+    return None, (
+        f"{'a video carries' if kind == 'video' else 'no frames.json with'} no focal length: "
+        "COLMAP starts from 1.2 x the longer side"
+    )
 
 
 def _match_stats(db, image_ids: dict[int, str]) -> tuple[dict[str, int], list[int]]:
@@ -438,18 +490,20 @@ def _phase(seconds: dict[str, float], name: str):
 
 # ----------------------------------------------------------------------------- the attempts
 
+
 @dataclasses.dataclass(frozen=True)
 class Attempt:
     """The settings of one try at a model; ``change`` says what differs from the one before."""
+
     change: str
     first_octave: int
     max_num_features: int
-    matcher: str              # sequential | exhaustive
+    matcher: str  # sequential | exhaustive
     overlap: int
     quadratic: bool
     camera_model: str
-    mapper: str               # incremental | global
-    relaxed: bool = False     # RELAXED_MAPPER thresholds (incremental)
+    mapper: str  # incremental | global
+    relaxed: bool = False  # RELAXED_MAPPER thresholds (incremental)
     change_code: str = "as_configured"  # ``change`` as a code of pipeline.records.ATTEMPT_CHANGES
 
     @property
@@ -458,10 +512,15 @@ class Attempt:
         return self.first_octave, self.max_num_features
 
     def describe(self) -> str:
-        pairs = (f"sequential (overlap {self.overlap}{', quadratic' if self.quadratic else ''})"
-                 if self.matcher == "sequential" else "exhaustive")
-        return (f"first_octave {self.first_octave}, {self.max_num_features} features, {pairs}, "
-                f"{self.camera_model}, {self.mapper}{' (relaxed thresholds)' if self.relaxed else ''}")
+        pairs = (
+            f"sequential (overlap {self.overlap}{', quadratic' if self.quadratic else ''})"
+            if self.matcher == "sequential"
+            else "exhaustive"
+        )
+        return (
+            f"first_octave {self.first_octave}, {self.max_num_features} features, {pairs}, "
+            f"{self.camera_model}, {self.mapper}{' (relaxed thresholds)' if self.relaxed else ''}"
+        )
 
     def as_dict(self) -> dict:
         return {k: v for k, v in dataclasses.asdict(self).items() if k not in ("change", "change_code")}
@@ -470,48 +529,67 @@ class Attempt:
 # Each ladder step: (the previous attempt, the frame count, the previous outcome) -> the next
 # attempt, or None when the change does not apply (already made, or it cannot change anything).
 
+
 def _simpler_camera(a: Attempt, n_frames: int, last: Outcome) -> Attempt | None:
     if a.camera_model in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
         return None
-    return dataclasses.replace(a, camera_model="SIMPLE_RADIAL", change_code="simple_radial",
-                               change="SIMPLE_RADIAL camera (one focal length, one distortion term)")
+    return dataclasses.replace(
+        a,
+        camera_model="SIMPLE_RADIAL",
+        change_code="simple_radial",
+        change="SIMPLE_RADIAL camera (one focal length, one distortion term)",
+    )
 
 
 def _relaxed_thresholds(a: Attempt, n_frames: int, last: Outcome) -> Attempt | None:
     if a.relaxed or a.mapper != "incremental":
         return None
-    return dataclasses.replace(a, relaxed=True, change_code="relaxed_thresholds",
-                               change="relaxed initial-pair and registration thresholds")
+    return dataclasses.replace(
+        a, relaxed=True, change_code="relaxed_thresholds", change="relaxed initial-pair and registration thresholds"
+    )
 
 
 def _more_pairs(a: Attempt, n_frames: int, last: Outcome) -> Attempt | None:
     if a.matcher == "exhaustive":
         return None
     if n_frames <= EXHAUSTIVE_LADDER_MAX_FRAMES:
-        return dataclasses.replace(a, matcher="exhaustive", change_code="exhaustive",
-                                   change="exhaustive matching (every pair)")
-    return dataclasses.replace(a, overlap=2 * a.overlap, quadratic=True, change_code="wider_sequential",
-                               change=f"wider sequential matching (overlap {2 * a.overlap}, quadratic)")
+        return dataclasses.replace(
+            a, matcher="exhaustive", change_code="exhaustive", change="exhaustive matching (every pair)"
+        )
+    return dataclasses.replace(
+        a,
+        overlap=2 * a.overlap,
+        quadratic=True,
+        change_code="wider_sequential",
+        change=f"wider sequential matching (overlap {2 * a.overlap}, quadratic)",
+    )
 
 
 def _finer_features(a: Attempt, n_frames: int, last: Outcome) -> Attempt | None:
     if a.first_octave > -1:
-        return dataclasses.replace(a, first_octave=-1, change_code="upsampled",
-                                   change="upsampled SIFT (first_octave -1)")
+        return dataclasses.replace(
+            a, first_octave=-1, change_code="upsampled", change="upsampled SIFT (first_octave -1)"
+        )
     # More features only help when the extraction was cut off at the cap.
     capped = np.median(list(last.features.values()) or [0]) >= 0.9 * a.max_num_features
     if capped and a.max_num_features < 16384:
-        return dataclasses.replace(a, max_num_features=2 * a.max_num_features, change_code="more_features",
-                                   change=f"more SIFT features ({2 * a.max_num_features})")
+        return dataclasses.replace(
+            a,
+            max_num_features=2 * a.max_num_features,
+            change_code="more_features",
+            change=f"more SIFT features ({2 * a.max_num_features})",
+        )
     return None
 
 
 def _other_mapper(a: Attempt, n_frames: int, last: Outcome) -> Attempt | None:
     if a.mapper == "global":
-        return dataclasses.replace(a, mapper="incremental", change_code="incremental_mapper",
-                                   change="incremental mapper (COLMAP)")
-    return dataclasses.replace(a, mapper="global", relaxed=False, change_code="global_mapper",
-                               change="global mapper (GLOMAP)")
+        return dataclasses.replace(
+            a, mapper="incremental", change_code="incremental_mapper", change="incremental mapper (COLMAP)"
+        )
+    return dataclasses.replace(
+        a, mapper="global", relaxed=False, change_code="global_mapper", change="global mapper (GLOMAP)"
+    )
 
 
 # Cheapest first: the first two only map again, the third adds pairs, the fourth extracts again.
@@ -521,6 +599,7 @@ LADDER = (_simpler_camera, _relaxed_thresholds, _more_pairs, _finer_features, _o
 @dataclasses.dataclass
 class Outcome:
     """What one attempt gave: the largest model (or None), its sizes and statistics."""
+
     attempt: Attempt
     rec: object | None
     models: list[int]
@@ -531,10 +610,10 @@ class Outcome:
     pair_inliers: list[int]
     matching: dict
     database: Path
-    problem: str | None = None          # why its camera cannot be right (camera_problem)
-    problem_code: str | None = None     # the same as a code (camera_check)
-    error: float = float("inf")         # mean reprojection error (px) of the model
-    camera: dict | None = None          # its camera model and parameters
+    problem: str | None = None  # why its camera cannot be right (camera_problem)
+    problem_code: str | None = None  # the same as a code (camera_check)
+    error: float = float("inf")  # mean reprojection error (px) of the model
+    camera: dict | None = None  # its camera model and parameters
 
     def rank(self) -> tuple:
         """Better models rank higher: a plausible camera, more frames, a lower reprojection error."""
@@ -545,13 +624,21 @@ class Workspace:
     """The databases of one run, one per SIFT setting: features are extracted once per setting
     and matches only added, so an attempt that changes only the mapping reuses both."""
 
-    def __init__(self, root: Path, images_dir: Path, names: list[str], settings: dict, threads: int, device,
-                 focal_prior: float | None = None):
+    def __init__(
+        self,
+        root: Path,
+        images_dir: Path,
+        names: list[str],
+        settings: dict,
+        threads: int,
+        device,
+        focal_prior: float | None = None,
+    ):
         self.root, self.images_dir, self.names = root, images_dir, names
         self.settings, self.threads, self.device = settings, threads, device
-        self.focal_prior = focal_prior            # px, from the photos' EXIF (frames.json), or None
-        self.matched: dict[tuple, set] = {}       # features_key -> pairings matched so far
-        self.matching: dict[tuple, dict] = {}     # features_key -> what the matching did (sfm.json)
+        self.focal_prior = focal_prior  # px, from the photos' EXIF (frames.json), or None
+        self.matched: dict[tuple, set] = {}  # features_key -> pairings matched so far
+        self.matching: dict[tuple, dict] = {}  # features_key -> what the matching did (sfm.json)
 
     def folder(self, attempt: Attempt) -> Path:
         fo, n = attempt.features_key
@@ -574,29 +661,31 @@ class Workspace:
         import pycolmap
 
         done = self.matched[attempt.features_key]
-        pairing_key = ("exhaustive",) if attempt.matcher == "exhaustive" else \
-            ("sequential", attempt.overlap, attempt.quadratic)
+        pairing_key = (
+            ("exhaustive",) if attempt.matcher == "exhaustive" else ("sequential", attempt.overlap, attempt.quadratic)
+        )
         if pairing_key in done or ("exhaustive",) in done:
-            return                                # COLMAP skips pairs already matched anyway
+            return  # COLMAP skips pairs already matched anyway
         options = pycolmap.FeatureMatchingOptions()
         options.num_threads = self.threads
         info = {"method": attempt.matcher}
         with _phase(seconds, f"matching ({attempt.matcher})"):
             if attempt.matcher == "sequential":
-                pairing = pycolmap.SequentialPairingOptions(overlap=attempt.overlap,
-                                                            quadratic_overlap=attempt.quadratic)
+                pairing = pycolmap.SequentialPairingOptions(
+                    overlap=attempt.overlap, quadratic_overlap=attempt.quadratic
+                )
                 info.update(_configure_loop_detection(pairing, self.settings, db_path, db_path.parent, self.threads))
                 info.update(overlap=attempt.overlap, quadratic=attempt.quadratic)
-                pycolmap.match_sequential(db_path, matching_options=options, pairing_options=pairing,
-                                          device=self.device)
+                pycolmap.match_sequential(
+                    db_path, matching_options=options, pairing_options=pairing, device=self.device
+                )
             else:
                 pycolmap.match_exhaustive(db_path, matching_options=options, device=self.device)
         done.add(pairing_key)
         self.matching[attempt.features_key] = info
 
 
-def extract_features(db_path: Path, images_dir: Path, names: list[str], attempt: Attempt, threads: int,
-                     device) -> None:
+def extract_features(db_path: Path, images_dir: Path, names: list[str], attempt: Attempt, threads: int, device) -> None:
     """SIFT features of ``names`` into a new database, one camera shared by all frames."""
     import pycolmap
 
@@ -605,9 +694,14 @@ def extract_features(db_path: Path, images_dir: Path, names: list[str], attempt:
     extraction.sift.first_octave = attempt.first_octave
     extraction.num_threads = threads
     pycolmap.extract_features(
-        db_path, images_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+        db_path,
+        images_dir,
+        image_names=names,
+        camera_mode=pycolmap.CameraMode.SINGLE,
         reader_options=pycolmap.ImageReaderOptions(camera_model=attempt.camera_model),
-        extraction_options=extraction, device=device)
+        extraction_options=extraction,
+        device=device,
+    )
 
 
 def set_camera_model(db_path: Path, model: str, focal_prior: float | None = None) -> None:
@@ -629,8 +723,7 @@ def set_camera_model(db_path: Path, model: str, focal_prior: float | None = None
         db.close()
 
 
-def probe_features(tmp: Path, images_dir: Path, names: list[str], max_num_features: int, threads: int,
-                   device) -> float:
+def probe_features(tmp: Path, images_dir: Path, names: list[str], max_num_features: int, threads: int, device) -> float:
     """Median SIFT features at full size (first octave 0) of PROBE_FRAMES evenly spaced frames."""
     import pycolmap
 
@@ -647,8 +740,16 @@ def probe_features(tmp: Path, images_dir: Path, names: list[str], max_num_featur
     return float(np.median(counts)) if counts else 0.0
 
 
-def map_frames(db_path: Path, images_dir: Path, models_dir: Path, attempt: Attempt, seed: int, threads: int,
-               n_frames: int, progress: bool) -> dict:
+def map_frames(
+    db_path: Path,
+    images_dir: Path,
+    models_dir: Path,
+    attempt: Attempt,
+    seed: int,
+    threads: int,
+    n_frames: int,
+    progress: bool,
+) -> dict:
     """COLMAP's incremental (seeded) or global mapper on the database; ``{index: Reconstruction}``."""
     import pycolmap
 
@@ -669,9 +770,14 @@ def map_frames(db_path: Path, images_dir: Path, models_dir: Path, attempt: Attem
             setattr(options.mapper, key, value)
     registering = progress_bar(total=n_frames, desc=f"{STAGE}: registered", unit="frame", disable=not progress)
     try:
-        return pycolmap.incremental_mapping(db_path, images_dir, models_dir, options=options,
-                                            initial_image_pair_callback=lambda: registering.update(2),
-                                            next_image_callback=lambda: registering.update(1))
+        return pycolmap.incremental_mapping(
+            db_path,
+            images_dir,
+            models_dir,
+            options=options,
+            initial_image_pair_callback=lambda: registering.update(2),
+            next_image_callback=lambda: registering.update(1),
+        )
     finally:
         registering.close()
 
@@ -693,15 +799,26 @@ def try_attempt(attempt: Attempt, workspace: Workspace, seconds: dict, seed: int
     models_dir = workspace.root / "models"
     models_dir.mkdir()
     with _phase(own, f"mapping ({attempt.mapper})"):
-        models = map_frames(db_path, workspace.images_dir, models_dir, attempt, seed, workspace.threads,
-                            len(workspace.names), progress)
+        models = map_frames(
+            db_path, workspace.images_dir, models_dir, attempt, seed, workspace.threads, len(workspace.names), progress
+        )
     shutil.rmtree(models_dir)
     rec, sizes = _pick_largest(models)
     registered = {im.name for im in rec.images.values() if im.has_pose} if rec is not None else set()
     for name, s in own.items():
         seconds[name] = round(seconds.get(name, 0.0) + s, 3)
-    outcome = Outcome(attempt, rec, sizes, registered, own, features, pairs_per_image, pair_inliers,
-                      dict(workspace.matching.get(attempt.features_key, {})), db_path)
+    outcome = Outcome(
+        attempt,
+        rec,
+        sizes,
+        registered,
+        own,
+        features,
+        pairs_per_image,
+        pair_inliers,
+        dict(workspace.matching.get(attempt.features_key, {})),
+        db_path,
+    )
     if rec is not None:
         cam = next(iter(rec.cameras.values()))
         outcome.problem_code, outcome.problem = camera_check(cam) or (None, None)
@@ -714,15 +831,28 @@ def attempt_record(i: int, outcome: Outcome, total: int, kept: bool) -> dict:
     """One attempt as sfm.json lists it."""
     a = outcome.attempt
     spent = sum(outcome.seconds.values())
-    summary = (f"{i}. {a.change}: {len(outcome.registered)}/{total} in {spent:.0f} s"
-               + (f", models {outcome.models}" if len(outcome.models) > 1 else "")
-               + (f"; rejected: {outcome.problem}" if outcome.problem else ""))
-    return {"attempt": i, "change": a.change, "change_code": a.change_code, "settings": a.as_dict(),
-            "described": a.describe(), "seconds": outcome.seconds,
-            "registered": len(outcome.registered), "total": total, "models": outcome.models,
-            "mean_reprojection_error_px": round(outcome.error, 4) if np.isfinite(outcome.error) else None,
-            "camera": outcome.camera, "camera_problem": outcome.problem, "camera_problem_code": outcome.problem_code,
-            "kept": kept, "summary": summary}
+    summary = (
+        f"{i}. {a.change}: {len(outcome.registered)}/{total} in {spent:.0f} s"
+        + (f", models {outcome.models}" if len(outcome.models) > 1 else "")
+        + (f"; rejected: {outcome.problem}" if outcome.problem else "")
+    )
+    return {
+        "attempt": i,
+        "change": a.change,
+        "change_code": a.change_code,
+        "settings": a.as_dict(),
+        "described": a.describe(),
+        "seconds": outcome.seconds,
+        "registered": len(outcome.registered),
+        "total": total,
+        "models": outcome.models,
+        "mean_reprojection_error_px": round(outcome.error, 4) if np.isfinite(outcome.error) else None,
+        "camera": outcome.camera,
+        "camera_problem": outcome.problem,
+        "camera_problem_code": outcome.problem_code,
+        "kept": kept,
+        "summary": summary,
+    }
 
 
 def next_attempt(previous: Attempt, steps: list, n_frames: int, last: Outcome) -> Attempt | None:
@@ -738,8 +868,9 @@ def good_enough(outcome: Outcome, n_frames: int, good_ratio: float) -> bool:
     return outcome.problem is None and len(outcome.registered) >= good_ratio * n_frames
 
 
-def run_ladder(first: Attempt, workspace: Workspace, seconds: dict, settings: dict,
-               progress: bool) -> tuple[Outcome, list[Outcome]]:
+def run_ladder(
+    first: Attempt, workspace: Workspace, seconds: dict, settings: dict, progress: bool
+) -> tuple[Outcome, list[Outcome]]:
     """Try ``first``, then one ladder step more each time, until an outcome is good enough or
     ``sfm.attempts`` are spent; returns (the best outcome, all of them in order)."""
     n = len(workspace.names)
@@ -749,11 +880,14 @@ def run_ladder(first: Attempt, workspace: Workspace, seconds: dict, settings: di
         print(f"[{STAGE}] attempt {len(tried) + 1}: {attempt.change} ({attempt.describe()})", flush=True)
         outcome = try_attempt(attempt, workspace, seconds, settings["seed"], progress)
         tried.append(outcome)
-        print(f"[{STAGE}] attempt {len(tried)}: registered {len(outcome.registered)}/{n}, models {outcome.models}"
-              + (f"; rejected: {outcome.problem}" if outcome.problem else ""), flush=True)
+        print(
+            f"[{STAGE}] attempt {len(tried)}: registered {len(outcome.registered)}/{n}, models {outcome.models}"
+            + (f"; rejected: {outcome.problem}" if outcome.problem else ""),
+            flush=True,
+        )
         if best is None or outcome.rank() > best.rank():
             if best is not None:
-                best.rec = None                   # keep only the best model in memory
+                best.rec = None  # keep only the best model in memory
             best = outcome
         else:
             outcome.rec = None
@@ -765,8 +899,10 @@ def run_ladder(first: Attempt, workspace: Workspace, seconds: dict, settings: di
 
 # ----------------------------------------------------------------------------- the stage
 
-def _first_attempt(settings: dict, tmp: Path, images_dir: Path, names: list[str], source_kind: str | None,
-                   threads: int, device) -> tuple[Attempt, dict]:
+
+def _first_attempt(
+    settings: dict, tmp: Path, images_dir: Path, names: list[str], source_kind: str | None, threads: int, device
+) -> tuple[Attempt, dict]:
     """The resolved settings of attempt 1 and what each ``auto`` became (for sfm.json)."""
     matcher, matcher_why = choose_matcher(settings["matcher"], source_kind, len(names))
     probe = None
@@ -775,43 +911,75 @@ def _first_attempt(settings: dict, tmp: Path, images_dir: Path, names: list[str]
     first_octave, octave_why = choose_first_octave(settings["first_octave"], probe)
     mapper, mapper_why = choose_mapper(settings["mapper"], len(names))
     camera_model, camera_why = choose_camera_model(settings["camera_model"], len(names))
-    first = Attempt("as configured", first_octave, settings["max_num_features"], matcher,
-                    settings["sequential_overlap"], settings["quadratic_overlap"], camera_model, mapper)
-    resolved = {"first_octave": {"setting": settings["first_octave"], "value": first_octave, "why": octave_why},
-                "matcher": {"setting": settings["matcher"], "value": matcher, "why": matcher_why},
-                "mapper": {"setting": settings["mapper"], "value": mapper, "why": mapper_why},
-                "camera_model": {"setting": settings["camera_model"], "value": camera_model, "why": camera_why}}
+    first = Attempt(
+        "as configured",
+        first_octave,
+        settings["max_num_features"],
+        matcher,
+        settings["sequential_overlap"],
+        settings["quadratic_overlap"],
+        camera_model,
+        mapper,
+    )
+    resolved = {
+        "first_octave": {"setting": settings["first_octave"], "value": first_octave, "why": octave_why},
+        "matcher": {"setting": settings["matcher"], "value": matcher, "why": matcher_why},
+        "mapper": {"setting": settings["mapper"], "value": mapper, "why": mapper_why},
+        "camera_model": {"setting": settings["camera_model"], "value": camera_model, "why": camera_why},
+    }
     if probe is not None:
         resolved["first_octave"]["probe_median_features"] = probe
     return first, resolved
 
 
-def _failure(images_dir: Path, names: list[str], best: Outcome, tried: list[Outcome], settings: dict,
-             by_file: dict[str, FrameRecord]) -> PipelineError:
+def _failure(
+    images_dir: Path,
+    names: list[str],
+    best: Outcome,
+    tried: list[Outcome],
+    settings: dict,
+    by_file: dict[str, FrameRecord],
+) -> PipelineError:
     """The error when no attempt is good enough: the numbers, a diagnosis, the attempts. The
     error's ``reason_code`` is the diagnosis's (one of DIAGNOSES)."""
-    last = tried[-1]                              # the widest settings: its statistics say most
-    done = frozenset(t for o in tried for t, hit in (("upsampled", o.attempt.first_octave < 0),
-                                                   ("exhaustive", o.attempt.matcher == "exhaustive"),
-                                                   ("global", o.attempt.mapper == "global")) if hit)
+    last = tried[-1]  # the widest settings: its statistics say most
+    done = frozenset(
+        t
+        for o in tried
+        for t, hit in (
+            ("upsampled", o.attempt.first_octave < 0),
+            ("exhaustive", o.attempt.matcher == "exhaustive"),
+            ("global", o.attempt.mapper == "global"),
+        )
+        if hit
+    )
     code, what, todo = diagnosis(
-        len(names), len(best.registered), [last.features.get(n, 0) for n in names],
+        len(names),
+        len(best.registered),
+        [last.features.get(n, 0) for n in names],
         [last.pairs_per_image.get(n, 0) for n in names],
         [by_file[n].contrast for n in names if n in by_file and by_file[n].contrast is not None] or None,
-        [by_file[n].sharpness for n in names if n in by_file and by_file[n].sharpness is not None] or None, done)
+        [by_file[n].sharpness for n in names if n in by_file and by_file[n].sharpness is not None] or None,
+        done,
+    )
     ratio = len(best.registered) / len(names)
-    camera = (f" but {best.problem}, so its poses cannot be trusted"
-              if best.problem and ratio >= settings["min_registered_ratio"] else "")
+    camera = (
+        f" but {best.problem}, so its poses cannot be trusted"
+        if best.problem and ratio >= settings["min_registered_ratio"]
+        else ""
+    )
     listing = "; ".join(attempt_record(i, o, len(names), False)["summary"] for i, o in enumerate(tried, 1))
     error = PipelineError(
-        STAGE, f"COLMAP registered {len(best.registered)} of the {len(names)} frames in {images_dir} "
-               f"({ratio:.0%}; sfm.min_registered_ratio is {settings['min_registered_ratio']:.0%}){camera}. "
-               f"Likely cause: {what}. What to try: {todo}. "
-               f"(median features per frame {np.median(list(last.features.values()) or [0]):.0f}, "
-               f"verified pairs {len(last.pair_inliers)}, median inliers per pair "
-               f"{np.median(last.pair_inliers) if last.pair_inliers else 0:.0f}, models {best.models}.) "
-               f"Tried {len(tried)} attempt{'s' if len(tried) > 1 else ''} (sfm.attempts is {settings['attempts']}): "
-               f"{listing}")
+        STAGE,
+        f"COLMAP registered {len(best.registered)} of the {len(names)} frames in {images_dir} "
+        f"({ratio:.0%}; sfm.min_registered_ratio is {settings['min_registered_ratio']:.0%}){camera}. "
+        f"Likely cause: {what}. What to try: {todo}. "
+        f"(median features per frame {np.median(list(last.features.values()) or [0]):.0f}, "
+        f"verified pairs {len(last.pair_inliers)}, median inliers per pair "
+        f"{np.median(last.pair_inliers) if last.pair_inliers else 0:.0f}, models {best.models}.) "
+        f"Tried {len(tried)} attempt{'s' if len(tried) > 1 else ''} (sfm.attempts is {settings['attempts']}): "
+        f"{listing}",
+    )
     error.reason_code = code
     return error
 
@@ -827,8 +995,16 @@ def write_model(rec, tmp: Path, seconds: dict) -> None:
         rec.export_PLY(tmp / "points3D.ply")
 
 
-def undistort_frames(camera, pinhole, images_dir: Path, undistorted_dir: Path, registered: set[str], threads: int,
-                     seconds: dict, progress: bool) -> float:
+def undistort_frames(
+    camera,
+    pinhole,
+    images_dir: Path,
+    undistorted_dir: Path,
+    registered: set[str],
+    threads: int,
+    seconds: dict,
+    progress: bool,
+) -> float:
     """Write the registered frames undistorted to ``pinhole`` (:func:`pinhole_camera`);
     returns the fraction of pixels that map from outside the frame."""
     from pipeline.progress import bar as progress_bar
@@ -850,8 +1026,12 @@ def undistort_frames(camera, pinhole, images_dir: Path, undistorted_dir: Path, r
             # OpenCV releases the GIL: threads overlap PNG decoding, remapping and encoding.
             workers = threads if threads > 0 else (os.cpu_count() or 1)
             with ThreadPoolExecutor(max_workers=workers) as pool:
-                for _ in progress_bar(pool.map(undistort, sorted(registered)), total=len(registered),
-                                      desc=f"{STAGE}: undistort", disable=not progress):
+                for _ in progress_bar(
+                    pool.map(undistort, sorted(registered)),
+                    total=len(registered),
+                    desc=f"{STAGE}: undistort",
+                    disable=not progress,
+                ):
                     pass
     return blank
 
@@ -874,8 +1054,12 @@ def image_entries(rec, names: list[str], best: Outcome) -> list[dict]:
     points = {im.name: int(im.num_points3D) for im in rec.images.values() if im.has_pose}
     entries = []
     for name in names:
-        entry = {"name": name, "registered": name in registered, "features": best.features.get(name, 0),
-                 "verified_pairs": best.pairs_per_image.get(name, 0)}
+        entry = {
+            "name": name,
+            "registered": name in registered,
+            "features": best.features.get(name, 0),
+            "verified_pairs": best.pairs_per_image.get(name, 0),
+        }
         if name in registered:
             err = errors.get(name)
             entry.update(points3D=points[name], reprojection_error_px=None if err is None else round(err, 4))
@@ -886,8 +1070,15 @@ def image_entries(rec, names: list[str], best: Outcome) -> list[dict]:
     return entries
 
 
-def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | Path, settings: dict,
-            frames_report: str | Path | None = None, progress: bool = True, threads: int | None = None) -> dict:
+def run_sfm(
+    images_dir: str | Path,
+    out_dir: str | Path,
+    undistorted_dir: str | Path,
+    settings: dict,
+    frames_report: str | Path | None = None,
+    progress: bool = True,
+    threads: int | None = None,
+) -> dict:
     """COLMAP on the frames of ``images_dir``; returns the report also written as ``sfm.json``.
 
     ``settings`` is the ``sfm`` config section. ``frames_report`` (frames.json of
@@ -900,8 +1091,7 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
     run = _configure_colmap(images_dir, undistorted_dir, names, settings, frames, threads)
     with atomic_dir(out_dir) as tmp:
         with _phase(run.seconds, "settings (auto)"):
-            first, resolved = _first_attempt(settings, tmp, images_dir, names, run.source_kind, run.threads,
-                                             run.device)
+            first, resolved = _first_attempt(settings, tmp, images_dir, names, run.source_kind, run.threads, run.device)
         prior = _focal_prior(frames)
         workspace = Workspace(tmp / "work", images_dir, names, settings, run.threads, run.device, prior[0])
         best, tried = run_ladder(first, workspace, run.seconds, settings, progress)
@@ -918,14 +1108,15 @@ def run_sfm(images_dir: str | Path, out_dir: str | Path, undistorted_dir: str | 
 class _Run:
     """What one run of the stage was given and set up: its frames, settings, COLMAP threads
     and device, and the clocks sfm.json reports."""
+
     images_dir: Path
     undistorted_dir: Path
     names: list[str]
     settings: dict
-    frames: FramesRecord | None       # extract_frames' report, if given
+    frames: FramesRecord | None  # extract_frames' report, if given
     threads: int
-    device: object                    # pycolmap.Device
-    seconds: dict[str, float] = dataclasses.field(default_factory=dict)    # phase -> wall seconds
+    device: object  # pycolmap.Device
+    seconds: dict[str, float] = dataclasses.field(default_factory=dict)  # phase -> wall seconds
     # CPU seconds of all threads at the start: on a busy machine the wall time says less.
     cpu0: float = dataclasses.field(default_factory=time.process_time)
 
@@ -943,13 +1134,22 @@ def _frame_names(images_dir: Path) -> list[str]:
         raise PipelineError(STAGE, f"frame folder {images_dir} does not exist: run extract_frames first")
     names = list_images(images_dir)
     if len(names) < 2:
-        raise PipelineError(STAGE, f"{images_dir} holds {len(names)} frames; SfM needs many overlapping "
-                                   "views: run extract_frames on a longer video or more photos")
+        raise PipelineError(
+            STAGE,
+            f"{images_dir} holds {len(names)} frames; SfM needs many overlapping "
+            "views: run extract_frames on a longer video or more photos",
+        )
     return names
 
 
-def _configure_colmap(images_dir: Path, undistorted_dir: Path, names: list[str], settings: dict,
-                      frames: FramesRecord | None, threads: int | None) -> _Run:
+def _configure_colmap(
+    images_dir: Path,
+    undistorted_dir: Path,
+    names: list[str],
+    settings: dict,
+    frames: FramesRecord | None,
+    threads: int | None,
+) -> _Run:
     """COLMAP's logging, threads, device and seed for this run."""
     import pycolmap
 
@@ -980,27 +1180,45 @@ def _keep_best(run: _Run, best: Outcome, workspace: Workspace, tmp: Path, progre
     write_model(best.rec, tmp, run.seconds)
     camera = next(iter(best.rec.cameras.values()))
     pinhole = pinhole_camera(camera)
-    blank = undistort_frames(camera, pinhole, run.images_dir, run.undistorted_dir, best.registered, run.threads,
-                             run.seconds, progress)
+    blank = undistort_frames(
+        camera, pinhole, run.images_dir, run.undistorted_dir, best.registered, run.threads, run.seconds, progress
+    )
     return camera, pinhole, blank
 
 
 def _repeatable_note(threads: int) -> str:
     if threads == 1:
         return "one COLMAP thread on the CPU: the same frames and settings give the same poses"
-    return (f"{'all cores' if threads < 0 else f'{threads} threads'}: multi-threaded matching and bundle "
-            "adjustment vary slightly run to run (sfm.threads: 1 repeats exactly)")
+    return (
+        f"{'all cores' if threads < 0 else f'{threads} threads'}: multi-threaded matching and bundle "
+        "adjustment vary slightly run to run (sfm.threads: 1 repeats exactly)"
+    )
 
 
-def _sfm_report(run: _Run, resolved: dict, prior: tuple[float | None, str], best: Outcome, tried: list[Outcome],
-                camera, pinhole, blank: float) -> dict:
+def _sfm_report(
+    run: _Run,
+    resolved: dict,
+    prior: tuple[float | None, str],
+    best: Outcome,
+    tried: list[Outcome],
+    camera,
+    pinhole,
+    blank: float,
+) -> dict:
     """sfm.json (the keys of pipeline.records.SfmRecord)."""
     rec, names = best.rec, run.names
     return {
-        "stage": STAGE, "images_dir": str(run.images_dir), "undistorted_dir": str(run.undistorted_dir),
-        "source_kind": run.source_kind, "settings": dict(run.settings), "auto": resolved,
-        "threads": run.threads, "repeatable": run.repeatable, "repeatable_note": _repeatable_note(run.threads),
-        "registered": len(best.registered), "total": len(names),
+        "stage": STAGE,
+        "images_dir": str(run.images_dir),
+        "undistorted_dir": str(run.undistorted_dir),
+        "source_kind": run.source_kind,
+        "settings": dict(run.settings),
+        "auto": resolved,
+        "threads": run.threads,
+        "repeatable": run.repeatable,
+        "repeatable_note": _repeatable_note(run.threads),
+        "registered": len(best.registered),
+        "total": len(names),
         "registered_ratio": round(len(best.registered) / len(names), 4),
         "dropped": [n for n in names if n not in best.registered],
         "models": best.models,
@@ -1009,13 +1227,24 @@ def _sfm_report(run: _Run, resolved: dict, prior: tuple[float | None, str], best
         "mean_track_length": round(float(rec.compute_mean_track_length()), 3),
         "attempt_kept": tried.index(best) + 1,
         "attempts": [attempt_record(i, o, len(names), o is best) for i, o in enumerate(tried, 1)],
-        "matching": {**best.matching, "verified_pairs": len(best.pair_inliers),
-                     "median_inliers": float(np.median(best.pair_inliers)) if best.pair_inliers else 0.0},
-        "camera": {"model": camera.model.name, "width": int(camera.width), "height": int(camera.height),
-                   "params": [float(p) for p in camera.params], "params_info": camera.params_info},
+        "matching": {
+            **best.matching,
+            "verified_pairs": len(best.pair_inliers),
+            "median_inliers": float(np.median(best.pair_inliers)) if best.pair_inliers else 0.0,
+        },
+        "camera": {
+            "model": camera.model.name,
+            "width": int(camera.width),
+            "height": int(camera.height),
+            "params": [float(p) for p in camera.params],
+            "params_info": camera.params_info,
+        },
         "focal_prior": {"px": prior[0], "why": prior[1]},
-        "undistorted_camera": {"camera_model": "PINHOLE", **pinhole_intrinsics(pinhole),
-                               "border_fraction": round(blank, 5)},
+        "undistorted_camera": {
+            "camera_model": "PINHOLE",
+            **pinhole_intrinsics(pinhole),
+            "border_fraction": round(blank, 5),
+        },
         "timings_s": run.seconds,
         "cpu_s": round(time.process_time() - run.cpu0, 1),
         "images": image_entries(rec, names, best),
@@ -1026,24 +1255,33 @@ def _print_outcome(report: dict, attempts: int, out_dir: Path) -> None:
     dropped, total = report["dropped"], report["total"]
     if dropped:
         shown = ", ".join(dropped[:20]) + (f" ... ({len(dropped)} in all)" if len(dropped) > 20 else "")
-        print(f"[{STAGE}] warning: {len(dropped)} of {total} frames not registered, continuing without "
-              f"them: {shown}")
-    print(f"[{STAGE}] registered {report['registered']}/{total} frames (attempt {report['attempt_kept']} of "
-          f"{attempts}), {report['points3D']} points, mean reprojection error "
-          f"{report['mean_reprojection_error_px']:.3f} px -> {out_dir}")
+        print(f"[{STAGE}] warning: {len(dropped)} of {total} frames not registered, continuing without them: {shown}")
+    print(
+        f"[{STAGE}] registered {report['registered']}/{total} frames (attempt {report['attempt_kept']} of "
+        f"{attempts}), {report['points3D']} points, mean reprojection error "
+        f"{report['mean_reprojection_error_px']:.3f} px -> {out_dir}"
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from pipeline.cli import add_config_arguments
 
     parser.add_argument("--images", required=True, help="frame folder, e.g. data/<scene>/images")
-    parser.add_argument("--frames-json", default=None,
-                        help="frames.json of extract_frames (video or photos; contrast for the diagnosis)")
+    parser.add_argument(
+        "--frames-json",
+        default=None,
+        help="frames.json of extract_frames (video or photos; contrast for the diagnosis)",
+    )
     parser.add_argument("--out", required=True, help="COLMAP folder to write, e.g. data/<scene>/colmap")
-    parser.add_argument("--undistorted", required=True,
-                        help="folder for the undistorted frames, e.g. data/<scene>/images_undistorted")
-    parser.add_argument("--threads", type=int, default=None,
-                        help="CPU threads for COLMAP, overriding sfm.threads (-1: all cores; 1: repeatable)")
+    parser.add_argument(
+        "--undistorted", required=True, help="folder for the undistorted frames, e.g. data/<scene>/images_undistorted"
+    )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="CPU threads for COLMAP, overriding sfm.threads (-1: all cores; 1: repeatable)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config_arguments(parser)
 

@@ -32,7 +32,7 @@ from pipeline.cameras import focal_from_fov, intrinsics_matrix
 STAGE = "demo_video"
 
 WORLD_UP = np.array([0.0, 0.0, 1.0])
-LOOK_AT = np.array([0.0, 0.0, 0.3])       # the orbit looks at this point, a little above the disc
+LOOK_AT = np.array([0.0, 0.0, 0.3])  # the orbit looks at this point, a little above the disc
 DISC_RADIUS = 2.0
 LIGHT_DIR = np.array([0.45, 0.3, 0.84]) / np.linalg.norm([0.45, 0.3, 0.84])
 AMBIENT = 0.4
@@ -42,7 +42,7 @@ AMBIENT = 0.4
 class Box:
     center: tuple[float, float, float]
     half: tuple[float, float, float]
-    yaw_deg: float        # rotation about world z
+    yaw_deg: float  # rotation about world z
 
 
 @dataclass(frozen=True)
@@ -67,6 +67,7 @@ class Texture:
     """The procedural texture: cells of ``cell_size + cell_step * (object % 3)`` world units,
     each cell's colour times ``floor + detail * noise``. The defaults are the demo's rich
     texture; large cells with little detail leave SIFT few corners (a bare real scene)."""
+
     cell_size: float = 0.09
     cell_step: float = 0.02
     floor: float = 0.3
@@ -77,9 +78,10 @@ class Texture:
 class Room:
     """The inside of an axis-aligned box around the scene: floor, four walls and a ceiling,
     textured like the rest (cells of ``cell_size``) so that SfM finds corners there too."""
+
     half_x: float = 7.0
     half_y: float = 6.0
-    floor_z: float = -1.0     # the table top (the disc) is at z = 0
+    floor_z: float = -1.0  # the table top (the disc) is at z = 0
     ceiling_z: float = 4.0
     cell_size: float = 0.35
 
@@ -89,6 +91,7 @@ class Scene:
     """What is rendered: a textured ground (a disc of ``ground_radius``; inf: to the horizon),
     the boxes and spheres on it, their texture, and optionally a room around it all (None:
     white beyond). The default is the tests' still life."""
+
     boxes: tuple[Box, ...] = BOXES
     spheres: tuple[Sphere, ...] = SPHERES
     ground_radius: float = DISC_RADIUS
@@ -103,6 +106,7 @@ ROOM_STILL_LIFE = Scene(room=Room())
 
 # ----------------------------------------------------------------------------- cameras
 
+
 def look_at_c2w(eye: np.ndarray, target: np.ndarray = LOOK_AT, up: np.ndarray = WORLD_UP) -> np.ndarray:
     """OpenGL camera-to-world 4×4 of a camera at ``eye`` looking at ``target`` (-z looks forward)."""
     back = eye - target
@@ -115,8 +119,9 @@ def look_at_c2w(eye: np.ndarray, target: np.ndarray = LOOK_AT, up: np.ndarray = 
     return c2w
 
 
-def orbit_cameras(count: int, radius: float = 4.0, elevation_deg: float = 25.0,
-                  wobble_deg: float = 5.0, arc_deg: float = 360.0) -> np.ndarray:
+def orbit_cameras(
+    count: int, radius: float = 4.0, elevation_deg: float = 25.0, wobble_deg: float = 5.0, arc_deg: float = 360.0
+) -> np.ndarray:
     """``count`` OpenGL c2w matrices (count, 4, 4) evenly along an orbit around world +z.
 
     The elevation wobbles by ±``wobble_deg`` (two periods per orbit) like a hand-held
@@ -128,14 +133,20 @@ def orbit_cameras(count: int, radius: float = 4.0, elevation_deg: float = 25.0,
     for i in range(count):
         az = math.radians(i * step)
         el = math.radians(elevation_deg + wobble_deg * math.sin(2.0 * az))
-        eye = LOOK_AT + radius * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az),
-                                           math.sin(el)])
+        eye = LOOK_AT + radius * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
         out[i] = look_at_c2w(eye)
     return out
 
 
-def handheld_cameras(count: int, radius: float = 4.0, elevation_deg: float = 25.0, wobble_deg: float = 5.0,
-                     shake: float = 0.05, roll_deg: float = 2.0, seed: int = 0) -> np.ndarray:
+def handheld_cameras(
+    count: int,
+    radius: float = 4.0,
+    elevation_deg: float = 25.0,
+    wobble_deg: float = 5.0,
+    shake: float = 0.05,
+    roll_deg: float = 2.0,
+    seed: int = 0,
+) -> np.ndarray:
     """:func:`orbit_cameras` (count, 4, 4) as a hand holds them: each camera is displaced by up to
     ``shake`` × ``radius`` and aims at a point up to ``shake`` × ``radius`` off the target, and it
     rolls by up to ±``roll_deg``, all varying smoothly from frame to frame (sums of sines of
@@ -178,11 +189,16 @@ def intrinsics_for(width: int, height: int, fov_x_deg: float) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- texture
 
+
 def _hash01(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: int) -> np.ndarray:
     """Deterministic pseudo-random value in [0, 1) per integer lattice point (murmur3 finaliser)."""
     with np.errstate(over="ignore"):
-        h = (ix.astype(np.uint32) * np.uint32(73856093)) ^ (iy.astype(np.uint32) * np.uint32(19349663)) \
-            ^ (iz.astype(np.uint32) * np.uint32(83492791)) ^ np.uint32((seed * 2654435761) & 0xFFFFFFFF)
+        h = (
+            (ix.astype(np.uint32) * np.uint32(73856093))
+            ^ (iy.astype(np.uint32) * np.uint32(19349663))
+            ^ (iz.astype(np.uint32) * np.uint32(83492791))
+            ^ np.uint32((seed * 2654435761) & 0xFFFFFFFF)
+        )
         h ^= h >> np.uint32(16)
         h *= np.uint32(0x85EBCA6B)
         h ^= h >> np.uint32(13)
@@ -227,6 +243,7 @@ def albedo(p: np.ndarray, obj: np.ndarray, seed: int, texture: Texture = Texture
 
 # ----------------------------------------------------------------------------- ray casting
 
+
 def _rowmul(a: np.ndarray, M: np.ndarray) -> np.ndarray:
     """``a @ M`` for a (N, 3) and M (3, k), spelled out: numpy's matmul with an inner size of 3
     is many times slower (BLAS call overhead, thread contention on a busy machine)."""
@@ -236,13 +253,14 @@ def _rowmul(a: np.ndarray, M: np.ndarray) -> np.ndarray:
 # Each intersector takes one ray origin o (3,) shared by all rays and unit directions d (N, 3),
 # and returns the hit distance t (N,), inf where missed, and the surface normal (N, 3).
 
+
 def _intersect_disc(o: np.ndarray, d: np.ndarray, radius: float = DISC_RADIUS):
     with np.errstate(divide="ignore", invalid="ignore"):
         t = -o[2] / d[:, 2]
     hit = np.isfinite(t) & (t > 1e-6)
     t = np.where(hit, t, 0.0)
     x, y = o[0] + t * d[:, 0], o[1] + t * d[:, 1]
-    hit &= x * x + y * y <= radius ** 2
+    hit &= x * x + y * y <= radius**2
     return np.where(hit, t, np.inf), np.broadcast_to(WORLD_UP, d.shape)
 
 
@@ -250,7 +268,7 @@ def _intersect_sphere(o: np.ndarray, d: np.ndarray, s: Sphere):
     c = np.asarray(s.center)
     oc = o - c
     b = _rowmul(d, oc[:, None])[:, 0]
-    disc = b * b - (oc @ oc - s.radius ** 2)
+    disc = b * b - (oc @ oc - s.radius**2)
     t = -b - np.sqrt(np.maximum(disc, 0.0))
     t = np.where((disc >= 0) & (t > 1e-6), t, np.inf)
     p = o + np.where(np.isfinite(t), t, 0.0)[:, None] * d
@@ -268,7 +286,7 @@ def _intersect_box(o: np.ndarray, d: np.ndarray, b: Box):
         inv = 1.0 / dl
         t1 = (-half - ol) * inv
         t2 = (half - ol) * inv
-    tmin = np.fmin(t1, t2)   # fmin/fmax ignore the NaN of 0 * inf (a ray in a face's plane)
+    tmin = np.fmin(t1, t2)  # fmin/fmax ignore the NaN of 0 * inf (a ray in a face's plane)
     tmax = np.fmax(t1, t2)
     axis = np.argmax(np.nan_to_num(tmin, nan=-np.inf), axis=1)
     rows = np.arange(len(d))
@@ -293,8 +311,9 @@ def _intersect_room(o: np.ndarray, d: np.ndarray, room: Room):
     return t_exit[rows, axis], normal
 
 
-def pixel_directions(K: np.ndarray, width: int, height: int,
-                     distortion: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+def pixel_directions(
+    K: np.ndarray, width: int, height: int, distortion: tuple[float, float] = (0.0, 0.0)
+) -> np.ndarray:
     """(H·W, 3) OpenCV camera-frame directions (z = 1) of the pixel centres of a camera with
     intrinsics K and radial distortion (k1, k2) (OpenCV's, as COLMAP's OPENCV model)."""
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
@@ -310,9 +329,16 @@ def pixel_directions(K: np.ndarray, width: int, height: int,
     return np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
 
 
-def render_view(c2w: np.ndarray, K: np.ndarray, width: int, height: int, seed: int = 0,
-                scene: Scene = STILL_LIFE, distortion: tuple[float, float] = (0.0, 0.0),
-                gain: np.ndarray | None = None) -> np.ndarray:
+def render_view(
+    c2w: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    seed: int = 0,
+    scene: Scene = STILL_LIFE,
+    distortion: tuple[float, float] = (0.0, 0.0),
+    gain: np.ndarray | None = None,
+) -> np.ndarray:
     """Render one view: uint8 RGB image (height, width, 3) of ``scene`` from an OpenGL c2w,
     through a lens with radial ``distortion`` (k1, k2), with colour ``gain`` (3,) (exposure)."""
     dirs_cv = pixel_directions(K, width, height, distortion)
@@ -351,31 +377,56 @@ def render_view(c2w: np.ndarray, K: np.ndarray, width: int, height: int, seed: i
     return np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8).reshape(height, width, 3)
 
 
-def render_orbit(count: int, width: int, height: int, fov_x_deg: float = 50.0, radius: float = 4.0,
-                 elevation_deg: float = 25.0, wobble_deg: float = 5.0, arc_deg: float = 360.0,
-                 seed: int = 0, scene: Scene = STILL_LIFE, supersample: int = 1) -> tuple[dict, Iterator[np.ndarray]]:
+def render_orbit(
+    count: int,
+    width: int,
+    height: int,
+    fov_x_deg: float = 50.0,
+    radius: float = 4.0,
+    elevation_deg: float = 25.0,
+    wobble_deg: float = 5.0,
+    arc_deg: float = 360.0,
+    seed: int = 0,
+    scene: Scene = STILL_LIFE,
+    supersample: int = 1,
+) -> tuple[dict, Iterator[np.ndarray]]:
     """Ground truth of an orbit and a generator of its views (uint8 (H, W, 3) each), rendered lazily.
 
     ``supersample`` > 1 renders each view that many times larger and area-averages it down, as
     a camera's sensor (or a downscaled photo) does: detail finer than a pixel blends in."""
     K = intrinsics_for(width, height, fov_x_deg)
     c2ws = orbit_cameras(count, radius, elevation_deg, wobble_deg, arc_deg)
-    truth = ground_truth(c2ws, K, width, height, orbit={
-        "count": count, "radius": radius, "elevation_deg": elevation_deg, "wobble_deg": wobble_deg,
-        "arc_deg": arc_deg, "fov_x_deg": fov_x_deg, "seed": seed, "look_at": LOOK_AT.tolist()})
+    truth = ground_truth(
+        c2ws,
+        K,
+        width,
+        height,
+        orbit={
+            "count": count,
+            "radius": radius,
+            "elevation_deg": elevation_deg,
+            "wobble_deg": wobble_deg,
+            "arc_deg": arc_deg,
+            "fov_x_deg": fov_x_deg,
+            "seed": seed,
+            "look_at": LOOK_AT.tolist(),
+        },
+    )
     if supersample == 1:
         return truth, (render_view(c, K, width, height, seed, scene) for c in c2ws)
     return truth, (_downsampled(c, width, height, fov_x_deg, seed, scene, supersample) for c in c2ws)
 
 
-def _downsampled(c2w: np.ndarray, width: int, height: int, fov_x_deg: float, seed: int, scene: Scene,
-                 factor: int) -> np.ndarray:
+def _downsampled(
+    c2w: np.ndarray, width: int, height: int, fov_x_deg: float, seed: int, scene: Scene, factor: int
+) -> np.ndarray:
     """A view rendered ``factor`` times larger, area-averaged to (height, width, 3). With pixel
     corners at 0, whole blocks of factor x factor pixels average into one: K scales exactly."""
     import cv2
 
-    big = render_view(c2w, intrinsics_for(factor * width, factor * height, fov_x_deg), factor * width,
-                      factor * height, seed, scene)
+    big = render_view(
+        c2w, intrinsics_for(factor * width, factor * height, fov_x_deg), factor * width, factor * height, seed, scene
+    )
     return cv2.resize(big, (width, height), interpolation=cv2.INTER_AREA)
 
 
@@ -388,14 +439,28 @@ def _downsampled(c2w: np.ndarray, width: int, height: int, fov_x_deg: float, see
 #                   down a street): little parallax near the direction of motion
 
 BARE_STILL_LIFE = Scene(texture=Texture(cell_size=0.3, cell_step=0.1, floor=0.5, detail=0.5))
-GROUND = Scene(boxes=(Box((3.0, 1.2, 0.3), (0.3, 0.3, 0.3), 30.0), Box((5.5, -1.0, 0.4), (0.4, 0.25, 0.4), -20.0),
-                      Box((8.0, 1.0, 0.25), (0.25, 0.5, 0.25), 10.0), Box((10.5, -1.6, 0.6), (0.4, 0.4, 0.6), 5.0),
-                      Box((12.0, 1.8, 0.5), (0.5, 0.3, 0.5), 40.0)),
-               spheres=(Sphere((6.5, 0.6, 0.3), 0.3),), ground_radius=20.0)
+GROUND = Scene(
+    boxes=(
+        Box((3.0, 1.2, 0.3), (0.3, 0.3, 0.3), 30.0),
+        Box((5.5, -1.0, 0.4), (0.4, 0.25, 0.4), -20.0),
+        Box((8.0, 1.0, 0.25), (0.25, 0.5, 0.25), 10.0),
+        Box((10.5, -1.6, 0.6), (0.4, 0.4, 0.6), 5.0),
+        Box((12.0, 1.8, 0.5), (0.5, 0.3, 0.5), 40.0),
+    ),
+    spheres=(Sphere((6.5, 0.6, 0.3), 0.3),),
+    ground_radius=20.0,
+)
 
 
-def forward_cameras(count: int, length: float = 4.0, height: float = 1.2, pitch_deg: float = 20.0,
-                    sway: float = 0.1, yaw_deg: float = 8.0, nod_deg: float = 4.0) -> np.ndarray:
+def forward_cameras(
+    count: int,
+    length: float = 4.0,
+    height: float = 1.2,
+    pitch_deg: float = 20.0,
+    sway: float = 0.1,
+    yaw_deg: float = 8.0,
+    nod_deg: float = 4.0,
+) -> np.ndarray:
     """``count`` OpenGL c2w (count, 4, 4) moving ``length`` along world +x at ``height`` above
     the ground, looking forward and ``pitch_deg`` down. Like a drone or a walker the camera
     sways sideways (±``sway``), turns (±``yaw_deg``) and nods (±``nod_deg``) a little, once
@@ -410,22 +475,43 @@ def forward_cameras(count: int, length: float = 4.0, height: float = 1.2, pitch_
     return out
 
 
-def render_forward(count: int, width: int, height: int, fov_x_deg: float = 60.0, length: float = 4.0,
-                   camera_height: float = 1.2, pitch_deg: float = 20.0, seed: int = 0,
-                   scene: Scene = GROUND) -> tuple[dict, Iterator[np.ndarray]]:
+def render_forward(
+    count: int,
+    width: int,
+    height: int,
+    fov_x_deg: float = 60.0,
+    length: float = 4.0,
+    camera_height: float = 1.2,
+    pitch_deg: float = 20.0,
+    seed: int = 0,
+    scene: Scene = GROUND,
+) -> tuple[dict, Iterator[np.ndarray]]:
     """Ground truth of a forward path over ``scene`` and a generator of its views."""
     K = intrinsics_for(width, height, fov_x_deg)
     c2ws = forward_cameras(count, length, camera_height, pitch_deg)
-    truth = ground_truth(c2ws, K, width, height, path={
-        "count": count, "length": length, "height": camera_height, "pitch_deg": pitch_deg,
-        "fov_x_deg": fov_x_deg, "seed": seed})
+    truth = ground_truth(
+        c2ws,
+        K,
+        width,
+        height,
+        path={
+            "count": count,
+            "length": length,
+            "height": camera_height,
+            "pitch_deg": pitch_deg,
+            "fov_x_deg": fov_x_deg,
+            "seed": seed,
+        },
+    )
     return truth, (render_view(c, K, width, height, seed, scene) for c in c2ws)
 
 
 # name -> (generator, its arguments): each a small capture that fails the old fixed settings.
 FAILURE_MODES = {
-    "low_res_sparse": (render_orbit, {"count": 32, "width": 320, "height": 180, "scene": BARE_STILL_LIFE,
-                                      "supersample": 2}),
+    "low_res_sparse": (
+        render_orbit,
+        {"count": 32, "width": 320, "height": 180, "scene": BARE_STILL_LIFE, "supersample": 2},
+    ),
     "wide_baseline": (render_orbit, {"count": 14, "width": 480, "height": 270}),
     "forward_ground": (render_forward, {"count": 24, "width": 320, "height": 180}),
 }
@@ -443,9 +529,13 @@ def ground_truth(c2ws: np.ndarray, K: np.ndarray, width: int, height: int, **ext
     """The JSON-able ground truth: intrinsics and per-view OpenGL c2w matrices."""
     return {
         "convention": "OpenGL camera-to-world (x right, y up, z back); world z up; "
-                      "K with pixel (0,0) at the top-left corner",
-        "w": width, "h": height,
-        "fl_x": float(K[0, 0]), "fl_y": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
+        "K with pixel (0,0) at the top-left corner",
+        "w": width,
+        "h": height,
+        "fl_x": float(K[0, 0]),
+        "fl_y": float(K[1, 1]),
+        "cx": float(K[0, 2]),
+        "cy": float(K[1, 2]),
         "K": K.tolist(),
         "frames": [{"index": i, "transform_matrix": c.tolist()} for i, c in enumerate(c2ws)],
         **extra,
@@ -454,8 +544,16 @@ def ground_truth(c2ws: np.ndarray, K: np.ndarray, width: int, height: int, **ext
 
 # ----------------------------------------------------------------------------- writers
 
-def write_video(frames, path: str | Path, width: int, height: int, fps: float = 24.0, crf: int = 18,
-                extra_output_params: list[str] | None = None) -> int:
+
+def write_video(
+    frames,
+    path: str | Path,
+    width: int,
+    height: int,
+    fps: float = 24.0,
+    crf: int = 18,
+    extra_output_params: list[str] | None = None,
+) -> int:
     """Encode uint8 RGB frames (H, W, 3) as H.264 (libx264, constant quality ``crf``); returns the count.
 
     ``+faststart`` puts the index at the front, as phones do, so a cut-off file still
@@ -466,9 +564,14 @@ def write_video(frames, path: str | Path, width: int, height: int, fps: float = 
     if width % 2 or height % 2:
         raise PipelineError(STAGE, f"video size must be even for yuv420p, got {width}x{height}")
     writer = imageio_ffmpeg.write_frames(
-        str(path), (width, height), fps=fps, codec="libx264", quality=None, macro_block_size=1,
-        output_params=["-crf", str(crf), "-preset", "medium", "-movflags", "+faststart",
-                       *(extra_output_params or [])])
+        str(path),
+        (width, height),
+        fps=fps,
+        codec="libx264",
+        quality=None,
+        macro_block_size=1,
+        output_params=["-crf", str(crf), "-preset", "medium", "-movflags", "+faststart", *(extra_output_params or [])],
+    )
     writer.send(None)  # start ffmpeg
     n = 0
     try:
@@ -488,16 +591,39 @@ def render_demo(settings: dict, workers: int = 1) -> tuple[dict, Iterator[np.nda
     colour gain. The views come in order, rendered by ``workers`` processes."""
     n, w, h = settings["frames"], settings["width"], settings["height"]
     K = intrinsics_for(w, h, settings["fov_x_deg"])
-    c2ws = handheld_cameras(n, settings["radius"], settings["elevation_deg"], settings["wobble_deg"],
-                            settings["shake"], settings["roll_deg"], settings["seed"])
+    c2ws = handheld_cameras(
+        n,
+        settings["radius"],
+        settings["elevation_deg"],
+        settings["wobble_deg"],
+        settings["shake"],
+        settings["roll_deg"],
+        settings["seed"],
+    )
     gains = exposure(n, settings["exposure_stops"], settings["white_balance"])
     distortion = (settings["k1"], settings["k2"])
     scene = ROOM_STILL_LIFE if settings["room"] else STILL_LIFE
-    truth = ground_truth(c2ws, K, w, h, k1=settings["k1"], k2=settings["k2"], orbit={
-        "count": n, "radius": settings["radius"], "elevation_deg": settings["elevation_deg"],
-        "wobble_deg": settings["wobble_deg"], "shake": settings["shake"], "roll_deg": settings["roll_deg"],
-        "arc_deg": 360.0, "fov_x_deg": settings["fov_x_deg"], "seed": settings["seed"], "look_at": LOOK_AT.tolist(),
-        "room": bool(settings["room"])})
+    truth = ground_truth(
+        c2ws,
+        K,
+        w,
+        h,
+        k1=settings["k1"],
+        k2=settings["k2"],
+        orbit={
+            "count": n,
+            "radius": settings["radius"],
+            "elevation_deg": settings["elevation_deg"],
+            "wobble_deg": settings["wobble_deg"],
+            "shake": settings["shake"],
+            "roll_deg": settings["roll_deg"],
+            "arc_deg": 360.0,
+            "fov_x_deg": settings["fov_x_deg"],
+            "seed": settings["seed"],
+            "look_at": LOOK_AT.tolist(),
+            "room": bool(settings["room"]),
+        },
+    )
     for f, g in zip(truth["frames"], gains):
         f["colour_gain"] = g.tolist()
     jobs = [(c, K, w, h, settings["seed"], scene, distortion, g) for c, g in zip(c2ws, gains)]
@@ -520,8 +646,9 @@ def render_views(jobs: list[tuple], workers: int = 1) -> Iterator[np.ndarray]:
         yield from pool.map(render_view, *arguments)
 
 
-def write_demo(video: str | Path, truth_path: str | Path, settings: dict, progress: bool = True,
-               workers: int = 1) -> dict:
+def write_demo(
+    video: str | Path, truth_path: str | Path, settings: dict, progress: bool = True, workers: int = 1
+) -> dict:
     """Render the demo capture of ``settings`` (:func:`render_demo`, by ``workers`` processes)
     into ``video``.
 
@@ -539,8 +666,15 @@ def write_demo(video: str | Path, truth_path: str | Path, settings: dict, progre
     container = {".mov": "mov"}.get(video.suffix.lower(), "mp4")
     with atomic_file(video) as tmp:
         views = progress_bar(views, total=settings["frames"], desc=f"{STAGE}: render", disable=not progress)
-        write_video(views, tmp, settings["width"], settings["height"], settings["fps"], settings["crf"],
-                    extra_output_params=["-f", container])
+        write_video(
+            views,
+            tmp,
+            settings["width"],
+            settings["height"],
+            settings["fps"],
+            settings["crf"],
+            extra_output_params=["-f", container],
+        )
     write_json(truth_path, truth)
     return truth
 
@@ -549,8 +683,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from pipeline.cli import add_config_arguments
 
     parser.add_argument("--out", required=True, help="video file to write, e.g. data/demo/video.mp4")
-    parser.add_argument("--truth", default=None,
-                        help="ground-truth cameras JSON (default: ground_truth.json beside the video)")
+    parser.add_argument(
+        "--truth", default=None, help="ground-truth cameras JSON (default: ground_truth.json beside the video)"
+    )
     parser.add_argument("--threads", type=int, default=1, help="processes rendering the frames (default: 1)")
     add_config_arguments(parser)
 
@@ -562,5 +697,4 @@ def run(args: argparse.Namespace) -> None:
     out = Path(args.out)
     truth = Path(args.truth) if args.truth else out.with_name("ground_truth.json")
     write_demo(out, truth, settings, workers=max(1, args.threads))
-    print(f"[{STAGE}] wrote {out} ({settings['frames']} frames, {settings['width']}x{settings['height']}) "
-          f"and {truth}")
+    print(f"[{STAGE}] wrote {out} ({settings['frames']} frames, {settings['width']}x{settings['height']}) and {truth}")

@@ -39,7 +39,6 @@ LOG_COLUMNS = ["iteration", "seconds", "loss", "train_psnr", "lr"]
 TRAINING_KEYS = ("seed", "model", "downscale", "background", "near", "far", "train")
 
 
-
 def fingerprint(settings: dict) -> str:
     relevant = {k: settings.get(k) for k in TRAINING_KEYS}
     relevant["model_settings"] = model_settings(settings)
@@ -100,8 +99,11 @@ class RaySampler:
             self.index = None
             return
         kept = []
-        v, u = torch.meshgrid(torch.arange(self.h, dtype=torch.float32) + 0.5,
-                              torch.arange(self.w, dtype=torch.float32) + 0.5, indexing="ij")
+        v, u = torch.meshgrid(
+            torch.arange(self.h, dtype=torch.float32) + 0.5,
+            torch.arange(self.w, dtype=torch.float32) + 0.5,
+            indexing="ij",
+        )
         u, v = u.reshape(-1), v.reshape(-1)
         for i in range(self.n):  # one image at a time keeps memory at one image's rays
             origins, dirs = rays_from_pixels(u, v, self.split.K[i], self.split.c2w[i])
@@ -173,18 +175,28 @@ class TrainingRun:
     def state(self, step: int) -> dict:
         """The checkpoint of this run after ``step`` steps (resumable: optimizer and RNG too)."""
         model = self.model
-        return {"model_name": model.name, "model_spec": model.spec(), "model": model.state_dict(),
-                "optimizer": self.optimizer.state_dict(), **rng_state(self.device), "step": step,
-                "runtime": runtime(self.device), "resumed_from": self.resumed_from,
-                "seconds": self.seconds, "log": self.rows, "fingerprint": self.fingerprint,
-                "near": self.split.near, "far": self.split.far, "background": self.settings["background"],
-                "image_size": [self.split.height, self.split.width],
-                # the full resolved settings, as JSON text (plain data for weights_only loading)
-                "settings": json.dumps(self.settings, sort_keys=True)}
+        return {
+            "model_name": model.name,
+            "model_spec": model.spec(),
+            "model": model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            **rng_state(self.device),
+            "step": step,
+            "runtime": runtime(self.device),
+            "resumed_from": self.resumed_from,
+            "seconds": self.seconds,
+            "log": self.rows,
+            "fingerprint": self.fingerprint,
+            "near": self.split.near,
+            "far": self.split.far,
+            "background": self.settings["background"],
+            "image_size": [self.split.height, self.split.width],
+            # the full resolved settings, as JSON text (plain data for weights_only loading)
+            "settings": json.dumps(self.settings, sort_keys=True),
+        }
 
 
-def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress: bool = True,
-          on_log=None) -> dict:
+def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress: bool = True, on_log=None) -> dict:
     """Train ``settings["model"]`` on ``data_dir``'s train split; returns a summary dict.
 
     ``on_log(iteration, seconds, model)``, if given, runs at every log row (e.g. to evaluate a
@@ -194,16 +206,21 @@ def train(data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress
     resume_or_start(run)
     final_step = train_loop(run, progress, on_log)
     save_results(run, final_step)
-    return {"iterations": final_step, "train_seconds": run.seconds, "model": run.model.name,
-            "resumed_from": run.resumed_from}
+    return {
+        "iterations": final_step,
+        "train_seconds": run.seconds,
+        "model": run.model.name,
+        "resumed_from": run.resumed_from,
+    }
 
 
 def setup_run(data_dir: Path, out_dir: Path, settings: dict) -> TrainingRun:
     """The data, a fresh model (seeded) and the ray sampler of a run."""
     cfg = settings["train"]
     device = pick_device(settings["device"])
-    split = load_split(data_dir, "train", settings["downscale"], settings["background"],
-                       settings["near"], settings["far"])
+    split = load_split(
+        data_dir, "train", settings["downscale"], settings["background"], settings["near"], settings["far"]
+    )
     torch.manual_seed(settings["seed"])
     model = build_model(settings, split.aabb, scene=split).to(device)
     # Sparse depth (a capture's SfM points, see pipeline.transforms.sparse_depth): that many more
@@ -211,12 +228,21 @@ def setup_run(data_dir: Path, out_dir: Path, settings: dict) -> TrainingRun:
     depth_rays = cfg["depth_rays"] if split.depth_points is not None and cfg["depth_weight"] > 0 else 0
     batch_rays = batch_size(cfg["batch_rays"], split.unbounded)
     rays = batch_rays + depth_rays
-    return TrainingRun(settings=settings, out_dir=out_dir, device=device, split=split, model=model,
-                       sampler=RaySampler(split, device), batch_rays=batch_rays, depth_rays=depth_rays,
-                       near=torch.full((rays,), split.near, device=device),
-                       far=torch.full((rays,), split.far, device=device),
-                       background=1.0 if settings["background"] == "white" else 0.0,
-                       fingerprint=fingerprint(settings), total=training_steps(settings))
+    return TrainingRun(
+        settings=settings,
+        out_dir=out_dir,
+        device=device,
+        split=split,
+        model=model,
+        sampler=RaySampler(split, device),
+        batch_rays=batch_rays,
+        depth_rays=depth_rays,
+        near=torch.full((rays,), split.near, device=device),
+        far=torch.full((rays,), split.far, device=device),
+        background=1.0 if settings["background"] == "white" else 0.0,
+        fingerprint=fingerprint(settings),
+        total=training_steps(settings),
+    )
 
 
 def resume_or_start(run: TrainingRun) -> None:
@@ -283,9 +309,14 @@ def training_bar(run: TrainingRun, budget: float | None, progress: bool):
     an iteration bar would show the hours that a large step count would take)."""
     if budget is None:
         return progress_bar(total=run.total, initial=run.start, desc="train", disable=not progress)
-    return progress_bar(total=float(budget), initial=min(run.seconds, budget), desc="train", disable=not progress,
-                        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s of the time budget"
-                                   " [{elapsed}<{remaining}{postfix}]")
+    return progress_bar(
+        total=float(budget),
+        initial=min(run.seconds, budget),
+        desc="train",
+        disable=not progress,
+        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s of the time budget"
+        " [{elapsed}<{remaining}{postfix}]",
+    )
 
 
 def train_step(run: TrainingRun, step: int, lr: float) -> tuple[float, float]:
@@ -298,20 +329,32 @@ def train_step(run: TrainingRun, step: int, lr: float) -> tuple[float, float]:
         image = sampler.last_image
         if run.depth_rays:
             d_origins, d_dirs, d_target, d_depth = sampler.sample_depth(run.depth_rays)
-            origins, dirs, target = torch.cat([origins, d_origins]), torch.cat([dirs, d_dirs]), \
-                torch.cat([target, d_target])
+            origins, dirs, target = (
+                torch.cat([origins, d_origins]),
+                torch.cat([dirs, d_dirs]),
+                torch.cat([target, d_target]),
+            )
             image = torch.cat([image, sampler.last_image])
     extra = {"image_index": image.to(run.device)} if getattr(model, "per_image", False) else {}
-    out = model(origins, dirs, run.near, run.far, num_samples=cfg["samples"], perturb=True,
-                background=run.background, **extra)
+    out = model(
+        origins, dirs, run.near, run.far, num_samples=cfg["samples"], perturb=True, background=run.background, **extra
+    )
     loss = model.loss(out, target)
     if run.depth_rays:
-        loss = loss + cfg["depth_weight"] * sparse_depth_loss(
-            out["weights"][-run.depth_rays:], out["t"][-run.depth_rays:], d_depth, cfg["depth_margin"]).mean()
+        loss = (
+            loss
+            + cfg["depth_weight"]
+            * sparse_depth_loss(
+                out["weights"][-run.depth_rays :], out["t"][-run.depth_rays :], d_depth, cfg["depth_margin"]
+            ).mean()
+        )
     if not torch.isfinite(loss):
-        raise PipelineError(STAGE, f"the loss became {loss.item()} at iteration {step + 1}; "
-                                   f"last good checkpoint: {_last_good(run.ckpt_path)}. "
-                                   "Lower train.lr or check the data; nothing was saved from this run.")
+        raise PipelineError(
+            STAGE,
+            f"the loss became {loss.item()} at iteration {step + 1}; "
+            f"last good checkpoint: {_last_good(run.ckpt_path)}. "
+            "Lower train.lr or check the data; nothing was saved from this run.",
+        )
     run.optimizer.zero_grad(set_to_none=True)
     with record_function("train.backward"):
         loss.backward()
@@ -330,9 +373,24 @@ def save_results(run: TrainingRun, final_step: int) -> None:
     check_finite(run.model, final_step, run.ckpt_path)
     final = run.state(final_step)
     write_log(run.out_dir / "train_log.csv", run.rows)
-    weights = {k: final[k] for k in ("model_name", "model_spec", "model", "step", "seconds", "near", "far",
-                                     "runtime", "resumed_from", "background", "image_size", "fingerprint",
-                                     "settings")}
+    weights = {
+        k: final[k]
+        for k in (
+            "model_name",
+            "model_spec",
+            "model",
+            "step",
+            "seconds",
+            "near",
+            "far",
+            "runtime",
+            "resumed_from",
+            "background",
+            "image_size",
+            "fingerprint",
+            "settings",
+        )
+    }
     save_state(run.out_dir / "model.pt", weights)
     # The resumable state is for unfinished runs only: once model.pt exists it goes, so a
     # forced rerun (snakemake --forcerun train) trains afresh instead of "resuming" at the end.
@@ -351,7 +409,7 @@ def restore_rng(state: dict, device: torch.device) -> None:
     :func:`warn_if_runtime_differs` says so as a device change)."""
     torch.set_rng_state(state["rng"])
     if device.type == "cuda":
-        for index, gpu_state in enumerate(state.get("cuda_rng", [])[:torch.cuda.device_count()]):
+        for index, gpu_state in enumerate(state.get("cuda_rng", [])[: torch.cuda.device_count()]):
             torch.cuda.set_rng_state(gpu_state, index)
 
 
@@ -361,8 +419,10 @@ def warn_if_runtime_differs(saved: dict | None, now: dict) -> None:
     keys = ("torch", "device", "threads", "cpu_capability", "cuda", "cudnn")
     changed = [f"{k} {saved.get(k)} -> {now[k]}" for k in keys if saved is not None and saved.get(k) != now[k]]
     if changed:
-        print(f"[train] note: resuming under another runtime ({', '.join(changed)}); the result can "
-              "differ from an uninterrupted run in the last bits")
+        print(
+            f"[train] note: resuming under another runtime ({', '.join(changed)}); the result can "
+            "differ from an uninterrupted run in the last bits"
+        )
 
 
 def _last_good(path: Path) -> str:
@@ -373,13 +433,17 @@ def check_finite(model: torch.nn.Module, step: int, ckpt_path: Path) -> None:
     """Refuse to save weights holding NaN or inf (they would poison every resume)."""
     bad = [name for name, p in model.named_parameters() if not torch.isfinite(p).all()]
     if bad:
-        raise PipelineError(STAGE, f"weights {', '.join(bad[:3])} became NaN or infinite by iteration {step}; "
-                                   f"not saving them. Last good checkpoint: {_last_good(ckpt_path)}. "
-                                   "Lower train.lr.")
+        raise PipelineError(
+            STAGE,
+            f"weights {', '.join(bad[:3])} became NaN or infinite by iteration {step}; "
+            f"not saving them. Last good checkpoint: {_last_good(ckpt_path)}. "
+            "Lower train.lr.",
+        )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from pipeline.cli import add_config_arguments
+
     parser.add_argument("--data", required=True, help="Lego-style dataset folder (transforms_train.json)")
     parser.add_argument("--out", required=True, help="output folder: model.pt, train_log.csv, checkpoints/")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -388,6 +452,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> None:
     from pipeline.cli import settings_from_args
+
     summary = train(args.data, args.out, settings_from_args(args), progress=not args.no_progress)
     resumed = f" (resumed from iteration {summary['resumed_from']})" if summary["resumed_from"] is not None else ""
     print(f"[train] {summary['iterations']} iterations in {summary['train_seconds']:.1f} s{resumed} -> {args.out}")

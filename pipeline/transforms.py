@@ -56,6 +56,7 @@ NERFSTUDIO_PLY = "sparse_pc.ply"  # the name ns-process-data gives it
 
 # ----------------------------------------------------------------------------- the stage
 
+
 def _split_of(k: int, test_every: int) -> str:
     return "test" if k % test_every == 0 else "train"
 
@@ -64,7 +65,7 @@ def _split_of(k: int, test_every: int) -> str:
 # with the lowest reprojection error): enough to supervise depth (train.depth_weight), few
 # enough that a 150-frame capture's JSON stays around a megabyte.
 MAX_DEPTH_POINTS = 400
-MAX_DEPTH_POINT_ERROR = 2.0   # px: a point seen worse than this is left out
+MAX_DEPTH_POINT_ERROR = 2.0  # px: a point seen worse than this is left out
 
 
 def observations(rec, im, T: np.ndarray, xyz: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -77,8 +78,9 @@ def observations(rec, im, T: np.ndarray, xyz: dict) -> tuple[np.ndarray, np.ndar
     return pts, np.array([rec.points3D[i].error for i in ids], dtype=np.float64)
 
 
-def sparse_depth(pts: np.ndarray, errors: np.ndarray, depth: np.ndarray, c2w: np.ndarray, K: np.ndarray,
-                 w: int, h: int) -> list[list[float]]:
+def sparse_depth(
+    pts: np.ndarray, errors: np.ndarray, depth: np.ndarray, c2w: np.ndarray, K: np.ndarray, w: int, h: int
+) -> list[list[float]]:
     """A frame's observed sparse points (:func:`observations`, their ``depth`` in the frame) as
     ``[u, v, depth, error]`` rows: where each lies in the undistorted pinhole frame (K, w × h;
     pixel corners at 0, as :func:`project`), its depth and its reprojection error in px. The
@@ -89,12 +91,15 @@ def sparse_depth(pts: np.ndarray, errors: np.ndarray, depth: np.ndarray, c2w: np
         return []
     uv = project(pts[keep], c2w, K)
     ok = (depth[keep] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-    return [[round(float(a), 2), round(float(b), 2), round(float(c), 4), round(float(e), 3)]
-            for (a, b), c, e in zip(uv[ok], depth[keep][ok], errors[keep][ok])]
+    return [
+        [round(float(a), 2), round(float(b), 2), round(float(c), 4), round(float(e), 3)]
+        for (a, b), c, e in zip(uv[ok], depth[keep][ok], errors[keep][ok])
+    ]
 
 
-def colmap_to_transforms(colmap_dir: str | Path, undistorted_dir: str | Path, out_dir: str | Path,
-                         settings: dict) -> dict[str, dict]:
+def colmap_to_transforms(
+    colmap_dir: str | Path, undistorted_dir: str | Path, out_dir: str | Path, settings: dict
+) -> dict[str, dict]:
     """Write ``out_dir/transforms_{train,val,test}.json`` from the sfm stage's outputs.
 
     ``file_path`` entries are relative to ``out_dir`` (the dataset root). ``settings`` is
@@ -112,17 +117,24 @@ def colmap_to_transforms(colmap_dir: str | Path, undistorted_dir: str | Path, ou
     frame_depths = [camera_depths(pts, pose) for (pts, _), pose in zip(seen, c2w_n)]
     near, far = _depth_bounds(frame_depths, len(xyz), colmap_dir / "sparse" / "0", settings)
     points_n = points @ T[:3, :3].T + T[:3, 3]
-    common = _common_fields(sfm, colmap_dir, norm, near, far, _aabb(points_n, settings), len(images),
-                            settings["radius"])
-    rel = Path(os.path.relpath(undistorted_dir.resolve(), out_dir.resolve()))   # file_path's folder
+    common = _common_fields(
+        sfm, colmap_dir, norm, near, far, _aabb(points_n, settings), len(images), settings["radius"]
+    )
+    rel = Path(os.path.relpath(undistorted_dir.resolve(), out_dir.resolve()))  # file_path's folder
     out = _split_frames(common, rel, images, c2w_n, seen, frame_depths, settings["test_every"])
     colours = np.array([p.color for p in rec.points3D.values()], np.uint8).reshape(-1, 3)
     write_ply_points(out_dir / NERFSTUDIO_PLY, points_n, colours)
     # One unit, train last: later stages look for transforms_train.json.
-    write_json_files([(out_dir / "transforms.json", nerfstudio_transforms(common, out)),
-                      *[(out_dir / f"transforms_{name}.json", out[name]) for name in ("val", "test", "train")]])
-    print(f"[{STAGE}] {len(out['train']['frames'])} train / {len(out['test']['frames'])} test views, "
-          f"near {near:.3f}, far {far:.3f}, scale {norm['scale']:.4f} -> {out_dir}/transforms_*.json")
+    write_json_files(
+        [
+            (out_dir / "transforms.json", nerfstudio_transforms(common, out)),
+            *[(out_dir / f"transforms_{name}.json", out[name]) for name in ("val", "test", "train")],
+        ]
+    )
+    print(
+        f"[{STAGE}] {len(out['train']['frames'])} train / {len(out['test']['frames'])} test views, "
+        f"near {near:.3f}, far {far:.3f}, scale {norm['scale']:.4f} -> {out_dir}/transforms_*.json"
+    )
     return out
 
 
@@ -134,18 +146,21 @@ def _read_sfm_outputs(colmap_dir: Path, undistorted_dir: Path) -> tuple[SfmRecor
     sfm_json = colmap_dir / "sfm.json"
     model_dir = colmap_dir / "sparse" / "0"
     if not sfm_json.is_file() or not (model_dir / "images.bin").is_file():
-        raise PipelineError(STAGE, f"{colmap_dir} holds no finished COLMAP model (sfm.json, sparse/0/*.bin): "
-                                   "run the sfm stage first")
+        raise PipelineError(
+            STAGE, f"{colmap_dir} holds no finished COLMAP model (sfm.json, sparse/0/*.bin): run the sfm stage first"
+        )
     sfm = SfmRecord.read(sfm_json, STAGE)
     rec = pycolmap.Reconstruction(str(model_dir))
     images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
     if len(images) < 2:
-        raise PipelineError(STAGE, f"the model in {model_dir} has {len(images)} registered frames: nothing to "
-                                   "train on")
+        raise PipelineError(STAGE, f"the model in {model_dir} has {len(images)} registered frames: nothing to train on")
     missing = [im.name for im in images if not (undistorted_dir / im.name).is_file()]
     if missing:
-        raise PipelineError(STAGE, f"{len(missing)} undistorted frames are missing from {undistorted_dir} "
-                                   f"(e.g. {missing[0]}): rerun the sfm stage")
+        raise PipelineError(
+            STAGE,
+            f"{len(missing)} undistorted frames are missing from {undistorted_dir} "
+            f"(e.g. {missing[0]}): rerun the sfm stage",
+        )
     return sfm, rec, images
 
 
@@ -157,14 +172,18 @@ def _normalised_poses(images: list, points: np.ndarray, settings: dict) -> tuple
     return norm, apply_to_poses(norm["transform"], norm["scale"], c2w)
 
 
-def _depth_bounds(frame_depths: list[np.ndarray], n_points: int, model_dir: Path,
-                  settings: dict) -> tuple[float, float]:
+def _depth_bounds(
+    frame_depths: list[np.ndarray], n_points: int, model_dir: Path, settings: dict
+) -> tuple[float, float]:
     """(near, far): robust percentiles of every observed point depth, padded."""
     depths = np.concatenate(frame_depths) if frame_depths else np.zeros(0)
     depths = depths[depths > 0]
     if len(depths) < 10 or n_points < 10:
-        raise PipelineError(STAGE, f"the model in {model_dir} has too few 3D points ({n_points}) to bound the "
-                                   "scene: rerun sfm with more frames")
+        raise PipelineError(
+            STAGE,
+            f"the model in {model_dir} has too few 3D points ({n_points}) to bound the "
+            "scene: rerun sfm with more frames",
+        )
     lo, hi = np.percentile(depths, settings["depth_percentiles"])
     pad = settings["depth_padding"]
     near = max(float(lo) * (1.0 - pad), 1e-3 * settings["radius"])
@@ -178,34 +197,48 @@ def _aabb(points_n: np.ndarray, settings: dict) -> list[list[float]]:
     return [(pmin - grow).tolist(), (pmax + grow).tolist()]
 
 
-def _common_fields(sfm: SfmRecord, colmap_dir: Path, norm: dict, near: float, far: float, aabb: list,
-                   registered: int, radius: float) -> dict:
+def _common_fields(
+    sfm: SfmRecord, colmap_dir: Path, norm: dict, near: float, far: float, aabb: list, registered: int, radius: float
+) -> dict:
     """What the three split JSONs share: intrinsics, bounds, the normalisation, the source."""
     cam = sfm.undistorted_camera
     w, h = cam["w"], cam["h"]
     return {
         "camera_angle_x": fov_from_focal(w, cam["fl_x"]),
         "camera_angle_y": fov_from_focal(h, cam["fl_y"]),
-        "fl_x": cam["fl_x"], "fl_y": cam["fl_y"], "cx": cam["cx"], "cy": cam["cy"], "w": w, "h": h,
-        "camera_model": "PINHOLE", "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
-        "near": near, "far": far, "aabb": aabb,
+        "fl_x": cam["fl_x"],
+        "fl_y": cam["fl_y"],
+        "cx": cam["cx"],
+        "cy": cam["cy"],
+        "w": w,
+        "h": h,
+        "camera_model": "PINHOLE",
+        "k1": 0.0,
+        "k2": 0.0,
+        "p1": 0.0,
+        "p2": 0.0,
+        "near": near,
+        "far": far,
+        "aabb": aabb,
         # A capture shows background in every pixel, beyond any box: the fast model then covers
         # all of space (tensorf.unbounded: auto); near/far/aabb bound the sparse points only.
         "unbounded": True,
         "normalization": {
-            "transform": norm["transform"].tolist(), "scale": norm["scale"],
-            "center_colmap": norm["center"].tolist(), "center_method": norm["center_method"],
+            "transform": norm["transform"].tolist(),
+            "scale": norm["scale"],
+            "center_colmap": norm["center"].tolist(),
+            "center_method": norm["center_method"],
             "radius": radius,
             "note": "x_normalised = transform @ [x_colmap, 1]; c2w_normalised = transform @ c2w_colmap "
-                    "with its rotation columns divided by scale (c2w_colmap: OpenGL axes)",
+            "with its rotation columns divided by scale (c2w_colmap: OpenGL axes)",
         },
-        "source": {"colmap": str(colmap_dir), "registered": registered, "total": sfm.total,
-                   "dropped": sfm.dropped},
+        "source": {"colmap": str(colmap_dir), "registered": registered, "total": sfm.total, "dropped": sfm.dropped},
     }
 
 
-def _split_frames(common: dict, rel: Path, images: list, c2w_n: np.ndarray, seen: list, frame_depths: list,
-                  test_every: int) -> dict[str, dict]:
+def _split_frames(
+    common: dict, rel: Path, images: list, c2w_n: np.ndarray, seen: list, frame_depths: list, test_every: int
+) -> dict[str, dict]:
     """The three split JSONs: ``common`` and each registered frame in its split (val: the test
     views), its image at ``rel/<name>``; ``seen``/``frame_depths``: per frame, its observed
     points with their errors (:func:`observations`) and depths."""
@@ -213,9 +246,12 @@ def _split_frames(common: dict, rel: Path, images: list, c2w_n: np.ndarray, seen
     K = intrinsics_matrix(cam["fl_x"], cam["fl_y"], cam["cx"], cam["cy"])
     out = {name: {**common, "split": name, "frames": []} for name in SPLITS}
     for k, (im, pose, (pts, errors), depth) in enumerate(zip(images, c2w_n, seen, frame_depths)):
-        frame = {"file_path": (rel / im.name).as_posix(), "transform_matrix": pose.tolist(),
-                 "colmap_image_id": int(im.image_id),
-                 "sparse_depth": sparse_depth(pts, errors, depth, pose, K, cam["w"], cam["h"])}
+        frame = {
+            "file_path": (rel / im.name).as_posix(),
+            "transform_matrix": pose.tolist(),
+            "colmap_image_id": int(im.image_id),
+            "sparse_depth": sparse_depth(pts, errors, depth, pose, K, cam["w"], cam["h"]),
+        }
         split = _split_of(k, test_every)
         out[split]["frames"].append(frame)
         if split == "test":
@@ -232,8 +268,10 @@ def nerfstudio_transforms(common: dict, splits: dict[str, dict]) -> dict:
     return {
         "camera_model": "OPENCV",
         **{k: common[k] for k in ("w", "h", "fl_x", "fl_y", "cx", "cy", "k1", "k2", "p1", "p2")},
-        "frames": [{"file_path": path, "transform_matrix": f["transform_matrix"],
-                    "colmap_im_id": f["colmap_image_id"]} for path, f in sorted(frames.items())],
+        "frames": [
+            {"file_path": path, "transform_matrix": f["transform_matrix"], "colmap_im_id": f["colmap_image_id"]}
+            for path, f in sorted(frames.items())
+        ],
         **{f"{name}_filenames": [f["file_path"] for f in splits[name]["frames"]] for name in SPLITS},
         "applied_transform": np.eye(4)[:3].tolist(),
         "ply_file_path": NERFSTUDIO_PLY,
@@ -245,8 +283,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from pipeline.cli import add_config_arguments
 
     parser.add_argument("--colmap", required=True, help="the sfm stage's folder, e.g. data/<scene>/colmap")
-    parser.add_argument("--undistorted", required=True,
-                        help="the undistorted frames, e.g. data/<scene>/images_undistorted")
+    parser.add_argument(
+        "--undistorted", required=True, help="the undistorted frames, e.g. data/<scene>/images_undistorted"
+    )
     parser.add_argument("--out", required=True, help="dataset folder for transforms_*.json, e.g. data/<scene>")
     add_config_arguments(parser)
 

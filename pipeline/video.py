@@ -69,6 +69,7 @@ MIN_TRAIN_VIEWS = 7
 
 # ----------------------------------------------------------------------------- inputs
 
+
 def find_capture(scene_dir: str | Path) -> Path:
     """The capture of a scene folder: ``video.{mp4,mov,m4v}`` (any case) or ``photos/``.
 
@@ -77,13 +78,23 @@ def find_capture(scene_dir: str | Path) -> Path:
     the choice is ambiguous.
     """
     scene_dir = Path(scene_dir)
-    videos = sorted(p for p in scene_dir.glob("*") if p.is_file() and p.stem.lower() == "video"
-                    and p.suffix.lower() in VIDEO_SUFFIXES) if scene_dir.is_dir() else []
+    videos = (
+        sorted(
+            p
+            for p in scene_dir.glob("*")
+            if p.is_file() and p.stem.lower() == "video" and p.suffix.lower() in VIDEO_SUFFIXES
+        )
+        if scene_dir.is_dir()
+        else []
+    )
     photos = scene_dir / "photos"
     if len(videos) > 1 or (videos and photos.is_dir()):
         found = [p.name for p in videos] + (["photos/"] if photos.is_dir() else [])
-        raise PipelineError(STAGE, f"{scene_dir} holds several captures ({', '.join(found)}): "
-                                   "keep one video.mp4/.mov/.m4v or one photos/ folder")
+        raise PipelineError(
+            STAGE,
+            f"{scene_dir} holds several captures ({', '.join(found)}): "
+            "keep one video.mp4/.mov/.m4v or one photos/ folder",
+        )
     if videos:
         return videos[0]
     if photos.is_dir():
@@ -102,9 +113,11 @@ def minimum_frames(setting) -> tuple[int, str]:
     n = MIN_TRAIN_VIEWS
     while n - math.ceil(n / TEST_EVERY) < MIN_TRAIN_VIEWS:
         n += 1
-    return n, (f"the later stages need {n}: every {TEST_EVERY}th frame becomes a test view "
-               f"(transforms.test_every) and training needs {MIN_TRAIN_VIEWS} views or more "
-               "(frames.min_frames: auto)")
+    return n, (
+        f"the later stages need {n}: every {TEST_EVERY}th frame becomes a test view "
+        f"(transforms.test_every) and training needs {MIN_TRAIN_VIEWS} views or more "
+        "(frames.min_frames: auto)"
+    )
 
 
 def sharpness(gray: np.ndarray) -> float:
@@ -129,17 +142,24 @@ def _measure(image: np.ndarray) -> tuple[float, float]:
 
 # ----------------------------------------------------------------------------- video
 
+
 def _open_video(video: Path) -> cv2.VideoCapture:
     if not video.exists():
-        raise PipelineError(STAGE, f"video {video} does not exist: put your clip at "
-                                   f"data/<scene>/video.mp4 (or .mov/.m4v) or photos in data/<scene>/photos/")
+        raise PipelineError(
+            STAGE,
+            f"video {video} does not exist: put your clip at "
+            f"data/<scene>/video.mp4 (or .mov/.m4v) or photos in data/<scene>/photos/",
+        )
     if not video.is_file():
         raise PipelineError(STAGE, f"{video} is not a file")
     cap = cv2.VideoCapture(str(video), cv2.CAP_FFMPEG)
     if not cap.isOpened():
-        raise PipelineError(STAGE, f"cannot open {video} as a video: it is not a video file, or it was cut "
-                                   "off before its index was written (re-export or re-copy the clip from "
-                                   "the phone; MP4/MOV with H.264 or HEVC works)")
+        raise PipelineError(
+            STAGE,
+            f"cannot open {video} as a video: it is not a video file, or it was cut "
+            "off before its index was written (re-export or re-copy the clip from "
+            "the phone; MP4/MOV with H.264 or HEVC works)",
+        )
     cap.set(cv2.CAP_PROP_ORIENTATION_AUTO, 1)  # portrait phone clips come out upright
     return cap
 
@@ -147,6 +167,7 @@ def _open_video(video: Path) -> cv2.VideoCapture:
 def ffmpeg_exe() -> str:
     """The ffmpeg binary imageio-ffmpeg ships (built with zscale and tonemap)."""
     import imageio_ffmpeg
+
     return imageio_ffmpeg.get_ffmpeg_exe()
 
 
@@ -157,8 +178,9 @@ def video_colour(video: Path) -> dict:
     """The colour description of the first video stream, as ffmpeg reads it from the container:
     ``pix_fmt``, ``range``, ``matrix``, ``primaries``, ``transfer`` (None where untagged) and
     ``hdr``: an HLG (``arib-std-b67``, iPhone HDR video) or PQ (``smpte2084``) transfer."""
-    run = subprocess.run([ffmpeg_exe(), "-hide_banner", "-nostdin", "-i", str(video)],
-                         capture_output=True, text=True)  # exits 1: no output named
+    run = subprocess.run(
+        [ffmpeg_exe(), "-hide_banner", "-nostdin", "-i", str(video)], capture_output=True, text=True
+    )  # exits 1: no output named
     m = _COLOUR.search(run.stderr)
     info = dict(zip(("pix_fmt", "range", "matrix", "primaries", "transfer"), m.groups() if m else (None,) * 5))
     info["hdr"] = info["transfer"] in HDR_TRANSFERS
@@ -172,17 +194,46 @@ def tone_map_to_sdr(video: Path, out: Path, max_side: int) -> None:
     smoothly above (SDR white stays white; an SDR clip round-tripped through HLG comes back
     within 16.6 grey levels on average, against 28.9 with mobius's default 0.3 and 53.3 with
     hable), then the BT.709 transfer."""
-    fit = (f"scale='if(gte(iw,ih),min(iw,{max_side}),-2)':'if(gte(iw,ih),-2,min(ih,{max_side}))':flags=area")
-    chain = (f"{fit},zscale=t=linear:npl=100,format=gbrpf32le,zscale=p=bt709,tonemap=mobius:param=0.9:desat=0,"
-             "zscale=t=bt709:m=bt709:r=tv,format=yuv420p")
-    run = subprocess.run([ffmpeg_exe(), "-hide_banner", "-loglevel", "error", "-nostdin", "-y", "-i", str(video),
-                          "-map", "0:v:0", "-fps_mode", "passthrough", "-vf", chain, "-c:v", "libx264",
-                          "-crf", "12", "-preset", "veryfast", str(out)], capture_output=True, text=True)
+    fit = f"scale='if(gte(iw,ih),min(iw,{max_side}),-2)':'if(gte(iw,ih),-2,min(ih,{max_side}))':flags=area"
+    chain = (
+        f"{fit},zscale=t=linear:npl=100,format=gbrpf32le,zscale=p=bt709,tonemap=mobius:param=0.9:desat=0,"
+        "zscale=t=bt709:m=bt709:r=tv,format=yuv420p"
+    )
+    run = subprocess.run(
+        [
+            ffmpeg_exe(),
+            "-hide_banner",
+            "-loglevel",
+            "error",
+            "-nostdin",
+            "-y",
+            "-i",
+            str(video),
+            "-map",
+            "0:v:0",
+            "-fps_mode",
+            "passthrough",
+            "-vf",
+            chain,
+            "-c:v",
+            "libx264",
+            "-crf",
+            "12",
+            "-preset",
+            "veryfast",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+    )
     if run.returncode != 0 or not out.is_file():
-        raise PipelineError(STAGE, f"{video} is HDR video and tone-mapping it to SDR failed "
-                                   f"({run.stderr.strip()[-300:]}): export the clip in SDR (iPhone: Settings > "
-                                   "Camera > Record Video > HDR Video off) or convert it with ffmpeg's zscale "
-                                   "and tonemap filters")
+        raise PipelineError(
+            STAGE,
+            f"{video} is HDR video and tone-mapping it to SDR failed "
+            f"({run.stderr.strip()[-300:]}): export the clip in SDR (iPhone: Settings > "
+            "Camera > Record Video > HDR Video off) or convert it with ffmpeg's zscale "
+            "and tonemap filters",
+        )
 
 
 def _count_frames(video: Path) -> int:
@@ -203,13 +254,14 @@ def blurry_windows(sharp: list[float], ratio: float, neighbours: int) -> list[bo
     """
     out = []
     for i, s in enumerate(sharp):
-        nb = sharp[max(0, i - neighbours):i] + sharp[i + 1:i + 1 + neighbours]
+        nb = sharp[max(0, i - neighbours) : i] + sharp[i + 1 : i + 1 + neighbours]
         out.append(bool(ratio > 0 and nb and s < ratio * float(np.median(nb))))
     return out
 
 
-def extract_video_frames(video: str | Path, out_dir: str | Path, report_path: str | Path,
-                         settings: dict, progress: bool = True) -> dict:
+def extract_video_frames(
+    video: str | Path, out_dir: str | Path, report_path: str | Path, settings: dict, progress: bool = True
+) -> dict:
     """Extract sharp, evenly spaced frames of ``video`` into ``out_dir``; returns the report.
 
     ``settings`` is the ``frames`` config section (target, max_side, blur_ratio,
@@ -224,22 +276,41 @@ def extract_video_frames(video: str | Path, out_dir: str | Path, report_path: st
     probe.release()
     colour = video_colour(video)
     if not colour["hdr"]:
-        return _select_frames(video, video, Path(out_dir), Path(report_path), settings, progress,
-                              {**colour, "tone_mapped": False}, rotation, t0)
+        return _select_frames(
+            video,
+            video,
+            Path(out_dir),
+            Path(report_path),
+            settings,
+            progress,
+            {**colour, "tone_mapped": False},
+            rotation,
+            t0,
+        )
     print(f"[{STAGE}] {video} is HDR video ({colour['transfer']}, {colour['primaries']}): tone-mapping it to SDR")
     with tempfile.TemporaryDirectory(prefix="video2nerf_sdr_") as tmp:
         sdr = Path(tmp) / "sdr.mkv"
         tone_map_to_sdr(video, sdr, settings["max_side"])
-        return _select_frames(sdr, video, Path(out_dir), Path(report_path), settings, progress,
-                              {**colour, "tone_mapped": "mobius 0.9, BT.709"}, rotation, t0)
+        return _select_frames(
+            sdr,
+            video,
+            Path(out_dir),
+            Path(report_path),
+            settings,
+            progress,
+            {**colour, "tone_mapped": "mobius 0.9, BT.709"},
+            rotation,
+            t0,
+        )
 
 
 @dataclasses.dataclass
 class _Decoded:
     """What one pass over a clip gave (:func:`_pick_sharpest`)."""
-    header_count: int                  # the container's frame count (0: it does not say)
+
+    header_count: int  # the container's frame count (0: it does not say)
     fps: float
-    candidates: list[dict] = dataclasses.field(default_factory=list)      # per decoded frame: frames.json's "frames"
+    candidates: list[dict] = dataclasses.field(default_factory=list)  # per decoded frame: frames.json's "frames"
     window_best: dict[int, dict] = dataclasses.field(default_factory=dict)  # window -> its sharpest candidate (a copy)
     size: tuple[int, int] | None = None  # (w, h) of the frames as written
 
@@ -253,8 +324,17 @@ class _Decoded:
         return self.header_count > 0 and self.frames_read < self.header_count - max(2, self.header_count // 100)
 
 
-def _select_frames(decoded: Path, video: Path, out_dir: Path, report_path: Path, settings: dict,
-                   progress: bool, colour: dict, rotation: float, t0: float) -> dict:
+def _select_frames(
+    decoded: Path,
+    video: Path,
+    out_dir: Path,
+    report_path: Path,
+    settings: dict,
+    progress: bool,
+    colour: dict,
+    rotation: float,
+    t0: float,
+) -> dict:
     """The frame selection of :func:`extract_video_frames` on ``decoded`` (``video`` itself, or
     its SDR copy); messages and the report name ``video``."""
     cap, clip, total = _open_counted(decoded)
@@ -269,10 +349,14 @@ def _select_frames(decoded: Path, video: Path, out_dir: Path, report_path: Path,
         FramesRecord.from_json(report, report_path, STAGE, writing=True)
     write_json(report_path, report)
     if clip.truncated:
-        print(f"[{STAGE}] warning: {video} is truncated ({clip.frames_read} of {clip.header_count} frames decoded); "
-              f"using what could be read")
-    print(f"[{STAGE}] {len(names)} frames of {clip.frames_read} -> {out_dir} ({len(dropped_blurry)} blurry windows "
-          "dropped)")
+        print(
+            f"[{STAGE}] warning: {video} is truncated ({clip.frames_read} of {clip.header_count} frames decoded); "
+            f"using what could be read"
+        )
+    print(
+        f"[{STAGE}] {len(names)} frames of {clip.frames_read} -> {out_dir} ({len(dropped_blurry)} blurry windows "
+        "dropped)"
+    )
     return report
 
 
@@ -301,14 +385,15 @@ def _decoded_frames(cap: cv2.VideoCapture, fps: float):
         index += 1
 
 
-def _pick_sharpest(cap: cv2.VideoCapture, clip: _Decoded, tmp: Path, max_side: int, windows: int, total: int,
-                   progress: bool) -> None:
+def _pick_sharpest(
+    cap: cv2.VideoCapture, clip: _Decoded, tmp: Path, max_side: int, windows: int, total: int, progress: bool
+) -> None:
     """Stream the clip once into ``clip``: every frame measured, and per window its sharpest
     (ties: the earlier) written to ``tmp/w_<window>.png`` as soon as the window closes, so
     only the current frame and one window's best are in memory."""
     from pipeline.progress import bar as progress_bar
 
-    best = None   # the current window's sharpest so far: (candidate, pixels, unrounded sharpness)
+    best = None  # the current window's sharpest so far: (candidate, pixels, unrounded sharpness)
     decoding = progress_bar(total=total, desc=f"{STAGE}: decode", unit="frame", disable=not progress)
     for index, frame, timestamp in _decoded_frames(cap, clip.fps):
         if index >= total:  # the header undercounted: later frames join the last window
@@ -317,8 +402,13 @@ def _pick_sharpest(cap: cv2.VideoCapture, clip: _Decoded, tmp: Path, max_side: i
         clip.size = small.shape[1], small.shape[0]
         sharp, contrast = _measure(small)
         window = min(windows - 1, index * windows // max(total, 1))
-        cand = {"index": index, "time_s": round(timestamp, 4), "window": window,
-                "sharpness": round(sharp, 3), "contrast": round(contrast, 3)}
+        cand = {
+            "index": index,
+            "time_s": round(timestamp, 4),
+            "window": window,
+            "sharpness": round(sharp, 3),
+            "contrast": round(contrast, 3),
+        }
         clip.candidates.append(cand)
         if best is not None and best[0]["window"] != window:
             _close_window(tmp, best, clip.window_best)
@@ -340,16 +430,18 @@ def _close_window(tmp: Path, best: tuple[dict, np.ndarray, float], window_best: 
 
 def _check_decoded(video: Path, clip: _Decoded) -> None:
     if clip.frames_read == 0:
-        raise PipelineError(STAGE, f"{video} contains no decodable frames (an empty or damaged clip): "
-                                   "record or export it again")
+        raise PipelineError(
+            STAGE, f"{video} contains no decodable frames (an empty or damaged clip): record or export it again"
+        )
 
 
 def _drop_blurry_windows(tmp: Path, window_best: dict[int, dict], settings: dict) -> tuple[dict[int, str], set[int]]:
     """Name the kept windows' frames ``frame_<k>.png`` in order and delete the blurry ones;
     returns (window -> file name of the kept, the dropped windows)."""
     order = sorted(window_best)
-    blurry = blurry_windows([window_best[w]["sharpness"] for w in order],
-                            settings["blur_ratio"], settings["blur_neighbours"])
+    blurry = blurry_windows(
+        [window_best[w]["sharpness"] for w in order], settings["blur_ratio"], settings["blur_neighbours"]
+    )
     kept_windows = [w for w, b in zip(order, blurry) if not b]
     dropped_blurry = {w for w, b in zip(order, blurry) if b}
     names = {}
@@ -369,39 +461,71 @@ def _label_candidates(clip: _Decoded, names: dict[int, str], blur_ratio: float) 
         if chosen.get(cand["index"]) == w and w in names:
             cand.update(kept=True, file=names[w], reason="sharpest in its window", reason_code=FRAME_SHARPEST)
         elif chosen.get(cand["index"]) == w:
-            cand.update(kept=False, reason=f"sharpest in its window but blurry: below "
-                                           f"{blur_ratio} x the median of its neighbours", reason_code=FRAME_BLURRY)
+            cand.update(
+                kept=False,
+                reason=f"sharpest in its window but blurry: below {blur_ratio} x the median of its neighbours",
+                reason_code=FRAME_BLURRY,
+            )
         else:
-            cand.update(kept=False, reason="a sharper frame in the same window was kept",
-                        reason_code=FRAME_SHARPER_IN_WINDOW)
+            cand.update(
+                kept=False, reason="a sharper frame in the same window was kept", reason_code=FRAME_SHARPER_IN_WINDOW
+            )
 
 
 def _require_frames(video: Path, clip: _Decoded, kept: int, min_frames) -> None:
     least, reason = minimum_frames(min_frames)
     if kept < least:
-        why = (f"{video} is truncated: only {clip.frames_read} of its {clip.header_count} frames could be decoded"
-               if clip.truncated else f"{video} has {clip.frames_read} frames")
-        raise PipelineError(STAGE, f"{why}, giving {kept} usable frames; at least {least} are needed "
-                                   f"({reason}). Record a longer clip (or re-copy a damaged one)")
+        why = (
+            f"{video} is truncated: only {clip.frames_read} of its {clip.header_count} frames could be decoded"
+            if clip.truncated
+            else f"{video} has {clip.frames_read} frames"
+        )
+        raise PipelineError(
+            STAGE,
+            f"{why}, giving {kept} usable frames; at least {least} are needed "
+            f"({reason}). Record a longer clip (or re-copy a damaged one)",
+        )
 
 
-def _video_report(video: Path, clip: _Decoded, kept: int, dropped_blurry: int, rotation: float, colour: dict,
-                  settings: dict, windows: int, t0: float) -> dict:
+def _video_report(
+    video: Path,
+    clip: _Decoded,
+    kept: int,
+    dropped_blurry: int,
+    rotation: float,
+    colour: dict,
+    settings: dict,
+    windows: int,
+    t0: float,
+) -> dict:
     """frames.json of a video (the keys of pipeline.records.FramesRecord)."""
     return {
         "stage": STAGE,
-        "source": {"kind": "video", "path": str(video), "fps": clip.fps, "header_frame_count": clip.header_count,
-                   "frames_read": clip.frames_read, "truncated": clip.truncated, "rotation_deg": rotation,
-                   "colour": colour},
+        "source": {
+            "kind": "video",
+            "path": str(video),
+            "fps": clip.fps,
+            "header_frame_count": clip.header_count,
+            "frames_read": clip.frames_read,
+            "truncated": clip.truncated,
+            "rotation_deg": rotation,
+            "colour": colour,
+        },
         "settings": dict(settings),
-        "summary": {"windows": windows, "kept": kept, "dropped_blurry": dropped_blurry,
-                    "empty_windows": windows - len(clip.window_best), "size": list(clip.size),
-                    "seconds": round(time.perf_counter() - t0, 3)},
+        "summary": {
+            "windows": windows,
+            "kept": kept,
+            "dropped_blurry": dropped_blurry,
+            "empty_windows": windows - len(clip.window_best),
+            "size": list(clip.size),
+            "seconds": round(time.perf_counter() - t0, 3),
+        },
         "frames": clip.candidates,
     }
 
 
 # ----------------------------------------------------------------------------- photos
+
 
 def _colour_profile(image) -> tuple[object | None, str | None]:
     """(the embedded ICC profile, its description) of a PIL image, or (None, None) without one."""
@@ -434,10 +558,13 @@ def focal_prior(entries: list[dict]) -> tuple[float | None, str]:
     if not values or any(v is None for v in values):
         return None, "not every photo carries an EXIF 35 mm focal length: COLMAP starts from 1.2 x the longer side"
     if max(values) > min(values) * (1 + FOCAL_AGREEMENT):
-        return None, (f"the photos' EXIF focal lengths differ ({min(values):.0f}-{max(values):.0f} px: zoomed): "
-                      "COLMAP starts from 1.2 x the longer side")
-    return float(np.median(values)), ("EXIF FocalLengthIn35mmFilm of the photos (focal / 35 mm x the longer side, "
-                                      "as COLMAP reads it)")
+        return None, (
+            f"the photos' EXIF focal lengths differ ({min(values):.0f}-{max(values):.0f} px: zoomed): "
+            "COLMAP starts from 1.2 x the longer side"
+        )
+    return float(np.median(values)), (
+        "EXIF FocalLengthIn35mmFilm of the photos (focal / 35 mm x the longer side, as COLMAP reads it)"
+    )
 
 
 def read_photo(path: Path) -> tuple[np.ndarray | None, str, float | None]:
@@ -450,6 +577,7 @@ def read_photo(path: Path) -> tuple[np.ndarray | None, str, float | None]:
     heif = path.suffix.lower() in HEIF_SUFFIXES
     if heif:
         import pillow_heif
+
         pillow_heif.register_heif_opener()
     try:
         with Image.open(path) as image:
@@ -458,8 +586,7 @@ def read_photo(path: Path) -> tuple[np.ndarray | None, str, float | None]:
             if not heif and (profile is None or "srgb" in described.lower()):
                 return cv2.imread(str(path), cv2.IMREAD_COLOR), described or "sRGB (no profile)", f35
             if image.mode not in ("1", "L", "LA", "P", "RGB", "RGBA", "CMYK", "YCbCr"):  # 16-bit, float
-                return (cv2.imread(str(path), cv2.IMREAD_COLOR), f"{described} (not applied: {image.mode} pixels)",
-                        f35)
+                return (cv2.imread(str(path), cv2.IMREAD_COLOR), f"{described} (not applied: {image.mode} pixels)", f35)
             # A JPEG's EXIF rotation; a HEIC comes rotated by libheif already (orientation 1 then).
             image = ImageOps.exif_transpose(image).convert("RGB")  # alpha means nothing to SfM
             if profile is not None and "srgb" not in described.lower():
@@ -477,8 +604,9 @@ def _natural_key(name: str):
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
 
 
-def extract_photo_frames(photos: str | Path, out_dir: str | Path, report_path: str | Path,
-                         settings: dict, progress: bool = True) -> dict:
+def extract_photo_frames(
+    photos: str | Path, out_dir: str | Path, report_path: str | Path, settings: dict, progress: bool = True
+) -> dict:
     """Copy the photos of ``photos`` (EXIF-upright, resized) as PNGs named by their stems."""
     photos, out_dir = Path(photos), Path(out_dir)
     t0 = time.perf_counter()
@@ -498,23 +626,31 @@ def extract_photo_frames(photos: str | Path, out_dir: str | Path, report_path: s
 def _list_photos(photos: Path) -> tuple[list[Path], list[Path], list[str]]:
     """(every file, in natural name order; those read as photos; names of raw files not read)."""
     if not photos.is_dir():
-        raise PipelineError(STAGE, f"photo folder {photos} does not exist: put your photos in "
-                                   "data/<scene>/photos/ (or a video at data/<scene>/video.mp4)")
-    files = sorted((p for p in photos.iterdir() if p.is_file() and not p.name.startswith(".")),
-                   key=lambda p: _natural_key(p.name))
+        raise PipelineError(
+            STAGE,
+            f"photo folder {photos} does not exist: put your photos in "
+            "data/<scene>/photos/ (or a video at data/<scene>/video.mp4)",
+        )
+    files = sorted(
+        (p for p in photos.iterdir() if p.is_file() and not p.name.startswith(".")), key=lambda p: _natural_key(p.name)
+    )
     usable = [p for p in files if p.suffix.lower() in PHOTO_SUFFIXES]
     unsupported = [p.name for p in files if p.suffix.lower() in UNSUPPORTED_PHOTO_SUFFIXES]
     stems: dict[str, str] = {}
     for p in usable:
         if p.stem in stems:
-            raise PipelineError(STAGE, f"{photos} holds {stems[p.stem]} and {p.name}: two photos with one "
-                                       "name would become one frame; rename one of them")
+            raise PipelineError(
+                STAGE,
+                f"{photos} holds {stems[p.stem]} and {p.name}: two photos with one "
+                "name would become one frame; rename one of them",
+            )
         stems[p.stem] = p.name
     return files, usable, unsupported
 
 
-def _convert_photos(usable: list[Path], tmp: Path, max_side: int,
-                    progress: bool) -> tuple[list[dict], dict[tuple[int, int], list[str]]]:
+def _convert_photos(
+    usable: list[Path], tmp: Path, max_side: int, progress: bool
+) -> tuple[list[dict], dict[tuple[int, int], list[str]]]:
     """Write each readable photo as ``tmp/<stem>.png``; returns the frames.json entries and
     the photo names by written size (w, h)."""
     from pipeline.progress import bar as progress_bar
@@ -524,8 +660,15 @@ def _convert_photos(usable: list[Path], tmp: Path, max_side: int,
     for i, p in enumerate(progress_bar(usable, desc=f"{STAGE}: photos", disable=not progress)):
         image, colour, f35 = read_photo(p)
         if image is None:
-            entries.append({"index": i, "source": p.name, "kept": False, "reason": "unreadable image",
-                            "reason_code": FRAME_UNREADABLE})
+            entries.append(
+                {
+                    "index": i,
+                    "source": p.name,
+                    "kept": False,
+                    "reason": "unreadable image",
+                    "reason_code": FRAME_UNREADABLE,
+                }
+            )
             continue
         small = resize_to_max_side(image, max_side)
         sharp, contrast = _measure(small)
@@ -533,49 +676,82 @@ def _convert_photos(usable: list[Path], tmp: Path, max_side: int,
         cv2.imwrite(str(tmp / name), small, PNG_PARAMS)
         sizes.setdefault((small.shape[1], small.shape[0]), []).append(p.name)
         focal = round(f35 / 35.0 * max(small.shape[:2]), 2) if f35 else None  # in the written frame's px
-        entries.append({"index": i, "source": p.name, "file": name, "kept": True, "reason": "photo",
-                        "reason_code": FRAME_PHOTO, "colour": colour, "exif_focal_px": focal,
-                        "sharpness": round(sharp, 3), "contrast": round(contrast, 3)})
+        entries.append(
+            {
+                "index": i,
+                "source": p.name,
+                "file": name,
+                "kept": True,
+                "reason": "photo",
+                "reason_code": FRAME_PHOTO,
+                "colour": colour,
+                "exif_focal_px": focal,
+                "sharpness": round(sharp, 3),
+                "contrast": round(contrast, 3),
+            }
+        )
     return entries, sizes
 
 
 def _require_photos(photos: Path, kept: int, unsupported: list[str], min_frames) -> None:
     least, reason = minimum_frames(min_frames)
     if kept < least:
-        extra = (f"; {len(unsupported)} are raw files, which are not read ({', '.join(unsupported[:5])}): "
-                 "convert them to JPEG" if unsupported else "")
-        raise PipelineError(STAGE, f"{photos} has {kept} readable photos{extra}; at least {least} are "
-                                   f"needed ({reason}): take more photos around the subject")
+        extra = (
+            f"; {len(unsupported)} are raw files, which are not read ({', '.join(unsupported[:5])}): "
+            "convert them to JPEG"
+            if unsupported
+            else ""
+        )
+        raise PipelineError(
+            STAGE,
+            f"{photos} has {kept} readable photos{extra}; at least {least} are "
+            f"needed ({reason}): take more photos around the subject",
+        )
 
 
 def _one_size(photos: Path, sizes: dict[tuple[int, int], list[str]]) -> tuple[int, int]:
     """The one size (w, h) all photos share; several are an error (one shared camera)."""
     if len(sizes) > 1:
-        listing = "; ".join(f"{w}x{h}: {', '.join(n[:3])}{' ...' if len(n) > 3 else ''}"
-                            for (w, h), n in sizes.items())
-        raise PipelineError(STAGE, f"the photos in {photos} differ in size or orientation ({listing}); "
-                                   "one shared camera needs one size: keep photos from one camera in "
-                                   "one orientation")
+        listing = "; ".join(f"{w}x{h}: {', '.join(n[:3])}{' ...' if len(n) > 3 else ''}" for (w, h), n in sizes.items())
+        raise PipelineError(
+            STAGE,
+            f"the photos in {photos} differ in size or orientation ({listing}); "
+            "one shared camera needs one size: keep photos from one camera in "
+            "one orientation",
+        )
     return next(iter(sizes))
 
 
-def _photos_report(photos: Path, files: list[Path], unsupported: list[str], settings: dict, entries: list[dict],
-                   kept: int, size: tuple[int, int], t0: float) -> dict:
+def _photos_report(
+    photos: Path,
+    files: list[Path],
+    unsupported: list[str],
+    settings: dict,
+    entries: list[dict],
+    kept: int,
+    size: tuple[int, int],
+    t0: float,
+) -> dict:
     """frames.json of a photo folder (the keys of pipeline.records.FramesRecord)."""
     prior, prior_why = focal_prior(entries)
     return {
         "stage": STAGE,
-        "source": {"kind": "photos", "path": str(photos), "files": len(files),
-                   "unsupported": unsupported},
+        "source": {"kind": "photos", "path": str(photos), "files": len(files), "unsupported": unsupported},
         "settings": dict(settings),
-        "summary": {"kept": kept, "size": list(size), "focal_prior_px": prior, "focal_prior": prior_why,
-                    "seconds": round(time.perf_counter() - t0, 3)},
+        "summary": {
+            "kept": kept,
+            "size": list(size),
+            "focal_prior_px": prior,
+            "focal_prior": prior_why,
+            "seconds": round(time.perf_counter() - t0, 3),
+        },
         "frames": entries,
     }
 
 
-def extract_frames(source: str | Path, out_dir: str | Path, report_path: str | Path, settings: dict,
-                   progress: bool = True) -> dict:
+def extract_frames(
+    source: str | Path, out_dir: str | Path, report_path: str | Path, settings: dict, progress: bool = True
+) -> dict:
     """A video file or a photo folder -> frames in ``out_dir`` + report (dispatches on the source)."""
     source = Path(source)
     if source.is_dir():

@@ -37,8 +37,7 @@ def write_failure_mode_video(path: Path, name: str, fps: float = 1.0) -> dict:
     return truth
 
 
-def write_orbit_photos(folder: Path, count: int, width: int, height: int, prefix: str = "IMG_",
-                       **orbit) -> dict:
+def write_orbit_photos(folder: Path, count: int, width: int, height: int, prefix: str = "IMG_", **orbit) -> dict:
     """The orbit's views as JPEG 'photos' named ``<prefix><i>.jpg``; returns the ground truth."""
     folder.mkdir(parents=True, exist_ok=True)
     truth, views = synthetic.render_orbit(count, width, height, **orbit)
@@ -47,8 +46,9 @@ def write_orbit_photos(folder: Path, count: int, width: int, height: int, prefix
     return truth
 
 
-def known_reconstruction(c2ws: np.ndarray, K: np.ndarray, width: int, height: int, points: np.ndarray,
-                         names: list[str]):
+def known_reconstruction(
+    c2ws: np.ndarray, K: np.ndarray, width: int, height: int, points: np.ndarray, names: list[str]
+):
     """A pycolmap Reconstruction with exactly these cameras (OpenGL c2w), PINHOLE K and points."""
     import pycolmap
 
@@ -75,27 +75,87 @@ def sfm_record(K: np.ndarray, width: int, height: int, names: list[str], dropped
     to_transforms reads from it is exact, the rest plausible filler."""
     fx, fy, cx, cy = (float(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
     n, total = len(names), len(names) + len(dropped)
-    images = [{"name": name, "registered": True, "features": 0, "verified_pairs": 0, "points3D": 0,
-               "reprojection_error_px": 0.0} for name in names]
-    images += [{"name": name, "registered": False, "features": 0, "verified_pairs": 0,
-                "status": "not registered: no verified match with any other frame", "reason_code": "no_match"}
-               for name in dropped]
-    attempt = {"attempt": 1, "change": "as configured", "change_code": "as_configured", "settings": {},
-               "described": "hand-built", "seconds": {}, "registered": n, "total": total, "models": [n],
-               "mean_reprojection_error_px": 0.0, "camera": None, "camera_problem": None,
-               "camera_problem_code": None, "kept": True, "summary": f"1. hand-built: {n}/{total}"}
+    images = [
+        {
+            "name": name,
+            "registered": True,
+            "features": 0,
+            "verified_pairs": 0,
+            "points3D": 0,
+            "reprojection_error_px": 0.0,
+        }
+        for name in names
+    ]
+    images += [
+        {
+            "name": name,
+            "registered": False,
+            "features": 0,
+            "verified_pairs": 0,
+            "status": "not registered: no verified match with any other frame",
+            "reason_code": "no_match",
+        }
+        for name in dropped
+    ]
+    attempt = {
+        "attempt": 1,
+        "change": "as configured",
+        "change_code": "as_configured",
+        "settings": {},
+        "described": "hand-built",
+        "seconds": {},
+        "registered": n,
+        "total": total,
+        "models": [n],
+        "mean_reprojection_error_px": 0.0,
+        "camera": None,
+        "camera_problem": None,
+        "camera_problem_code": None,
+        "kept": True,
+        "summary": f"1. hand-built: {n}/{total}",
+    }
     return {
-        "stage": "sfm", "images_dir": "images", "undistorted_dir": "images_undistorted", "source_kind": None,
-        "settings": {}, "auto": {}, "threads": 1, "repeatable": True, "repeatable_note": "hand-built",
-        "registered": n, "total": total, "registered_ratio": n / total, "dropped": list(dropped), "models": [n],
-        "points3D": 0, "mean_reprojection_error_px": 0.0, "mean_track_length": 0.0, "attempt_kept": 1,
-        "attempts": [attempt], "matching": {"method": "exhaustive", "verified_pairs": 0, "median_inliers": 0.0},
-        "camera": {"model": "PINHOLE", "width": width, "height": height, "params": [fx, fy, cx, cy],
-                   "params_info": "fx, fy, cx, cy"},
+        "stage": "sfm",
+        "images_dir": "images",
+        "undistorted_dir": "images_undistorted",
+        "source_kind": None,
+        "settings": {},
+        "auto": {},
+        "threads": 1,
+        "repeatable": True,
+        "repeatable_note": "hand-built",
+        "registered": n,
+        "total": total,
+        "registered_ratio": n / total,
+        "dropped": list(dropped),
+        "models": [n],
+        "points3D": 0,
+        "mean_reprojection_error_px": 0.0,
+        "mean_track_length": 0.0,
+        "attempt_kept": 1,
+        "attempts": [attempt],
+        "matching": {"method": "exhaustive", "verified_pairs": 0, "median_inliers": 0.0},
+        "camera": {
+            "model": "PINHOLE",
+            "width": width,
+            "height": height,
+            "params": [fx, fy, cx, cy],
+            "params_info": "fx, fy, cx, cy",
+        },
         "focal_prior": {"px": None, "why": "hand-built"},
-        "undistorted_camera": {"camera_model": "PINHOLE", "fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy, "w": width,
-                               "h": height, "border_fraction": 0.0},
-        "timings_s": {}, "cpu_s": 0.0, "images": images,
+        "undistorted_camera": {
+            "camera_model": "PINHOLE",
+            "fl_x": fx,
+            "fl_y": fy,
+            "cx": cx,
+            "cy": cy,
+            "w": width,
+            "h": height,
+            "border_fraction": 0.0,
+        },
+        "timings_s": {},
+        "cpu_s": 0.0,
+        "images": images,
     }
 
 
@@ -108,9 +168,10 @@ def frame_truth(dataset_dir: Path, frames_json: Path, truth: dict, split_names=(
         meta = json.loads((dataset_dir / f"transforms_{split}.json").read_text())
         for fr in meta["frames"]:
             index = source[Path(fr["file_path"]).name]
-            pairs.append((index, np.array(fr["transform_matrix"]),
-                          np.array(truth["frames"][index]["transform_matrix"])))
-    return meta, [pair[1:] for pair in sorted(pairs, key=lambda pair: pair[0])]   # in capture order
+            pairs.append(
+                (index, np.array(fr["transform_matrix"]), np.array(truth["frames"][index]["transform_matrix"]))
+            )
+    return meta, [pair[1:] for pair in sorted(pairs, key=lambda pair: pair[0])]  # in capture order
 
 
 def pose_accuracy(dataset_dir: Path, frames_json: Path, truth: dict, frame_scale: float) -> dict:
@@ -129,8 +190,12 @@ def pose_accuracy(dataset_dir: Path, frames_json: Path, truth: dict, frame_scale
     rot_err = np.array([rotation_angle_deg(a[:3, :3], g[:3, :3]) for a, g in zip(aligned, gt)])
     # Rotation between consecutive cameras: independent of the alignment, which is ill-posed
     # about the axis of a nearly straight path.
-    rel_err = np.array([rotation_angle_deg(a0[:3, :3].T @ a1[:3, :3], g0[:3, :3].T @ g1[:3, :3])
-                        for a0, a1, g0, g1 in zip(est[:-1], est[1:], gt[:-1], gt[1:])])
+    rel_err = np.array(
+        [
+            rotation_angle_deg(a0[:3, :3].T @ a1[:3, :3], g0[:3, :3].T @ g1[:3, :3])
+            for a0, a1, g0, g1 in zip(est[:-1], est[1:], gt[:-1], gt[1:])
+        ]
+    )
     centre_err = np.linalg.norm(aligned[:, :3, 3] - gt[:, :3, 3], axis=1)
     f_true = truth["fl_x"] * frame_scale
     f_est = 0.5 * (meta["fl_x"] + meta["fl_y"])
@@ -139,16 +204,19 @@ def pose_accuracy(dataset_dir: Path, frames_json: Path, truth: dict, frame_scale
     K_est = np.array([[meta["fl_x"], 0, meta["cx"]], [0, meta["fl_y"], meta["cy"]], [0, 0, 1.0]])
     rng = np.random.default_rng(0)
     points = rng.uniform([-1.0, -1.0, 0.0], [1.0, 1.0, 1.0], (200, 3))  # inside the still life
-    pixel_err = np.concatenate([np.linalg.norm(project(points, g, K_true) - project(points, a, K_est), axis=1)
-                                for a, g in zip(aligned, gt)])
+    pixel_err = np.concatenate(
+        [np.linalg.norm(project(points, g, K_true) - project(points, a, K_est), axis=1) for a, g in zip(aligned, gt)]
+    )
     # Centre errors relative to the capture's size: the orbit radius or the path length.
     radius = truth["orbit"]["radius"] if "orbit" in truth else truth["path"]["length"]
     return {
         "n": len(pairs),
-        "median_rotation_deg": float(np.median(rot_err)), "max_rotation_deg": float(rot_err.max()),
+        "median_rotation_deg": float(np.median(rot_err)),
+        "max_rotation_deg": float(rot_err.max()),
         "median_relative_rotation_deg": float(np.median(rel_err)) if len(rel_err) else 0.0,
         "median_centre_err_rel": float(np.median(centre_err) / radius),
         "max_centre_err_rel": float(centre_err.max() / radius),
         "focal_err_rel": float(abs(f_est - f_true) / f_true),
-        "median_pixel_err": float(np.median(pixel_err)), "p95_pixel_err": float(np.percentile(pixel_err, 95)),
+        "median_pixel_err": float(np.median(pixel_err)),
+        "p95_pixel_err": float(np.percentile(pixel_err, 95)),
     }

@@ -43,12 +43,12 @@ def make_lego_subset(src: Path, dst: Path, counts: dict[str, int]) -> Path:
 @pytest.fixture(scope="session")
 def lego_subset(lego_dir, tmp_path_factory) -> Path:
     """20 train, 2 val, 3 test views of the real Lego scene (400×400)."""
-    return make_lego_subset(lego_dir, tmp_path_factory.mktemp("lego_subset"),
-                            {"train": 20, "val": 2, "test": 3})
+    return make_lego_subset(lego_dir, tmp_path_factory.mktemp("lego_subset"), {"train": 20, "val": 2, "test": 3})
 
 
-def write_synthetic_dataset(root: Path, size: int = 16, views: dict[str, int] | None = None,
-                            fov: float = 0.8, rgba: bool = True) -> Path:
+def write_synthetic_dataset(
+    root: Path, size: int = 16, views: dict[str, int] | None = None, fov: float = 0.8, rgba: bool = True
+) -> Path:
     """A small Lego-style dataset of random RGBA images on cameras around the origin."""
     import imageio.v3 as iio
 
@@ -83,17 +83,37 @@ def subprocess_env() -> dict:
     return env
 
 
-TINY = ["model=nerf", "nerf.depth=3", "nerf.width=32", "nerf.skip=2", "nerf.pe_freqs=4",
-        "train.batch_rays=256", "train.samples=16", "evaluate.samples=16", "evaluate.video_frames=2",
-        "evaluate.every=1", "downscale=1", "train.lr=0.005", "train.lr_final=0.001"]
+TINY = [
+    "model=nerf",
+    "nerf.depth=3",
+    "nerf.width=32",
+    "nerf.skip=2",
+    "nerf.pe_freqs=4",
+    "train.batch_rays=256",
+    "train.samples=16",
+    "evaluate.samples=16",
+    "evaluate.video_frames=2",
+    "evaluate.every=1",
+    "downscale=1",
+    "train.lr=0.005",
+    "train.lr_final=0.001",
+]
 
 
 # A tiny fast model whose schedule grows the grids (after steps 6 and 30) and rebuilds the
 # occupancy mask (after 8, 16 and 40) within the first 60 steps: resume and reproducibility
 # tests then cross every kind of model-internal state change.
-TINY_TENSORF = ["model=tensorf", "tensorf.init_voxels=4096", "tensorf.final_voxels=13824",
-                "tensorf.upsample_steps=[6, 30]", "tensorf.mask_steps=[8, 16, 40]", "tensorf.density_rank=4",
-                "tensorf.app_rank=4", "tensorf.app_dim=8", "tensorf.mlp_width=16"]
+TINY_TENSORF = [
+    "model=tensorf",
+    "tensorf.init_voxels=4096",
+    "tensorf.final_voxels=13824",
+    "tensorf.upsample_steps=[6, 30]",
+    "tensorf.mask_steps=[8, 16, 40]",
+    "tensorf.density_rank=4",
+    "tensorf.app_rank=4",
+    "tensorf.app_dim=8",
+    "tensorf.mlp_width=16",
+]
 
 
 @pytest.fixture
@@ -103,4 +123,5 @@ def tiny_settings():
 
     def make(*overrides: str) -> dict:
         return resolve(overrides=TINY + list(overrides))
+
     return make

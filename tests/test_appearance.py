@@ -55,8 +55,19 @@ def training_views(count: int = 6):
 
 
 def small_model(appearance_dim: int, num_images: int = 6) -> TensoRF:
-    return tensorf(BOX, [16, 16, 16], step_ratio=1.0, density_rank=8, app_rank=8, app_dim=27,
-                   feat_pe=0, view_pe=0, mlp_width=32, num_images=num_images, appearance_dim=appearance_dim)
+    return tensorf(
+        BOX,
+        [16, 16, 16],
+        step_ratio=1.0,
+        density_rank=8,
+        app_rank=8,
+        app_dim=27,
+        feat_pe=0,
+        view_pe=0,
+        mlp_width=32,
+        num_images=num_images,
+        appearance_dim=appearance_dim,
+    )
 
 
 def fit(model, origins, dirs, target, index, steps=200):
@@ -81,7 +92,7 @@ def psnr_of(model, origins, dirs, target, index=None):
 def test_codes_absorb_exposure_and_a_fitted_code_explains_a_held_out_view():
     torch.manual_seed(0)
     origins, dirs, target, index = training_views()
-    dark = (index % 2 == 1)
+    dark = index % 2 == 1
     with_codes, without = small_model(4), small_model(0)
     assert with_codes.per_image and not without.per_image
     fit(with_codes, origins, dirs, target, index)
@@ -99,8 +110,16 @@ def test_codes_absorb_exposure_and_a_fitted_code_explains_a_held_out_view():
     # its left half brings the right half (never seen by the fit) much closer.
     pose = orbit_poses(7, 3.0, 30.0)[3]
     o, d, img, K = view(pose, GAINS[1])
-    code = fit_test_code(with_codes, img.reshape(SIZE, SIZE, 3), K, torch.from_numpy(pose).float(), 1.0, 5.0,
-                         background=1.0, device="cpu")
+    code = fit_test_code(
+        with_codes,
+        img.reshape(SIZE, SIZE, 3),
+        K,
+        torch.from_numpy(pose).float(),
+        1.0,
+        5.0,
+        background=1.0,
+        device="cpu",
+    )
     right = (torch.arange(SIZE * SIZE) % SIZE) >= SIZE // 2
     mean_psnr = psnr_of(with_codes, o[right], d[right], img[right])
     with with_codes.using_code(code):
@@ -123,14 +142,24 @@ def write_unbounded_dataset(root, size=24):
         for i, pose in enumerate(orbit_poses(count, 4.0, 30.0)):
             iio.imwrite(root / split / f"r_{i}.png", rng.integers(0, 256, (size, size, 3), dtype=np.uint8))
             frames.append({"file_path": f"./{split}/r_{i}", "transform_matrix": pose.tolist()})
-        meta = {"camera_angle_x": 0.8, "frames": frames, "near": 0.5, "far": 8.0,
-                "aabb": [[-1.0] * 3, [1.0] * 3], "unbounded": True}
+        meta = {
+            "camera_angle_x": 0.8,
+            "frames": frames,
+            "near": 0.5,
+            "far": 8.0,
+            "aabb": [[-1.0] * 3, [1.0] * 3],
+            "unbounded": True,
+        }
         (root / f"transforms_{split}.json").write_text(json.dumps(meta))
     return root
 
 
-TINY = TINY_TENSORF + ["train.batch_rays=256", "train.log_every=5", "train.checkpoint_every=10",
-                       "evaluate.video_frames=0"]
+TINY = TINY_TENSORF + [
+    "train.batch_rays=256",
+    "train.log_every=5",
+    "train.checkpoint_every=10",
+    "evaluate.video_frames=0",
+]
 
 
 def test_a_capture_trains_with_codes_and_evaluate_reports_both_scores(tmp_path, tiny_settings):
@@ -159,6 +188,7 @@ def test_a_capture_trains_with_codes_and_evaluate_reports_both_scores(tmp_path, 
 def test_which_datasets_are_unbounded(tmp_path):
     """RGBA images: bounded whatever the JSON says (the background is known); otherwise the
     JSON's flag; without one, bounded (Lego-style per-split JSONs)."""
+
     def flagged(root, value):
         for split in ("train", "val", "test"):
             path = root / f"transforms_{split}.json"

@@ -39,8 +39,7 @@ def render(model, background, samples: int = 32):
     return render_image(model, 12, 12, K, c2w, 2.0, 6.0, num_samples=samples, background=background)
 
 
-VARIANTS = {"position only": {}, "view dependence": {"view_dependence": True},
-            "hierarchical": {"fine_samples": 16}}
+VARIANTS = {"position only": {}, "view dependence": {"view_dependence": True}, "hierarchical": {"fine_samples": 16}}
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
@@ -64,11 +63,18 @@ def test_a_ray_through_nearly_empty_space_stays_transparent(variant):
     assert torch.allclose(out["rgb"], torch.ones(12, 12, 3), atol=1e-3)
 
 
-@pytest.mark.parametrize("settings", [
-    {}, SMALL, {**SMALL, "view_dependence": True}, {**SMALL, "fine_samples": 16},
-    {**SMALL, "pe_freqs": 0, "activation": "siren", "input_scale": 1 / 1.5},
-    {**SMALL, "pe_freqs": 0, "activation": "garf", "input_scale": 1 / 1.5},
-], ids=["seed 8x256", "small", "view dependence", "hierarchical", "siren", "garf"])
+@pytest.mark.parametrize(
+    "settings",
+    [
+        {},
+        SMALL,
+        {**SMALL, "view_dependence": True},
+        {**SMALL, "fine_samples": 16},
+        {**SMALL, "pe_freqs": 0, "activation": "siren", "input_scale": 1 / 1.5},
+        {**SMALL, "pe_freqs": 0, "activation": "garf", "input_scale": 1 / 1.5},
+    ],
+    ids=["seed 8x256", "small", "view dependence", "hierarchical", "siren", "garf"],
+)
 def test_an_untrained_classic_model_starts_nearly_empty(settings):
     # Training starts from an empty scene on a white background, not from a grey fog that must
     # first learn to be transparent (the density output's initial bias, DENSITY_BIAS).
@@ -82,7 +88,7 @@ def lego_alpha(lego_dir, name: str, downscale: int) -> np.ndarray:
     """(H, W) alpha of a Lego image, area-averaged as the loader downsizes it (block means)."""
     alpha = iio.imread(lego_dir / f"{name}.png")[..., 3].astype(np.float64) / 255.0
     h, w = alpha.shape[0] // downscale, alpha.shape[1] // downscale
-    return alpha[:h * downscale, :w * downscale].reshape(h, downscale, w, downscale).mean(axis=(1, 3))
+    return alpha[: h * downscale, : w * downscale].reshape(h, downscale, w, downscale).mean(axis=(1, 3))
 
 
 @pytest.mark.slow
@@ -95,15 +101,17 @@ def test_a_trained_lego_field_leaves_the_background_blank(lego_subset, lego_dir,
     from pipeline.dataset import load_split
     from pipeline.train import train
 
-    settings = tiny_settings("downscale=8", "train.iterations=300", "train.checkpoint_every=1000",
-                             "train.log_every=100")
+    settings = tiny_settings(
+        "downscale=8", "train.iterations=300", "train.checkpoint_every=1000", "train.log_every=100"
+    )
     train(lego_subset, tmp_path / "train", settings, progress=False)
     model = model_from_state(load_state(tmp_path / "train" / "model.pt")).eval()
     test = load_split(lego_subset, "test", downscale=8)
     name = json.loads((lego_subset / "transforms_test.json").read_text())["frames"][0]["file_path"]
     alpha = lego_alpha(lego_dir, name, 8)
-    out = render_image(model, test.height, test.width, test.K[0], test.c2w[0], test.near, test.far,
-                       num_samples=32, background=1.0)
+    out = render_image(
+        model, test.height, test.width, test.K[0], test.c2w[0], test.near, test.far, num_samples=32, background=1.0
+    )
     acc = out["acc"].numpy()
     background, solid = alpha == 0, alpha > 0.99
     assert background.sum() > 100 and solid.sum() > 100

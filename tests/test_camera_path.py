@@ -87,8 +87,18 @@ def test_auto_picks_the_capture_path_for_captures_and_the_orbit_for_lego():
 def nerfstudio_path(tmp_path, cams, fov=40.0, **extra):
     entries = [{"camera_to_world": c.reshape(-1).tolist(), "fov": fov, "aspect": 1.5} for c in cams]
     path = tmp_path / "camera_path.json"
-    path.write_text(json.dumps({"camera_type": "perspective", "render_height": 480, "render_width": 720,
-                                "camera_path": entries, "fps": 12, **extra}))
+    path.write_text(
+        json.dumps(
+            {
+                "camera_type": "perspective",
+                "render_height": 480,
+                "render_width": 720,
+                "camera_path": entries,
+                "fps": 12,
+                **extra,
+            }
+        )
+    )
     return path
 
 
@@ -101,16 +111,23 @@ def test_a_nerfstudio_camera_path_is_read_as_written(tmp_path):
     assert Ks[0, 0, 0] == Ks[0, 1, 1] and Ks[0, 0, 2] == 45.0 and Ks[0, 1, 2] == 30.0
 
 
-@pytest.mark.parametrize("content, message", [
-    ("{", "is not valid JSON"),
-    ('{"keyframes": []}', "has no 'camera_path' list"),
-    ('{"camera_path": [{"fov": 50}]}', r"camera_path\[0\] needs camera_to_world"),
-    ('{"camera_path": [{"camera_to_world": [1, 0, 0], "fov": 50}]}', r"camera_path\[0\] needs camera_to_world"),
-    ('{"camera_path": [{"camera_to_world": [1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1], "fov": 190, "aspect": 1}]}',
-     "fov outside"),
-    ('{"camera_path": [{"camera_to_world": [1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1], "fov": 50}]}',
-     "no render_width/render_height and no aspect"),
-])
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        ("{", "is not valid JSON"),
+        ('{"keyframes": []}', "has no 'camera_path' list"),
+        ('{"camera_path": [{"fov": 50}]}', r"camera_path\[0\] needs camera_to_world"),
+        ('{"camera_path": [{"camera_to_world": [1, 0, 0], "fov": 50}]}', r"camera_path\[0\] needs camera_to_world"),
+        (
+            '{"camera_path": [{"camera_to_world": [1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1], "fov": 190, "aspect": 1}]}',
+            "fov outside",
+        ),
+        (
+            '{"camera_path": [{"camera_to_world": [1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1], "fov": 50}]}',
+            "no render_width/render_height and no aspect",
+        ),
+    ],
+)
 def test_a_malformed_camera_path_is_refused_by_name(tmp_path, content, message):
     path = tmp_path / "bad_path.json"
     path.write_text(content)

@@ -16,8 +16,9 @@ from tests.conftest import REPO
 
 
 def test_top_level_help_lists_every_stage(subprocess_env):
-    proc = subprocess.run([sys.executable, "-m", "pipeline", "--help"], env=subprocess_env, capture_output=True,
-                          text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipeline", "--help"], env=subprocess_env, capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 0, proc.stderr
     listed = re.findall(r"^  (\w+)\s{2,}\S", proc.stdout.split("stages:", 1)[1], flags=re.M)
     assert listed == list(STAGES)
@@ -40,8 +41,20 @@ def test_an_unknown_stage_fails_naming_the_choices(capsys):
 
 def planned_commands(workdir: Path, env: dict, *targets: str) -> list[tuple[str, str]]:
     """(rule, shell command) of every job a dry run with printed shell commands plans."""
-    cmd = [sys.executable, "-m", "snakemake", "-s", str(REPO / "Snakefile"), "-d", str(workdir), "-n", "-p",
-           "--cores", "2", *targets]
+    cmd = [
+        sys.executable,
+        "-m",
+        "snakemake",
+        "-s",
+        str(REPO / "Snakefile"),
+        "-d",
+        str(workdir),
+        "-n",
+        "-p",
+        "--cores",
+        "2",
+        *targets,
+    ]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     jobs, rule = [], None
@@ -49,7 +62,7 @@ def planned_commands(workdir: Path, env: dict, *targets: str) -> list[tuple[str,
         if m := re.match(r"^(?:local)?rule (\w+):", line):
             rule = m.group(1)
         elif line.startswith("Shell command: "):
-            jobs.append((rule, line[len("Shell command: "):]))
+            jobs.append((rule, line[len("Shell command: ") :]))
     return jobs
 
 
@@ -59,12 +72,23 @@ def test_every_rule_runs_a_stage_whose_parser_takes_the_rules_arguments(tmp_path
     each shell command is `python -m pipeline <stage> ARGS 2>&1 | tee LOG` and the stage's
     parser accepts ARGS as given, so the command runs the same without Snakemake."""
     (tmp_path / "data" / "clip").mkdir(parents=True)
-    (tmp_path / "data" / "clip" / "video.mp4").write_bytes(b"")          # a capture (not read by -n)
-    targets = ["results/clip", "results/lego", "results/demo", "results/image2d/astronaut", "results/ablation/lego",
-               "results/export/lego"]
+    (tmp_path / "data" / "clip" / "video.mp4").write_bytes(b"")  # a capture (not read by -n)
+    targets = [
+        "results/clip",
+        "results/lego",
+        "results/demo",
+        "results/image2d/astronaut",
+        "results/ablation/lego",
+        "results/export/lego",
+    ]
     jobs = planned_commands(tmp_path, subprocess_env, *targets)
-    listed = subprocess.run([sys.executable, "-m", "snakemake", "-s", str(REPO / "Snakefile"), "-d", str(tmp_path),
-                             "--list-rules"], env=subprocess_env, capture_output=True, text=True, timeout=120)
+    listed = subprocess.run(
+        [sys.executable, "-m", "snakemake", "-s", str(REPO / "Snakefile"), "-d", str(tmp_path), "--list-rules"],
+        env=subprocess_env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     rules = set(listed.stdout.split()) - {"all"}
     assert rules and {rule for rule, _ in jobs} == rules
     for rule, command in jobs:
@@ -73,13 +97,20 @@ def test_every_rule_runs_a_stage_whose_parser_takes_the_rules_arguments(tmp_path
         stage, args = words[3], words[4:-4]
         assert stage in STAGES, f"rule {rule} runs unknown stage {stage}"
         parser, _ = stage_parser(stage)
-        parser.parse_args(args)                                          # exits (fails the test) on a misfit
+        parser.parse_args(args)  # exits (fails the test) on a misfit
     by_rule = {}
     for rule, command in jobs:
         by_rule.setdefault(rule, []).append(command)
     # evaluate passes the capture stages' reports for captures only.
     clip = next(c for c in by_rule["evaluate"] if "--data data/clip" in c)
-    assert all(f in clip for f in ("--frames-json data/clip/frames.json", "--sfm-json data/clip/colmap/sfm.json",
-                                   "--points-ply data/clip/colmap/points3D.ply", "--benchmark results/benchmarks/clip/sfm.tsv"))
+    assert all(
+        f in clip
+        for f in (
+            "--frames-json data/clip/frames.json",
+            "--sfm-json data/clip/colmap/sfm.json",
+            "--points-ply data/clip/colmap/points3D.ply",
+            "--benchmark results/benchmarks/clip/sfm.tsv",
+        )
+    )
     lego = next(c for c in by_rule["evaluate"] if "--data data/lego" in c)
     assert "--frames-json" not in lego and "--benchmark results/benchmarks/lego/train.tsv" in lego

@@ -15,42 +15,70 @@ def test_defaults_are_valid_and_overrides_apply():
     assert resolve(overrides=["scenes.lego.train.lr=0.01"], scene="other")["train"]["lr"] != 0.01
 
 
-@pytest.mark.parametrize("override, key", [
-    ("no_such_key=1", "no_such_key"),
-    ("train.iterations=ten", "train.iterations"),
-    ("train.batch_rays=0", "train.batch_rays"),
-    ("device=tpu", "device"),
-    ("scenes.lego.train.bogus=1", "bogus"),
-])
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("no_such_key=1", "no_such_key"),
+        ("train.iterations=ten", "train.iterations"),
+        ("train.batch_rays=0", "train.batch_rays"),
+        ("device=tpu", "device"),
+        ("scenes.lego.train.bogus=1", "bogus"),
+    ],
+)
 def test_bad_settings_fail_naming_the_key(override, key):
     with pytest.raises(PipelineError, match=key):
         resolve(overrides=[override])
 
 
 def test_cli_lists_stages_and_rejects_bad_config(subprocess_env, tmp_path):
-    out = subprocess.run([sys.executable, "-m", "pipeline", "--help"], capture_output=True, text=True,
-                         env=subprocess_env)
+    out = subprocess.run(
+        [sys.executable, "-m", "pipeline", "--help"], capture_output=True, text=True, env=subprocess_env
+    )
     assert out.returncode == 0
     for stage in ("prepare_lego", "train", "evaluate", "extract_frames", "sfm", "to_transforms"):
         assert stage in out.stdout
-    bad = subprocess.run([sys.executable, "-m", "pipeline", "train", "--data", str(tmp_path), "--out",
-                          str(tmp_path / "o"), "--set", "train.lr=-1"], capture_output=True, text=True,
-                         env=subprocess_env)
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipeline",
+            "train",
+            "--data",
+            str(tmp_path),
+            "--out",
+            str(tmp_path / "o"),
+            "--set",
+            "train.lr=-1",
+        ],
+        capture_output=True,
+        text=True,
+        env=subprocess_env,
+    )
     assert bad.returncode == 1 and "train.lr" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_snakemake_style_string_values_are_coerced_by_the_schema():
     from pipeline.config import coerce_strings
-    config = {"train": {"iterations": "301", "time_budget_s": "null"}, "lego_source": "123",
-              "evaluate": {"ssim": "false"}, "scenes": {"lego": {"train": {"lr": "0.1"}}}}
+
+    config = {
+        "train": {"iterations": "301", "time_budget_s": "null"},
+        "lego_source": "123",
+        "evaluate": {"ssim": "false"},
+        "scenes": {"lego": {"train": {"lr": "0.1"}}},
+    }
     coerce_strings(config)
-    assert config == {"train": {"iterations": 301, "time_budget_s": None}, "lego_source": "123",
-                      "evaluate": {"ssim": False}, "scenes": {"lego": {"train": {"lr": 0.1}}}}
+    assert config == {
+        "train": {"iterations": 301, "time_budget_s": None},
+        "lego_source": "123",
+        "evaluate": {"ssim": False},
+        "scenes": {"lego": {"train": {"lr": 0.1}}},
+    }
 
 
 def test_exponent_notation_is_a_number_on_the_command_line():
     assert resolve(overrides=["train.lr=1e-3"])["train"]["lr"] == 1e-3
     from pipeline.config import coerce_strings
+
     assert coerce_strings({"train": {"lr": "5e-4"}})["train"]["lr"] == 5e-4
 
 
@@ -65,6 +93,7 @@ def test_a_key_given_twice_in_a_config_file_is_refused_naming_it(tmp_path):
 
 def test_training_ends_at_the_models_own_step_count_unless_train_iterations_says_otherwise():
     from pipeline.config import training_steps
+
     defaults = resolve()
     assert defaults["train"]["iterations"] is None
     assert training_steps(defaults) == defaults[defaults["model"]]["iterations"] > 0
@@ -81,22 +110,27 @@ def test_no_default_depends_on_the_clock():
         assert resolve(scene=scene or None)["train"]["time_budget_s"] is None, scene
 
 
-@pytest.mark.parametrize("override, key", [
-    ("scenes.mug.lego_source=x", "lego_source"),     # only prepare_lego reads it, for scene lego
-    ("scenes.demo.resolution=100", "resolution"),
-    ("scenes.mug.image2d.size=64", "image2d"),        # 2D fits are no scene
-    ("scenes.lego.demo.frames=10", "demo"),           # only demo_video reads it, for scene demo
-    ("scenes.lego.sfm.seed=1", "sfm"),                # Lego has no capture stages
-    ("scenes.mug.scenes.x.seed=1", "scenes"),
-])
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("scenes.mug.lego_source=x", "lego_source"),  # only prepare_lego reads it, for scene lego
+        ("scenes.demo.resolution=100", "resolution"),
+        ("scenes.mug.image2d.size=64", "image2d"),  # 2D fits are no scene
+        ("scenes.lego.demo.frames=10", "demo"),  # only demo_video reads it, for scene demo
+        ("scenes.lego.sfm.seed=1", "sfm"),  # Lego has no capture stages
+        ("scenes.mug.scenes.x.seed=1", "scenes"),
+    ],
+)
 def test_a_scene_key_that_no_rule_reads_for_that_scene_is_refused_by_name(override, key):
     with pytest.raises(PipelineError, match=rf"scenes\.\w+: '{key}' should not be valid"):
         resolve(overrides=[override])
 
 
 def test_the_lego_source_keys_apply_under_scenes_lego():
-    settings = resolve(overrides=["scenes.lego.resolution=100", "scenes.lego.lego_source=/x",
-                                  "scenes.demo.demo.frames=10"], scene="lego")
+    settings = resolve(
+        overrides=["scenes.lego.resolution=100", "scenes.lego.lego_source=/x", "scenes.demo.demo.frames=10"],
+        scene="lego",
+    )
     assert settings["resolution"] == 100 and settings["lego_source"] == "/x"
 
 

@@ -76,6 +76,7 @@ def unbounded_plan(num_rays=500, step=0.02, far=1e3, seed=3):
     dirs = torch.randn(num_rays, 3)
     dirs = dirs / dirs.norm(dim=-1, keepdim=True)
     from pipeline.occupancy import ray_box
+
     t_exit = ray_box(origins, dirs, torch.tensor([[-1.0] * 3, [1.0] * 3]))[1]
     near = torch.full((num_rays,), 0.01)
     plan = lin_disp_steps(near, torch.full((num_rays,), far), torch.full((num_rays,), step), origins, dirs)

@@ -31,9 +31,18 @@ def test_downscale_uses_area_means_and_scales_intrinsics(synthetic_dataset):
 def test_reads_the_nerfstudio_intrinsics_form(tmp_path):
     (tmp_path / "images").mkdir()
     iio.imwrite(tmp_path / "images" / "a.jpg", np.full((20, 30, 3), 128, np.uint8))
-    meta = {"fl_x": 40.0, "fl_y": 42.0, "cx": 14.0, "cy": 9.0, "w": 30, "h": 20, "near": 0.5, "far": 3.0,
-            "aabb": [[-1, -1, -1], [1, 1, 1]],
-            "frames": [{"file_path": "images/a.jpg", "transform_matrix": np.eye(4).tolist()}]}
+    meta = {
+        "fl_x": 40.0,
+        "fl_y": 42.0,
+        "cx": 14.0,
+        "cy": 9.0,
+        "w": 30,
+        "h": 20,
+        "near": 0.5,
+        "far": 3.0,
+        "aabb": [[-1, -1, -1], [1, 1, 1]],
+        "frames": [{"file_path": "images/a.jpg", "transform_matrix": np.eye(4).tolist()}],
+    }
     (tmp_path / "transforms_train.json").write_text(json.dumps(meta))
     split = load_split(tmp_path, "train")
     assert torch.allclose(split.K[0], torch.tensor([[40.0, 0, 14], [0, 42, 9], [0, 0, 1]]))
@@ -45,13 +54,16 @@ def _write(root, frames, **extra):
     (root / "transforms_train.json").write_text(json.dumps({"camera_angle_x": 0.7, "frames": frames, **extra}))
 
 
-@pytest.mark.parametrize("case, message", [
-    ("outside", "outside the dataset folder"),
-    ("missing", "not found"),
-    ("nonrigid", "not a rigid"),
-    ("nonfinite", "finite 4×4"),
-    ("mixed", "must share one size"),
-])
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("outside", "outside the dataset folder"),
+        ("missing", "not found"),
+        ("nonrigid", "not a rigid"),
+        ("nonfinite", "finite 4×4"),
+        ("mixed", "must share one size"),
+    ],
+)
 def test_bad_datasets_fail_naming_file_and_frame(tmp_path, case, message):
     root = tmp_path / "ds"
     (root / "train").mkdir(parents=True)

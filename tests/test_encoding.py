@@ -16,11 +16,18 @@ def test_values_match_the_formula_by_hand():
     x = torch.tensor([[0.25, -0.5]])
     enc = positional_encoding(x, 2, include_input=True)[0]
     # Layout: x, then for each octave l: sin(2^l π x) for all dims, cos(2^l π x) for all dims.
-    expected = [0.25, -0.5,
-                math.sin(math.pi * 0.25), math.sin(-math.pi * 0.5),
-                math.cos(math.pi * 0.25), math.cos(-math.pi * 0.5),
-                math.sin(2 * math.pi * 0.25), math.sin(-2 * math.pi * 0.5),
-                math.cos(2 * math.pi * 0.25), math.cos(-2 * math.pi * 0.5)]
+    expected = [
+        0.25,
+        -0.5,
+        math.sin(math.pi * 0.25),
+        math.sin(-math.pi * 0.5),
+        math.cos(math.pi * 0.25),
+        math.cos(-math.pi * 0.5),
+        math.sin(2 * math.pi * 0.25),
+        math.sin(-2 * math.pi * 0.5),
+        math.cos(2 * math.pi * 0.25),
+        math.cos(-2 * math.pi * 0.5),
+    ]
     assert torch.allclose(enc, torch.tensor(expected), atol=1e-6)
 
 

@@ -16,8 +16,13 @@ from pipeline.image2d import fit_image, load_target
 from pipeline.train import train
 from tests.conftest import REPO, TINY
 
-SMALL_2D = ["image2d.size=32", "image2d.iterations=300", "image2d.batch=512", "image2d.log_every=100",
-            "image2d.defaults.width=64"] + [f"image2d.variants.{v}.width=64" for v in ("improved", "siren", "garf")]
+SMALL_2D = [
+    "image2d.size=32",
+    "image2d.iterations=300",
+    "image2d.batch=512",
+    "image2d.log_every=100",
+    "image2d.defaults.width=64",
+] + [f"image2d.variants.{v}.width=64" for v in ("improved", "siren", "garf")]
 
 
 def test_positional_encoding_beats_spectral_bias_and_all_variants_report(tmp_path):
@@ -42,6 +47,7 @@ def test_positional_encoding_beats_spectral_bias_and_all_variants_report(tmp_pat
 def test_target_images_load_from_files_and_scikit_image(tmp_path):
     import imageio.v3 as iio
     import numpy as np
+
     iio.imwrite(tmp_path / "a.png", np.full((40, 60, 3), 200, np.uint8))
     img = load_target(str(tmp_path / "a.png"), 32)
     assert img.shape == (32, 32, 3) and abs(img.mean() - 200 / 255) < 1e-3
@@ -61,13 +67,14 @@ def test_ablation_variants_train_the_same_steps_and_report(synthetic_dataset, tm
         settings = variant_settings(base, variant)
         assert settings["train"]["iterations"] == 6 and settings["evaluate"]["video_frames"] == 0
         train(synthetic_dataset, tmp_path / variant, settings, progress=False)
-        evaluate(tmp_path / variant / "model.pt", synthetic_dataset, tmp_path / variant / "eval", settings,
-                 progress=False)
+        evaluate(
+            tmp_path / variant / "model.pt", synthetic_dataset, tmp_path / variant / "eval", settings, progress=False
+        )
         runs.append((variant, tmp_path / variant, tmp_path / variant / "eval"))
     assert variant_settings(base, "view_dependence")["nerf"]["view_dependence"] is True
     summary = ablation_report(runs, tmp_path / "report")
     assert set(summary) == {"baseline", "view_dependence"}
-    assert [s["iterations"] for s in summary.values()] == [6, 6]       # the step count ended both
+    assert [s["iterations"] for s in summary.values()] == [6, 6]  # the step count ended both
     assert all(s["train_seconds"] > 0 for s in summary.values())
     table = (tmp_path / "report" / "table.md").read_text()
     assert "6 steps each" in table and re.search(r"\| baseline \| nerf \| [\d.]+ \| [\d.]+ \| 6 \|", table)
@@ -93,16 +100,17 @@ def test_garf_gaussian_matches_autograd_and_is_exactly_zero_past_the_cutoff():
     import torch
 
     from pipeline.fields.mlp import GAUSSIAN_CUTOFF, Gaussian
+
     sigma = 0.1
     torch.manual_seed(0)
     x = (torch.randn(6, 5, dtype=torch.float64) * 0.3).requires_grad_()  # gradcheck: a Jacobian per element
     assert torch.autograd.gradcheck(Gaussian(sigma), (x,))
-    x32 = (torch.randn(2048, 64) * 3.0).requires_grad_()     # most far outside ±σ, as in training
+    x32 = (torch.randn(2048, 64) * 3.0).requires_grad_()  # most far outside ±σ, as in training
     upstream = torch.randn(2048, 64)
     y = Gaussian(sigma)(x32)
     (y * upstream).sum().backward()
     ref_x = x32.detach().clone().requires_grad_()
-    ref = torch.exp(-ref_x ** 2 / (2 * sigma ** 2))
+    ref = torch.exp(-(ref_x**2) / (2 * sigma**2))
     (ref * upstream).sum().backward()
     far = (-0.5 * (x32.detach() / sigma) ** 2) < GAUSSIAN_CUTOFF
     assert far.float().mean() > 0.5
@@ -111,15 +119,31 @@ def test_garf_gaussian_matches_autograd_and_is_exactly_zero_past_the_cutoff():
     assert torch.allclose(y.detach()[~far], ref.detach()[~far], rtol=1e-5, atol=0)
     assert torch.allclose(x32.grad[~far], ref_x.grad[~far], rtol=2e-5, atol=1e-30)
     tiny = torch.finfo(torch.float32).tiny
-    assert not torch.any((y.detach() > 0) & (y.detach() < tiny)) and not torch.any((x32.grad.abs() > 0) & (x32.grad.abs() < tiny))
+    assert not torch.any((y.detach() > 0) & (y.detach() < tiny)) and not torch.any(
+        (x32.grad.abs() > 0) & (x32.grad.abs() < tiny)
+    )
 
 
 @pytest.mark.slow
 def test_experiment_targets_plan_every_variant(subprocess_env, tmp_path):
-    proc = subprocess.run(["snakemake", "-s", str(REPO / "Snakefile"), "-d", str(tmp_path), "-n",
-                           "results/image2d/astronaut", "results/ablation/lego",
-                           "--config", f"lego_source={tmp_path}"],
-                          env=subprocess_env, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            "snakemake",
+            "-s",
+            str(REPO / "Snakefile"),
+            "-d",
+            str(tmp_path),
+            "-n",
+            "results/image2d/astronaut",
+            "results/ablation/lego",
+            "--config",
+            f"lego_source={tmp_path}",
+        ],
+        env=subprocess_env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     jobs, rule = [], None
     for line in (proc.stdout + proc.stderr).splitlines():  # each job: "rule X:" ... "wildcards: ..."

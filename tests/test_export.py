@@ -25,7 +25,7 @@ from pipeline.io import write_json
 from pipeline.models.tensorf import TensoRF
 from tests.capture_fixtures import default_settings
 
-HALF = np.array([0.4, 0.3, 0.5])           # the box |x| <= 0.4, |y| <= 0.3, |z| <= 0.5
+HALF = np.array([0.4, 0.3, 0.5])  # the box |x| <= 0.4, |y| <= 0.3, |z| <= 0.5
 BOX = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
 COLOUR = (0.8, 0.2, 0.4)
 
@@ -33,8 +33,19 @@ COLOUR = (0.8, 0.2, 0.4)
 def box_field() -> TensoRF:
     """σ ≈ 10 inside the box, ≈ 5e-5 outside (one rank-1 plane·line pair), and one colour
     everywhere (the colour MLP's weights zero, its output bias the logit of COLOUR)."""
-    model = tensorf(BOX, [41, 41, 41], density_scale=1.0, density_rank=4, app_rank=4, app_dim=8,
-                    feat_pe=0, view_pe=0, mlp_width=16, march_block=32, early_stop=1e-4)
+    model = tensorf(
+        BOX,
+        [41, 41, 41],
+        density_scale=1.0,
+        density_rank=4,
+        app_rank=4,
+        app_dim=8,
+        feat_pe=0,
+        view_pe=0,
+        mlp_width=16,
+        march_block=32,
+        early_stop=1e-4,
+    )
     axis = torch.linspace(-1.0, 1.0, 41)
     ind = lambda half: (axis.abs() <= half + 1e-6).float()  # noqa: E731
     with torch.no_grad():
@@ -70,8 +81,10 @@ def scene(tmp_path) -> tuple[Path, Path]:
     for i, c2w in enumerate(synthetic.orbit_cameras(6, radius=3.0, elevation_deg=30.0)):
         iio.imwrite(data / "train" / f"{i}.png", np.zeros((h, w, 3), np.uint8))
         frames.append({"file_path": f"train/{i}", "transform_matrix": c2w.tolist()})
-    write_json(data / "transforms_train.json", {"camera_angle_x": 2 * math.atan(w / (2 * K[0, 0])),
-                                                "near": 1.0, "far": 5.0, "aabb": BOX, "frames": frames})
+    write_json(
+        data / "transforms_train.json",
+        {"camera_angle_x": 2 * math.atan(w / (2 * K[0, 0])), "near": 1.0, "far": 5.0, "aabb": BOX, "frames": frames},
+    )
     return model_path, data
 
 
@@ -88,35 +101,40 @@ def read_glb(path: Path) -> tuple[dict, bytes]:
     assert magic == b"glTF" and version == 2 and length == len(data)
     json_len, json_type = struct.unpack_from("<I4s", data, 12)
     assert json_type == b"JSON"
-    meta = json.loads(data[20:20 + json_len])
+    meta = json.loads(data[20 : 20 + json_len])
     bin_len, bin_type = struct.unpack_from("<I4s", data, 20 + json_len)
     assert bin_type == b"BIN\0"
-    return meta, data[28 + json_len:28 + json_len + bin_len]
+    return meta, data[28 + json_len : 28 + json_len + bin_len]
 
 
 def test_the_mesh_of_a_box_field_is_the_box_in_its_colour(scene, tmp_path):
     model_path, data = scene
     summary = export_scene(model_path, data, tmp_path / "export", settings(), progress=False)
     out = tmp_path / "export"
-    assert sorted(p.name for p in out.iterdir()) == ["cameras.json", "export.json", "mesh.glb", "mesh.ply",
-                                                     "points.ply"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "cameras.json",
+        "export.json",
+        "mesh.glb",
+        "mesh.ply",
+        "points.ply",
+    ]
     ply = PlyData.read(str(out / "mesh.ply"))
     v = ply["vertex"]
     xyz = np.stack([v["x"], v["y"], v["z"]], -1).astype(float)
     assert len(xyz) == summary["mesh"]["vertices"] > 100 and ply["face"].count == summary["mesh"]["faces"]
     step = 2.0 / 48
     assert np.allclose(xyz.min(0), -HALF, atol=1.5 * step) and np.allclose(xyz.max(0), HALF, atol=1.5 * step)
-    assert np.abs(box_distance(xyz)).max() < 1.5 * step        # every vertex on the box's surface
+    assert np.abs(box_distance(xyz)).max() < 1.5 * step  # every vertex on the box's surface
     rgb = np.stack([v["red"], v["green"], v["blue"]], -1).astype(int)
-    assert np.abs(rgb - np.array(COLOUR) * 255).max() <= 1    # the field's colour, in RGB order
+    assert np.abs(rgb - np.array(COLOUR) * 255).max() <= 1  # the field's colour, in RGB order
     normals = np.stack([v["nx"], v["ny"], v["nz"]], -1)
-    face = np.argmax(np.abs(xyz) / HALF, -1)                   # the face a vertex is nearest to
+    face = np.argmax(np.abs(xyz) / HALF, -1)  # the face a vertex is nearest to
     outward = np.sign(xyz[np.arange(len(xyz)), face]) * normals[np.arange(len(xyz)), face]
-    assert (outward > 0.5).mean() > 0.9                        # normals point out of the box
+    assert (outward > 0.5).mean() > 0.9  # normals point out of the box
     faces = np.stack(ply["face"]["vertex_indices"])
     a, b, c = xyz[faces[:, 0]], xyz[faces[:, 1]], xyz[faces[:, 2]]
     winding = np.einsum("ij,ij->i", np.cross(b - a, c - a), (a + b + c) / 3)
-    assert (winding > 0).mean() > 0.9                          # counter-clockwise seen from outside
+    assert (winding > 0).mean() > 0.9  # counter-clockwise seen from outside
 
     meta, blob = read_glb(out / "mesh.glb")
     primitive = meta["meshes"][0]["primitives"][0]
@@ -153,8 +171,22 @@ def test_a_field_with_no_surface_in_the_box_is_refused_with_the_key_to_change(sc
 
 def test_the_command_line_stage(scene, tmp_path, subprocess_env):
     model_path, data = scene
-    cmd = [sys.executable, "-m", "pipeline", "export", "--model", str(model_path), "--data", str(data),
-           "--out", str(tmp_path / "cli"), "--set", "export.resolution=32", "--set", "export.density_threshold=1.0"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pipeline",
+        "export",
+        "--model",
+        str(model_path),
+        "--data",
+        str(data),
+        "--out",
+        str(tmp_path / "cli"),
+        "--set",
+        "export.resolution=32",
+        "--set",
+        "export.density_threshold=1.0",
+    ]
     done = subprocess.run(cmd, env=subprocess_env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert "[export] mesh" in done.stdout and (tmp_path / "cli" / "mesh.glb").is_file()

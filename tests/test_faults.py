@@ -29,20 +29,27 @@ def read_log(path: Path) -> list[dict]:
 
 def poison_at(step_to_poison: int):
     """An ``on_log`` hook that sets every weight to NaN after step ``step_to_poison``."""
+
     def hook(step, seconds, model):
         if step == step_to_poison:
             with torch.no_grad():
                 for p in model.parameters():
                     p.fill_(float("nan"))
+
     return hook
 
 
-@pytest.mark.parametrize("poisoned, guard", [
-    (12, r"the loss became nan at iteration 13"),  # caught by the next step's loss
-    (15, r"weights .* became NaN or infinite by iteration 15"),  # caught before checkpoint 15 is saved
-], ids=["by-the-loss", "before-a-checkpoint"])
+@pytest.mark.parametrize(
+    "poisoned, guard",
+    [
+        (12, r"the loss became nan at iteration 13"),  # caught by the next step's loss
+        (15, r"weights .* became NaN or infinite by iteration 15"),  # caught before checkpoint 15 is saved
+    ],
+    ids=["by-the-loss", "before-a-checkpoint"],
+)
 def test_nan_weights_stop_training_naming_the_iteration_and_are_never_saved(
-        synthetic_dataset, tmp_path, tiny_settings, poisoned, guard):
+    synthetic_dataset, tmp_path, tiny_settings, poisoned, guard
+):
     settings = tiny_settings("train.iterations=40", "train.checkpoint_every=5", "train.log_every=1")
     with pytest.raises(PipelineError, match=guard) as err:
         train(synthetic_dataset, tmp_path / "run", settings, progress=False, on_log=poison_at(poisoned))
@@ -69,17 +76,18 @@ def test_a_checkpoint_with_code_in_it_is_refused(tmp_path):
 
 
 @pytest.mark.parametrize("model", MODELS)
-def test_a_resumed_run_ends_bit_identical_to_an_uninterrupted_one(synthetic_dataset, tmp_path, tiny_settings,
-                                                                  capsys, model):
+def test_a_resumed_run_ends_bit_identical_to_an_uninterrupted_one(
+    synthetic_dataset, tmp_path, tiny_settings, capsys, model
+):
     # A run that wrongly restarted from step 0 would also end at step 60 with the same weights (CPU
     # training is deterministic), so the test checks that it resumed, and where from.
-    settings = tiny_settings(*MODELS[model], "train.iterations=60", "train.checkpoint_every=20",
-                             "train.log_every=20")
+    settings = tiny_settings(*MODELS[model], "train.iterations=60", "train.checkpoint_every=20", "train.log_every=20")
     assert train(synthetic_dataset, tmp_path / "straight", settings, progress=False)["resumed_from"] is None
 
     def crash(step, seconds, model):
         if step == 40:  # after checkpoint 20 was saved, before checkpoint 40 is
             raise KeyboardInterrupt
+
     with pytest.raises(KeyboardInterrupt):
         train(synthetic_dataset, tmp_path / "resumed", settings, progress=False, on_log=crash)
     ckpt_path = tmp_path / "resumed" / "checkpoints" / "last.pt"
@@ -104,9 +112,17 @@ def test_a_resumed_run_ends_bit_identical_to_an_uninterrupted_one(synthetic_data
 def test_an_unwritable_results_folder_is_one_clear_error(synthetic_dataset, tmp_path, subprocess_env):
     blocker = tmp_path / "results"
     blocker.write_text("a file where the results folder should be")
-    cmd = [sys.executable, "-m", "pipeline", "train", "--data", str(synthetic_dataset),
-           "--out", str(blocker / "train"), "--no-progress"] + [a for s in TINY + ["train.iterations=2"]
-                                                               for a in ("--set", s)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pipeline",
+        "train",
+        "--data",
+        str(synthetic_dataset),
+        "--out",
+        str(blocker / "train"),
+        "--no-progress",
+    ] + [a for s in TINY + ["train.iterations=2"] for a in ("--set", s)]
     proc = subprocess.run(cmd, env=subprocess_env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 1
     assert "error: [train] cannot access" in proc.stderr and "Traceback" not in proc.stderr
@@ -114,8 +130,13 @@ def test_an_unwritable_results_folder_is_one_clear_error(synthetic_dataset, tmp_
 
 def snakemake(workdir: Path, env: dict, *args: str) -> subprocess.CompletedProcess:
     """A real (not dry) Snakemake run of the project's workflow in ``workdir``."""
-    return subprocess.run(["snakemake", "-s", str(REPO / "Snakefile"), "-d", str(workdir), "-c1", *args],
-                          env=env, capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        ["snakemake", "-s", str(REPO / "Snakefile"), "-d", str(workdir), "-c1", *args],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def pwned(workdir: Path) -> list[Path]:
@@ -128,8 +149,9 @@ def pwned(workdir: Path) -> list[Path]:
 # scene unquoted, `--data data/{wildcards.scene}`, so only the wildcard pattern stands in the way
 # (checked: with the pattern removed from a copy of the Snakefile, these three make PWNED).
 @pytest.mark.slow
-@pytest.mark.parametrize("scene", ["$(touch PWNED)", "`touch PWNED`", "a|touch PWNED #", "a;touch PWNED;b",
-                                   "a b", "../etc"])
+@pytest.mark.parametrize(
+    "scene", ["$(touch PWNED)", "`touch PWNED`", "a|touch PWNED #", "a;touch PWNED;b", "a b", "../etc"]
+)
 def test_scene_names_outside_the_pattern_match_no_rule_and_run_nothing(tmp_path, subprocess_env, scene):
     if "PWNED" in scene:  # the input rule train needs, so that only the pattern keeps it from running
         (tmp_path / "data" / scene).mkdir(parents=True)
@@ -145,8 +167,7 @@ def test_scene_names_outside_the_pattern_match_no_rule_and_run_nothing(tmp_path,
 def test_shell_arguments_from_the_config_are_quoted(tmp_path, subprocess_env):
     # lego_source reaches prepare_lego's shell command; unquoted, `touch PWNED` would run.
     source = "nowhere$(touch PWNED)"
-    proc = snakemake(tmp_path, subprocess_env, "data/lego/transforms_train.json", "--config",
-                     f"lego_source={source}")
+    proc = snakemake(tmp_path, subprocess_env, "data/lego/transforms_train.json", "--config", f"lego_source={source}")
     log = (tmp_path / "results" / "logs" / "lego" / "prepare_lego.log").read_text()
     assert proc.returncode != 0
     assert not pwned(tmp_path)

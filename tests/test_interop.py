@@ -35,29 +35,69 @@ from tests.capture_fixtures import default_settings, known_reconstruction, sfm_r
 # ns-process-data: OPENCV intrinsics at the top, distorted images in images/, OpenGL c2w in
 # COLMAP's (axis-swapped) world, `applied_transform` (3×4) recording that swap, frame ids.
 NERFSTUDIO_FIXTURE = {
-    "w": 1920, "h": 1080, "fl_x": 1400.5, "fl_y": 1401.25, "cx": 960.2, "cy": 539.8,
-    "k1": -0.05, "k2": 0.01, "p1": 0.0005, "p2": -0.0002, "camera_model": "OPENCV",
-    "frames": [{"file_path": "images/frame_00001.png",
-                "transform_matrix": [[1, 0, 0, 0.5], [0, 0, -1, -3.0], [0, 1, 0, 0.2], [0, 0, 0, 1]],
-                "colmap_im_id": 1}],
+    "w": 1920,
+    "h": 1080,
+    "fl_x": 1400.5,
+    "fl_y": 1401.25,
+    "cx": 960.2,
+    "cy": 539.8,
+    "k1": -0.05,
+    "k2": 0.01,
+    "p1": 0.0005,
+    "p2": -0.0002,
+    "camera_model": "OPENCV",
+    "frames": [
+        {
+            "file_path": "images/frame_00001.png",
+            "transform_matrix": [[1, 0, 0, 0.5], [0, 0, -1, -3.0], [0, 1, 0, 0.2], [0, 0, 0, 1]],
+            "colmap_im_id": 1,
+        }
+    ],
     "applied_transform": [[0, 1, 0, 0], [1, 0, 0, 0], [0, 0, -1, 0]],
     "ply_file_path": "sparse_pc.ply",
 }
 # colmap2nerf.py: Lego-like keys plus fl_x/…, k1..p2 without a camera_model, aabb_scale, per-frame
 # sharpness, "./images/..." paths relative to the JSON, cameras at a mean distance of 4.
 INSTANT_NGP_FIXTURE = {
-    "camera_angle_x": 1.2, "camera_angle_y": 0.75, "fl_x": 1000.0, "fl_y": 1000.0,
-    "k1": 0.01, "k2": -0.002, "p1": 0.0, "p2": 0.0, "cx": 640.0, "cy": 360.0, "w": 1280.0, "h": 720.0,
+    "camera_angle_x": 1.2,
+    "camera_angle_y": 0.75,
+    "fl_x": 1000.0,
+    "fl_y": 1000.0,
+    "k1": 0.01,
+    "k2": -0.002,
+    "p1": 0.0,
+    "p2": 0.0,
+    "cx": 640.0,
+    "cy": 360.0,
+    "w": 1280.0,
+    "h": 720.0,
     "aabb_scale": 16,
-    "frames": [{"file_path": "./images/0001.jpg", "sharpness": 31.4,
-                "transform_matrix": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 4.0], [0, 0, 0, 1]]}],
+    "frames": [
+        {
+            "file_path": "./images/0001.jpg",
+            "sharpness": 31.4,
+            "transform_matrix": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 4.0], [0, 0, 0, 1]],
+        }
+    ],
 }
 INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h")
 DISTORTION_KEYS = ("k1", "k2", "p1", "p2")
 # nerfstudio's CAMERA_MODEL_TO_TYPE (cameras/cameras.py): the values camera_model may take.
-NERFSTUDIO_CAMERA_MODELS = {"SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE",
-                            "EQUIRECTANGULAR", "OMNIDIRECTIONALSTEREO_L", "OMNIDIRECTIONALSTEREO_R", "VR180_L",
-                            "VR180_R", "ORTHOPHOTO", "FISHEYE624"}
+NERFSTUDIO_CAMERA_MODELS = {
+    "SIMPLE_PINHOLE",
+    "PINHOLE",
+    "SIMPLE_RADIAL",
+    "RADIAL",
+    "OPENCV",
+    "OPENCV_FISHEYE",
+    "EQUIRECTANGULAR",
+    "OMNIDIRECTIONALSTEREO_L",
+    "OMNIDIRECTIONALSTEREO_R",
+    "VR180_L",
+    "VR180_R",
+    "ORTHOPHOTO",
+    "FISHEYE624",
+}
 
 
 def project_gl(point: np.ndarray, c2w: np.ndarray, fx, fy, cx, cy) -> np.ndarray:
@@ -98,10 +138,10 @@ def test_intrinsics_keys_and_types_are_those_nerfstudio_and_instant_ngp_read(wri
         # Every intrinsics key of both fixtures, at the top level, with their types.
         assert set(INTRINSIC_KEYS + DISTORTION_KEYS) <= set(NERFSTUDIO_FIXTURE) & set(meta)
         assert {"camera_angle_x", "camera_angle_y"} <= set(INSTANT_NGP_FIXTURE) & set(meta)
-        assert isinstance(meta["w"], int) and isinstance(meta["h"], int)   # nerfstudio: int(meta["h"])
+        assert isinstance(meta["w"], int) and isinstance(meta["h"], int)  # nerfstudio: int(meta["h"])
         assert all(isinstance(meta[k], float) for k in ("fl_x", "fl_y", "cx", "cy", "camera_angle_x"))
         assert meta["camera_model"] in NERFSTUDIO_CAMERA_MODELS and meta["camera_model"] == "PINHOLE"
-        assert all(meta[k] == 0.0 for k in DISTORTION_KEYS)               # frames are undistorted
+        assert all(meta[k] == 0.0 for k in DISTORTION_KEYS)  # frames are undistorted
         assert (meta["fl_x"], meta["fl_y"], meta["cx"], meta["cy"]) == tuple(float(p) for p in cam.params)
         assert (meta["w"], meta["h"]) == (cam.width, cam.height)
         # instant-ngp: fl = 0.5 * w / tan(0.5 * camera_angle_x) (colmap2nerf.py's comment).
@@ -162,7 +202,7 @@ def test_the_nerfstudio_layout_is_what_its_parser_reads(written):
     root, out, rec = written
     meta = json.loads((root / "transforms.json").read_text())
     assert set(NERFSTUDIO_FIXTURE) <= set(meta) and meta["camera_model"] in NERFSTUDIO_CAMERA_MODELS
-    assert all(meta[k] == 0.0 for k in DISTORTION_KEYS)       # the frames are undistorted
+    assert all(meta[k] == 0.0 for k in DISTORTION_KEYS)  # the frames are undistorted
     assert np.array(meta["applied_transform"]).shape == (3, 4)
     paths = [f["file_path"] for f in meta["frames"]]
     assert paths == sorted(paths) and all((root / p).is_file() for p in paths)
@@ -184,9 +224,10 @@ def test_the_nerfstudio_layout_is_what_its_parser_reads(written):
     by_id = {f["colmap_im_id"]: np.array(f["transform_matrix"]) for f in meta["frames"]}
     for image in rec.images.values():
         for p2d in list(image.points2D)[:5]:
-            uv = project_gl(point_of[p2d.point3D_id], by_id[image.image_id], meta["fl_x"], meta["fl_y"],
-                            meta["cx"], meta["cy"])
-            assert np.allclose(uv, p2d.xy, atol=1e-3)            # float32 in the file
+            uv = project_gl(
+                point_of[p2d.point3D_id], by_id[image.image_id], meta["fl_x"], meta["fl_y"], meta["cx"], meta["cy"]
+            )
+            assert np.allclose(uv, p2d.xy, atol=1e-3)  # float32 in the file
 
 
 def test_our_loader_reads_the_nerfstudio_layout_as_the_split_files(written, tmp_path):
@@ -206,8 +247,9 @@ def test_the_nerfstudio_fixture_itself_loads(tmp_path):
     """Our reading of nerfstudio's format, on the hand-written fixture (1920×1080 scaled down)."""
     (tmp_path / "images").mkdir()
     iio.imwrite(tmp_path / "images" / "frame_00001.png", np.full((1080 // 20, 1920 // 20, 3), 90, np.uint8))
-    (tmp_path / "transforms.json").write_text(json.dumps(dict(NERFSTUDIO_FIXTURE, near=0.1, far=9.0,
-                                                              aabb=[[-3, -3, -3], [3, 3, 3]])))
+    (tmp_path / "transforms.json").write_text(
+        json.dumps(dict(NERFSTUDIO_FIXTURE, near=0.1, far=9.0, aabb=[[-3, -3, -3], [3, 3, 3]]))
+    )
     split = load_split(tmp_path, "test")
     assert split.names == ["images/frame_00001.png"]
     assert np.allclose(split.c2w[0].numpy(), NERFSTUDIO_FIXTURE["frames"][0]["transform_matrix"])  # not re-applied
@@ -236,8 +278,17 @@ def distort(image: np.ndarray, K: np.ndarray, coeffs: list[float]) -> np.ndarray
     return cv2.remap(image, map_x, map_y, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
 
 
-def write_capture(root: Path, *, count: int = 17, w: int = 48, h: int = 32, style: str = "nerfstudio",
-                  coeffs=(0.0, 0.0, 0.0, 0.0), per_frame: bool = False, **extra) -> dict:
+def write_capture(
+    root: Path,
+    *,
+    count: int = 17,
+    w: int = 48,
+    h: int = 32,
+    style: str = "nerfstudio",
+    coeffs=(0.0, 0.0, 0.0, 0.0),
+    per_frame: bool = False,
+    **extra,
+) -> dict:
     """A capture as ns-process-data (style nerfstudio) or colmap2nerf (instant-ngp) leaves it:
     images/ and one transforms.json, cameras in an arbitrary world (rotated, scaled by 7.3,
     shifted), frames listed out of name order. Returns the truth."""
@@ -245,16 +296,27 @@ def write_capture(root: Path, *, count: int = 17, w: int = 48, h: int = 32, styl
     K = synthetic.intrinsics_for(w, h, 55.0)
     angle = 0.7
     S = np.eye(4)
-    S[:3, :3] = 7.3 * np.array([[math.cos(angle), -math.sin(angle), 0], [math.sin(angle), math.cos(angle), 0],
-                                [0, 0, 1]])
+    S[:3, :3] = 7.3 * np.array(
+        [[math.cos(angle), -math.sin(angle), 0], [math.sin(angle), math.cos(angle), 0], [0, 0, 1]]
+    )
     S[:3, 3] = [10.0, -4.0, 2.5]
     poses = apply_to_poses(S, 7.3, truth)
     (root / "images").mkdir(parents=True)
     prefix = "images" if style == "nerfstudio" else "./images"
-    intr = {"fl_x": K[0, 0], "fl_y": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "w": w, "h": h,
-            "k1": coeffs[0], "k2": coeffs[1], "p1": coeffs[2], "p2": coeffs[3]}
+    intr = {
+        "fl_x": K[0, 0],
+        "fl_y": K[1, 1],
+        "cx": K[0, 2],
+        "cy": K[1, 2],
+        "w": w,
+        "h": h,
+        "k1": coeffs[0],
+        "k2": coeffs[1],
+        "p1": coeffs[2],
+        "p2": coeffs[3],
+    }
     frames = []
-    for i in reversed(range(count)):                    # JSON order is not name order
+    for i in reversed(range(count)):  # JSON order is not name order
         image = synthetic.render_view(truth[i], K, w, h)
         if any(coeffs):
             image = distort(image, K, list(coeffs))
@@ -275,15 +337,23 @@ def test_a_single_transforms_json_splits_every_8th_frame_by_name(tmp_path):
     write_capture(tmp_path, count=17)
     train, test, val = (load_split(tmp_path, s) for s in ("train", "test", "val"))
     names = [f"images/frame_{i + 1:05d}.png" for i in range(17)]
-    assert test.names == names[::TEST_EVERY] == ["images/frame_00001.png", "images/frame_00009.png",
-                                                 "images/frame_00017.png"]
+    assert (
+        test.names
+        == names[::TEST_EVERY]
+        == ["images/frame_00001.png", "images/frame_00009.png", "images/frame_00017.png"]
+    )
     assert val.names == test.names
     assert train.names == [n for n in names if n not in test.names] and len(train) == 14
 
 
 def test_nerfstudio_split_lists_are_honoured(tmp_path):
-    write_capture(tmp_path, count=6, train_filenames=[f"images/frame_{i:05d}.png" for i in (1, 2, 3, 5)],
-                  val_filenames=["images/frame_00004.png"], test_filenames=["./images/frame_00006.png"])
+    write_capture(
+        tmp_path,
+        count=6,
+        train_filenames=[f"images/frame_{i:05d}.png" for i in (1, 2, 3, 5)],
+        val_filenames=["images/frame_00004.png"],
+        test_filenames=["./images/frame_00006.png"],
+    )
     assert load_split(tmp_path, "train").names == [f"images/frame_{i:05d}.png" for i in (1, 2, 3, 5)]
     assert load_split(tmp_path, "val").names == ["images/frame_00004.png"]
     assert load_split(tmp_path, "test").names == ["images/frame_00006.png"]
@@ -301,7 +371,7 @@ def test_an_unbounded_capture_is_normalised_and_bounded_from_its_cameras(tmp_pat
     # Centred on the look-at point, cameras at mean distance 4, up +z: the true orbit (radius 4
     # around LOOK_AT) up to a turn about z.
     assert np.linalg.norm(centres, axis=1).mean() == pytest.approx(4.0, abs=1e-6)
-    assert np.std(centres[:, 2]) < 0.5 and centres[:, 2].mean() > 1.0          # cameras above, levelled
+    assert np.std(centres[:, 2]) < 0.5 and centres[:, 2].mean() > 1.0  # cameras above, levelled
     assert cams.normalization is not None and cams.normalization["center_method"] == "focus"
     # The true scene content (the objects around LOOK_AT) lies inside the derived box, and
     # near/far bound every camera's rays through it.
@@ -321,14 +391,20 @@ def test_an_unbounded_capture_is_normalised_and_bounded_from_its_cameras(tmp_pat
 
 def smooth_view(xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
     """A smooth RGB pattern over normalised image coordinates (so resampling it is nearly exact)."""
-    return np.stack([0.5 + 0.4 * np.sin(25 * xn) * np.cos(20 * yn), 0.5 + 0.4 * np.cos(22 * xn + 1),
-                     0.5 + 0.4 * np.sin(24 * yn + 8 * xn)], -1)
+    return np.stack(
+        [
+            0.5 + 0.4 * np.sin(25 * xn) * np.cos(20 * yn),
+            0.5 + 0.4 * np.cos(22 * xn + 1),
+            0.5 + 0.4 * np.sin(24 * yn + 8 * xn),
+        ],
+        -1,
+    )
 
 
 def distorted_frame(tmp_path, K, coeffs, w, h):
     """A frame recorded through OpenCV distortion, rendered exactly at each distorted pixel
     from the smooth pattern of its pinhole view; written as a one-frame nerfstudio dataset."""
-    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)           # pixel centres, COLMAP/nerfstudio
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)  # pixel centres, COLMAP/nerfstudio
     # Each recorded pixel sees the ray whose distorted image it is: invert OpenCV's model
     # (x_d = x r(x) + tangential(x)) by fixed-point iteration, written out here.
     k1, k2, p1, p2 = coeffs
@@ -342,9 +418,22 @@ def distorted_frame(tmp_path, K, coeffs, w, h):
     recorded = smooth_view(x, y)
     (tmp_path / "images").mkdir()
     iio.imwrite(tmp_path / "images" / "a.png", (recorded * 255 + 0.5).astype(np.uint8))
-    meta = {"camera_model": "OPENCV", "fl_x": K[0, 0], "fl_y": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "w": w, "h": h,
-            "k1": coeffs[0], "k2": coeffs[1], "p1": coeffs[2], "p2": coeffs[3],
-            "near": 1.0, "far": 5.0, "frames": [{"file_path": "images/a.png", "transform_matrix": np.eye(4).tolist()}]}
+    meta = {
+        "camera_model": "OPENCV",
+        "fl_x": K[0, 0],
+        "fl_y": K[1, 1],
+        "cx": K[0, 2],
+        "cy": K[1, 2],
+        "w": w,
+        "h": h,
+        "k1": coeffs[0],
+        "k2": coeffs[1],
+        "p1": coeffs[2],
+        "p2": coeffs[3],
+        "near": 1.0,
+        "far": 5.0,
+        "frames": [{"file_path": "images/a.png", "transform_matrix": np.eye(4).tolist()}],
+    }
     (tmp_path / "transforms.json").write_text(json.dumps(meta))
     return recorded
 
@@ -354,8 +443,13 @@ def pinhole_truth(K, w, h):
     return smooth_view((u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1])
 
 
-@pytest.mark.parametrize("coeffs", [(-0.12, 0.03, 0.002, -0.001),    # barrel
-                                    (0.15, 0.02, 0.001, 0.002)])      # pincushion: corners reach outside
+@pytest.mark.parametrize(
+    "coeffs",
+    [
+        (-0.12, 0.03, 0.002, -0.001),  # barrel
+        (0.15, 0.02, 0.001, 0.002),
+    ],
+)  # pincushion: corners reach outside
 def test_distorted_opencv_frames_are_undistorted_on_loading_without_invented_pixels(tmp_path, coeffs):
     """A distorted frame loads as a pinhole view of the same size, every pixel of it (borders
     too) to within resampling error: its K is one whose view stays inside the frame."""
@@ -370,7 +464,7 @@ def test_distorted_opencv_frames_are_undistorted_on_loading_without_invented_pix
     err_raw = np.abs(recorded - pinhole_truth(K, w, h)).mean()
     assert err.mean() < 0.003 and err.mean() < 0.1 * err_raw, (err.mean(), err_raw)
     edge = np.concatenate([err[:2].ravel(), err[-2:].ravel(), err[:, :2].ravel(), err[:, -2:].ravel()])
-    assert edge.mean() < 0.01, edge.mean()                              # no repeated border pixels
+    assert edge.mean() < 0.01, edge.mean()  # no repeated border pixels
     assert K_new[0, 1] == 0.0 and K_new[2].tolist() == [0.0, 0.0, 1.0]
 
 
@@ -388,8 +482,11 @@ def test_camera_models_it_cannot_undistort_are_refused_by_name(tmp_path, model):
     meta = json.loads((tmp_path / "transforms.json").read_text())
     meta["camera_model"] = model
     (tmp_path / "transforms.json").write_text(json.dumps(meta))
-    with pytest.raises(PipelineError, match=rf"transforms\.json: frame \d+: camera_model {model} is not supported.*"
-                                            r"Undistort the images to a pinhole camera first"):
+    with pytest.raises(
+        PipelineError,
+        match=rf"transforms\.json: frame \d+: camera_model {model} is not supported.*"
+        r"Undistort the images to a pinhole camera first",
+    ):
         load_split(tmp_path, "train")
 
 

@@ -63,6 +63,7 @@ def test_outputs_get_ordinary_permissions_and_stale_temporaries_are_cleared(tmp_
 
 def test_json_files_written_as_one_are_renamed_in_order(tmp_path):
     from pipeline.io import write_json_files
+
     items = [(tmp_path / f"{n}.json", {"n": n}) for n in ("val", "test", "train")]
     write_json_files(items)
     times = [(tmp_path / f"{n}.json").stat().st_ctime_ns for n in ("val", "test", "train")]  # rename sets ctime
@@ -96,6 +97,7 @@ def _record_fsyncs(monkeypatch, target):
     def fsync(fd):
         calls.append((os.fstat(fd).st_ino, target.exists()))
         real(fd)
+
     monkeypatch.setattr(os, "fsync", fsync)
     return calls
 
@@ -127,7 +129,7 @@ def test_the_pause_hook_stops_a_write_just_before_its_rename(tmp_path, subproces
     # The test-only hook tests/test_kill_each_stage.py uses: SIGKILLed there, the target is absent,
     # the temporary is whole, and the next write clears it.
     target = tmp_path / "big.txt"
-    code = ("import sys; from pipeline.io import write_text; write_text(sys.argv[1], 'whole' * 1000)")
+    code = "import sys; from pipeline.io import write_text; write_text(sys.argv[1], 'whole' * 1000)"
     env = {**subprocess_env, PAUSE_ENV: "big.*"}
     proc = subprocess.Popen([sys.executable, "-c", code, str(target)], env=env, cwd=REPO)
     marker = tmp_path / ".big.txt.paused"
@@ -148,9 +150,11 @@ def test_the_pause_hook_stops_a_write_just_before_its_rename(tmp_path, subproces
 
 def test_ply_reader_reads_ascii_and_refuses_lists(tmp_path):
     path = tmp_path / "a.ply"
-    path.write_text("ply\nformat ascii 1.0\nelement vertex 2\nproperty double x\nproperty double y\n"
-                    "property double z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
-                    "0 1 2\n3.5 4 5\n3 0 1 1\n")
+    path.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 2\nproperty double x\nproperty double y\n"
+        "property double z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+        "0 1 2\n3.5 4 5\n3 0 1 1\n"
+    )
     xyz, rgb = read_ply(path)
     assert xyz.tolist() == [[0, 1, 2], [3.5, 4, 5]] and rgb is None
     path.write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty list uchar float x\nend_header\n1 0\n")
@@ -164,12 +168,24 @@ def test_ply_reader_reads_back_what_write_ply_points_writes_and_big_endian_files
     write_ply_points(tmp_path / "points.ply", xyz, rgb)
     back, colours = read_ply(tmp_path / "points.ply")
     assert back.dtype == np.float64 and np.array_equal(back, xyz.astype(np.float64)) and np.array_equal(colours, rgb)
-    rows = np.zeros(2, dtype=[("x", ">f8"), ("y", ">f8"), ("z", ">f8"), ("red", "u1"), ("green", "u1"),
-                              ("blue", "u1"), ("alpha", "u1")])
+    rows = np.zeros(
+        2,
+        dtype=[
+            ("x", ">f8"),
+            ("y", ">f8"),
+            ("z", ">f8"),
+            ("red", "u1"),
+            ("green", "u1"),
+            ("blue", "u1"),
+            ("alpha", "u1"),
+        ],
+    )
     rows["x"], rows["y"], rows["z"], rows["green"] = [1.5, -2.0], [0.25, 3.0], [7.0, 8.0], [9, 200]
-    header = ("ply\nformat binary_big_endian 1.0\ncomment any tool\nelement vertex 2\nproperty double x\n"
-              "property double y\nproperty double z\nproperty uchar red\nproperty uchar green\n"
-              "property uchar blue\nproperty uchar alpha\nend_header\n")
+    header = (
+        "ply\nformat binary_big_endian 1.0\ncomment any tool\nelement vertex 2\nproperty double x\n"
+        "property double y\nproperty double z\nproperty uchar red\nproperty uchar green\n"
+        "property uchar blue\nproperty uchar alpha\nend_header\n"
+    )
     (tmp_path / "big.ply").write_bytes(header.encode() + rows.tobytes())
     back, colours = read_ply(tmp_path / "big.ply")
     assert back.tolist() == [[1.5, 0.25, 7.0], [-2.0, 3.0, 8.0]] and colours[:, 1].tolist() == [9, 200]

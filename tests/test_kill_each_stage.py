@@ -32,8 +32,7 @@ def kill_at_rename(cmd: list[str], target: Path, env: dict, timeout: float = 300
     marker = target.parent / f".{target.name}.paused"
     marker.unlink(missing_ok=True)
     with tempfile.TemporaryFile("w+") as errors:
-        proc = subprocess.Popen(cmd, env={**env, PAUSE_ENV: target.name}, stdout=subprocess.DEVNULL,
-                                stderr=errors)
+        proc = subprocess.Popen(cmd, env={**env, PAUSE_ENV: target.name}, stdout=subprocess.DEVNULL, stderr=errors)
         deadline = time.time() + timeout
         while not marker.exists() and proc.poll() is None and time.time() < deadline:
             time.sleep(0.02)
@@ -41,8 +40,9 @@ def kill_at_rename(cmd: list[str], target: Path, env: dict, timeout: float = 300
         proc.wait()
         if not marker.exists():
             errors.seek(0)
-            pytest.fail(f"{cmd[3]} never reached the rename of {target} (exit code {proc.returncode}): "
-                        f"{errors.read()[-2000:]}")
+            pytest.fail(
+                f"{cmd[3]} never reached the rename of {target} (exit code {proc.returncode}): {errors.read()[-2000:]}"
+            )
     assert proc.returncode == -signal.SIGKILL  # killed there, not finished
     tmp = Path(marker.read_text().strip())
     marker.unlink()
@@ -65,8 +65,11 @@ def lego_work(tmp_path_factory, lego_dir) -> Path:
 
 
 def stage(name: str, *args: str, settings: list[str] = (), progress_flag: bool = True) -> list[str]:
-    return [sys.executable, "-m", "pipeline", name, *args] + (["--no-progress"] if progress_flag else []) + [
-        a for s in settings for a in ("--set", s)]
+    return (
+        [sys.executable, "-m", "pipeline", name, *args]
+        + (["--no-progress"] if progress_flag else [])
+        + [a for s in settings for a in ("--set", s)]
+    )
 
 
 TRAIN = TINY + ["train.iterations=60", "train.checkpoint_every=25", "train.log_every=10"]
@@ -79,45 +82,119 @@ def checkpoint_step(w: Path) -> int:
 # stage: (work folder fixture, command, the output whose rename is killed, is a finished copy of
 # that output whole, are all the stage's outputs complete)
 STAGES = {
-    "prepare_lego": ("lego_work",
-                     lambda w: [sys.executable, "-m", "pipeline", "prepare_lego", "--source", str(w / "lego_src"),
-                                "--out", str(w / "lego"), "--resolution", "50"],
-                     "lego", lambda t: (t / "prepare.json").exists(),
-                     lambda w: len(load_split(w / "lego", "train")) == 12),
-    "extract_frames": ("capture_work",
-                       lambda w: stage("extract_frames", "--source", str(w / "video.mp4"), "--out", str(w / "images"),
-                                       "--report", str(w / "frames.json"), settings=["frames.target=24"]),
-                       "frames.json", lambda t: len(json.loads(t.read_text())["frames"]) > 0,
-                       lambda w: len(json.loads((w / "frames.json").read_text())["frames"]) > 0
-                       and len(list((w / "images").glob("*.png"))) >= 20),
-    "sfm": ("capture_work",
-            lambda w: stage("sfm", "--images", str(w / "images"), "--frames-json", str(w / "frames.json"),
-                            "--out", str(w / "colmap"), "--undistorted", str(w / "und")),
-            "colmap", lambda t: json.loads((t / "sfm.json").read_text())["registered"] >= 20,
-            lambda w: json.loads((w / "colmap" / "sfm.json").read_text())["registered"] >= 20
-            and len(list((w / "und").rglob("*.png"))) >= 20),
-    "to_transforms": ("capture_work",
-                      lambda w: stage("to_transforms", "--colmap", str(w / "colmap"), "--undistorted", str(w / "und"),
-                                      "--out", str(w), progress_flag=False),
-                      # written val, test, train: train, the one later stages look for, last
-                      "transforms_train.json", lambda t: len(json.loads(t.read_text())["frames"]) > 0,
-                      lambda w: len(load_split(w, "train")) > 0 and len(load_split(w, "test")) > 0),
-    "train": ("lego_work",
-              lambda w: stage("train", "--data", str(w / "lego"), "--out", str(w / "run"), settings=TRAIN),
-              "run/model.pt", lambda t: load_state(t)["step"] == 60,
-              lambda w: load_state(w / "run" / "model.pt")["step"] == 60),
-    "evaluate": ("lego_work",
-                 lambda w: stage("evaluate", "--model", str(w / "run" / "model.pt"), "--data", str(w / "lego"),
-                                 "--out", str(w / "res"), settings=TINY),
-                 "res", lambda t: "psnr" in json.loads((t / "metrics.json").read_text()),
-                 lambda w: "psnr" in json.loads((w / "res" / "metrics.json").read_text())),
-    "export": ("lego_work",
-               lambda w: stage("export", "--model", str(w / "run" / "model.pt"), "--data", str(w / "lego"),
-                               "--out", str(w / "export"),
-                               settings=TINY + ["export.resolution=24", "export.density_threshold=0.3",
-                                                "export.point_stride=8"]),
-               "export", lambda t: json.loads((t / "export.json").read_text())["mesh"]["faces"] > 0,
-               lambda w: (w / "export" / "mesh.glb").is_file() and (w / "export" / "points.ply").is_file()),
+    "prepare_lego": (
+        "lego_work",
+        lambda w: [
+            sys.executable,
+            "-m",
+            "pipeline",
+            "prepare_lego",
+            "--source",
+            str(w / "lego_src"),
+            "--out",
+            str(w / "lego"),
+            "--resolution",
+            "50",
+        ],
+        "lego",
+        lambda t: (t / "prepare.json").exists(),
+        lambda w: len(load_split(w / "lego", "train")) == 12,
+    ),
+    "extract_frames": (
+        "capture_work",
+        lambda w: stage(
+            "extract_frames",
+            "--source",
+            str(w / "video.mp4"),
+            "--out",
+            str(w / "images"),
+            "--report",
+            str(w / "frames.json"),
+            settings=["frames.target=24"],
+        ),
+        "frames.json",
+        lambda t: len(json.loads(t.read_text())["frames"]) > 0,
+        lambda w: (
+            len(json.loads((w / "frames.json").read_text())["frames"]) > 0
+            and len(list((w / "images").glob("*.png"))) >= 20
+        ),
+    ),
+    "sfm": (
+        "capture_work",
+        lambda w: stage(
+            "sfm",
+            "--images",
+            str(w / "images"),
+            "--frames-json",
+            str(w / "frames.json"),
+            "--out",
+            str(w / "colmap"),
+            "--undistorted",
+            str(w / "und"),
+        ),
+        "colmap",
+        lambda t: json.loads((t / "sfm.json").read_text())["registered"] >= 20,
+        lambda w: (
+            json.loads((w / "colmap" / "sfm.json").read_text())["registered"] >= 20
+            and len(list((w / "und").rglob("*.png"))) >= 20
+        ),
+    ),
+    "to_transforms": (
+        "capture_work",
+        lambda w: stage(
+            "to_transforms",
+            "--colmap",
+            str(w / "colmap"),
+            "--undistorted",
+            str(w / "und"),
+            "--out",
+            str(w),
+            progress_flag=False,
+        ),
+        # written val, test, train: train, the one later stages look for, last
+        "transforms_train.json",
+        lambda t: len(json.loads(t.read_text())["frames"]) > 0,
+        lambda w: len(load_split(w, "train")) > 0 and len(load_split(w, "test")) > 0,
+    ),
+    "train": (
+        "lego_work",
+        lambda w: stage("train", "--data", str(w / "lego"), "--out", str(w / "run"), settings=TRAIN),
+        "run/model.pt",
+        lambda t: load_state(t)["step"] == 60,
+        lambda w: load_state(w / "run" / "model.pt")["step"] == 60,
+    ),
+    "evaluate": (
+        "lego_work",
+        lambda w: stage(
+            "evaluate",
+            "--model",
+            str(w / "run" / "model.pt"),
+            "--data",
+            str(w / "lego"),
+            "--out",
+            str(w / "res"),
+            settings=TINY,
+        ),
+        "res",
+        lambda t: "psnr" in json.loads((t / "metrics.json").read_text()),
+        lambda w: "psnr" in json.loads((w / "res" / "metrics.json").read_text()),
+    ),
+    "export": (
+        "lego_work",
+        lambda w: stage(
+            "export",
+            "--model",
+            str(w / "run" / "model.pt"),
+            "--data",
+            str(w / "lego"),
+            "--out",
+            str(w / "export"),
+            settings=TINY + ["export.resolution=24", "export.density_threshold=0.3", "export.point_stride=8"],
+        ),
+        "export",
+        lambda t: json.loads((t / "export.json").read_text())["mesh"]["faces"] > 0,
+        lambda w: (w / "export" / "mesh.glb").is_file() and (w / "export" / "points.ply").is_file(),
+    ),
 }
 
 

@@ -308,9 +308,7 @@ def serve(tmp_path):
     servers = []
 
     def start(directory: Path, handler=_Quiet) -> str:
-        srv = http.server.ThreadingHTTPServer(
-            ("127.0.0.1", 0), functools.partial(handler, directory=str(directory))
-        )
+        srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(handler, directory=str(directory)))
         threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True).start()
         servers.append(srv)
         return f"http://127.0.0.1:{srv.server_address[1]}"
@@ -418,14 +416,14 @@ def test_source_fingerprint_changes_with_any_file_in_the_folder_and_only_then(tm
     in a subfolder, this does not."""
     src = make_dataset(tmp_path / "src")
     first = source_fingerprint(str(src))
-    assert first == source_fingerprint(str(src))                          # nothing changed
+    assert first == source_fingerprint(str(src))  # nothing changed
     image = src / "train" / "r_0.png"
     before = os.stat(src).st_mtime_ns, os.stat(src / "train").st_mtime_ns
-    os.utime(image, ns=(time.time_ns(), time.time_ns() + 10**9))         # changed in place ...
+    os.utime(image, ns=(time.time_ns(), time.time_ns() + 10**9))  # changed in place ...
     assert (os.stat(src).st_mtime_ns, os.stat(src / "train").st_mtime_ns) == before  # ... folders unchanged
     second = source_fingerprint(str(src))
     assert second != first
-    (src / "val" / "extra.txt").write_text("x")                            # a file added deeper down
+    (src / "val" / "extra.txt").write_text("x")  # a file added deeper down
     assert source_fingerprint(str(src)) not in (first, second)
     archive = make_archive(tmp_path / "a", "zip")
     digest = source_fingerprint(str(archive))

@@ -38,12 +38,12 @@ def mipnerf_ssim(img0: np.ndarray, img1: np.ndarray, max_val: float = 1.0) -> fl
         return np.lib.stride_tricks.sliding_window_view(z, 11, axis=1) @ filt
 
     mu0, mu1 = blur(img0), blur(img1)
-    s00 = np.maximum(0.0, blur(img0 * img0) - mu0 ** 2)
-    s11 = np.maximum(0.0, blur(img1 * img1) - mu1 ** 2)
+    s00 = np.maximum(0.0, blur(img0 * img0) - mu0**2)
+    s11 = np.maximum(0.0, blur(img1 * img1) - mu1**2)
     s01 = blur(img0 * img1) - mu0 * mu1
     s01 = np.sign(s01) * np.minimum(np.sqrt(s00 * s11), np.abs(s01))
     c1, c2 = (0.01 * max_val) ** 2, (0.03 * max_val) ** 2
-    ssim_map = ((2 * mu0 * mu1 + c1) * (2 * s01 + c2)) / ((mu0 ** 2 + mu1 ** 2 + c1) * (s00 + s11 + c2))
+    ssim_map = ((2 * mu0 * mu1 + c1) * (2 * s01 + c2)) / ((mu0**2 + mu1**2 + c1) * (s00 + s11 + c2))
     return float(ssim_map.mean())
 
 
@@ -66,9 +66,18 @@ def test_ssim_uses_the_mipnerf_window():
     value = ssim(noisy, smooth)
     assert 0.2 < value < 0.95  # a case where the window matters
     assert value == pytest.approx(mipnerf_ssim(noisy, smooth), abs=1e-6)
-    assert value == pytest.approx(structural_similarity(
-        noisy, smooth, data_range=1.0, channel_axis=-1, gaussian_weights=True, sigma=1.5,
-        use_sample_covariance=False), abs=1e-9)
+    assert value == pytest.approx(
+        structural_similarity(
+            noisy,
+            smooth,
+            data_range=1.0,
+            channel_axis=-1,
+            gaussian_weights=True,
+            sigma=1.5,
+            use_sample_covariance=False,
+        ),
+        abs=1e-9,
+    )
     # Another window gives another value: the comparison above can tell them apart.
     assert abs(value - structural_similarity(noisy, smooth, data_range=1.0, channel_axis=-1, win_size=7)) > 1e-3
 
@@ -85,15 +94,23 @@ def test_evaluate_averages_psnr_per_view_not_over_pooled_pixels(synthetic_datase
     iio.imwrite(synthetic_dataset / "test" / "r_1.png", np.full((16, 16, 4), 200, np.uint8))
     settings = tiny_settings("train.iterations=0", "evaluate.video_frames=0")
     train(synthetic_dataset, tmp_path / "train", settings, progress=False)
-    metrics = evaluate(tmp_path / "train" / "model.pt", synthetic_dataset, tmp_path / "eval", settings,
-                       progress=False)
+    metrics = evaluate(tmp_path / "train" / "model.pt", synthetic_dataset, tmp_path / "eval", settings, progress=False)
     # Each view's MSE, computed here from a render of the same (deterministic) model.
     model = model_from_state(load_state(tmp_path / "train" / "model.pt")).eval()
     test = load_split(synthetic_dataset, "test")
     mses = []
     for i in range(len(test)):
-        out = render_image(model, test.height, test.width, test.K[i], test.c2w[i], test.near, test.far,
-                           num_samples=settings["evaluate"]["samples"], background=1.0)
+        out = render_image(
+            model,
+            test.height,
+            test.width,
+            test.K[i],
+            test.c2w[i],
+            test.near,
+            test.far,
+            num_samples=settings["evaluate"]["samples"],
+            background=1.0,
+        )
         mses.append(float(torch.mean((out["rgb"].double() - test.images[i].double()) ** 2)))
     per_view = [-10 * math.log10(m) for m in mses]
     assert [v["psnr"] for v in metrics["per_view"]] == pytest.approx(per_view, abs=1e-4)

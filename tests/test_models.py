@@ -69,6 +69,7 @@ def test_a_checkpoint_this_version_cannot_rebuild_says_to_retrain(tmp_path):
     import pytest
 
     from pipeline import PipelineError
+
     model = nerf(depth=4, width=32, skip=2, pe_freqs=3, include_input=False)
     good = {"model_name": model.name, "model_spec": model.spec(), "model": model.state_dict()}
     older = dict(good, model_spec={**model.spec(), "width": 16})  # weights of another shape

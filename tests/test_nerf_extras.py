@@ -88,8 +88,9 @@ def test_siren_and_garf_nerfs_render_without_positional_encoding():
         model = nerf(depth=3, width=32, skip=2, pe_freqs=0, activation=activation, input_scale=1 / 1.5)
         assert model.field.layers[0].in_features == 3
         t = stratified_samples(torch.full((8,), 2.0), torch.full((8,), 6.0), 8, perturb=False)
-        out = model(torch.zeros(8, 3), torch.randn(8, 3), t[:, 0], t[:, -1], num_samples=8,
-                    perturb=False, background=1.0)
+        out = model(
+            torch.zeros(8, 3), torch.randn(8, 3), t[:, 0], t[:, -1], num_samples=8, perturb=False, background=1.0
+        )
         assert torch.all(torch.isfinite(out["rgb"]))
 
 
@@ -97,8 +98,8 @@ def test_garf_activation_is_the_gaussian_with_its_gradient():
     sigma = 0.1
     x = torch.linspace(-3.0, 3.0, 2001, dtype=torch.float64, requires_grad=True)
     y = Gaussian(sigma)(x)
-    exact = torch.exp(-x.detach() ** 2 / (2 * sigma ** 2))
+    exact = torch.exp(-(x.detach() ** 2) / (2 * sigma**2))
     assert torch.allclose(y.detach(), exact, rtol=1e-12, atol=1e-25)  # the clamp is below 1e-25
     y.sum().backward()
-    assert torch.allclose(x.grad, -x.detach() / sigma ** 2 * exact, rtol=1e-9, atol=1e-22)
+    assert torch.allclose(x.grad, -x.detach() / sigma**2 * exact, rtol=1e-9, atol=1e-22)
     assert y.detach().max() > 1 - 1e-12 and torch.isfinite(x.grad).all()

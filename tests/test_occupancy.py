@@ -17,8 +17,11 @@ BOX = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
 
 
 def test_ray_box_by_hand():
-    t_in, t_out = ray_box(torch.tensor([[0.0, 0.0, 5.0], [3.0, 3.0, 5.0], [0.5, 0.0, 0.0]]),
-                          torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]), torch.tensor(BOX))
+    t_in, t_out = ray_box(
+        torch.tensor([[0.0, 0.0, 5.0], [3.0, 3.0, 5.0], [0.5, 0.0, 0.0]]),
+        torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]),
+        torch.tensor(BOX),
+    )
     assert t_in[0] == 4.0 and t_out[0] == 6.0
     assert t_out[1] <= t_in[1]  # misses
     assert t_in[2] == -1.5 and t_out[2] == 0.5  # starts inside: leaves after 0.5
@@ -53,7 +56,7 @@ def test_update_every_n_steps_follows_its_schedule():
 
     updated = [step for step in range(12) if grid.update_every_n_steps(step, occ_eval_fn, 0.01)]
     assert updated == [2, 4, 9]  # after steps 3, 5 and 10 (1-based)
-    assert sum(calls) == 3 * 33 ** 3
+    assert sum(calls) == 3 * 33**3
     torch.manual_seed(0)
     inside = (torch.rand(5000, 3) * 2 - 1) * 0.28  # |x| < 0.49: inside the sphere
     assert grid.occupied(inside).all()
@@ -97,8 +100,7 @@ def test_the_march_keeps_every_sample_that_matters_in_a_box():
         calls.append(ray.shape[0])
         return box_sigma(origins[ray] + t[:, None] * dirs[ray])
 
-    s = grid.sampling(origins, dirs, plan, offset, sigma_fn, step_world=step, t_end=t1, early_stop_eps=1e-3,
-                      block=16)
+    s = grid.sampling(origins, dirs, plan, offset, sigma_fn, step_world=step, t_end=t1, early_stop_eps=1e-3, block=16)
     # The dense reference: every bin of every ray, exact transmittance.
     steps = int(plan.n.max())
     k = torch.arange(steps)[None].expand(n, -1)
@@ -130,12 +132,17 @@ def test_the_march_keeps_every_sample_that_matters_in_a_box():
         unmasked.append(ray.shape[0])
         return box_sigma(origins[ray] + t[:, None] * dirs[ray])
 
-    OccupancyGrid(BOX).sampling(origins, dirs, plan, offset, unmasked_sigma, step_world=step, t_end=t1,
-                                early_stop_eps=1e-3, block=16)
+    OccupancyGrid(BOX).sampling(
+        origins, dirs, plan, offset, unmasked_sigma, step_world=step, t_end=t1, early_stop_eps=1e-3, block=16
+    )
     assert sum(calls) < 0.5 * sum(unmasked)
     # The composited opacity matches the dense one.
-    w = torch.zeros(n, steps).index_put((s.ray, s.k), compositing_weights(
-        torch.zeros(n, steps).index_put((s.ray, s.k), s.sigma), torch.full((n, steps), step))[s.ray, s.k])
+    w = torch.zeros(n, steps).index_put(
+        (s.ray, s.k),
+        compositing_weights(torch.zeros(n, steps).index_put((s.ray, s.k), s.sigma), torch.full((n, steps), step))[
+            s.ray, s.k
+        ],
+    )
     dense = compositing_weights(sigma, torch.full_like(sigma, step)).sum(1)
     assert torch.allclose(w.sum(1), dense, atol=2e-3)
 
@@ -180,8 +187,9 @@ def test_the_march_through_contracted_space_finds_a_distant_wall(start):
         calls.append(ray.shape[0])
         return wall_sigma(origins[ray] + t[:, None] * dirs[ray])
 
-    s = grid.sampling(origins, dirs, plan, torch.full((n,), 0.5), sigma_fn, step_world=step, t_end=far,
-                      early_stop_eps=1e-3)
+    s = grid.sampling(
+        origins, dirs, plan, torch.full((n,), 0.5), sigma_fn, step_world=step, t_end=far, early_stop_eps=1e-3
+    )
     # Every ray meets the wall where it should and turns opaque there.
     counts = torch.bincount(s.ray, minlength=n)
     col = torch.arange(s.ray.shape[0]) - (torch.cumsum(counts, 0) - counts)[s.ray]

@@ -36,9 +36,13 @@ def rigid(draw):
     if np.linalg.norm(q) < 1e-3:
         q = np.array([1.0, 0, 0, 0])
     w, x, y, z = q / np.linalg.norm(q)
-    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    R = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, [draw(finite) for _ in range(3)]
     return T
@@ -104,8 +108,25 @@ iio.imwrite(_ROOT / "ds" / "img" / "a.png", np.full((4, 4, 3), 100, np.uint8))
 iio.imwrite(_ROOT / "outside.png", np.zeros((4, 4, 3), np.uint8))
 (_ROOT / "ds" / "img" / "link.png").symlink_to(_ROOT / "outside.png")
 
-path_parts = st.sampled_from(["..", ".", "img", "a", "a.png", "link.png", "outside.png", "ds", "", "/", "~",
-                              "%2e%2e", "img/..", "\\", "a.png\x00"])
+path_parts = st.sampled_from(
+    [
+        "..",
+        ".",
+        "img",
+        "a",
+        "a.png",
+        "link.png",
+        "outside.png",
+        "ds",
+        "",
+        "/",
+        "~",
+        "%2e%2e",
+        "img/..",
+        "\\",
+        "a.png\x00",
+    ]
+)
 
 
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -172,15 +193,21 @@ MALFORMED = {
     "no intrinsics": ({"frames": [FRAME]}, "neither fl_x nor camera_angle_x"),
     "no pose": ({"camera_angle_x": 0.7, "frames": [{"file_path": "a.png"}]}, "lacks transform_matrix"),
     "frame not an object": ({"camera_angle_x": 0.7, "frames": ["a.png"]}, "lacks transform_matrix"),
-    "3x3 pose": ({"camera_angle_x": 0.7, "frames": [{"file_path": "a.png", "transform_matrix": np.eye(3).tolist()}]},
-                 "transform_matrix must be a finite 4×4"),
+    "3x3 pose": (
+        {"camera_angle_x": 0.7, "frames": [{"file_path": "a.png", "transform_matrix": np.eye(3).tolist()}]},
+        "transform_matrix must be a finite 4×4",
+    ),
     "no frames": ({"camera_angle_x": 0.7, "frames": []}, "has no 'frames' list"),
     "not an object": ([FRAME], "has no 'frames' list"),
     "no file_path": ({"camera_angle_x": 0.7, "frames": [{"transform_matrix": POSE}]}, "has no usable file_path"),
-    "camera_model number": ({"camera_angle_x": 0.7, "camera_model": 7, "frames": [FRAME]},
-                            "camera_model must be a string"),
-    "fisheye": ({"camera_angle_x": 0.7, "camera_model": "OPENCV_FISHEYE", "k1": 0.1, "frames": [FRAME]},
-                "OPENCV_FISHEYE is not supported"),
+    "camera_model number": (
+        {"camera_angle_x": 0.7, "camera_model": 7, "frames": [FRAME]},
+        "camera_model must be a string",
+    ),
+    "fisheye": (
+        {"camera_angle_x": 0.7, "camera_model": "OPENCV_FISHEYE", "k1": 0.1, "frames": [FRAME]},
+        "OPENCV_FISHEYE is not supported",
+    ),
     "k1 as text": ({"camera_angle_x": 0.7, "k1": "x", "frames": [FRAME]}, "k1 must be a number"),
 }
 
@@ -194,21 +221,34 @@ def test_malformed_frames_fail_with_a_message(case):
 
 
 # Values that are never valid for the keys below (no numbers: every number is a valid near).
-junk = st.one_of(st.text(max_size=30), st.none(), st.booleans(), st.lists(st.integers(), max_size=3),
-                 st.dictionaries(st.text(max_size=5), st.integers(), max_size=3))
+junk = st.one_of(
+    st.text(max_size=30),
+    st.none(),
+    st.booleans(),
+    st.lists(st.integers(), max_size=3),
+    st.dictionaries(st.text(max_size=5), st.integers(), max_size=3),
+)
 
 
 @settings(max_examples=50, deadline=None)
 @given(junk)
 def test_junk_values_fail_with_the_message_of_their_key(value):
-    cases = [({"camera_angle_x": 0.7, "frames": [{"file_path": "a.png", "transform_matrix": value}]},
-              "transform_matrix must be a finite 4×4"),
-             ({"camera_angle_x": 0.7, "near": value, "frames": [FRAME]}, "near must be a number"),
-             ({"camera_angle_x": 0.7, "aabb": value, "frames": [FRAME]}, "aabb must be"),
-             ({"camera_angle_x": value, "frames": [FRAME]},
-              "neither fl_x" if value is None else "camera_angle_x must be a number"),
-             ({"camera_angle_x": 0.7, "frames": value},
-              "lacks transform_matrix" if isinstance(value, list) and value else "has no 'frames' list")]
+    cases = [
+        (
+            {"camera_angle_x": 0.7, "frames": [{"file_path": "a.png", "transform_matrix": value}]},
+            "transform_matrix must be a finite 4×4",
+        ),
+        ({"camera_angle_x": 0.7, "near": value, "frames": [FRAME]}, "near must be a number"),
+        ({"camera_angle_x": 0.7, "aabb": value, "frames": [FRAME]}, "aabb must be"),
+        (
+            {"camera_angle_x": value, "frames": [FRAME]},
+            "neither fl_x" if value is None else "camera_angle_x must be a number",
+        ),
+        (
+            {"camera_angle_x": 0.7, "frames": value},
+            "lacks transform_matrix" if isinstance(value, list) and value else "has no 'frames' list",
+        ),
+    ]
     for meta, message in cases:
         with pytest.raises(PipelineError, match=re.escape(message)):
             load_with(meta)

@@ -38,9 +38,11 @@ def test_rays_follow_the_camera_pose():
 
 def test_lego_cameras_look_at_the_object(lego_dir):
     import json
+
     meta = json.loads((lego_dir / "transforms_train.json").read_text())
-    K = torch.tensor(intrinsics_matrix(*(2 * [focal_from_fov(400, meta["camera_angle_x"])]), 200, 200),
-                     dtype=torch.float32)
+    K = torch.tensor(
+        intrinsics_matrix(*(2 * [focal_from_fov(400, meta["camera_angle_x"])]), 200, 200), dtype=torch.float32
+    )
     for frame in meta["frames"][:10]:
         c2w = torch.tensor(frame["transform_matrix"])
         o, d = get_rays(400, 400, K, c2w)

@@ -37,11 +37,18 @@ def video_frames(tmp_path_factory):
     others slightly blurred, window 4 heavily blurred (dropped)."""
     root = tmp_path_factory.mktemp("video")
     _, views = synthetic.render_orbit(30, 160, 90, arc_deg=60.0)
-    frames = [cv2.GaussianBlur(v, (0, 0), 3.0) if i // 3 == 4 else v if i % 3 == 1 else cv2.GaussianBlur(v, (0, 0), 1.0)
-              for i, v in enumerate(views)]
+    frames = [
+        cv2.GaussianBlur(v, (0, 0), 3.0) if i // 3 == 4 else v if i % 3 == 1 else cv2.GaussianBlur(v, (0, 0), 1.0)
+        for i, v in enumerate(views)
+    ]
     synthetic.write_video(frames, root / "video.mp4", 160, 90, fps=10)
-    video.extract_frames(root / "video.mp4", root / "images", root / "frames.json",
-                         frames_settings(target=10, min_frames=5), progress=False)
+    video.extract_frames(
+        root / "video.mp4",
+        root / "images",
+        root / "frames.json",
+        frames_settings(target=10, min_frames=5),
+        progress=False,
+    )
     return root
 
 
@@ -51,19 +58,25 @@ def photo_frames(tmp_path_factory):
     root = tmp_path_factory.mktemp("photos")
     write_orbit_photos(root / "photos", 6, 96, 64)
     (root / "photos" / "IMG_900.jpg").write_bytes(b"not a jpeg")
-    video.extract_frames(root / "photos", root / "images", root / "frames.json",
-                         frames_settings(min_frames=2, max_side=64), progress=False)
+    video.extract_frames(
+        root / "photos",
+        root / "images",
+        root / "frames.json",
+        frames_settings(min_frames=2, max_side=64),
+        progress=False,
+    )
     return root
 
 
 # ----------------------------------------------------------------------------- frames.json
+
 
 def test_what_extract_frames_writes_is_a_frames_record_with_reason_codes(video_frames, photo_frames):
     clip = FramesRecord.read(video_frames / "frames.json", "sfm")
     assert clip.kind == "video" and len(clip.frames) == 30 and clip.summary["kept"] == 9
     codes = {f.index: f.reason_code for f in clip.frames}
     blurry = [i for i, c in codes.items() if c == "blurry"]
-    assert len(blurry) == 1 and blurry[0] // 3 == 4                              # window 4's best
+    assert len(blurry) == 1 and blurry[0] // 3 == 4  # window 4's best
     assert [i for i, c in codes.items() if c == "sharpest"] == [1, 4, 7, 10, 16, 19, 22, 25, 28]
     assert {c for i, c in codes.items() if i not in blurry and i % 3 != 1} == {"sharper_in_window"}
     assert sorted(clip.by_file()) == sorted(p.name for p in (video_frames / "images").iterdir())
@@ -90,9 +103,12 @@ def test_a_frames_json_without_codes_reads_them_from_its_sentences(video_frames,
         assert [f.reason_code for f in back.frames] == [f["reason_code"] for f in written["frames"]]
     old["frames"][0]["reason"] = "moved by hand"
     (tmp_path / "frames.json").write_text(json.dumps(old))
-    with pytest.raises(PipelineError, match=r"^\[report\] .*frames\.json is not a frames\.json as extract_frames "
-                                            r"writes it: frame 0 has no 'reason_code' and its reason 'moved by hand' "
-                                            r"is not one this version knows\. .*rerun the extract_frames stage"):
+    with pytest.raises(
+        PipelineError,
+        match=r"^\[report\] .*frames\.json is not a frames\.json as extract_frames "
+        r"writes it: frame 0 has no 'reason_code' and its reason 'moved by hand' "
+        r"is not one this version knows\. .*rerun the extract_frames stage",
+    ):
         FramesRecord.read(tmp_path / "frames.json", "report")
 
 
@@ -105,41 +121,62 @@ def _set(path: list, value):
             del obj[last]
         else:
             obj[last] = value
+
     return edit
 
 
-@pytest.mark.parametrize("edit, problem", [
-    (_set(["frames", 2, "kept"], KeyError), "frame 2 has no 'kept'"),
-    (_set(["summary", "kept"], "9"), "'kept' of 'summary' is \"9\", not an integer"),
-    (_set(["frames", 0, "time_s"], None), "'time_s' of frame 0 is null, not a number"),
-    (_set(["frames", 1, "reason_code"], "fuzzy"),
-     "'reason_code' of frame 1 is \"fuzzy\", not one of blurry, sharpest, sharper_in_window, photo, unreadable"),
-    (_set(["source", "kind"], "drone"), "its source kind is 'drone', not one of video, photos"),
-    (_set(["stage"], "sfm"), "its 'stage' is 'sfm', not 'extract_frames' (another stage's file?)"),
-    (_set(["source", "colour", "hdr"], KeyError), "'source' 'colour' has no 'hdr'"),
-])
+@pytest.mark.parametrize(
+    "edit, problem",
+    [
+        (_set(["frames", 2, "kept"], KeyError), "frame 2 has no 'kept'"),
+        (_set(["summary", "kept"], "9"), "'kept' of 'summary' is \"9\", not an integer"),
+        (_set(["frames", 0, "time_s"], None), "'time_s' of frame 0 is null, not a number"),
+        (
+            _set(["frames", 1, "reason_code"], "fuzzy"),
+            "'reason_code' of frame 1 is \"fuzzy\", not one of blurry, sharpest, sharper_in_window, photo, unreadable",
+        ),
+        (_set(["source", "kind"], "drone"), "its source kind is 'drone', not one of video, photos"),
+        (_set(["stage"], "sfm"), "its 'stage' is 'sfm', not 'extract_frames' (another stage's file?)"),
+        (_set(["source", "colour", "hdr"], KeyError), "'source' 'colour' has no 'hdr'"),
+    ],
+)
 def test_sfm_refuses_a_stale_or_edited_frames_json_before_running_colmap(video_frames, tmp_path, edit, problem):
     obj = json.loads((video_frames / "frames.json").read_text())
     edit(obj)
     bad = tmp_path / "frames.json"
     bad.write_text(json.dumps(obj))
-    expect = (rf"^\[sfm\] {bad} is not a frames\.json as extract_frames writes it: {re.escape(problem)}\. "
-              r"It comes from another version of the pipeline or was edited: rerun the extract_frames stage to write "
-              r"it again$")
+    expect = (
+        rf"^\[sfm\] {bad} is not a frames\.json as extract_frames writes it: {re.escape(problem)}\. "
+        r"It comes from another version of the pipeline or was edited: rerun the extract_frames stage to write "
+        r"it again$"
+    )
     with pytest.raises(PipelineError, match=expect):
-        sfm.run_sfm(video_frames / "images", tmp_path / "colmap", tmp_path / "und", default_settings()["sfm"], bad,
-                    progress=False, threads=1)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["frames.json"]          # nothing written
+        sfm.run_sfm(
+            video_frames / "images",
+            tmp_path / "colmap",
+            tmp_path / "und",
+            default_settings()["sfm"],
+            bad,
+            progress=False,
+            threads=1,
+        )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["frames.json"]  # nothing written
 
 
 def test_a_file_that_is_not_json_names_itself_and_the_stage_to_rerun(tmp_path):
     (tmp_path / "frames.json").write_text('{"stage": "extract_fr')
-    with pytest.raises(PipelineError, match=r"^\[sfm\] cannot read .*frames\.json \(.*\): rerun the extract_frames "
-                                            r"stage to write it again$"):
+    with pytest.raises(
+        PipelineError,
+        match=r"^\[sfm\] cannot read .*frames\.json \(.*\): rerun the extract_frames "
+        r"stage to write it again$",
+    ):
         FramesRecord.read(tmp_path / "frames.json", "sfm")
     (tmp_path / "sfm.json").write_text("[1, 2]")
-    with pytest.raises(PipelineError, match=r"^\[to_transforms\] .*sfm\.json is not a sfm\.json as sfm writes it: "
-                                            r"it is not a JSON object\. .*rerun the sfm stage"):
+    with pytest.raises(
+        PipelineError,
+        match=r"^\[to_transforms\] .*sfm\.json is not a sfm\.json as sfm writes it: "
+        r"it is not a JSON object\. .*rerun the sfm stage",
+    ):
         SfmRecord.read(tmp_path / "sfm.json", "to_transforms")
 
 
@@ -148,62 +185,84 @@ def test_extract_frames_checks_its_record_before_writing_it(tmp_path, monkeypatc
     # stage before frames.json or the frames exist, rather than failing the next stage.
     write_orbit_photos(tmp_path / "photos", 4, 96, 64)
     monkeypatch.setattr(video, "focal_prior", lambda entries: (None, 42))
-    with pytest.raises(PipelineError, match=r"^\[extract_frames\] extract_frames was about to write .*frames\.json "
-                                            r"with 'focal_prior' of 'summary' is 42, not a string, which the stages "
-                                            r"reading frames\.json would refuse: a bug in extract_frames; nothing was "
-                                            r"written, please report it$"):
-        video.extract_frames(tmp_path / "photos", tmp_path / "images", tmp_path / "frames.json",
-                             frames_settings(min_frames=2), progress=False)
+    with pytest.raises(
+        PipelineError,
+        match=r"^\[extract_frames\] extract_frames was about to write .*frames\.json "
+        r"with 'focal_prior' of 'summary' is 42, not a string, which the stages "
+        r"reading frames\.json would refuse: a bug in extract_frames; nothing was "
+        r"written, please report it$",
+    ):
+        video.extract_frames(
+            tmp_path / "photos",
+            tmp_path / "images",
+            tmp_path / "frames.json",
+            frames_settings(min_frames=2),
+            progress=False,
+        )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["photos"]
 
 
 def test_a_record_about_to_be_written_needs_every_code(photo_frames):
     obj = json.loads((photo_frames / "frames.json").read_text())
     del obj["frames"][0]["reason_code"]
-    FramesRecord.from_json(obj, photo_frames / "frames.json", "report")            # read: derived
+    FramesRecord.from_json(obj, photo_frames / "frames.json", "report")  # read: derived
     with pytest.raises(PipelineError, match=r"about to write .*frame 0 has no 'reason_code'"):
         FramesRecord.from_json(obj, photo_frames / "frames.json", "extract_frames", writing=True)
 
 
 # ----------------------------------------------------------------------------- sfm.json
 
+
 def test_sfm_json_reads_with_or_without_its_codes(tmp_path):
     K = np.array([[50.0, 0, 32], [0, 50, 20], [0, 0, 1]])
     record = sfm_record(K, 64, 40, ["a.png", "b.png"], dropped=["c.png"])
-    record["attempts"][0].update(camera_problem="its focal lengths disagree (fx 566 px, fy 48 px)",
-                                 camera_problem_code="focal_lengths_disagree")
+    record["attempts"][0].update(
+        camera_problem="its focal lengths disagree (fx 566 px, fy 48 px)", camera_problem_code="focal_lengths_disagree"
+    )
     typed = SfmRecord.from_json(record, tmp_path / "sfm.json", "sfm", writing=True)
     assert typed.total == 3 and typed.dropped == ["c.png"] and typed.undistorted_camera["w"] == 64
-    assert [(im.name, im.reason_code) for im in typed.images] == [("a.png", None), ("b.png", None),
-                                                                  ("c.png", "no_match")]
+    assert [(im.name, im.reason_code) for im in typed.images] == [
+        ("a.png", None),
+        ("b.png", None),
+        ("c.png", "no_match"),
+    ]
     old = copy.deepcopy(record)
     for key in ("change_code", "camera_problem_code"):
         del old["attempts"][0][key]
     del old["images"][2]["reason_code"]
     (tmp_path / "sfm.json").write_text(json.dumps(old))
     back = SfmRecord.read(tmp_path / "sfm.json", "report")
-    assert (back.attempts[0].change_code, back.attempts[0].camera_problem_code) == ("as_configured",
-                                                                                    "focal_lengths_disagree")
+    assert (back.attempts[0].change_code, back.attempts[0].camera_problem_code) == (
+        "as_configured",
+        "focal_lengths_disagree",
+    )
     assert back.images[2].reason_code == "no_match" and back.images[0].reason_code is None
     del old["matching"]["verified_pairs"]
     (tmp_path / "sfm.json").write_text(json.dumps(old))
-    with pytest.raises(PipelineError, match=r"^\[report\] .*sfm\.json is not a sfm\.json as sfm writes it: "
-                                            r"'matching' has no 'verified_pairs'\. .*rerun the sfm stage"):
+    with pytest.raises(
+        PipelineError,
+        match=r"^\[report\] .*sfm\.json is not a sfm\.json as sfm writes it: "
+        r"'matching' has no 'verified_pairs'\. .*rerun the sfm stage",
+    ):
         SfmRecord.read(tmp_path / "sfm.json", "report")
 
 
 def test_every_sentence_the_sfm_stage_writes_opens_as_its_code_says():
     # Frames left out of the model: each branch of the stage's own choice.
-    for args, code in [((10, 0, [5]), "few_features"), ((500, 0, [5]), "no_match"),
-                       ((500, 3, [5, 2]), "separate_model"), ((500, 3, [5]), "no_pose")]:
+    for args, code in [
+        ((10, 0, [5]), "few_features"),
+        ((500, 0, [5]), "no_match"),
+        ((500, 3, [5, 2]), "separate_model"),
+        ((500, 3, [5]), "no_pose"),
+    ]:
         got, sentence = sfm._why_not_registered(*args)
         assert got == code and code_of(sentence, IMAGE_REASONS) == code
     # Every change the ladder can make (climbed from two starts, as tests/test_sfm.py does).
     seen = set()
-    for first, n, median in [(sfm.Attempt("as configured", 0, 4096, "sequential", 10, False, "OPENCV", "incremental"),
-                              30, 500),
-                             (sfm.Attempt("as configured", -1, 4096, "sequential", 10, False, "OPENCV", "global"),
-                              150, 4096)]:
+    for first, n, median in [
+        (sfm.Attempt("as configured", 0, 4096, "sequential", 10, False, "OPENCV", "incremental"), 30, 500),
+        (sfm.Attempt("as configured", -1, 4096, "sequential", 10, False, "OPENCV", "global"), 150, 4096),
+    ]:
         steps, attempt = list(sfm.LADDER), first
         while attempt is not None:
             assert code_of(attempt.change, ATTEMPT_CHANGES) == attempt.change_code
@@ -214,8 +273,10 @@ def test_every_sentence_the_sfm_stage_writes_opens_as_its_code_says():
     # Cameras that cannot be right.
     cam = pycolmap.Camera.create_from_model_name(1, "OPENCV", 300.0, 320, 180)
     assert sfm.camera_check(cam) is None
-    for params, code in [([566.2, 48.5, 160.0, 90.0, 0, 0, 0, 0], "focal_lengths_disagree"),
-                         ([300.0, 310.0, 160.0, 90.0, -4.1, 103.5, 0, 0], "implausible_parameters")]:
+    for params, code in [
+        ([566.2, 48.5, 160.0, 90.0, 0, 0, 0, 0], "focal_lengths_disagree"),
+        ([300.0, 310.0, 160.0, 90.0, -4.1, 103.5, 0, 0], "implausible_parameters"),
+    ]:
         cam.params = params
         got, sentence = sfm.camera_check(cam)
         assert got == code and code_of(sentence, CAMERA_PROBLEMS) == code and sfm.camera_problem(cam) == sentence
@@ -226,5 +287,5 @@ def test_the_code_tables_are_what_the_module_says():
     for table in (FRAME_REASONS, IMAGE_REASONS, ATTEMPT_CHANGES, CAMERA_PROBLEMS):
         openings = list(table.values())
         for i, a in enumerate(openings):
-            assert not any(b.startswith(a) for b in openings[i + 1:]), a
+            assert not any(b.startswith(a) for b in openings[i + 1 :]), a
     assert set(records.FRAME_REASONS) == {"blurry", "sharpest", "sharper_in_window", "photo", "unreadable"}

@@ -59,8 +59,11 @@ def test_a_ray_through_empty_space_shows_the_background():
     t = stratified_samples(torch.full((3,), 2.0), torch.full((3,), 6.0), 32, perturb=False)
     dirs = torch.tensor([[0.0, 0.0, -1.0], [0.3, -0.2, -1.0], [-0.4, 0.1, -1.0]])
     rgb = torch.rand(3, 32, 3)
-    for background, expected in ((1.0, torch.ones(3, 3)), (None, torch.zeros(3, 3)),
-                                 (torch.tensor([0.2, 0.5, 0.9]), torch.tensor([0.2, 0.5, 0.9]).expand(3, 3))):
+    for background, expected in (
+        (1.0, torch.ones(3, 3)),
+        (None, torch.zeros(3, 3)),
+        (torch.tensor([0.2, 0.5, 0.9]), torch.tensor([0.2, 0.5, 0.9]).expand(3, 3)),
+    ):
         empty = render_samples(torch.zeros(3, 32), rgb, t, dirs, 6.0, background)
         assert torch.equal(empty["rgb"], expected) and torch.equal(empty["acc"], torch.zeros(3))
     # A softplus density is never 0: ~1e-3 per unit over 4 units must stay nearly transparent

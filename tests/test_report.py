@@ -32,7 +32,7 @@ class Page(HTMLParser):
 
     def __init__(self, text: str):
         super().__init__()
-        self.links: list[tuple[str, str, str]] = []   # (tag, attribute, value)
+        self.links: list[tuple[str, str, str]] = []  # (tag, attribute, value)
         self.sections: list[str] = []
         self.titles: list[str] = []
         self.cells: list[str] = []
@@ -82,8 +82,9 @@ def lego_result(lego_dir, tmp_path_factory):
 
     root = tmp_path_factory.mktemp("lego_report")
     data = make_lego_subset(lego_dir, root / "data", {"train": 6, "val": 1, "test": 3})
-    settings = resolve(overrides=TINY + ["downscale=8", "train.iterations=12", "train.log_every=3",
-                                         "evaluate.video_frames=3"])
+    settings = resolve(
+        overrides=TINY + ["downscale=8", "train.iterations=12", "train.log_every=3", "evaluate.video_frames=3"]
+    )
     train(data, root / "train", settings, progress=False)
     bench = root / "benchmarks"
     bench.mkdir()
@@ -91,9 +92,15 @@ def lego_result(lego_dir, tmp_path_factory):
     (bench / "prepare_lego.tsv").write_text(BENCHMARK_HEADER + "1.00\t0:00:01\t90.5\t300\t80\t85\t0\t2\t50\t0.5\n")
     (bench / "evaluate.tsv").write_text(BENCHMARK_HEADER + "99\t0:01:39\t1\t1\t1\t1\t0\t0\t1\t1\n")  # stale
     (bench / "sfm.tsv").write_text(BENCHMARK_HEADER + "7\t0:00:07\t1\t1\t1\t1\t0\t0\t1\t1\n")  # not this scene's
-    metrics = evaluate(root / "train" / "model.pt", data, root / "results" / "lego", settings,
-                       train_log=root / "train" / "train_log.csv", progress=False,
-                       benchmarks=[bench / "train.tsv", bench / "prepare_lego.tsv"])
+    metrics = evaluate(
+        root / "train" / "model.pt",
+        data,
+        root / "results" / "lego",
+        settings,
+        train_log=root / "train" / "train_log.csv",
+        progress=False,
+        benchmarks=[bench / "train.tsv", bench / "prepare_lego.tsv"],
+    )
     return root / "results" / "lego", metrics
 
 
@@ -101,7 +108,7 @@ def test_lego_report_has_every_section_and_only_working_links(lego_result):
     out, metrics = lego_result
     page = check_links(out / "report.html")
     assert page.sections == ["metrics", "training", "cameras", "stages", "renders", "video"]
-    assert "capture" not in page.sections                   # Lego: no frames.json / sfm.json
+    assert "capture" not in page.sections  # Lego: no frames.json / sfm.json
     linked = {v for _, _, v in page.links if not v.startswith("data:")}
     views = metrics["views"]
     assert {f"renders/{v}.png" for v in views} | {f"depth/{v}.png" for v in views} <= linked
@@ -115,24 +122,25 @@ def test_lego_report_has_every_section_and_only_working_links(lego_result):
     # (its own file would be the previous run's; other files in the folder are not read).
     stages = [c for c in page.cells if c in ("prepare_lego", "sfm", "train", "evaluate")]
     assert stages == ["prepare_lego", "train", "evaluate"]
-    assert page.cells[page.cells.index("train") + 1:page.cells.index("train") + 3] == ["12.500", "850.250"]
-    wall, rss, cpu = (float(c) for c in page.cells[page.cells.index("evaluate") + 1:page.cells.index("evaluate") + 4])
-    assert 0 < wall < 99 and rss > 50 and cpu > 0                       # this process's, not the stale 99 s / 1 MB
+    assert page.cells[page.cells.index("train") + 1 : page.cells.index("train") + 3] == ["12.500", "850.250"]
+    wall, rss, cpu = (float(c) for c in page.cells[page.cells.index("evaluate") + 1 : page.cells.index("evaluate") + 4])
+    assert 0 < wall < 99 and rss > 50 and cpu > 0  # this process's, not the stale 99 s / 1 MB
     assert "Lego" not in page.titles and "lego" in (out / "report.html").read_text().split("<h1>")[1][:20]
 
 
 def test_report_page_is_written_inside_the_atomic_results_folder(lego_result):
     out, _ = lego_result
-    assert (out / "report.html").stat().st_size > 10_000            # plots embedded, not linked
-    assert not list(out.parent.glob(".lego.*"))                      # no temporary left beside it
+    assert (out / "report.html").stat().st_size > 10_000  # plots embedded, not linked
+    assert not list(out.parent.glob(".lego.*"))  # no temporary left beside it
 
 
 def test_benchmark_reader_averages_repeats(tmp_path):
-    (tmp_path / "sfm.tsv").write_text(BENCHMARK_HEADER + "2\t0:00:02\t100\t1\t1\t1\t0\t0\t1\t1\n"
-                                                         "4\t0:00:04\t300\t1\t1\t1\t0\t0\t1\t3\n")
+    (tmp_path / "sfm.tsv").write_text(
+        BENCHMARK_HEADER + "2\t0:00:02\t100\t1\t1\t1\t0\t0\t1\t1\n4\t0:00:04\t300\t1\t1\t1\t0\t0\t1\t3\n"
+    )
     (tmp_path / "zeta.tsv").write_text(BENCHMARK_HEADER + "1\t0:00:01\tNA\t1\t1\t1\t0\t0\t1\t1\n")
     rows = read_benchmarks([tmp_path / "zeta.tsv", tmp_path / "sfm.tsv"])
-    assert [r["stage"] for r in rows] == ["sfm", "zeta"]             # known stages first
+    assert [r["stage"] for r in rows] == ["sfm", "zeta"]  # known stages first
     assert rows[0]["s"] == 3.0 and rows[0]["max_rss_mb"] == 200.0 and rows[0]["repeats"] == 2
     assert rows[1]["max_rss_mb"] is None
 
@@ -151,10 +159,18 @@ def capture(tmp_path_factory):
     scene.mkdir()
     s = default_settings()
     write_orbit_video(scene / "video.mp4", 24, 320, 192, arc_deg=120.0)
-    extract_frames(scene / "video.mp4", scene / "images", scene / "frames.json",
-                   dict(s["frames"], min_frames=10), progress=False)
-    run_sfm(scene / "images", scene / "colmap", scene / "images_undistorted", s["sfm"], scene / "frames.json",
-            progress=False, threads=2)
+    extract_frames(
+        scene / "video.mp4", scene / "images", scene / "frames.json", dict(s["frames"], min_frames=10), progress=False
+    )
+    run_sfm(
+        scene / "images",
+        scene / "colmap",
+        scene / "images_undistorted",
+        s["sfm"],
+        scene / "frames.json",
+        progress=False,
+        threads=2,
+    )
     colmap_to_transforms(scene / "colmap", scene / "images_undistorted", scene, s["transforms"])
     return scene
 
@@ -179,7 +195,7 @@ def test_sfm_writes_the_model_as_colmap_text_and_the_points_as_ply(capture):
     assert xyz.shape == (sfm["points3D"], 3) and rgb.shape == (sfm["points3D"], 3) and rgb.dtype == np.uint8
     truth = np.array([p.xyz for p in binary.points3D.values()])
     nearest = np.linalg.norm(xyz[:, None] - truth[None], axis=2).min(axis=1)
-    assert np.all(nearest <= 1e-6 * (1 + np.linalg.norm(xyz, axis=1)))   # the same points, as float32
+    assert np.all(nearest <= 1e-6 * (1 + np.linalg.norm(xyz, axis=1)))  # the same points, as float32
 
 
 def test_the_sharpness_plot_marks_blurry_frames_by_their_code_not_their_sentence():
@@ -187,29 +203,52 @@ def test_the_sharpness_plot_marks_blurry_frames_by_their_code_not_their_sentence
     from pipeline.report import sharpness_plot
 
     def plot(reason: str, code: str) -> str:
-        frames = [FrameRecord(i, i % 3 == 1, "sharpest in its window" if i % 3 == 1 else "a sharper frame in the "
-                              "same window was kept", "sharpest" if i % 3 == 1 else "sharper_in_window",
-                              time_s=i / 10, window=i // 3, sharpness=100.0 + 10 * (i % 3 == 1), contrast=20.0)
-                  for i in range(12)]
+        frames = [
+            FrameRecord(
+                i,
+                i % 3 == 1,
+                "sharpest in its window" if i % 3 == 1 else "a sharper frame in the same window was kept",
+                "sharpest" if i % 3 == 1 else "sharper_in_window",
+                time_s=i / 10,
+                window=i // 3,
+                sharpness=100.0 + 10 * (i % 3 == 1),
+                contrast=20.0,
+            )
+            for i in range(12)
+        ]
         frames[7] = FrameRecord(7, False, reason, code, time_s=0.7, window=2, sharpness=12.0, contrast=20.0)
         return sharpness_plot(frames)
 
     blurry = plot("sharpest in its window but blurry: below 0.35 x the median of its neighbours", "blurry")
-    assert plot("dropped: far softer than its neighbours", "blurry") == blurry        # reworded: still crossed
-    assert plot("sharpest in its window but blurry", "sharper_in_window") != blurry   # the word alone: not
+    assert plot("dropped: far softer than its neighbours", "blurry") == blurry  # reworded: still crossed
+    assert plot("sharpest in its window but blurry", "sharper_in_window") != blurry  # the word alone: not
 
 
 def test_capture_report_shows_frames_sfm_attempts_appearance_and_sparse_points(capture, tiny_settings, tmp_path):
     from tests.conftest import TINY_TENSORF
 
     # The fast model (what captures train by default): unbounded, with per-image appearance codes.
-    settings = tiny_settings(*TINY_TENSORF, "downscale=4", "train.iterations=6", "train.log_every=2",
-                             "evaluate.video_frames=2", "background=black")
+    settings = tiny_settings(
+        *TINY_TENSORF,
+        "downscale=4",
+        "train.iterations=6",
+        "train.log_every=2",
+        "evaluate.video_frames=2",
+        "background=black",
+    )
     train(capture, tmp_path / "train", settings, progress=False)
     out = tmp_path / "results" / "clip"
-    evaluate(tmp_path / "train" / "model.pt", capture, out, settings, train_log=tmp_path / "train" / "train_log.csv",
-             frames_json=capture / "frames.json", sfm_json=capture / "colmap" / "sfm.json",
-             points_ply=capture / "colmap" / "points3D.ply", progress=False)
+    evaluate(
+        tmp_path / "train" / "model.pt",
+        capture,
+        out,
+        settings,
+        train_log=tmp_path / "train" / "train_log.csv",
+        frames_json=capture / "frames.json",
+        sfm_json=capture / "colmap" / "sfm.json",
+        points_ply=capture / "colmap" / "points3D.ply",
+        progress=False,
+    )
     page = check_links(out / "report.html")
     assert page.sections == ["metrics", "training", "cameras", "capture", "renders", "video"]
     assert {"Frame selection", "Structure from motion (COLMAP)"} <= set(page.titles)

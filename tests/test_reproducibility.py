@@ -29,12 +29,24 @@ def poses(model_dir) -> dict[str, np.ndarray]:
 def test_sfm_with_one_thread_gives_identical_poses(tmp_path):
     write_orbit_photos(tmp_path / "photos", 16, 320, 180, arc_deg=150.0, seed=3)
     settings = default_settings()
-    video.extract_frames(tmp_path / "photos", tmp_path / "images", tmp_path / "frames.json",
-                         {**settings["frames"], "min_frames": 5}, progress=False)
+    video.extract_frames(
+        tmp_path / "photos",
+        tmp_path / "images",
+        tmp_path / "frames.json",
+        {**settings["frames"], "min_frames": 5},
+        progress=False,
+    )
     runs = []
     for name in ("a", "b"):
-        sfm.run_sfm(tmp_path / "images", tmp_path / name, tmp_path / f"und_{name}", settings["sfm"],
-                    tmp_path / "frames.json", progress=False, threads=1)
+        sfm.run_sfm(
+            tmp_path / "images",
+            tmp_path / name,
+            tmp_path / f"und_{name}",
+            settings["sfm"],
+            tmp_path / "frames.json",
+            progress=False,
+            threads=1,
+        )
         runs.append(poses(tmp_path / name / "sparse" / "0"))
     assert runs[0].keys() == runs[1].keys() and len(runs[0]) >= 15
     worst = max(np.abs(runs[0][k] - runs[1][k]).max() for k in runs[0])
@@ -42,16 +54,20 @@ def test_sfm_with_one_thread_gives_identical_poses(tmp_path):
 
 
 @pytest.mark.parametrize("model", MODELS)
-def test_the_same_seed_and_thread_count_give_bit_identical_weights_and_psnr(synthetic_dataset, tmp_path,
-                                                                           tiny_settings, model):
+def test_the_same_seed_and_thread_count_give_bit_identical_weights_and_psnr(
+    synthetic_dataset, tmp_path, tiny_settings, model
+):
     # 40 steps: past the fast model's first growth and mask rebuilds (TINY_TENSORF's schedule).
     settings = tiny_settings(*MODELS[model], "train.iterations=40")
     states, psnrs = [], []
     for run in ("a", "b"):
         train(synthetic_dataset, tmp_path / run, settings, progress=False)
         states.append(load_state(tmp_path / run / "model.pt"))
-        psnrs.append(evaluate(tmp_path / run / "model.pt", synthetic_dataset, tmp_path / f"e{run}", settings,
-                              progress=False)["psnr"])
+        psnrs.append(
+            evaluate(tmp_path / run / "model.pt", synthetic_dataset, tmp_path / f"e{run}", settings, progress=False)[
+                "psnr"
+            ]
+        )
     a, b = (s["model"] for s in states)
     assert a.keys() == b.keys()
     assert [k for k in a if not torch.equal(a[k], b[k])] == []
@@ -65,7 +81,11 @@ def test_the_same_seed_and_thread_count_give_bit_identical_weights_and_psnr(synt
     assert run["train_runtime"]["threads"] == torch.get_num_threads() and run["train_runtime"]["device"] == "cpu"
 
     # ... and the seed matters: another one trains other weights.
-    train(synthetic_dataset, tmp_path / "c", tiny_settings(*MODELS[model], "train.iterations=40", "seed=1"),
-          progress=False)
+    train(
+        synthetic_dataset,
+        tmp_path / "c",
+        tiny_settings(*MODELS[model], "train.iterations=40", "seed=1"),
+        progress=False,
+    )
     c = load_state(tmp_path / "c" / "model.pt")["model"]
     assert any(not torch.equal(a[k], c[k]) for k in a if a[k].shape == c[k].shape)

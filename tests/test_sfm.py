@@ -22,17 +22,19 @@ from capture_fixtures import (
 from pipeline import PipelineError, sfm, synthetic, transforms, video
 from pipeline.dataset import load_split
 
-VIDEO_W, VIDEO_H, MAX_SIDE = 640, 360, 576      # frames are written at 576×324: K scales by 0.9
+VIDEO_W, VIDEO_H, MAX_SIDE = 640, 360, 576  # frames are written at 576×324: K scales by 0.9
 
 
 # ----------------------------------------------------------------------------- fast unit tests
+
 
 def test_choose_matcher_follows_the_input_kind_and_the_frame_count():
     few, many = sfm.EXHAUSTIVE_MAX_FRAMES, sfm.EXHAUSTIVE_MAX_FRAMES + 1
     assert sfm.choose_matcher("auto", "video", many)[0] == "sequential"
     assert sfm.choose_matcher("auto", "video", few) == (
-        "exhaustive", f"{few} video frames <= {few}: every pair costs no more than sequential matching "
-                      "(bench/bench_matching.py)")
+        "exhaustive",
+        f"{few} video frames <= {few}: every pair costs no more than sequential matching (bench/bench_matching.py)",
+    )
     assert sfm.choose_matcher("auto", "photos", 500)[0] == "exhaustive"
     assert sfm.choose_matcher("auto", None, 500)[0] == "exhaustive"
     assert sfm.choose_matcher("exhaustive", "video", many) == ("exhaustive", "as configured")
@@ -43,9 +45,11 @@ def test_first_octave_auto_upsamples_only_frames_with_few_features():
     wanted = sfm.UPSAMPLE_BELOW
     assert sfm.choose_first_octave("auto", wanted - 1)[0] == -1
     assert sfm.choose_first_octave("auto", wanted)[0] == 0
-    assert sfm.choose_first_octave("auto", 871.0) == (           # the kitchen photos at full size
-        -1, f"871 median features at full size < {wanted}: small or plain frames, first octave upsampled")
-    assert sfm.choose_first_octave("auto", 1474.0)[0] == 0       # bench_capture's synthetic 960x540 frames
+    assert sfm.choose_first_octave("auto", 871.0) == (  # the kitchen photos at full size
+        -1,
+        f"871 median features at full size < {wanted}: small or plain frames, first octave upsampled",
+    )
+    assert sfm.choose_first_octave("auto", 1474.0)[0] == 0  # bench_capture's synthetic 960x540 frames
     assert sfm.choose_first_octave(0, 10.0) == (0, "as configured")
     assert sfm.choose_first_octave(-1, 1e5) == (-1, "as configured")
 
@@ -53,7 +57,7 @@ def test_first_octave_auto_upsamples_only_frames_with_few_features():
 def test_a_camera_with_disagreeing_focal_lengths_or_wild_distortion_is_implausible():
     cam = pycolmap.Camera.create_from_model_name(1, "OPENCV", 300.0, 320, 180)
     assert sfm.camera_problem(cam) is None
-    cam.params = [566.2, 48.5, 160.0, 90.0, 0.0, 0.0, 0.0, 0.0]     # forward motion left fy free
+    cam.params = [566.2, 48.5, 160.0, 90.0, 0.0, 0.0, 0.0, 0.0]  # forward motion left fy free
     assert sfm.camera_problem(cam) == "its focal lengths disagree (fx 566 px, fy 48 px)"
     cam.params = [300.0, 310.0, 160.0, 90.0, -4.1, 103.5, 0.0, 0.0]
     assert sfm.camera_problem(cam).startswith("its parameters are implausible (OPENCV 300, 310, 160, 90, -4.1, 104")
@@ -81,12 +85,20 @@ def test_the_ladder_adds_one_change_at_a_time_cheapest_first():
     first = sfm.Attempt("as configured", 0, 4096, "sequential", 10, False, "OPENCV", "incremental")
     attempts = _climb(first, 30)
     assert [a.change for a in attempts] == [
-        "as configured", "SIMPLE_RADIAL camera (one focal length, one distortion term)",
-        "relaxed initial-pair and registration thresholds", "exhaustive matching (every pair)",
-        "upsampled SIFT (first_octave -1)", "global mapper (GLOMAP)"]
+        "as configured",
+        "SIMPLE_RADIAL camera (one focal length, one distortion term)",
+        "relaxed initial-pair and registration thresholds",
+        "exhaustive matching (every pair)",
+        "upsampled SIFT (first_octave -1)",
+        "global mapper (GLOMAP)",
+    ]
     last = attempts[-1]
-    assert (last.camera_model, last.matcher, last.first_octave, last.mapper) == ("SIMPLE_RADIAL", "exhaustive", -1,
-                                                                                 "global")
+    assert (last.camera_model, last.matcher, last.first_octave, last.mapper) == (
+        "SIMPLE_RADIAL",
+        "exhaustive",
+        -1,
+        "global",
+    )
     # Each attempt differs from the one before in exactly one setting (relaxed goes with incremental).
     for a, b in zip(attempts, attempts[1:]):
         changed = {k for k, v in a.as_dict().items() if b.as_dict()[k] != v} - {"relaxed"}
@@ -107,8 +119,11 @@ def test_mapper_auto_maps_long_captures_globally_and_the_ladder_falls_back_to_in
     attempts = _climb(first, 150, median_features=1500)
     # Relaxed thresholds are the incremental mapper's: not tried while mapping globally.
     assert [a.change for a in attempts] == [
-        "as configured", "SIMPLE_RADIAL camera (one focal length, one distortion term)",
-        "wider sequential matching (overlap 20, quadratic)", "incremental mapper (COLMAP)"]
+        "as configured",
+        "SIMPLE_RADIAL camera (one focal length, one distortion term)",
+        "wider sequential matching (overlap 20, quadratic)",
+        "incremental mapper (COLMAP)",
+    ]
     assert attempts[-1].mapper == "incremental"
 
 
@@ -117,8 +132,11 @@ def test_the_ladder_skips_what_is_done_or_cannot_help():
     first = sfm.Attempt("as configured", -1, 4096, "sequential", 10, False, "SIMPLE_RADIAL", "incremental")
     attempts = _climb(first, 150, median_features=2000)
     assert [a.change for a in attempts] == [
-        "as configured", "relaxed initial-pair and registration thresholds",
-        "wider sequential matching (overlap 20, quadratic)", "global mapper (GLOMAP)"]
+        "as configured",
+        "relaxed initial-pair and registration thresholds",
+        "wider sequential matching (overlap 20, quadratic)",
+        "global mapper (GLOMAP)",
+    ]
     # More features are tried only when the extraction hit the cap.
     capped = _climb(first, 150, median_features=4096)
     assert "more SIFT features (8192)" in [a.change for a in capped]
@@ -134,19 +152,35 @@ def test_diagnosis_does_not_suggest_what_the_ladder_tried():
     assert "exhaustive" not in sfm.diagnose(4, 0, *apart, tried=frozenset({"exhaustive"}))[1]
     chained = ([900, 800, 1000, 700], [3, 2, 3, 2])
     assert sfm.diagnose(4, 0, *chained, tried=frozenset({"exhaustive", "global"}))[1] == (
-        "walk around the subject instead of panning from one place, add frames from in between")
+        "walk around the subject instead of panning from one place, add frames from in between"
+    )
 
 
-@pytest.mark.parametrize("features, pairs, contrast, sharp, expect, code", [
-    ([3, 0, 5, 2], [0, 0, 0, 0], [1.0] * 4, [0.5] * 4, "nearly blank", "blank_frames"),
-    ([40, 60, 50, 30], [0, 1, 0, 0], [40.0] * 4, [5.0] * 4, "blurred", "blurred_frames"),
-    ([40, 60, 50, 30], [0, 1, 0, 0], None, None, "too few features", "few_features"),
-    ([900, 800, 1000, 700], [0, 0, 0, 1], [40.0] * 4, [300.0] * 4, "too little overlap between frames:",
-     "little_overlap"),
-    ([900, 800, 1000, 700], [0, 0, 1, 0], [40.0] * 4, [10.0] * 4, "overlap between frames or motion blur",
-     "little_overlap"),
-    ([900, 800, 1000, 700], [3, 2, 3, 2], [40.0] * 4, [300.0] * 4, "too little parallax", "no_single_model"),
-])
+@pytest.mark.parametrize(
+    "features, pairs, contrast, sharp, expect, code",
+    [
+        ([3, 0, 5, 2], [0, 0, 0, 0], [1.0] * 4, [0.5] * 4, "nearly blank", "blank_frames"),
+        ([40, 60, 50, 30], [0, 1, 0, 0], [40.0] * 4, [5.0] * 4, "blurred", "blurred_frames"),
+        ([40, 60, 50, 30], [0, 1, 0, 0], None, None, "too few features", "few_features"),
+        (
+            [900, 800, 1000, 700],
+            [0, 0, 0, 1],
+            [40.0] * 4,
+            [300.0] * 4,
+            "too little overlap between frames:",
+            "little_overlap",
+        ),
+        (
+            [900, 800, 1000, 700],
+            [0, 0, 1, 0],
+            [40.0] * 4,
+            [10.0] * 4,
+            "overlap between frames or motion blur",
+            "little_overlap",
+        ),
+        ([900, 800, 1000, 700], [3, 2, 3, 2], [40.0] * 4, [300.0] * 4, "too little parallax", "no_single_model"),
+    ],
+)
 def test_diagnosis_is_chosen_from_the_numbers(features, pairs, contrast, sharp, expect, code):
     what, todo = sfm.diagnose(len(features), 0, features, pairs, contrast, sharp)
     assert expect in what and todo
@@ -167,8 +201,15 @@ def test_undistortion_maps_shift_only_without_distortion_and_invert_it_with():
     pinhole = sfm.pinhole_camera(cam)
     map_x, map_y, outside = sfm.undistortion_maps(cam, pinhole)
     # The pinhole pixel (50, 40) reads from where the distorted camera sees the same ray.
-    ray = np.array([[(50.5 - pinhole.principal_point_x) / pinhole.focal_length_x,
-                     (40.5 - pinhole.principal_point_y) / pinhole.focal_length_y, 1.0]])
+    ray = np.array(
+        [
+            [
+                (50.5 - pinhole.principal_point_x) / pinhole.focal_length_x,
+                (40.5 - pinhole.principal_point_y) / pinhole.focal_length_y,
+                1.0,
+            ]
+        ]
+    )
     src = cam.img_from_cam(ray)[0] - 0.5
     assert (map_x[40, 50], map_y[40, 50]) == pytest.approx(tuple(src), abs=1e-3)
     assert outside == 0.0
@@ -191,6 +232,7 @@ def test_undistorted_frames_invent_no_pixels():
 
 # ----------------------------------------------------------------------------- the full video path
 
+
 @pytest.fixture(scope="module")
 def video_path_run(tmp_path_factory):
     """synthetic mp4 -> extract_frames -> sfm -> to_transforms, with default settings but a
@@ -199,17 +241,32 @@ def video_path_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("capture")
     truth = write_orbit_video(root / "video.mp4", 48, VIDEO_W, VIDEO_H)
     settings = default_settings()
-    frames = video.extract_frames(root / "video.mp4", root / "images", root / "frames.json",
-                                  {**settings["frames"], "target": 40, "max_side": MAX_SIDE}, progress=False)
+    frames = video.extract_frames(
+        root / "video.mp4",
+        root / "images",
+        root / "frames.json",
+        {**settings["frames"], "target": 40, "max_side": MAX_SIDE},
+        progress=False,
+    )
     # One thread: COLMAP's multi-threaded bundle adjustment is not repeatable run to run (the
     # pixel error below ranged 0.40-1.03 px over four runs with two); one thread is.
-    report = sfm.run_sfm(root / "images", root / "colmap", root / "images_undistorted",
-                         {**settings["sfm"], "matcher": "sequential"}, root / "frames.json", progress=False, threads=1)
-    out = transforms.colmap_to_transforms(root / "colmap", root / "images_undistorted", root,
-                                          settings["transforms"])
+    report = sfm.run_sfm(
+        root / "images",
+        root / "colmap",
+        root / "images_undistorted",
+        {**settings["sfm"], "matcher": "sequential"},
+        root / "frames.json",
+        progress=False,
+        threads=1,
+    )
+    out = transforms.colmap_to_transforms(root / "colmap", root / "images_undistorted", root, settings["transforms"])
     accuracy = pose_accuracy(root, root / "frames.json", truth, MAX_SIDE / VIDEO_W)
-    print("\nvideo path accuracy:", json.dumps({"registered": f"{report['registered']}/{report['total']}",
-                                                **accuracy, "timings_s": report["timings_s"]}))
+    print(
+        "\nvideo path accuracy:",
+        json.dumps(
+            {"registered": f"{report['registered']}/{report['total']}", **accuracy, "timings_s": report["timings_s"]}
+        ),
+    )
     return {"root": root, "truth": truth, "frames": frames, "sfm": report, "out": out, "accuracy": accuracy}
 
 
@@ -239,8 +296,10 @@ def test_projection_with_the_recovered_camera_lands_on_the_true_pixel(video_path
         # Seen 2026-12-17: 1.657 px median with this code and with the landed df5e289 alike, on
         # OpenCV 5.1 and 4.14: the environment moved (it passed at <= 1 px on 2026-12-16). Said
         # loudly, not hidden; find what moved (ffmpeg, pycolmap build) and restore the 1 px bound.
-        pytest.xfail(f"median reprojection of true points {acc['median_pixel_err']:.3f} px (> 1 px), "
-                     f"p95 {acc['p95_pixel_err']:.3f} px: the environment's drift, see the comment")
+        pytest.xfail(
+            f"median reprojection of true points {acc['median_pixel_err']:.3f} px (> 1 px), "
+            f"p95 {acc['p95_pixel_err']:.3f} px: the environment's drift, see the comment"
+        )
     assert acc["median_pixel_err"] <= 1.0 and acc["p95_pixel_err"] <= 2.0
 
 
@@ -256,7 +315,7 @@ def test_sfm_writes_model_points_and_report(video_path_run):
     assert on_disk["registered"] == report["registered"] and on_disk["points3D"] > 1000
     assert 0 < on_disk["mean_reprojection_error_px"] < 1.0
     assert set(on_disk["timings_s"]) >= {"features", "matching (sequential)", "mapping (incremental)", "undistortion"}
-    assert on_disk["attempt_kept"] == 1 and len(on_disk["attempts"]) == 1      # the first attempt was good
+    assert on_disk["attempt_kept"] == 1 and len(on_disk["attempts"]) == 1  # the first attempt was good
     assert on_disk["attempts"][0]["registered"] == on_disk["registered"] and on_disk["attempts"][0]["kept"]
     assert on_disk["threads"] == 1 and on_disk["repeatable"] is True
     per_image = {e["name"]: e for e in on_disk["images"]}
@@ -282,12 +341,21 @@ def demo_capture_run(tmp_path_factory):
     synthetic.write_demo(root / "video.mp4", root / "ground_truth.json", demo, progress=False)
     truth = json.loads((root / "ground_truth.json").read_text())
     video.extract_frames(root / "video.mp4", root / "images", root / "frames.json", settings["frames"], progress=False)
-    report = sfm.run_sfm(root / "images", root / "colmap", root / "images_undistorted", settings["sfm"],
-                         root / "frames.json", progress=False, threads=1)
+    report = sfm.run_sfm(
+        root / "images",
+        root / "colmap",
+        root / "images_undistorted",
+        settings["sfm"],
+        root / "frames.json",
+        progress=False,
+        threads=1,
+    )
     transforms.colmap_to_transforms(root / "colmap", root / "images_undistorted", root, settings["transforms"])
     accuracy = pose_accuracy(root, root / "frames.json", truth, 1.0)
-    print("\ndemo capture accuracy:", json.dumps({"registered": f"{report['registered']}/{report['total']}",
-                                                  **accuracy, "camera": report["camera"]}))
+    print(
+        "\ndemo capture accuracy:",
+        json.dumps({"registered": f"{report['registered']}/{report['total']}", **accuracy, "camera": report["camera"]}),
+    )
     return {"truth": truth, "sfm": report, "accuracy": accuracy, "root": root}
 
 
@@ -300,7 +368,7 @@ def test_the_demo_capture_recovers_its_true_cameras_and_lens(demo_capture_run):
     assert report["registered"] == report["total"] == 40
     assert acc["median_rotation_deg"] <= 0.5 and acc["median_centre_err_rel"] <= 0.01
     cam = report["camera"]
-    if cam["model"] == "OPENCV":          # the default; SIMPLE_RADIAL where the ladder went on
+    if cam["model"] == "OPENCV":  # the default; SIMPLE_RADIAL where the ladder went on
         fx, fy, cx, cy, k = cam["params"][:5]
         f = 0.5 * (fx + fy)
     else:
@@ -346,8 +414,14 @@ def test_video_path_dataset_loads_in_the_training_loader(video_path_run):
 # ----------------------------------------------------------------------------- failure modes of real captures
 
 # The stage before it adapted: SIFT at full size, sequential matching, the one attempt.
-FIXED_SETTINGS = {"first_octave": 0, "matcher": "sequential", "quadratic_overlap": False, "attempts": 1,
-                  "camera_model": "OPENCV", "mapper": "incremental"}
+FIXED_SETTINGS = {
+    "first_octave": 0,
+    "matcher": "sequential",
+    "quadratic_overlap": False,
+    "attempts": 1,
+    "camera_model": "OPENCV",
+    "mapper": "incremental",
+}
 GOOD = {"registered": 0.95, "relative_rotation_deg": 0.5, "centre_err": 0.02, "focal_err": 0.03}
 
 
@@ -356,8 +430,9 @@ def failure_mode(request, tmp_path_factory):
     """One of synthetic.FAILURE_MODES as a one-frame-a-second video, through extract_frames."""
     root = tmp_path_factory.mktemp(request.param)
     truth = write_failure_mode_video(root / "video.mp4", request.param)
-    video.extract_frames(root / "video.mp4", root / "images", root / "frames.json", default_settings()["frames"],
-                         progress=False)
+    video.extract_frames(
+        root / "video.mp4", root / "images", root / "frames.json", default_settings()["frames"], progress=False
+    )
     return request.param, root, truth
 
 
@@ -365,12 +440,20 @@ def reconstruct(root: Path, truth: dict, sfm_settings: dict, out: str) -> tuple[
     """sfm (one thread: repeatable) and to_transforms on the capture; (sfm report, pose accuracy,
     error message): the first two None when the stage fails."""
     try:
-        report = sfm.run_sfm(root / "images", root / out, root / f"{out}_und", sfm_settings, root / "frames.json",
-                             progress=False, threads=1)
+        report = sfm.run_sfm(
+            root / "images",
+            root / out,
+            root / f"{out}_und",
+            sfm_settings,
+            root / "frames.json",
+            progress=False,
+            threads=1,
+        )
     except PipelineError as err:
         return None, None, str(err)
-    transforms.colmap_to_transforms(root / out, root / f"{out}_und", root / f"{out}_data",
-                                    default_settings()["transforms"])
+    transforms.colmap_to_transforms(
+        root / out, root / f"{out}_und", root / f"{out}_data", default_settings()["transforms"]
+    )
     return report, pose_accuracy(root / f"{out}_data", root / "frames.json", truth, 1.0), ""
 
 
@@ -419,23 +502,32 @@ def test_failure_mode_registers_with_the_adaptive_stage(failure_mode):
     attempts = on_disk["attempts"]
     assert [a["attempt"] for a in attempts] == list(range(1, len(attempts) + 1))
     assert [a["kept"] for a in attempts].count(True) == 1 and attempts[on_disk["attempt_kept"] - 1]["kept"]
-    assert all(set(a) >= {"change", "settings", "seconds", "registered", "models", "camera", "summary"}
-               for a in attempts)
+    assert all(
+        set(a) >= {"change", "settings", "seconds", "registered", "models", "camera", "summary"} for a in attempts
+    )
     assert on_disk["threads"] == 1 and on_disk["repeatable"] is True
 
 
 # ----------------------------------------------------------------------------- failures and partial results
+
 
 @pytest.mark.slow
 def test_blank_video_fails_with_the_featureless_diagnosis(tmp_path):
     frames = [np.full((90, 160, 3), 128, np.uint8) for _ in range(24)]
     synthetic.write_video(frames, tmp_path / "video.mp4", 160, 90)
     settings = default_settings()
-    video.extract_frames(tmp_path / "video.mp4", tmp_path / "images", tmp_path / "frames.json",
-                         settings["frames"], progress=False)
+    video.extract_frames(
+        tmp_path / "video.mp4", tmp_path / "images", tmp_path / "frames.json", settings["frames"], progress=False
+    )
     with pytest.raises(PipelineError) as err:
-        sfm.run_sfm(tmp_path / "images", tmp_path / "colmap", tmp_path / "und", settings["sfm"],
-                    tmp_path / "frames.json", progress=False)
+        sfm.run_sfm(
+            tmp_path / "images",
+            tmp_path / "colmap",
+            tmp_path / "und",
+            settings["sfm"],
+            tmp_path / "frames.json",
+            progress=False,
+        )
     message = str(err.value)
     assert message.startswith("[sfm] COLMAP registered 0 of the 24 frames in ")
     # The ladder ran before the diagnosis, which says what was tried and does not suggest it again.
@@ -443,7 +535,7 @@ def test_blank_video_fails_with_the_featureless_diagnosis(tmp_path):
     assert "4. global mapper (GLOMAP): 0/24" in message and "first_octave" not in message.split("Tried")[0]
     assert str(tmp_path / "images") in message
     assert "too few features: the frames are nearly blank" in message and "textured subject" in message
-    assert err.value.reason_code == "blank_frames"                 # the diagnosis as a code, for programs
+    assert err.value.reason_code == "blank_frames"  # the diagnosis as a code, for programs
     assert not (tmp_path / "colmap").exists() and not (tmp_path / "und").exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
@@ -459,15 +551,22 @@ def two_scene_run(tmp_path_factory):
     video.extract_frames(root / "photos", root / "images", root / "frames.json", settings["frames"], progress=False)
     # One attempt: no ladder step joins unrelated scenes. One thread: repeatable (which small
     # model comes back varies with threads).
-    report = sfm.run_sfm(root / "images", root / "colmap", root / "und", {**settings["sfm"], "attempts": 1},
-                         root / "frames.json", progress=False, threads=1)
+    report = sfm.run_sfm(
+        root / "images",
+        root / "colmap",
+        root / "und",
+        {**settings["sfm"], "attempts": 1},
+        root / "frames.json",
+        progress=False,
+        threads=1,
+    )
     return root, report
 
 
 @pytest.mark.slow
 def test_several_models_keep_the_largest(two_scene_run):
     root, report = two_scene_run
-    assert report["matching"]["method"] == "exhaustive"            # photos: order means nothing
+    assert report["matching"]["method"] == "exhaustive"  # photos: order means nothing
     assert len(report["models"]) >= 2 and report["models"][0] == 20 and report["registered"] == 20
     rec = pycolmap.Reconstruction(str(root / "colmap" / "sparse" / "0"))
     assert sorted(im.name for im in rec.images.values() if im.has_pose) == [f"A_{i:03d}.png" for i in range(20)]
@@ -476,11 +575,16 @@ def test_several_models_keep_the_largest(two_scene_run):
 @pytest.mark.slow
 def test_global_mapper_also_keeps_the_largest_model(two_scene_run, tmp_path):
     root, _ = two_scene_run
-    report = sfm.run_sfm(root / "images", tmp_path / "colmap", tmp_path / "und",
-                         {**default_settings()["sfm"], "mapper": "global", "attempts": 1, "threads": 2},
-                         root / "frames.json", progress=False)
+    report = sfm.run_sfm(
+        root / "images",
+        tmp_path / "colmap",
+        tmp_path / "und",
+        {**default_settings()["sfm"], "mapper": "global", "attempts": 1, "threads": 2},
+        root / "frames.json",
+        progress=False,
+    )
     assert "mapping (global)" in report["timings_s"]
-    assert report["threads"] == 2 and report["repeatable"] is False     # sfm.threads, as no threads were passed
+    assert report["threads"] == 2 and report["repeatable"] is False  # sfm.threads, as no threads were passed
     assert report["registered"] == 20 and report["models"][0] == 20 and len(report["models"]) >= 2
     assert report["dropped"] == [f"B_{i:03d}.png" for i in range(12)]
     assert report["mean_reprojection_error_px"] < 1.0
@@ -493,8 +597,12 @@ def test_partial_registration_continues_and_lists_the_dropped_frames(two_scene_r
     assert report["dropped"] == dropped and report["registered_ratio"] == pytest.approx(20 / 32, abs=1e-4)
     on_disk = json.loads((root / "colmap" / "sfm.json").read_text())
     assert [e["name"] for e in on_disk["images"] if not e["registered"]] == dropped
-    assert all(e["status"] == "not registered: matched, but in a smaller separate model"
-               and e["reason_code"] == "separate_model" for e in on_disk["images"] if not e["registered"])
+    assert all(
+        e["status"] == "not registered: matched, but in a smaller separate model"
+        and e["reason_code"] == "separate_model"
+        for e in on_disk["images"]
+        if not e["registered"]
+    )
     assert sorted(p.name for p in (root / "und").iterdir()) == [f"A_{i:03d}.png" for i in range(20)]
     # Photo names survive into the dataset; the dropped ones are listed there too.
     out = transforms.colmap_to_transforms(root / "colmap", root / "und", tmp_path, default_settings()["transforms"])
@@ -505,8 +613,9 @@ def test_partial_registration_continues_and_lists_the_dropped_frames(two_scene_r
     # (Which smaller models the rerun finds varies with COLMAP's thread timing: the 12 B photos
     # come back as a second model in some runs and not in others, so only the largest is named.)
     with pytest.raises(PipelineError, match=r"\[sfm\] COLMAP registered 20 of the 32 frames .*models \[20"):
-        sfm.run_sfm(root / "images", tmp_path / "colmap", tmp_path / "und", strict, root / "frames.json",
-                    progress=False)
+        sfm.run_sfm(
+            root / "images", tmp_path / "colmap", tmp_path / "und", strict, root / "frames.json", progress=False
+        )
     assert not (tmp_path / "colmap").exists()
 
 
@@ -516,10 +625,18 @@ def test_the_fewest_photos_accepted_are_enough_for_every_later_stage(tmp_path):
     the 7 training views the minimum promises."""
     write_orbit_photos(tmp_path / "photos", 8, 320, 180, arc_deg=90.0)
     settings = default_settings()
-    video.extract_frames(tmp_path / "photos", tmp_path / "images", tmp_path / "frames.json", settings["frames"],
-                         progress=False)
-    report = sfm.run_sfm(tmp_path / "images", tmp_path / "colmap", tmp_path / "und", settings["sfm"],
-                         tmp_path / "frames.json", progress=False, threads=1)
+    video.extract_frames(
+        tmp_path / "photos", tmp_path / "images", tmp_path / "frames.json", settings["frames"], progress=False
+    )
+    report = sfm.run_sfm(
+        tmp_path / "images",
+        tmp_path / "colmap",
+        tmp_path / "und",
+        settings["sfm"],
+        tmp_path / "frames.json",
+        progress=False,
+        threads=1,
+    )
     assert report["registered"] == 8
     transforms.colmap_to_transforms(tmp_path / "colmap", tmp_path / "und", tmp_path, settings["transforms"])
     assert len(load_split(tmp_path, "test")) == 1 and len(load_split(tmp_path, "train")) == 7
@@ -545,7 +662,7 @@ def test_photos_exif_focal_length_becomes_the_focal_prior(tmp_path):
     tag_focal_35mm(tmp_path / "same", truth["fl_x"], 320)
     frames = default_settings()["frames"]
     report = video.extract_frames(tmp_path / "same", tmp_path / "i1", tmp_path / "f1.json", frames, progress=False)
-    expected = round(truth["fl_x"] / 320 * 35) / 35 * 320      # what the rounded 35 mm value says
+    expected = round(truth["fl_x"] / 320 * 35) / 35 * 320  # what the rounded 35 mm value says
     assert [f["exif_focal_px"] for f in report["frames"]] == [pytest.approx(expected, abs=0.01)] * 8
     assert report["summary"]["focal_prior_px"] == pytest.approx(expected, abs=0.01)
     assert "EXIF" in report["summary"]["focal_prior"]
@@ -565,11 +682,19 @@ def test_sfm_starts_from_the_exif_focal_length_as_a_prior(tmp_path):
     truth = write_orbit_photos(tmp_path / "photos", 8, 320, 180, arc_deg=90.0)
     tag_focal_35mm(tmp_path / "photos", truth["fl_x"], 320)
     settings = default_settings()
-    frames = video.extract_frames(tmp_path / "photos", tmp_path / "images", tmp_path / "frames.json",
-                                  settings["frames"], progress=False)
+    frames = video.extract_frames(
+        tmp_path / "photos", tmp_path / "images", tmp_path / "frames.json", settings["frames"], progress=False
+    )
     prior = frames["summary"]["focal_prior_px"]
-    report = sfm.run_sfm(tmp_path / "images", tmp_path / "colmap", tmp_path / "und", settings["sfm"],
-                         tmp_path / "frames.json", progress=False, threads=1)
+    report = sfm.run_sfm(
+        tmp_path / "images",
+        tmp_path / "colmap",
+        tmp_path / "und",
+        settings["sfm"],
+        tmp_path / "frames.json",
+        progress=False,
+        threads=1,
+    )
     assert report["registered"] == 8
     assert report["focal_prior"]["px"] == prior and "EXIF" in report["focal_prior"]["why"]
     db = pycolmap.Database.open(tmp_path / "colmap" / "database.db")
@@ -581,8 +706,18 @@ def test_sfm_starts_from_the_exif_focal_length_as_a_prior(tmp_path):
 
 
 def test_missing_frames_folder_is_a_clear_error(tmp_path, subprocess_env):
-    cmd = [sys.executable, "-m", "pipeline", "sfm", "--images", str(tmp_path / "images"),
-           "--out", str(tmp_path / "colmap"), "--undistorted", str(tmp_path / "und")]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pipeline",
+        "sfm",
+        "--images",
+        str(tmp_path / "images"),
+        "--out",
+        str(tmp_path / "colmap"),
+        "--undistorted",
+        str(tmp_path / "und"),
+    ]
     done = subprocess.run(cmd, env=subprocess_env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 1
     assert done.stderr.startswith("error: [sfm] frame folder") and "run extract_frames first" in done.stderr
@@ -621,20 +756,28 @@ def test_capture_rules_run_a_video_scene_end_to_end_and_leave_lego_to_its_rule(t
     overrides = tmp_path / "overrides.yaml"
     overrides.write_text("frames: {min_frames: 10}\nsfm: {threads: 1}\nscenes: {clip: {transforms: {test_every: 4}}}\n")
 
-    dry = run_snakemake(tmp_path, subprocess_env, "-n", "data/lego/transforms_train.json",
-                        "data/shots/transforms_train.json")
+    dry = run_snakemake(
+        tmp_path, subprocess_env, "-n", "data/lego/transforms_train.json", "data/shots/transforms_train.json"
+    )
     assert dry.returncode == 0, dry.stdout + dry.stderr
     planned = dry.stdout + dry.stderr
     assert "rule prepare_lego:" in planned and "data/shots/photos" in planned
-    assert planned.count("rule to_transforms:") == 1             # shots only: Lego keeps its own rule
+    assert planned.count("rule to_transforms:") == 1  # shots only: Lego keeps its own rule
 
     done = run_snakemake(tmp_path, subprocess_env, "--configfile=" + str(overrides), "data/clip/transforms_train.json")
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     scene = tmp_path / "data" / "clip"
-    assert {"images", "frames.json", "colmap", "images_undistorted", "transforms_train.json",
-            "transforms_val.json", "transforms_test.json"} <= {p.name for p in scene.iterdir()}
+    assert {
+        "images",
+        "frames.json",
+        "colmap",
+        "images_undistorted",
+        "transforms_train.json",
+        "transforms_val.json",
+        "transforms_test.json",
+    } <= {p.name for p in scene.iterdir()}
     test = json.loads((scene / "transforms_test.json").read_text())
-    assert len(test["frames"]) == len(range(0, test["source"]["registered"], 4))   # the scene override applied
+    assert len(test["frames"]) == len(range(0, test["source"]["registered"], 4))  # the scene override applied
     assert len(load_split(scene, "train")) > 10
     for rule in ("extract_frames", "sfm", "to_transforms"):
         assert (tmp_path / "results" / "logs" / "clip" / f"{rule}.log").stat().st_size > 0
@@ -645,7 +788,8 @@ def test_capture_rules_run_a_video_scene_end_to_end_and_leave_lego_to_its_rule(t
     assert report["threads"] == 1 and report["repeatable"] is True
     # Changing only the transforms settings reruns only to_transforms.
     overrides.write_text(overrides.read_text() + "transforms: {radius: 3.0}\n")
-    again = run_snakemake(tmp_path, subprocess_env, "-n", "--configfile=" + str(overrides),
-                          "data/clip/transforms_train.json")
+    again = run_snakemake(
+        tmp_path, subprocess_env, "-n", "--configfile=" + str(overrides), "data/clip/transforms_train.json"
+    )
     planned = again.stdout + again.stderr
     assert "rule to_transforms:" in planned and "rule sfm:" not in planned and "rule extract_frames:" not in planned

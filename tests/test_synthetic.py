@@ -27,7 +27,7 @@ def test_orbit_cameras_look_at_the_target_from_the_requested_radius():
         above = project((synthetic.LOOK_AT + [0, 0, 0.5])[None], c2w, K)[0]
         assert above[1] < 24.0
     elevations = np.degrees(np.arcsin((centres[:, 2] - synthetic.LOOK_AT[2]) / 4.0))
-    assert elevations.min() >= 20.0 - 1e-9 and elevations.max() <= 30.0 + 1e-9   # 25 ± 5 (wobble)
+    assert elevations.min() >= 20.0 - 1e-9 and elevations.max() <= 30.0 + 1e-9  # 25 ± 5 (wobble)
     assert elevations.max() - elevations.min() > 8.0
 
 
@@ -38,11 +38,11 @@ def test_render_is_deterministic_textured_and_white_beyond_the_disc():
     b = synthetic.render_view(c2w, K, 160, 90)
     assert a.shape == (90, 160, 3) and a.dtype == np.uint8
     assert np.array_equal(a, b)
-    assert (a[0] == 255).all()                       # the top row sees past the disc: white
+    assert (a[0] == 255).all()  # the top row sees past the disc: white
     centre = a[30:60, 50:110]
-    assert centre.std() > 30                         # the still life is textured ...
+    assert centre.std() > 30  # the still life is textured ...
     keypoints = cv2.SIFT_create().detect(cv2.cvtColor(a, cv2.COLOR_RGB2GRAY), None)
-    assert len(keypoints) > 100                      # ... enough for SIFT even at 160 px
+    assert len(keypoints) > 100  # ... enough for SIFT even at 160 px
     other = synthetic.render_view(c2w, K, 160, 90, seed=1)
     assert np.abs(other.astype(int) - a).mean() > 20  # another seed, another texture
 
@@ -57,7 +57,7 @@ def test_rendered_pixel_shows_the_surface_point_it_projects_from():
     for i, j in [(20, 175), (300, 170)]:  # bottom corners: the disc near the camera, unoccluded
         ray_gl = np.array([(i + 0.5 - K[0, 2]) / K[0, 0], -(j + 0.5 - K[1, 2]) / K[1, 1], -1.0])
         d = c2w[:3, :3] @ ray_gl
-        p = c2w[:3, 3] + (-c2w[2, 3] / d[2]) * d               # on the plane z = 0
+        p = c2w[:3, 3] + (-c2w[2, 3] / d[2]) * d  # on the plane z = 0
         np.testing.assert_allclose(project(p[None], c2w, K)[0], [i + 0.5, j + 0.5], atol=1e-6)
         expected = synthetic.albedo(p[None], np.array([0]), 0)[0] * shade * 255
         assert np.abs(img[j, i].astype(float) - expected).max() <= 1.0
@@ -82,8 +82,22 @@ def test_write_video_round_trips_through_opencv(tmp_path):
 
 def test_demo_video_stage_writes_video_and_ground_truth(tmp_path, subprocess_env):
     out = tmp_path / "demo" / "video.mp4"
-    cmd = [sys.executable, "-m", "pipeline", "demo_video", "--out", str(out),
-           "--set", "demo.frames=5", "--set", "demo.width=64", "--set", "demo.height=48", "--set", "demo.fps=10"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pipeline",
+        "demo_video",
+        "--out",
+        str(out),
+        "--set",
+        "demo.frames=5",
+        "--set",
+        "demo.width=64",
+        "--set",
+        "demo.height=48",
+        "--set",
+        "demo.fps=10",
+    ]
     done = subprocess.run(cmd, env=subprocess_env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     truth = json.loads((tmp_path / "demo" / "ground_truth.json").read_text())
@@ -97,15 +111,15 @@ def test_demo_video_stage_writes_video_and_ground_truth(tmp_path, subprocess_env
 def test_forward_cameras_move_ahead_looking_down_and_turning_a_little():
     c2ws = synthetic.forward_cameras(9, length=4.0, height=1.2, pitch_deg=20.0, sway=0.1, yaw_deg=8.0, nod_deg=4.0)
     centres = c2ws[:, :3, 3]
-    np.testing.assert_allclose(centres[:, 0], np.linspace(0.0, 4.0, 9))         # along +x ...
-    np.testing.assert_allclose(centres[:, 2], 1.2)                              # ... at the height
-    assert np.abs(centres[:, 1]).max() == pytest.approx(0.1)                    # swaying sideways
-    ahead = -c2ws[:, :3, 2]                                                     # OpenGL: -z looks forward
+    np.testing.assert_allclose(centres[:, 0], np.linspace(0.0, 4.0, 9))  # along +x ...
+    np.testing.assert_allclose(centres[:, 2], 1.2)  # ... at the height
+    assert np.abs(centres[:, 1]).max() == pytest.approx(0.1)  # swaying sideways
+    ahead = -c2ws[:, :3, 2]  # OpenGL: -z looks forward
     pitch = np.degrees(np.arcsin(-ahead[:, 2]))
     yaw = np.degrees(np.arctan2(ahead[:, 1], ahead[:, 0]))
     np.testing.assert_allclose(pitch, 20.0 + 4.0 * np.cos(np.linspace(0, 2 * np.pi, 9)), atol=1e-9)
     np.testing.assert_allclose(yaw, 8.0 * np.sin(np.linspace(0, 2 * np.pi, 9)), atol=1e-9)
-    assert (c2ws[:, 2, 1] > 0).all()                                            # image up is world up
+    assert (c2ws[:, 2, 1] > 0).all()  # image up is world up
     for c2w in c2ws:
         np.testing.assert_allclose(c2w[:3, :3].T @ c2w[:3, :3], np.eye(3), atol=1e-12)
 
@@ -129,21 +143,22 @@ def test_failure_mode_captures_render_deterministically_with_their_truth(name):
     assert first.shape == (kwargs["height"], kwargs["width"], 3) and first.dtype == np.uint8
     assert len(truth["frames"]) == kwargs["count"] and truth["failure_mode"] == name
     assert np.array_equal(first, next(synthetic.render_failure_mode(name)[1]))
-    assert first.std() > 20                                       # textured, not blank
+    assert first.std() > 20  # textured, not blank
 
 
 # ----------------------------------------------------------------------------- the demo: like a phone video
+
 
 def test_the_demo_room_fills_every_pixel_with_texture():
     c2w = synthetic.orbit_cameras(1)[0]
     K = synthetic.intrinsics_for(160, 90, 50.0)
     plain = synthetic.render_view(c2w, K, 160, 90)
     room = synthetic.render_view(c2w, K, 160, 90, scene=synthetic.ROOM_STILL_LIFE)
-    assert (plain[0] == 255).all()                         # without the room: white above the table
+    assert (plain[0] == 255).all()  # without the room: white above the table
     white = (room == 255).all(axis=2)
-    assert not white.any()                                 # with it: a wall in every pixel ...
-    assert room[:20].std() > 15                            # ... textured, for SfM and for the field
-    assert np.array_equal(room[80:], plain[80:])          # the table near the camera: the same either way
+    assert not white.any()  # with it: a wall in every pixel ...
+    assert room[:20].std() > 15  # ... textured, for SfM and for the field
+    assert np.array_equal(room[80:], plain[80:])  # the table near the camera: the same either way
 
 
 def test_handheld_cameras_shake_and_roll_about_the_orbit_smoothly():
@@ -151,8 +166,8 @@ def test_handheld_cameras_shake_and_roll_about_the_orbit_smoothly():
     hand = synthetic.handheld_cameras(96, shake=0.05, roll_deg=2.0)
     shift = hand[:, :3, 3] - orbit[:, :3, 3]
     offset = np.linalg.norm(shift, axis=1)
-    assert 0.02 < offset.max() <= 0.05 * 4.0 * np.sqrt(3) + 1e-9      # displaced, within the shake
-    roll = np.degrees(np.arcsin(np.clip(hand[:, 2, 0], -1, 1)))       # camera x tilted out of the horizontal
+    assert 0.02 < offset.max() <= 0.05 * 4.0 * np.sqrt(3) + 1e-9  # displaced, within the shake
+    roll = np.degrees(np.arcsin(np.clip(hand[:, 2, 0], -1, 1)))  # camera x tilted out of the horizontal
     assert 0.5 < np.abs(roll).max() <= 2.0 + 1e-9
     step = np.linalg.norm(np.diff(orbit[:, :3, 3], axis=0), axis=1).min()
     assert np.linalg.norm(np.diff(shift, axis=0), axis=1).max() < 0.4 * step  # smooth: less than the walk
@@ -168,8 +183,9 @@ def test_exposure_drifts_in_brightness_and_white_balance():
     assert gains.shape == (96, 3)
     assert brightness.max() == pytest.approx(0.3, abs=0.01) and brightness.min() == pytest.approx(-0.3, abs=0.01)
     tint = gains[:, 0] / gains[:, 1] - 1.0
-    assert tint.max() == pytest.approx(0.05, abs=0.002) and (gains[:, 0] / gains[:, 1] + gains[:, 2] / gains[:, 1]
-                                                             == pytest.approx(2.0))
+    assert tint.max() == pytest.approx(0.05, abs=0.002) and (
+        gains[:, 0] / gains[:, 1] + gains[:, 2] / gains[:, 1] == pytest.approx(2.0)
+    )
     np.testing.assert_allclose(synthetic.exposure(8, 0.0, 0.0), 1.0)
 
 
@@ -184,8 +200,8 @@ def test_the_lens_distortion_moves_a_pixel_where_the_opencv_model_says():
         pixel, _ = cv2.projectPoints(dirs[j, i][None], np.zeros(3), np.zeros(3), K_cv, np.array([-0.05, 0.01, 0, 0]))
         np.testing.assert_allclose(pixel.ravel(), [i, j], atol=1e-6)
     straight = synthetic.pixel_directions(K, 320, 180).reshape(180, 320, 3)
-    np.testing.assert_allclose(dirs[90, 160], straight[90, 160], atol=1e-8)    # hardly any at the centre ...
-    assert np.abs(dirs[0, 0] - straight[0, 0]).max() > 0.005                   # ... most in the corners (~2 px)
+    np.testing.assert_allclose(dirs[90, 160], straight[90, 160], atol=1e-8)  # hardly any at the centre ...
+    assert np.abs(dirs[0, 0] - straight[0, 0]).max() > 0.005  # ... most in the corners (~2 px)
 
 
 def test_the_demo_capture_carries_its_distortion_and_gains_in_the_truth():
@@ -209,6 +225,6 @@ def test_the_demo_renders_the_same_frames_in_order_with_two_processes():
     _, alone = synthetic.render_demo(settings)
     _, shared = synthetic.render_demo(settings, workers=2)
     alone, shared = list(alone), list(shared)
-    assert len(shared) == 4 and not np.array_equal(alone[0], alone[1])   # the frames differ ...
+    assert len(shared) == 4 and not np.array_equal(alone[0], alone[1])  # the frames differ ...
     for a, b in zip(alone, shared):
-        np.testing.assert_array_equal(a, b)                                # ... and come back in order
+        np.testing.assert_array_equal(a, b)  # ... and come back in order

@@ -24,8 +24,7 @@ from pipeline.render import render_samples, transmittance
 from pipeline.sampling import stratified_samples
 from pipeline.train import train
 
-SMALL = dict(density_rank=4, app_rank=4, app_dim=8, feat_pe=0, view_pe=0, mlp_width=16,
-             march_block=32)
+SMALL = dict(density_rank=4, app_rank=4, app_dim=8, feat_pe=0, view_pe=0, mlp_width=16, march_block=32)
 BOX = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
 
 
@@ -43,8 +42,9 @@ def camera_rays(num_views: int, size: int, radius: float = 3.0):
 
 def sphere_images(origins, dirs, near=1.0, far=5.0):
     """Ground truth by the classic compositing: a dense sphere (r 0.6) coloured by its normal."""
-    t = stratified_samples(torch.full((origins.shape[0],), near), torch.full((origins.shape[0],), far),
-                           256, perturb=False)
+    t = stratified_samples(
+        torch.full((origins.shape[0],), near), torch.full((origins.shape[0],), far), 256, perturb=False
+    )
     pts = origins[:, None] + t[..., None] * dirs[:, None]
     r = pts.norm(dim=-1)
     sigma = torch.where(r < 0.6, 40.0, 0.0)
@@ -56,7 +56,7 @@ def render(model, origins, dirs, near=1.0, far=5.0, chunk=2048):
     with torch.no_grad():
         parts = []
         for i in range(0, origins.shape[0], chunk):
-            o, d = origins[i:i + chunk], dirs[i:i + chunk]
+            o, d = origins[i : i + chunk], dirs[i : i + chunk]
             n = torch.full((o.shape[0],), near)
             parts.append(model(o, d, n, n * 0 + far, num_samples=0, perturb=False, background=1.0)["rgb"])
         return torch.cat(parts)
@@ -64,8 +64,11 @@ def render(model, origins, dirs, near=1.0, far=5.0, chunk=2048):
 
 def test_helpers_by_hand():
     assert resolution_for(1000, torch.tensor([[0.0, 0, 0], [1.0, 2.0, 4.0]])) == [5, 10, 20]
-    t_in, t_out = ray_box(torch.tensor([[0.0, 0.0, 5.0], [3.0, 3.0, 5.0]]),
-                          torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]]), torch.tensor(BOX))
+    t_in, t_out = ray_box(
+        torch.tensor([[0.0, 0.0, 5.0], [3.0, 3.0, 5.0]]),
+        torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]]),
+        torch.tensor(BOX),
+    )
     assert t_in[0] == 4.0 and t_out[0] == 6.0 and t_out[1] <= t_in[1]  # the second ray misses
     col, longest = packed_to_padded(torch.tensor([1, 1, 1, 3]), 4)
     assert col.tolist() == [0, 1, 2, 0] and longest == 3
@@ -93,8 +96,9 @@ def test_the_field_overfits_a_small_synthetic_scene(decoder):
     torch.manual_seed(0)
     origins, dirs = camera_rays(6, 16)
     target = sphere_images(origins, dirs)
-    model = tensorf(BOX, [16, 16, 16], step_ratio=1.0, decoder=decoder,
-                    **{**SMALL, "density_rank": 8, "app_rank": 8, "app_dim": 27})
+    model = tensorf(
+        BOX, [16, 16, 16], step_ratio=1.0, decoder=decoder, **{**SMALL, "density_rank": 8, "app_rank": 8, "app_dim": 27}
+    )
     before = mse_to_psnr(torch.mean((render(model, origins, dirs) - target) ** 2).item())
     fit(model, origins, dirs, target, steps=160)
     after = mse_to_psnr(torch.mean((render(model, origins, dirs) - target) ** 2).item())
@@ -176,8 +180,9 @@ def test_checkpoints_round_trip_after_growth_and_mask():
     torch.manual_seed(0)
     origins, dirs = camera_rays(4, 12)
     target = sphere_images(origins, dirs)
-    model = tensorf(BOX, [12, 12, 12], init_voxels=12 ** 3, final_voxels=20 ** 3,
-                    upsample_steps=[6], mask_steps=[4], **SMALL)
+    model = tensorf(
+        BOX, [12, 12, 12], init_voxels=12**3, final_voxels=20**3, upsample_steps=[6], mask_steps=[4], **SMALL
+    )
     optimizer = fit(model, origins, dirs, target, steps=8, grow=True)
     spec = model.spec()
     assert spec["resolution"] != [12, 12, 12] and spec["mask_resolution"] != [1, 1, 1]
@@ -216,24 +221,45 @@ def test_registered_and_built_from_settings(tiny_settings):
     assert math.prod(model.spec()["resolution"]) == pytest.approx(settings["tensorf"]["init_voxels"], rel=0.1)
 
 
-TINY_TENSORF = ["model=tensorf", "tensorf.init_voxels=4096", "tensorf.final_voxels=13824",
-                "tensorf.upsample_steps=[6]", "tensorf.mask_steps=[8, 16]", "tensorf.density_rank=4",
-                "tensorf.app_rank=4", "tensorf.app_dim=8", "tensorf.mlp_width=16", "train.batch_rays=256",
-                "train.log_every=5", "train.checkpoint_every=10"]
+TINY_TENSORF = [
+    "model=tensorf",
+    "tensorf.init_voxels=4096",
+    "tensorf.final_voxels=13824",
+    "tensorf.upsample_steps=[6]",
+    "tensorf.mask_steps=[8, 16]",
+    "tensorf.density_rank=4",
+    "tensorf.app_rank=4",
+    "tensorf.app_dim=8",
+    "tensorf.mlp_width=16",
+    "train.batch_rays=256",
+    "train.log_every=5",
+    "train.checkpoint_every=10",
+]
 
 
 def test_train_resume_and_evaluate_on_a_tiny_dataset(synthetic_dataset, tmp_path, tiny_settings):
     settings = tiny_settings(*TINY_TENSORF, "train.iterations=20")
     seen = []
-    summary = train(synthetic_dataset, tmp_path / "run", settings, progress=False,
-                    on_log=lambda step, seconds, model: seen.append((step, model.spec()["resolution"])))
+    summary = train(
+        synthetic_dataset,
+        tmp_path / "run",
+        settings,
+        progress=False,
+        on_log=lambda step, seconds, model: seen.append((step, model.spec()["resolution"])),
+    )
     assert summary["iterations"] == 20 and summary["model"] == "tensorf"
     assert seen[0][1] == [16, 16, 16] and seen[-1][1] != [16, 16, 16]  # it grew (and shrank)
     state = load_state(tmp_path / "run" / "model.pt")
     assert state["model_name"] == "tensorf" and state["model_spec"]["mask_resolution"] != [1, 1, 1]
 
-    metrics = evaluate(tmp_path / "run" / "model.pt", synthetic_dataset, tmp_path / "res", settings,
-                       train_log=tmp_path / "run" / "train_log.csv", progress=False)
+    metrics = evaluate(
+        tmp_path / "run" / "model.pt",
+        synthetic_dataset,
+        tmp_path / "res",
+        settings,
+        train_log=tmp_path / "run" / "train_log.csv",
+        progress=False,
+    )
     saved = json.loads((tmp_path / "res" / "metrics.json").read_text())
     assert saved["model"] == "tensorf" and saved["num_views"] == 2
     # The metrics say how it sampled: fixed steps through the grid, not evaluate.samples per ray.
@@ -324,8 +350,16 @@ def test_a_capture_split_chooses_the_unbounded_field(tiny_settings):
     from pipeline.dataset import Split
 
     poses = torch.from_numpy(orbit_poses(5, 3.0, 30.0)).float()
-    scene = Split(images=torch.zeros(5, 4, 4, 3), c2w=poses, K=torch.eye(3).expand(5, 3, 3), names=["a"] * 5,
-                  near=0.5, far=8.0, aabb=torch.tensor(BOX), unbounded=True)
+    scene = Split(
+        images=torch.zeros(5, 4, 4, 3),
+        c2w=poses,
+        K=torch.eye(3).expand(5, 3, 3),
+        names=["a"] * 5,
+        near=0.5,
+        far=8.0,
+        aabb=torch.tensor(BOX),
+        unbounded=True,
+    )
     settings = tiny_settings("model=tensorf")
     model = TensoRF.from_settings(settings, scene.aabb, scene=scene)
     spec = model.spec()
@@ -340,8 +374,9 @@ def test_a_capture_split_chooses_the_unbounded_field(tiny_settings):
     assert not bounded["unbounded"] and bounded["aabb"] == BOX and bounded["appearance_dim"] == 0
     assert bounded["weight_threshold"] == 1e-3 and bounded["faint_steps"] == 0 and not bounded["faint"]
     assert bounded["distortion_weight"] == bounded["tv_weight"] == 0
-    forced = TensoRF.from_settings(tiny_settings("model=tensorf", "tensorf.unbounded=true",
-                                                 "tensorf.appearance_dim=0"), scene.aabb, scene=scene).spec()
+    forced = TensoRF.from_settings(
+        tiny_settings("model=tensorf", "tensorf.unbounded=true", "tensorf.appearance_dim=0"), scene.aabb, scene=scene
+    ).spec()
     assert forced["unbounded"] and forced["appearance_dim"] == 0
 
 
@@ -370,6 +405,7 @@ def test_the_regularisers_of_unbounded_scenes_add_what_they_say():
     assert torch.allclose(loss - plain, 2.0 * (model.field.density.tv() + model.field.appearance.tv()), atol=1e-6)
     # TV by hand: planes that rise by 1 per point along one axis, flat along the other.
     from pipeline.fields.vm import VMGrid
+
     grid = VMGrid([1, 1, 1], [3, 3, 3])
     with torch.no_grad():
         for p in grid.planes:
@@ -378,7 +414,7 @@ def test_the_regularisers_of_unbounded_scenes_add_what_they_say():
     # The O(N) form equals the definition's double sum.
     w, pos = torch.rand(5, 7) / 7, torch.sort(torch.rand(5, 7), dim=1).values
     pairs = (w[:, :, None] * w[:, None, :] * (pos[:, :, None] - pos[:, None, :]).abs()).sum((1, 2))
-    assert torch.allclose(distortion(w, pos, torch.full_like(pos, 0.1)), pairs + (w ** 2 * 0.1).sum(1) / 3, atol=1e-6)
+    assert torch.allclose(distortion(w, pos, torch.full_like(pos, 0.1)), pairs + (w**2 * 0.1).sum(1) / 3, atol=1e-6)
     s = torch.linspace(0, 1, 10)[None]
     compact = torch.zeros(1, 10).index_fill(1, torch.tensor([4]), 0.9)
     spread = torch.full((1, 10), 0.09)
@@ -390,15 +426,16 @@ def test_a_split_grid_read_equals_one_grid_sample_with_its_gradient(dims):
     """grid_read reads the points as several batch items (all cores busy on a CPU): the same
     values as one grid_sample call, in point order, and the same gradient to rounding."""
     torch.manual_seed(0)
-    shape = (1, 5) + (7, 6, 9)[3 - dims:]
+    shape = (1, 5) + (7, 6, 9)[3 - dims :]
     points = GRID_READ_SPLIT * 256 * 3 + 5  # split, with padding
     grid = torch.randn(shape, requires_grad=True)
     coords = torch.rand(points, dims) * 2.2 - 1.1  # a few outside [-1, 1] (zero padding)
     weights = torch.randn(5, points)
     split = grid_read(grid, coords)
     (g_split,) = torch.autograd.grad((split * weights).sum(), grid)
-    plain = F.grid_sample(grid, coords.reshape(1, -1, *[1] * (dims - 1), dims), mode="bilinear",
-                          align_corners=True).reshape(5, -1)
+    plain = F.grid_sample(
+        grid, coords.reshape(1, -1, *[1] * (dims - 1), dims), mode="bilinear", align_corners=True
+    ).reshape(5, -1)
     (g_plain,) = torch.autograd.grad((plain * weights).sum(), grid)
     assert split.shape == (5, points)
     assert torch.equal(split, plain)
@@ -411,6 +448,7 @@ def test_the_colour_mlp_takes_its_per_ray_inputs_once_per_ray_with_the_same_resu
     rows or with per-ray rows gathered by ``ray``."""
     from pipeline.encoding import positional_encoding
     from pipeline.fields.vm import AppearanceMLP
+
     torch.manual_seed(0)
     mlp = AppearanceMLP(feat_dim=5, feat_pe=1, view_pe=2, width=16, code_dim=3)
     with torch.no_grad():
@@ -430,6 +468,7 @@ def test_the_first_faint_steps_colour_faint_samples_and_then_training_colours_li
     faint_steps steps; from then on weight_threshold decides, also in a model rebuilt from a
     checkpoint's spec (a resumed run)."""
     from pipeline.models.tensorf import FAINT_WEIGHT_THRESHOLD
+
     model = box_model(weight_threshold=1e-3, faint_steps=3, early_stop=1e-4)
     origins = torch.tensor([[0.0, 0.0, 3.0], [0.1, -0.1, 3.0]])
     dirs = torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]])
@@ -460,6 +499,7 @@ def test_a_render_colours_no_sample_below_the_render_threshold_and_training_does
     could move a pixel by at most their weight); a training pass still colours them down to
     the model's own weight_threshold."""
     from pipeline.models.tensorf import RENDER_WEIGHT_THRESHOLD
+
     model = box_model(weight_threshold=1e-5, early_stop=1e-4)
     origins = torch.tensor([[0.0, 0.0, 3.0], [0.1, -0.1, 3.0]])
     dirs = torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]])

@@ -43,9 +43,21 @@ def test_learning_rate_decays_exponentially_by_steps_or_by_time_budget():
 
 def test_a_killed_run_resumes_from_its_last_checkpoint(synthetic_dataset, tmp_path, subprocess_env):
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "pipeline", "train", "--data", str(synthetic_dataset), "--out", str(out),
-           "--no-progress"] + [a for s in TINY + ["train.iterations=2000", "train.checkpoint_every=50",
-                                                  "train.log_every=50"] for a in ("--set", s)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pipeline",
+        "train",
+        "--data",
+        str(synthetic_dataset),
+        "--out",
+        str(out),
+        "--no-progress",
+    ] + [
+        a
+        for s in TINY + ["train.iterations=2000", "train.checkpoint_every=50", "train.log_every=50"]
+        for a in ("--set", s)
+    ]
     proc = subprocess.Popen(cmd, env=subprocess_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     ckpt = out / "checkpoints" / "last.pt"
     deadline = time.time() + 120
@@ -68,6 +80,7 @@ def test_a_killed_run_resumes_from_its_last_checkpoint(synthetic_dataset, tmp_pa
 
 def interrupt_at_step_20(dataset, out, settings) -> None:
     """Train until an interrupt at step 20 (checkpoints every 10 steps leave one at 10 or 20)."""
+
     def crash(step, seconds, model):
         if step == 20:
             raise KeyboardInterrupt
@@ -80,16 +93,21 @@ def test_other_settings_start_over(synthetic_dataset, tmp_path, tiny_settings, c
     settings = tiny_settings("train.iterations=40", "train.checkpoint_every=10", "train.log_every=10")
     interrupt_at_step_20(synthetic_dataset, tmp_path / "run", settings)
     assert load_state(tmp_path / "run" / "checkpoints" / "last.pt")["step"] == 10
-    train(synthetic_dataset, tmp_path / "run", tiny_settings("train.iterations=40", "train.lr=0.002"),
-          progress=False)
+    train(synthetic_dataset, tmp_path / "run", tiny_settings("train.iterations=40", "train.lr=0.002"), progress=False)
     assert "starting over" in capsys.readouterr().out
 
 
 def test_evaluate_writes_metrics_renders_depth_and_video(synthetic_dataset, tmp_path, tiny_settings):
     settings = tiny_settings("train.iterations=30")
     train(synthetic_dataset, tmp_path / "run", settings, progress=False)
-    metrics = evaluate(tmp_path / "run" / "model.pt", synthetic_dataset, tmp_path / "res", settings,
-                       train_log=tmp_path / "run" / "train_log.csv", progress=False)
+    metrics = evaluate(
+        tmp_path / "run" / "model.pt",
+        synthetic_dataset,
+        tmp_path / "res",
+        settings,
+        train_log=tmp_path / "run" / "train_log.csv",
+        progress=False,
+    )
     saved = json.loads((tmp_path / "res" / "metrics.json").read_text())
     assert saved == metrics
     for key in ("psnr", "ssim", "num_views", "views", "per_view", "train_seconds", "iterations"):
@@ -98,6 +116,7 @@ def test_evaluate_writes_metrics_renders_depth_and_video(synthetic_dataset, tmp_
     assert saved["samples_per_ray"] == settings["evaluate"]["samples"]
     assert all(torch.isfinite(torch.tensor(v["psnr"])) for v in saved["per_view"])
     import imageio.v3 as iio
+
     side = iio.imread(tmp_path / "res" / "renders" / "r_0.png")
     assert side.shape == (16, 32, 3)  # prediction | ground truth
     assert iio.imread(tmp_path / "res" / "depth" / "r_1.png").shape == (16, 16, 3)
@@ -158,10 +177,17 @@ def test_depth_rays_pass_through_their_sparse_points_and_see_their_pixel():
         depth = -(points.numpy() - c2w[i][:3, 3]) @ c2w[i][:3, 2]
         rows += [[i, u, v, d] for (u, v), d in zip(uv, depth)]
     images = torch.rand(2, 24, 32, 3)
-    split = Split(images=images, c2w=torch.tensor(c2w, dtype=torch.float32),
-                  K=torch.tensor(K, dtype=torch.float32).expand(2, 3, 3), names=["a", "b"], near=1.0, far=8.0,
-                  aabb=torch.tensor([[-1.0] * 3, [1.0] * 3]), unbounded=True,
-                  depth_points=torch.tensor(rows, dtype=torch.float32))
+    split = Split(
+        images=images,
+        c2w=torch.tensor(c2w, dtype=torch.float32),
+        K=torch.tensor(K, dtype=torch.float32).expand(2, 3, 3),
+        names=["a", "b"],
+        near=1.0,
+        far=8.0,
+        aabb=torch.tensor([[-1.0] * 3, [1.0] * 3]),
+        unbounded=True,
+        depth_points=torch.tensor(rows, dtype=torch.float32),
+    )
     torch.manual_seed(0)
     sampler = RaySampler(split, torch.device("cpu"))
     origins, dirs, target, depth = sampler.sample_depth(64)
@@ -178,6 +204,6 @@ def test_depth_rays_pass_through_their_sparse_points_and_see_their_pixel():
 def test_batch_rays_auto_halves_the_batch_of_an_unbounded_scene():
     from pipeline.train import AUTO_BATCH_RAYS, batch_size
 
-    assert batch_size("auto", False) == AUTO_BATCH_RAYS[False] == 4096   # Lego: what its figures were measured with
-    assert batch_size("auto", True) == AUTO_BATCH_RAYS[True] == 2048     # a capture
+    assert batch_size("auto", False) == AUTO_BATCH_RAYS[False] == 4096  # Lego: what its figures were measured with
+    assert batch_size("auto", True) == AUTO_BATCH_RAYS[True] == 2048  # a capture
     assert batch_size(1024, True) == batch_size(1024, False) == 1024

@@ -68,7 +68,7 @@ def test_nearest_point_to_axes_and_its_conditioning():
     assert cond > 0.1
     parallel = np.tile([0.0, 0.0, -1.0], (5, 1))
     _, cond = nearest_point_to_axes(np.random.default_rng(0).normal(size=(5, 3)), parallel)
-    assert cond < 1e-9                             # forward-facing: ill-posed
+    assert cond < 1e-9  # forward-facing: ill-posed
 
 
 def scrambled_orbit(seed=0):
@@ -94,8 +94,9 @@ def test_normalization_centres_levels_and_scales_an_orbit():
     np.testing.assert_allclose(centres[:, 2], truth[:, 2, 3] - synthetic.LOOK_AT[2], atol=1e-9)  # same heights
     np.testing.assert_allclose(undo_on_poses(norm["transform"], norm["scale"], out), colmap, atol=1e-9)
     poses = normalization(colmap, "poses", 2.0)
-    np.testing.assert_allclose(apply_to_poses(poses["transform"], poses["scale"], colmap)[:, :3, 3].mean(0), 0,
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        apply_to_poses(poses["transform"], poses["scale"], colmap)[:, :3, 3].mean(0), 0, atol=1e-9
+    )
 
 
 def test_a_path_that_looks_ahead_is_centred_on_its_sparse_points():
@@ -108,7 +109,7 @@ def test_a_path_that_looks_ahead_is_centred_on_its_sparse_points():
     np.testing.assert_allclose(norm["center"], np.median(points, axis=0))
     out = apply_to_poses(norm["transform"], norm["scale"], c2w)
     assert np.linalg.norm(out[:, :3, 3], axis=1).mean() == pytest.approx(4.0)
-    assert normalization(c2w, "focus", 4.0)["center_method"] == "poses (focus ill-posed)"   # no points
+    assert normalization(c2w, "focus", 4.0)["center_method"] == "poses (focus ill-posed)"  # no points
 
 
 def fake_sfm_output(root, c2ws, K, width, height, points, names):
@@ -119,8 +120,7 @@ def fake_sfm_output(root, c2ws, K, width, height, points, names):
     write_json(root / "colmap" / "sfm.json", sfm_record(K, width, height, names, dropped=["frame_99999.png"]))
     (root / "images_undistorted").mkdir()
     for name, c2w in zip(names, c2ws):
-        cv2.imwrite(str(root / "images_undistorted" / name),
-                    synthetic.render_view(c2w, K, width, height)[:, :, ::-1])
+        cv2.imwrite(str(root / "images_undistorted" / name), synthetic.render_view(c2w, K, width, height)[:, :, ::-1])
     return rec
 
 
@@ -141,9 +141,20 @@ def converted(tmp_path_factory):
     # true one (shifted to the look-at point) turned about z. Recover that turn.
     T = np.array(out["train"]["normalization"]["transform"])
     _, yaw, shift = umeyama(pts @ T[:3, :3].T + T[:3, 3], pts_true - synthetic.LOOK_AT, with_scale=False)
-    return {"yaw": yaw, "shift": shift, "root": root, "truth": truth, "colmap": colmap, "S": S, "K": K,
-            "points": pts, "rec": rec,
-            "out": out, "settings": settings, "pts_true": pts_true}
+    return {
+        "yaw": yaw,
+        "shift": shift,
+        "root": root,
+        "truth": truth,
+        "colmap": colmap,
+        "S": S,
+        "K": K,
+        "points": pts,
+        "rec": rec,
+        "out": out,
+        "settings": settings,
+        "pts_true": pts_true,
+    }
 
 
 def test_json_has_every_key_and_the_splits(converted):
@@ -153,7 +164,8 @@ def test_json_has_every_key_and_the_splits(converted):
     assert [f["file_path"] for f in test["frames"]] == [f"images_undistorted/frame_{i:05d}.png" for i in (0, 8)]
     assert val["frames"] == test["frames"]
     assert len(train["frames"]) == 14 and not {f["file_path"] for f in train["frames"]} & {
-        f["file_path"] for f in test["frames"]}
+        f["file_path"] for f in test["frames"]
+    }
     K = converted["K"]
     assert train["camera_angle_x"] == pytest.approx(2 * np.arctan(32 / K[0, 0]))
     assert train["camera_angle_y"] == pytest.approx(2 * np.arctan(18 / K[1, 1]))
@@ -165,8 +177,8 @@ def test_json_has_every_key_and_the_splits(converted):
 
 def test_normalised_cameras_match_the_truth_up_to_a_turn_about_z(converted):
     yaw, shift = converted["yaw"], converted["shift"]
-    np.testing.assert_allclose(yaw[2], [0, 0, 1], atol=1e-9)          # a rotation about z only ...
-    np.testing.assert_allclose(shift, 0, atol=1e-9)                    # ... centred on the look-at point
+    np.testing.assert_allclose(yaw[2], [0, 0, 1], atol=1e-9)  # a rotation about z only ...
+    np.testing.assert_allclose(shift, 0, atol=1e-9)  # ... centred on the look-at point
     train = converted["out"]["train"]
     truth = {f"frame_{i:05d}.png": c for i, c in enumerate(converted["truth"])}
     for fr in train["frames"]:
@@ -189,7 +201,7 @@ def test_the_stored_transform_undoes_the_normalisation(converted):
         np.testing.assert_allclose(c2w[:3, 3], im.projection_center(), atol=1e-9)
         w2c = im.cam_from_world().matrix()
         np.testing.assert_allclose(c2w[:3, :3] @ np.diag([1, -1, -1]), w2c[:, :3].T, atol=1e-9)
-    pts_back = (converted["pts_true"] - synthetic.LOOK_AT) @ converted["yaw"]   # truth -> normalised
+    pts_back = (converted["pts_true"] - synthetic.LOOK_AT) @ converted["yaw"]  # truth -> normalised
     pts_back = pts_back @ np.linalg.inv(T)[:3, :3].T + np.linalg.inv(T)[:3, 3]  # -> COLMAP world
     np.testing.assert_allclose(pts_back, converted["points"], atol=1e-9)
 
@@ -199,10 +211,11 @@ def test_near_far_and_aabb_bound_the_sparse_points(converted):
     pts_n = (converted["pts_true"] - synthetic.LOOK_AT) @ converted["yaw"]
     lo, hi = np.array(train["aabb"])
     inside = np.all((pts_n >= lo) & (pts_n <= hi), axis=1)
-    assert inside.mean() > 0.97                      # robust percentiles: nearly all points inside ...
-    assert np.all(hi - lo < 1.5 * (pts_n.max(0) - pts_n.min(0)))   # ... and not much larger
-    depths = np.concatenate([-(pts_n - c[:3, 3]) @ c[:3, 2] for c in
-                             (np.array(f["transform_matrix"]) for f in train["frames"])])
+    assert inside.mean() > 0.97  # robust percentiles: nearly all points inside ...
+    assert np.all(hi - lo < 1.5 * (pts_n.max(0) - pts_n.min(0)))  # ... and not much larger
+    depths = np.concatenate(
+        [-(pts_n - c[:3, 3]) @ c[:3, 2] for c in (np.array(f["transform_matrix"]) for f in train["frames"])]
+    )
     assert train["near"] <= np.percentile(depths, 1) and train["far"] >= np.percentile(depths, 99)
     assert train["near"] > 0.5 * depths.min() and train["far"] < 1.5 * depths.max()
 
@@ -218,7 +231,7 @@ def test_the_json_loads_in_the_training_loader_and_projects_like_the_truth(conve
     p = converted["pts_true"][:50]
     truth = {f"frame_{i:05d}.png": c for i, c in enumerate(converted["truth"])}
     for name, c2w, K in zip(split.names, split.c2w.numpy(), split.K.numpy()):
-        p_n = (p - synthetic.LOOK_AT) @ converted["yaw"]          # true world -> normalised world
+        p_n = (p - synthetic.LOOK_AT) @ converted["yaw"]  # true world -> normalised world
         uv = project(p_n, c2w.astype(np.float64), K.astype(np.float64))
         uv_true = project(p, truth[name.split("/")[-1]], converted["K"])
         np.testing.assert_allclose(uv, uv_true, atol=1e-3)
@@ -236,7 +249,7 @@ def test_each_frame_lists_the_sparse_points_it_sees_where_the_true_camera_sees_t
         assert rows.shape[1] == 4 and 0 < len(rows) <= transforms.MAX_DEPTH_POINTS
         gt = truth[fr["file_path"].split("/")[-1]]
         uv_true = project(p, gt, converted["K"])
-        depth_true = -(p - gt[:3, 3]) @ gt[:3, 2]       # scale 1: normalised depth = true depth
+        depth_true = -(p - gt[:3, 3]) @ gt[:3, 2]  # scale 1: normalised depth = true depth
         nearest = np.argmin(np.linalg.norm(rows[:, None, :2] - uv_true[None], axis=2), axis=1)
         np.testing.assert_allclose(rows[:, :2], uv_true[nearest], atol=0.01)
         np.testing.assert_allclose(rows[:, 2], depth_true[nearest], rtol=1e-3)
@@ -244,15 +257,16 @@ def test_each_frame_lists_the_sparse_points_it_sees_where_the_true_camera_sees_t
     first = np.array(train["frames"][0]["sparse_depth"])
     loaded = split.depth_points.numpy()
     assert loaded.shape == (sum(len(f["sparse_depth"]) for f in train["frames"]), 4)
-    np.testing.assert_allclose(loaded[:len(first), 1:3], first[:, :2] / 2, atol=1e-3)   # at the loaded size
-    np.testing.assert_allclose(loaded[:len(first), 3], first[:, 2], rtol=1e-6)
-    assert loaded[:len(first), 0].max() == 0 and loaded[-1, 0] == len(train["frames"]) - 1
+    np.testing.assert_allclose(loaded[: len(first), 1:3], first[:, :2] / 2, atol=1e-3)  # at the loaded size
+    np.testing.assert_allclose(loaded[: len(first), 3], first[:, 2], rtol=1e-6)
+    assert loaded[: len(first), 0].max() == 0 and loaded[-1, 0] == len(train["frames"]) - 1
 
 
 def test_missing_model_is_a_clear_error(tmp_path):
     with pytest.raises(PipelineError, match=r"\[to_transforms\] .*colmap holds no finished COLMAP model.*run the sfm"):
-        colmap_to_transforms(tmp_path / "colmap", tmp_path / "images_undistorted", tmp_path,
-                             default_settings()["transforms"])
+        colmap_to_transforms(
+            tmp_path / "colmap", tmp_path / "images_undistorted", tmp_path, default_settings()["transforms"]
+        )
     assert list(tmp_path.iterdir()) == []
 
 
@@ -262,20 +276,37 @@ def test_a_stale_sfm_json_is_refused_naming_it_and_the_stage_to_rerun(converted,
     root = converted["root"]
     shutil.copytree(root / "colmap", tmp_path / "colmap")
     report = json.loads((tmp_path / "colmap" / "sfm.json").read_text())
-    del report["undistorted_camera"]                 # what an sfm.json of an older version may lack
+    del report["undistorted_camera"]  # what an sfm.json of an older version may lack
     write_json(tmp_path / "colmap" / "sfm.json", report)
-    with pytest.raises(PipelineError, match=r"^\[to_transforms\] .*colmap/sfm\.json is not a sfm\.json as sfm writes "
-                                            r"it: the file has no 'undistorted_camera'\. .*rerun the sfm stage"):
-        colmap_to_transforms(tmp_path / "colmap", root / "images_undistorted", tmp_path / "out",
-                             default_settings()["transforms"])
+    with pytest.raises(
+        PipelineError,
+        match=r"^\[to_transforms\] .*colmap/sfm\.json is not a sfm\.json as sfm writes "
+        r"it: the file has no 'undistorted_camera'\. .*rerun the sfm stage",
+    ):
+        colmap_to_transforms(
+            tmp_path / "colmap", root / "images_undistorted", tmp_path / "out", default_settings()["transforms"]
+        )
     assert not (tmp_path / "out").exists()
 
 
 def test_cli_writes_the_three_files(converted, tmp_path, subprocess_env):
     root = converted["root"]
-    cmd = [sys.executable, "-m", "pipeline", "to_transforms", "--colmap", str(root / "colmap"),
-           "--undistorted", str(root / "images_undistorted"), "--out", str(tmp_path),
-           "--set", "transforms.test_every=4", "--set", "transforms.radius=2.0"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pipeline",
+        "to_transforms",
+        "--colmap",
+        str(root / "colmap"),
+        "--undistorted",
+        str(root / "images_undistorted"),
+        "--out",
+        str(tmp_path),
+        "--set",
+        "transforms.test_every=4",
+        "--set",
+        "transforms.radius=2.0",
+    ]
     done = subprocess.run(cmd, env=subprocess_env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     test = json.loads((tmp_path / "transforms_test.json").read_text())

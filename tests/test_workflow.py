@@ -22,8 +22,17 @@ pytestmark = pytest.mark.slow
 
 
 def snakemake(workdir: Path, env: dict, *args: str, check: bool = True) -> subprocess.CompletedProcess:
-    cmd = ["snakemake", "-s", str(REPO / "Snakefile"), "-d", str(workdir), "--cores", "2",
-           "--configfile=" + str(REPO / ".test" / "config.yaml"), *args]
+    cmd = [
+        "snakemake",
+        "-s",
+        str(REPO / "Snakefile"),
+        "-d",
+        str(workdir),
+        "--cores",
+        "2",
+        "--configfile=" + str(REPO / ".test" / "config.yaml"),
+        *args,
+    ]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
     if check and proc.returncode != 0:
         raise AssertionError(f"{' '.join(cmd)} failed:\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}")
@@ -47,6 +56,7 @@ def job_field(proc: subprocess.CompletedProcess, rule: str, field: str) -> str:
 @pytest.fixture(scope="module")
 def lego_run(lego_dir, tmp_path_factory):
     from tests.conftest import make_lego_subset
+
     env = dict(os.environ, PATH=str(Path(sys.executable).parent) + os.pathsep + os.environ["PATH"])
     src = make_lego_subset(lego_dir, tmp_path_factory.mktemp("src"), {"train": 30, "val": 2, "test": 4})
     work = tmp_path_factory.mktemp("work")
@@ -76,8 +86,13 @@ def test_training_beats_the_untrained_model_by_3_db(lego_run, tmp_path):
     config = deep_merge(load_defaults(), yaml.safe_load((REPO / ".test" / "config.yaml").read_text()))
     settings = scene_config(deep_merge(config, {"train": {"iterations": 0}}), "lego")
     train(work / "data" / "lego", tmp_path / "untrained", settings, progress=False)
-    untrained = evaluate(tmp_path / "untrained" / "model.pt", work / "data" / "lego", tmp_path / "res",
-                         deep_merge(settings, {"evaluate": {"video_frames": 0}}), progress=False)["psnr"]
+    untrained = evaluate(
+        tmp_path / "untrained" / "model.pt",
+        work / "data" / "lego",
+        tmp_path / "res",
+        deep_merge(settings, {"evaluate": {"video_frames": 0}}),
+        progress=False,
+    )["psnr"]
     assert trained >= untrained + 3.0, (trained, untrained)
 
 
@@ -90,11 +105,9 @@ def test_forcerun_evaluate_rerenders_without_retraining(lego_run):
 
 def test_a_training_parameter_retrains_without_preparing_data_again(lego_run):
     work, src, env = lego_run
-    plan = snakemake(work, env, "results/lego", "-n", "--config", f"lego_source={src}",
-                     "train={'iterations': 301}")
+    plan = snakemake(work, env, "results/lego", "-n", "--config", f"lego_source={src}", "train={'iterations': 301}")
     assert jobs_planned(plan) == {"train", "evaluate"}
-    plan = snakemake(work, env, "results/lego", "-n", "--config", f"lego_source={src}",
-                     "evaluate={'every': 2}")
+    plan = snakemake(work, env, "results/lego", "-n", "--config", f"lego_source={src}", "evaluate={'every': 2}")
     assert jobs_planned(plan) == {"evaluate"}
 
 
@@ -116,14 +129,23 @@ def test_operational_settings_retrain_and_re_evaluate_nothing_but_reach_the_stag
     """device, log and checkpoint intervals, a time cap and the render chunk decide how a stage
     runs, not its result: changing them reruns nothing (workflow/rules/common.smk, OPERATIONAL)."""
     work, src, env = lego_run
-    changed = ["--config", f"lego_source={src}", "device=cpu", "evaluate={'chunk': 100}",
-               "train={'log_every': 5, 'checkpoint_every': 7, 'time_budget_s': 100}"]
+    changed = [
+        "--config",
+        f"lego_source={src}",
+        "device=cpu",
+        "evaluate={'chunk': 100}",
+        "train={'log_every': 5, 'checkpoint_every': 7, 'time_budget_s': 100}",
+    ]
     plan = snakemake(work, env, "results/lego", "-n", *changed)
     assert jobs_planned(plan) == set(), plan.stdout[-3000:]
     forced = snakemake(work, env, "results/lego", "-n", "-p", "--forcerun", "train", *changed)
     train_cmd, evaluate_cmd = job_field(forced, "train", "shell"), job_field(forced, "evaluate", "shell")
-    for flag in ("--set device=cpu", "--set train.log_every=5", "--set train.checkpoint_every=7",
-                 "--set train.time_budget_s=100"):
+    for flag in (
+        "--set device=cpu",
+        "--set train.log_every=5",
+        "--set train.checkpoint_every=7",
+        "--set train.time_budget_s=100",
+    ):
         assert flag in train_cmd, train_cmd
     assert "--set device=cpu" in evaluate_cmd and "--set evaluate.chunk=100" in evaluate_cmd
     assert "log_every" not in train_cmd.split("--config-json")[1].split("--set")[0]  # not in params.settings
@@ -141,14 +163,23 @@ def test_the_render_chunk_changes_no_result(lego_run, tmp_path):
     work, _, _ = lego_run
     settings = lego_test_settings(evaluate={"video_frames": 0})
     model = work / "results" / "train" / "lego" / "model.pt"
-    psnr = [evaluate(model, work / "data" / "lego", tmp_path / f"c{chunk}", deep_merge(settings, {"evaluate": {"chunk": chunk}}),
-                     progress=False)["psnr"] for chunk in (4096, 37)]
+    psnr = [
+        evaluate(
+            model,
+            work / "data" / "lego",
+            tmp_path / f"c{chunk}",
+            deep_merge(settings, {"evaluate": {"chunk": chunk}}),
+            progress=False,
+        )["psnr"]
+        for chunk in (4096, 37)
+    ]
     assert abs(psnr[0] - psnr[1]) < 1e-4, psnr
 
 
 def test_the_log_and_checkpoint_intervals_leave_the_weights_bit_identical(lego_run, tmp_path):
     """Why train.log_every and train.checkpoint_every are operational."""
     import torch
+
     work, _, _ = lego_run
     short = lego_test_settings(train={"iterations": 6})
     weights = []
@@ -161,6 +192,7 @@ def test_the_log_and_checkpoint_intervals_leave_the_weights_bit_identical(lego_r
 
 def test_the_report_shows_the_stage_figures_of_the_runs_that_made_it(lego_run, tmp_path):
     from tests.test_report import Page
+
     work, src, env = lego_run
     bench = work / "results" / "benchmarks" / "lego"
     cells = Page((work / "results" / "lego" / "report.html").read_text()).cells
@@ -168,7 +200,7 @@ def test_the_report_shows_the_stage_figures_of_the_runs_that_made_it(lego_run, t
         with open(bench / f"{stage}.tsv", newline="") as f:
             seconds = float(next(csv.DictReader(f, delimiter="\t"))["s"])
         assert cells[cells.index(stage) + 1] == f"{seconds:.3f}", stage
-    assert float(cells[cells.index("evaluate") + 1]) > 0                # measured inside the stage
+    assert float(cells[cells.index("evaluate") + 1]) > 0  # measured inside the stage
     plan = snakemake(work, env, "results/lego", "-n", "--forcerun", "evaluate", "--config", f"lego_source={src}")
     inputs = job_field(plan, "evaluate", "input").split(", ")
     assert {str(Path("results/benchmarks/lego") / f"{s}.tsv") for s in ("prepare_lego", "train")} <= set(inputs)
@@ -183,11 +215,20 @@ def test_the_report_shows_the_stage_figures_of_the_runs_that_made_it(lego_run, t
 
 def test_a_scene_override_of_the_lego_source_keys_reaches_prepare_lego(lego_run):
     work, src, env = lego_run
-    plan = snakemake(work, env, "results/lego", "-n", "--config", f"lego_source={src}",
-                     "scenes={'lego': {'resolution': 40}}")
+    plan = snakemake(
+        work, env, "results/lego", "-n", "--config", f"lego_source={src}", "scenes={'lego': {'resolution': 40}}"
+    )
     assert "prepare_lego" in jobs_planned(plan) and "Params have changed" in plan.stdout + plan.stderr
-    proc = snakemake(work, env, "results/lego", "-n", "--config", f"lego_source={src}",
-                     "scenes={'mug': {'lego_source': '/x'}}", check=False)
+    proc = snakemake(
+        work,
+        env,
+        "results/lego",
+        "-n",
+        "--config",
+        f"lego_source={src}",
+        "scenes={'mug': {'lego_source': '/x'}}",
+        check=False,
+    )
     assert proc.returncode != 0 and "'lego_source' should not be valid" in proc.stdout + proc.stderr
 
 
@@ -205,12 +246,13 @@ def test_prepare_lego_reruns_when_its_source_changes_and_training_only_when_the_
         snakemake(work, env, "data/lego/transforms_train.json", *cfg)
         assert jobs_planned(snakemake(work, env, "results/lego", "-n", *cfg)) == set()  # same data
         import imageio.v3 as iio
+
         pixels = iio.imread(image)
-        pixels[0, 0] = 255 - pixels[0, 0]                                            # changed
+        pixels[0, 0] = 255 - pixels[0, 0]  # changed
         iio.imwrite(image, pixels)
         snakemake(work, env, "data/lego/transforms_train.json", *cfg)
         assert jobs_planned(snakemake(work, env, "results/lego", "-n", *cfg)) == {"train", "evaluate"}
     finally:
         image.write_bytes(original)
-        snakemake(work, env, "data/lego/transforms_train.json", *cfg)   # back to the data the model saw
+        snakemake(work, env, "data/lego/transforms_train.json", *cfg)  # back to the data the model saw
     assert jobs_planned(snakemake(work, env, "results/lego", "-n", *cfg)) == set()

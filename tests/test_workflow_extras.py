@@ -20,10 +20,14 @@ from tests.test_interop import write_capture
 SLURM_PROFILE = REPO / "workflow" / "profiles" / "slurm"
 DEFAULT_PROFILE = REPO / "workflow" / "profiles" / "default"
 GPU_RULES = {"train", "evaluate", "ablation_train", "ablation_evaluate", "fit_image"}
-TINY_CONFIG = {"downscale": 1, "background": "black", "model": "nerf",
-               "nerf": {"depth": 3, "width": 32, "skip": 2, "pe_freqs": 4},
-               "train": {"iterations": 4, "batch_rays": 256, "samples": 16, "log_every": 2},
-               "evaluate": {"every": 1, "samples": 16, "video_frames": 2, "video_fps": 2}}
+TINY_CONFIG = {
+    "downscale": 1,
+    "background": "black",
+    "model": "nerf",
+    "nerf": {"depth": 3, "width": 32, "skip": 2, "pe_freqs": 4},
+    "train": {"iterations": 4, "batch_rays": 256, "samples": 16, "log_every": 2},
+    "evaluate": {"every": 1, "samples": 16, "video_frames": 2, "video_fps": 2},
+}
 
 
 def snakemake(workdir: Path, env: dict, *args: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -62,8 +66,13 @@ def workflow_rules(workdir: Path) -> dict:
     )
 
     with SnakemakeApi(OutputSettings()) as api:
-        wf = api.workflow(resource_settings=ResourceSettings(), config_settings=ConfigSettings(),
-                          storage_settings=StorageSettings(), snakefile=REPO / "Snakefile", workdir=workdir)
+        wf = api.workflow(
+            resource_settings=ResourceSettings(),
+            config_settings=ConfigSettings(),
+            storage_settings=StorageSettings(),
+            snakefile=REPO / "Snakefile",
+            workdir=workdir,
+        )
         return {r.name: r for r in wf._workflow.rules if r.name != "all"}
 
 
@@ -84,7 +93,9 @@ def test_every_rule_has_log_benchmark_threads_resources_and_the_conda_env(tmp_pa
     for name, rule in rules.items():
         assert rule.log and rule.benchmark, f"rule {name} lacks log: or benchmark:"
         # a number, or a function of the scene's settings (sfm: sfm.threads)
-        assert re.search(r"^    threads: (\d+|lambda w: .+)$", blocks[name], flags=re.M), f"rule {name} declares no threads"
+        assert re.search(r"^    threads: (\d+|lambda w: .+)$", blocks[name], flags=re.M), (
+            f"rule {name} declares no threads"
+        )
         for key in ("mem_mb", "runtime"):
             assert rule.resources.get(key) is not None, f"rule {name} declares no {key}"
         assert (Path(rule.snakefile).parent / rule.conda_env).resolve() == env, name
@@ -110,9 +121,21 @@ def test_slurm_profile_dry_run_requests_threads_memory_time_and_gpus(tmp_path, s
     assert profile["executor"] == "slurm"
     (tmp_path / "data" / "clip").mkdir(parents=True)
     (tmp_path / "data" / "clip" / "video.mp4").write_bytes(b"")
-    proc = snakemake(tmp_path, subprocess_env, "--profile", str(SLURM_PROFILE), "-n", "--cores", "64",
-                     "results/clip", "results/demo", "results/lego", "results/image2d/astronaut", "results/ablation/lego",
-                     "results/export/lego")
+    proc = snakemake(
+        tmp_path,
+        subprocess_env,
+        "--profile",
+        str(SLURM_PROFILE),
+        "-n",
+        "--cores",
+        "64",
+        "results/clip",
+        "results/demo",
+        "results/lego",
+        "results/image2d/astronaut",
+        "results/ablation/lego",
+        "results/export/lego",
+    )
     assert f"Using profile {SLURM_PROFILE}" in proc.stdout + proc.stderr
     jobs = planned_jobs(proc)
     rules = workflow_rules(tmp_path)
@@ -132,7 +155,7 @@ def test_default_profile_is_valid_and_prints_shell_commands(tmp_path, subprocess
     proc = snakemake(tmp_path, subprocess_env, "--workflow-profile", str(DEFAULT_PROFILE), "-n", "results/lego")
     out = proc.stdout + proc.stderr
     assert f"Using workflow specific profile {DEFAULT_PROFILE}" in out
-    assert "Shell command: python -m pipeline prepare_lego" in out                 # printshellcmds
+    assert "Shell command: python -m pipeline prepare_lego" in out  # printshellcmds
     assert yaml.safe_load((DEFAULT_PROFILE / "config.yaml").read_text())["cores"] == 2
 
 
@@ -153,12 +176,12 @@ def test_a_nerfstudio_transforms_json_is_a_ready_dataset_end_to_end_with_report(
     metrics = json.loads((res / "metrics.json").read_text())
     assert metrics["views"] == ["frame_00001", "frame_00009"] and metrics["iterations"] == 4
     page = (res / "report.html").read_text()
-    assert '<section id="stages">' in page and ">train<" in page                   # train's benchmark
+    assert '<section id="stages">' in page and ">train<" in page  # train's benchmark
     assert not (tmp_path / "data" / "ns" / "transforms_train.json").exists()
 
     snakemake(tmp_path, subprocess_env, "--configfile=" + str(config), "results/ns", "--report", "report.zip")
     with zipfile.ZipFile(tmp_path / "report.zip") as z:
         names = z.namelist()
-    assert any(n.endswith("/report.html") and "/data/raw/" in n for n in names)    # the scene's page ...
+    assert any(n.endswith("/report.html") and "/data/raw/" in n for n in names)  # the scene's page ...
     assert any(n.endswith("/video.mp4") for n in names) and any("/renders/" in n for n in names)  # ... and its files
-    assert "report/report.html" in names                                         # Snakemake's index
+    assert "report/report.html" in names  # Snakemake's index

@@ -47,12 +47,12 @@ class _GaussianFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, sigma: float) -> torch.Tensor:
-        exponent = torch.square(x).mul_(-0.5 / sigma ** 2)
+        exponent = torch.square(x).mul_(-0.5 / sigma**2)
         # 1.0 / 0.0 in x's dtype: multiplying by it is ~3x cheaper than by a bool mask
         keep = torch.gt(exponent, GAUSSIAN_CUTOFF, out=torch.empty_like(exponent))
         y = exponent.clamp_(min=GAUSSIAN_CUTOFF).exp_().mul_(keep)  # in place: one buffer
         ctx.save_for_backward(x, y)
-        ctx.scale = -1.0 / sigma ** 2
+        ctx.scale = -1.0 / sigma**2
         return y
 
     @staticmethod
@@ -109,8 +109,18 @@ class MLPField(nn.Module):
     everywhere renders nothing and gets no gradient (a dead network, seen with small widths).
     """
 
-    def __init__(self, in_dim: int, depth: int = 8, width: int = 256, skip: int = 4, *,
-                 dir_dim: int = 0, activation: str = "relu", w0: float = 30.0, garf_sigma: float = 0.1):
+    def __init__(
+        self,
+        in_dim: int,
+        depth: int = 8,
+        width: int = 256,
+        skip: int = 4,
+        *,
+        dir_dim: int = 0,
+        activation: str = "relu",
+        w0: float = 30.0,
+        garf_sigma: float = 0.1,
+    ):
         super().__init__()
         self.skip = skip
         self.dir_dim = dir_dim

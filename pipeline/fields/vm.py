@@ -24,8 +24,16 @@ PLANE_AXES = ((0, 1), (0, 2), (1, 2))
 LINE_AXES = (2, 1, 0)
 GRID_READ_SPLIT = 4  # batch items per grid read (see grid_read)
 
-__all__ = ["GRID_READ_SPLIT", "AppearanceMLP", "AppearanceSH", "TensoRFField", "VMGrid", "grid_read",
-           "resolution_for", "sh_basis"]
+__all__ = [
+    "GRID_READ_SPLIT",
+    "AppearanceMLP",
+    "AppearanceSH",
+    "TensoRFField",
+    "VMGrid",
+    "grid_read",
+    "resolution_for",
+    "sh_basis",
+]
 
 
 def grid_read(image: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
@@ -104,8 +112,7 @@ class VMGrid(nn.Module):
         return torch.cat(self.products(x), dim=0).T
 
     @torch.no_grad()
-    def resample(self, resolution: list[int], lo: list[int] | None = None,
-                 hi: list[int] | None = None) -> None:
+    def resample(self, resolution: list[int], lo: list[int] | None = None, hi: list[int] | None = None) -> None:
         """Crop to grid points ``lo[k]:hi[k]`` per axis (optional), then interpolate to
         ``resolution``. The factors become new Parameters (a leaf whose shape changed in place
         would clash with autograd's cached metadata); see :meth:`TensoRF.after_step`."""
@@ -113,10 +120,9 @@ class VMGrid(nn.Module):
             line = LINE_AXES[i]
             plane, vec = self.planes[i].data, self.lines[i].data
             if lo is not None:
-                plane = plane[:, :, lo[b]:hi[b], lo[a]:hi[a]]
-                vec = vec[:, :, lo[line]:hi[line], :]
-            plane = F.interpolate(plane, size=(resolution[b], resolution[a]), mode="bilinear",
-                                  align_corners=True)
+                plane = plane[:, :, lo[b] : hi[b], lo[a] : hi[a]]
+                vec = vec[:, :, lo[line] : hi[line], :]
+            plane = F.interpolate(plane, size=(resolution[b], resolution[a]), mode="bilinear", align_corners=True)
             vec = F.interpolate(vec, size=(resolution[line], 1), mode="bilinear", align_corners=True)
             self.planes[i] = nn.Parameter(plane.contiguous())
             self.lines[i] = nn.Parameter(vec.contiguous())
@@ -129,16 +135,20 @@ class VMGrid(nn.Module):
         trilinear interpolation of this volume reproduces :meth:`summed` exactly (to rounding).
         """
         (p0, p1, p2), (l0, l1, l2) = [p[0] for p in self.planes], [q[0, :, :, 0] for q in self.lines]
-        return (torch.einsum("ryx,rz->zyx", p0, l0) + torch.einsum("rzx,ry->zyx", p1, l1)
-                + torch.einsum("rzy,rx->zyx", p2, l2))
+        return (
+            torch.einsum("ryx,rz->zyx", p0, l0)
+            + torch.einsum("rzx,ry->zyx", p1, l1)
+            + torch.einsum("rzy,rx->zyx", p2, l2)
+        )
 
     def tv(self) -> torch.Tensor:
         """Total variation of the planes, TensoRF's smoothness prior for real scenes:
         Σ_planes 0.02 · (mean squared difference of neighbours along each of the two axes)."""
         total = 0.0
         for p in self.planes:
-            total = total + 0.02 * ((p[:, :, 1:] - p[:, :, :-1]).square().mean() +
-                                    (p[:, :, :, 1:] - p[:, :, :, :-1]).square().mean())
+            total = total + 0.02 * (
+                (p[:, :, 1:] - p[:, :, :-1]).square().mean() + (p[:, :, :, 1:] - p[:, :, :, :-1]).square().mean()
+            )
         return total
 
     def l1(self) -> torch.Tensor:
@@ -164,13 +174,22 @@ class AppearanceMLP(nn.Module):
         self.feat_pe, self.view_pe = feat_pe, view_pe
         self.feat_in = encoded_size(feat_dim, feat_pe)  # columns of the first layer that see the features
         in_dim = self.feat_in + encoded_size(3, view_pe) + code_dim
-        self.net = nn.Sequential(nn.Linear(in_dim, width), nn.ReLU(inplace=True),
-                                 nn.Linear(width, width), nn.ReLU(inplace=True),
-                                 nn.Linear(width, 3))
+        self.net = nn.Sequential(
+            nn.Linear(in_dim, width),
+            nn.ReLU(inplace=True),
+            nn.Linear(width, width),
+            nn.ReLU(inplace=True),
+            nn.Linear(width, 3),
+        )
         nn.init.zeros_(self.net[-1].bias)
 
-    def forward(self, feat: torch.Tensor, viewdir: torch.Tensor, code: torch.Tensor | None = None,
-                ray: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        feat: torch.Tensor,
+        viewdir: torch.Tensor,
+        code: torch.Tensor | None = None,
+        ray: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """(P, feat_dim) features -> (P, 3) colours in [0, 1].
 
         ``viewdir`` (unit directions, 3 columns) and ``code`` (code_dim columns) have a row per
@@ -178,10 +197,10 @@ class AppearanceMLP(nn.Module):
         """
         first = self.net[0]
         per_ray = [positional_encoding(viewdir, self.view_pe)] + ([code] if code is not None else [])
-        ray_term = torch.addmm(first.bias, torch.cat(per_ray, -1), first.weight[:, self.feat_in:].T)
+        ray_term = torch.addmm(first.bias, torch.cat(per_ray, -1), first.weight[:, self.feat_in :].T)
         if ray is not None:
             ray_term = ray_term[ray]
-        hidden = torch.addmm(ray_term, positional_encoding(feat, self.feat_pe), first.weight[:, :self.feat_in].T)
+        hidden = torch.addmm(ray_term, positional_encoding(feat, self.feat_pe), first.weight[:, : self.feat_in].T)
         return torch.sigmoid(self.net[2:](torch.relu_(hidden)))
 
 
@@ -197,16 +216,29 @@ def sh_basis(d: torch.Tensor) -> torch.Tensor:
     x, y, z = d.unbind(-1)
     c0, c1 = 0.28209479177387814, 0.4886025119029199
     c2, c3, c4 = 1.0925484305920792, 0.31539156525252005, 0.5462742152960396
-    return torch.stack([torch.full_like(x, c0), -c1 * y, c1 * z, -c1 * x, c2 * x * y, -c2 * y * z,
-                        c3 * (2 * z * z - x * x - y * y), -c2 * x * z, c4 * (x * x - y * y)], dim=-1)
+    return torch.stack(
+        [
+            torch.full_like(x, c0),
+            -c1 * y,
+            c1 * z,
+            -c1 * x,
+            c2 * x * y,
+            -c2 * y * z,
+            c3 * (2 * z * z - x * x - y * y),
+            -c2 * x * z,
+            c4 * (x * x - y * y),
+        ],
+        dim=-1,
+    )
 
 
 class AppearanceSH(nn.Module):
     """Colour from 27 features read as 9 SH coefficients per channel (TensoRF's "SH" decoder,
     no network): c = sigmoid(Σ_m k_{c,m} Y_m(d))."""
 
-    def forward(self, feat: torch.Tensor, viewdir: torch.Tensor, code: None = None,
-                ray: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, feat: torch.Tensor, viewdir: torch.Tensor, code: None = None, ray: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """(P, 27) features and unit directions (P, 3), or (R, 3) with ``ray`` (P,) -> (P, 3) colours in [0, 1]."""
         coeffs = feat.reshape(-1, 3, 9)
         basis = sh_basis(viewdir)
@@ -229,9 +261,22 @@ class TensoRFField(nn.Module):
         num_images, appearance_dim: rows and size of the per-image appearance codes (0: none).
     """
 
-    def __init__(self, resolution: list[int], *, density_rank: int, app_rank: int, app_dim: int, feat_pe: int,
-                 view_pe: int, mlp_width: int, decoder: str, density_shift: float, density_scale: float,
-                 num_images: int, appearance_dim: int):
+    def __init__(
+        self,
+        resolution: list[int],
+        *,
+        density_rank: int,
+        app_rank: int,
+        app_dim: int,
+        feat_pe: int,
+        view_pe: int,
+        mlp_width: int,
+        decoder: str,
+        density_shift: float,
+        density_scale: float,
+        num_images: int,
+        appearance_dim: int,
+    ):
         super().__init__()
         self.density_shift, self.density_scale = density_shift, density_scale
         self.density = VMGrid([density_rank] * 3, resolution)
@@ -239,10 +284,14 @@ class TensoRFField(nn.Module):
         self.basis = nn.Linear(3 * app_rank, app_dim, bias=False)
         if decoder == "sh":
             if app_dim != 27:
-                raise ValueError(f"decoder 'sh' reads 27 features (3 colours × 9 SH coefficients), not app_dim {app_dim}")
+                raise ValueError(
+                    f"decoder 'sh' reads 27 features (3 colours × 9 SH coefficients), not app_dim {app_dim}"
+                )
             if appearance_dim:
-                raise ValueError("decoder 'sh' has no network to take per-image appearance codes: "
-                                 "set tensorf.appearance_dim: 0 or decoder: mlp")
+                raise ValueError(
+                    "decoder 'sh' has no network to take per-image appearance codes: "
+                    "set tensorf.appearance_dim: 0 or decoder: mlp"
+                )
             self.decoder = AppearanceSH()
         else:
             self.decoder = AppearanceMLP(app_dim, feat_pe, view_pe, mlp_width, appearance_dim)
@@ -277,15 +326,17 @@ class TensoRFField(nn.Module):
         return cache[1]
 
     # --- colour ------------------------------------------------------------------------------
-    def rgb(self, xn: torch.Tensor, viewdir: torch.Tensor, code: torch.Tensor | None = None,
-            ray: torch.Tensor | None = None) -> torch.Tensor:
+    def rgb(
+        self, xn: torch.Tensor, viewdir: torch.Tensor, code: torch.Tensor | None = None, ray: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """(P, 3) grid coordinates, unit view directions and (P, appearance_dim) codes -> (P, 3)
         colours; with ``ray`` (P,), ``viewdir`` and ``code`` have a row per ray instead (see
         :class:`AppearanceMLP`)."""
         return self.decoder(self.basis(self.appearance.features(xn)), viewdir, code, ray)
 
-    def codes_for(self, count: int, image_index: torch.Tensor | None,
-                  test_code: torch.Tensor | None = None) -> torch.Tensor | None:
+    def codes_for(
+        self, count: int, image_index: torch.Tensor | None, test_code: torch.Tensor | None = None
+    ) -> torch.Tensor | None:
         """(count, appearance_dim) codes: each ray's training image's (``image_index`` (count,)),
         else ``test_code``, else the mean code; None without codes."""
         if self.codes is None:

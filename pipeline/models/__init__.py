@@ -25,4 +25,3 @@ def build_model(settings: dict, aabb: torch.Tensor, scene=None) -> RadianceModel
     if scene is not None and getattr(cls, "uses_scene", False):
         return cls.from_settings(settings, aabb, scene=scene)
     return cls.from_settings(settings, aabb)
-

@@ -26,9 +26,17 @@ class RadianceModel(nn.Module):
     def spec(self) -> dict:
         raise NotImplementedError
 
-    def forward(self, origins: torch.Tensor, dirs: torch.Tensor, near: torch.Tensor,
-                far: torch.Tensor, *, num_samples: int, perturb: bool,
-                background: torch.Tensor | float | None) -> dict[str, torch.Tensor]:
+    def forward(
+        self,
+        origins: torch.Tensor,
+        dirs: torch.Tensor,
+        near: torch.Tensor,
+        far: torch.Tensor,
+        *,
+        num_samples: int,
+        perturb: bool,
+        background: torch.Tensor | float | None,
+    ) -> dict[str, torch.Tensor]:
         """Render rays.
 
         Args:

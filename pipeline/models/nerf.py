@@ -27,20 +27,47 @@ class Nerf(RadianceModel):
 
     name = "nerf"
 
-    def __init__(self, *, depth: int, width: int, skip: int, pe_freqs: int, include_input: bool,
-                 view_dependence: bool, dir_freqs: int, fine_samples: int, activation: str, siren_w0: float,
-                 garf_sigma: float, input_scale: float = 1.0):
+    def __init__(
+        self,
+        *,
+        depth: int,
+        width: int,
+        skip: int,
+        pe_freqs: int,
+        include_input: bool,
+        view_dependence: bool,
+        dir_freqs: int,
+        fine_samples: int,
+        activation: str,
+        siren_w0: float,
+        garf_sigma: float,
+        input_scale: float = 1.0,
+    ):
         # Hyper-parameters without defaults: workflow/config.yaml is their one source
         # (input_scale is derived from the scene box by from_settings).
         super().__init__()
-        self._spec = dict(depth=depth, width=width, skip=skip, pe_freqs=pe_freqs,
-                          include_input=include_input, view_dependence=view_dependence,
-                          dir_freqs=dir_freqs, fine_samples=fine_samples, activation=activation,
-                          siren_w0=siren_w0, garf_sigma=garf_sigma, input_scale=input_scale)
+        self._spec = dict(
+            depth=depth,
+            width=width,
+            skip=skip,
+            pe_freqs=pe_freqs,
+            include_input=include_input,
+            view_dependence=view_dependence,
+            dir_freqs=dir_freqs,
+            fine_samples=fine_samples,
+            activation=activation,
+            siren_w0=siren_w0,
+            garf_sigma=garf_sigma,
+            input_scale=input_scale,
+        )
         in_dim = encoded_size(3, pe_freqs, include_input)
         dir_dim = encoded_size(3, dir_freqs, True) if view_dependence else 0
-        make = lambda: MLPField(in_dim, depth, width, skip, dir_dim=dir_dim, activation=activation,
-                                 w0=siren_w0, garf_sigma=garf_sigma)
+
+        def make() -> MLPField:
+            return MLPField(
+                in_dim, depth, width, skip, dir_dim=dir_dim, activation=activation, w0=siren_w0, garf_sigma=garf_sigma
+            )
+
         self.field = make()
         self.fine = make() if fine_samples > 0 else None
 
@@ -59,8 +86,9 @@ class Nerf(RadianceModel):
         fine = self._spec["fine_samples"]
         return {"samples_per_ray": num_samples + fine, "coarse_samples": num_samples, "fine_samples": fine}
 
-    def query(self, points: torch.Tensor, dirs: torch.Tensor | None = None,
-              field: MLPField | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def query(
+        self, points: torch.Tensor, dirs: torch.Tensor | None = None, field: MLPField | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """(..., 3) world points [and (..., 3) view directions] -> density (...), colour (..., 3)."""
         s = self._spec
         field = field or self.field

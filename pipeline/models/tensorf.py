@@ -113,14 +113,44 @@ class TensoRF(RadianceModel):
     legacy_spec = {"faint_steps": 0}
     uses_scene = True  # from_settings reads the training split (see pipeline.models.build_model)
 
-    def __init__(self, aabb: list, resolution: list[int], *, mask_aabb: list | None = None,
-                 mask_resolution: list[int] | None = None, faint: bool | None = None, num_images: int = 0,
-                 density_rank: int, app_rank: int, app_dim: int, feat_pe: int, view_pe: int, mlp_width: int,
-                 decoder: str, density_shift: float, density_scale: float, step_ratio: float, early_stop: float,
-                 weight_threshold: float, faint_steps: int, mask_threshold: float, init_voxels: int,
-                 final_voxels: int, upsample_steps: list[int], mask_steps: list[int], shrink: bool, grid_lr: float,
-                 network_lr: float, l1_weight: float, l1_weight_masked: float, march_block: int, unbounded: bool,
-                 appearance_dim: int, distortion_weight: float, tv_weight: float):
+    def __init__(
+        self,
+        aabb: list,
+        resolution: list[int],
+        *,
+        mask_aabb: list | None = None,
+        mask_resolution: list[int] | None = None,
+        faint: bool | None = None,
+        num_images: int = 0,
+        density_rank: int,
+        app_rank: int,
+        app_dim: int,
+        feat_pe: int,
+        view_pe: int,
+        mlp_width: int,
+        decoder: str,
+        density_shift: float,
+        density_scale: float,
+        step_ratio: float,
+        early_stop: float,
+        weight_threshold: float,
+        faint_steps: int,
+        mask_threshold: float,
+        init_voxels: int,
+        final_voxels: int,
+        upsample_steps: list[int],
+        mask_steps: list[int],
+        shrink: bool,
+        grid_lr: float,
+        network_lr: float,
+        l1_weight: float,
+        l1_weight_masked: float,
+        march_block: int,
+        unbounded: bool,
+        appearance_dim: int,
+        distortion_weight: float,
+        tv_weight: float,
+    ):
         # No hyper-parameter has a default here: they all come from workflow/config.yaml (through
         # from_settings) or from a checkpoint's spec, so there is one source per default.
         super().__init__()
@@ -131,27 +161,59 @@ class TensoRF(RadianceModel):
         mask_aabb = mask_aabb or aabb
         appearance_dim = int(appearance_dim) if num_images > 0 else 0
         self._spec = dict(
-            aabb=[[float(v) for v in row] for row in aabb], resolution=[int(v) for v in resolution],
-            mask_aabb=[[float(v) for v in row] for row in mask_aabb], mask_resolution=mask_resolution,
-            density_rank=density_rank, app_rank=app_rank, app_dim=app_dim, feat_pe=feat_pe,
-            view_pe=view_pe, mlp_width=mlp_width, decoder=decoder, density_shift=density_shift,
-            density_scale=density_scale, step_ratio=step_ratio, early_stop=early_stop,
-            weight_threshold=weight_threshold, faint_steps=int(faint_steps),
+            aabb=[[float(v) for v in row] for row in aabb],
+            resolution=[int(v) for v in resolution],
+            mask_aabb=[[float(v) for v in row] for row in mask_aabb],
+            mask_resolution=mask_resolution,
+            density_rank=density_rank,
+            app_rank=app_rank,
+            app_dim=app_dim,
+            feat_pe=feat_pe,
+            view_pe=view_pe,
+            mlp_width=mlp_width,
+            decoder=decoder,
+            density_shift=density_shift,
+            density_scale=density_scale,
+            step_ratio=step_ratio,
+            early_stop=early_stop,
+            weight_threshold=weight_threshold,
+            faint_steps=int(faint_steps),
             faint=int(faint_steps) > 0 if faint is None else bool(faint),
             mask_threshold=mask_threshold,
-            init_voxels=init_voxels, final_voxels=final_voxels,
-            upsample_steps=list(upsample_steps or []), mask_steps=list(mask_steps or []),
-            shrink=shrink, grid_lr=grid_lr, network_lr=network_lr, l1_weight=l1_weight,
-            l1_weight_masked=l1_weight_masked, march_block=march_block, unbounded=bool(unbounded),
-            num_images=int(num_images), appearance_dim=appearance_dim, distortion_weight=float(distortion_weight),
-            tv_weight=float(tv_weight))
-        self.field = TensoRFField(resolution, density_rank=density_rank, app_rank=app_rank, app_dim=app_dim,
-                                  feat_pe=feat_pe, view_pe=view_pe, mlp_width=mlp_width, decoder=decoder,
-                                  density_shift=density_shift, density_scale=density_scale,
-                                  num_images=num_images, appearance_dim=appearance_dim)
+            init_voxels=init_voxels,
+            final_voxels=final_voxels,
+            upsample_steps=list(upsample_steps or []),
+            mask_steps=list(mask_steps or []),
+            shrink=shrink,
+            grid_lr=grid_lr,
+            network_lr=network_lr,
+            l1_weight=l1_weight,
+            l1_weight_masked=l1_weight_masked,
+            march_block=march_block,
+            unbounded=bool(unbounded),
+            num_images=int(num_images),
+            appearance_dim=appearance_dim,
+            distortion_weight=float(distortion_weight),
+            tv_weight=float(tv_weight),
+        )
+        self.field = TensoRFField(
+            resolution,
+            density_rank=density_rank,
+            app_rank=app_rank,
+            app_dim=app_dim,
+            feat_pe=feat_pe,
+            view_pe=view_pe,
+            mlp_width=mlp_width,
+            decoder=decoder,
+            density_shift=density_shift,
+            density_scale=density_scale,
+            num_images=num_images,
+            appearance_dim=appearance_dim,
+        )
         self.register_buffer("aabb", torch.tensor(self._spec["aabb"]), persistent=False)
-        self.estimator = OccupancyGrid(self._spec["mask_aabb"], mask_resolution, contracted=bool(unbounded),
-                                       steps=self._spec["mask_steps"])
+        self.estimator = OccupancyGrid(
+            self._spec["mask_aabb"], mask_resolution, contracted=bool(unbounded), steps=self._spec["mask_steps"]
+        )
         self.test_code: torch.Tensor | None = None  # see using_code()
 
     # --- construction and checkpoints ------------------------------------------------------
@@ -177,9 +239,16 @@ class TensoRF(RadianceModel):
         box = aabb.reshape(2, 3).float()
         if unbounded and scene is not None:
             box = torch.from_numpy(inner_box(scene.c2w[:, :3, 3].double().numpy(), box.double().numpy())).float()
-        return cls(aabb=box.tolist(), resolution=resolution_for(cfg["init_voxels"], box), unbounded=unbounded,
-                   num_images=len(scene) if scene is not None else 0, appearance_dim=int(appearance_dim),
-                   distortion_weight=float(distortion_weight), tv_weight=float(tv_weight), **cfg)
+        return cls(
+            aabb=box.tolist(),
+            resolution=resolution_for(cfg["init_voxels"], box),
+            unbounded=unbounded,
+            num_images=len(scene) if scene is not None else 0,
+            appearance_dim=int(appearance_dim),
+            distortion_weight=float(distortion_weight),
+            tv_weight=float(tv_weight),
+            **cfg,
+        )
 
     def spec(self) -> dict:
         return {k: (list(v) if isinstance(v, list) else v) for k, v in self._spec.items()}
@@ -190,7 +259,7 @@ class TensoRF(RadianceModel):
             state_dict[prefix + "estimator.occupancy"] = state_dict.pop(prefix + "occupancy")
         # ... and, before the field was its own module (pipeline.fields.vm), its parts sat here.
         for key in [k for k in state_dict if k.startswith(tuple(prefix + p for p in FIELD_PARTS))]:
-            state_dict[prefix + "field." + key[len(prefix):]] = state_dict.pop(key)
+            state_dict[prefix + "field." + key[len(prefix) :]] = state_dict.pop(key)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def param_groups(self, lr: float) -> list[dict]:
@@ -199,14 +268,21 @@ class TensoRF(RadianceModel):
         both relative to ``lr``."""
         grids = self.grid_parameters()
         nets = self.field.network_parameters()
-        return [{"params": grids, "lr": self._spec["grid_lr"], "lr_scale": self._spec["grid_lr"] / lr},
-                {"params": nets, "lr": self._spec["network_lr"], "lr_scale": self._spec["network_lr"] / lr}]
+        return [
+            {"params": grids, "lr": self._spec["grid_lr"], "lr_scale": self._spec["grid_lr"] / lr},
+            {"params": nets, "lr": self._spec["network_lr"], "lr_scale": self._spec["network_lr"] / lr},
+        ]
 
     def sampling(self, num_samples: int) -> dict:
         """Steps of a fixed length through the occupied grid, not ``num_samples`` per ray."""
-        return {"samples_per_ray": None, "step_size": self.step_size(),
-                "grid_resolution": list(self._spec["resolution"]), "early_stop": self._spec["early_stop"],
-                "unbounded": self._spec["unbounded"], "appearance_dim": self._spec["appearance_dim"]}
+        return {
+            "samples_per_ray": None,
+            "step_size": self.step_size(),
+            "grid_resolution": list(self._spec["resolution"]),
+            "early_stop": self._spec["early_stop"],
+            "unbounded": self._spec["unbounded"],
+            "appearance_dim": self._spec["appearance_dim"],
+        }
 
     @property
     def unbounded(self) -> bool:
@@ -276,8 +352,9 @@ class TensoRF(RadianceModel):
         """(P, 3) world points and unit view directions -> (P, 3) colours (test-view appearance)."""
         return self.rgb_norm(self.normalize(x), viewdir, self.codes_for(x.shape[0], None))
 
-    def rgb_norm(self, xn: torch.Tensor, viewdir: torch.Tensor, code: torch.Tensor | None = None,
-                 ray: torch.Tensor | None = None) -> torch.Tensor:
+    def rgb_norm(
+        self, xn: torch.Tensor, viewdir: torch.Tensor, code: torch.Tensor | None = None, ray: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """:meth:`rgb` of points already in grid coordinates, with (P, appearance_dim) codes;
         with ``ray`` (P,), ``viewdir`` and ``code`` have a row per ray instead (see AppearanceMLP)."""
         return self.field.rgb(xn, viewdir, code, ray)
@@ -341,12 +418,19 @@ class TensoRF(RadianceModel):
         def sigma_fn(ray, t):
             return self.sigma_norm(self.field_points(rays_f[ray], t))
 
-        return self.estimator.sampling(mask_o, mask_d, steps, offset, sigma_fn, step_world=step_world,
-                                       t_end=t_end, early_stop_eps=self._spec["early_stop"],
-                                       block=self._spec["march_block"])
+        return self.estimator.sampling(
+            mask_o,
+            mask_d,
+            steps,
+            offset,
+            sigma_fn,
+            step_world=step_world,
+            t_end=t_end,
+            early_stop_eps=self._spec["early_stop"],
+            block=self._spec["march_block"],
+        )
 
-    def forward(self, origins, dirs, near, far, *, num_samples=None, perturb=False, background=None,
-                image_index=None):
+    def forward(self, origins, dirs, near, far, *, num_samples=None, perturb=False, background=None, image_index=None):
         """Render rays (see :class:`RadianceModel`); ``num_samples`` is unused (step-based).
 
         ``image_index`` (R,): each ray's training image, for its appearance code (None: the
@@ -388,8 +472,9 @@ class TensoRF(RadianceModel):
             if show.any():
                 shown = ray[show]
                 viewdir = dirs / dirs.norm(dim=-1, keepdim=True)  # (R, 3): per ray, see AppearanceMLP
-                rgb = rgb.index_put((shown, col[show]),
-                                    self.rgb_norm(xn[show], viewdir, self.codes_for(R, image_index), shown))
+                rgb = rgb.index_put(
+                    (shown, col[show]), self.rgb_norm(xn[show], viewdir, self.codes_for(R, image_index), shown)
+                )
         with record_function("tensorf.composite"):
             out = composite(weights, rgb, t_pad, None if self.unbounded else background)
         if self._spec["distortion_weight"] > 0 and torch.is_grad_enabled():
@@ -436,7 +521,9 @@ class TensoRF(RadianceModel):
         if done in self._spec["upsample_steps"]:
             i = self._spec["upsample_steps"].index(done)
             n = len(self._spec["upsample_steps"])
-            voxels = self._spec["init_voxels"] * (self._spec["final_voxels"] / self._spec["init_voxels"]) ** ((i + 1) / n)
+            voxels = self._spec["init_voxels"] * (self._spec["final_voxels"] / self._spec["init_voxels"]) ** (
+                (i + 1) / n
+            )
             self.regrid(resolution_for(int(voxels), self.aabb))
         new = self.grid_parameters()
         if any(a is not b for a, b in zip(old, new)):
@@ -475,8 +562,9 @@ class TensoRF(RadianceModel):
         axes = [torch.linspace(float(lo[d]), float(hi[d]), res[d], device=device) for d in range(3)]
         grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
         step = self.step_size()
-        alpha = torch.cat([1.0 - torch.exp(-self.sigma(grid[i:i + chunk]) * step)
-                           for i in range(0, grid.shape[0], chunk)]).reshape(res)
+        alpha = torch.cat(
+            [1.0 - torch.exp(-self.sigma(grid[i : i + chunk]) * step) for i in range(0, grid.shape[0], chunk)]
+        ).reshape(res)
         if not self.estimator.update(alpha, self._spec["mask_threshold"], box=self.aabb):
             return False  # nothing learnt yet: keep the old mask rather than empty the scene
         occ = self.estimator.occupancy
