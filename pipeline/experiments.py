@@ -89,27 +89,8 @@ def image2d_report(runs: list[Path], out_dir: Path) -> dict:
             rows,
             f"2D image fit: {source} at {size}×{size}",
         )
-        fig, ax = plt.subplots(figsize=(7, 4.5))
-        for run, m in zip(runs, metrics):
-            log = read_csv(run / "log.csv")
-            ax.plot([r["iteration"] for r in log], [r["psnr"] for r in log], label=m["variant"])
-        ax.set(xlabel="iteration", ylabel="PSNR (dB), whole image", title=f"2D fit of {source}")
-        ax.grid(alpha=0.3)
-        ax.legend()
-        fig.tight_layout()
-        fig.savefig(tmp / "psnr.png", dpi=120)
-        plt.close(fig)
-        fig, axes = plt.subplots(1, len(runs) + 1, figsize=(2.6 * (len(runs) + 1), 2.9))
-        axes[0].imshow(target)
-        axes[0].set_title(f"target\n{target.shape[1]}×{target.shape[0]}", fontsize=9)
-        for ax, run, m in zip(axes[1:], runs, metrics):
-            ax.imshow(iio.imread(run / "reconstruction.png"))
-            ax.set_title(f"{m['variant']}\n{m['psnr']:.2f} dB", fontsize=9)
-        for ax in axes:
-            ax.axis("off")
-        fig.tight_layout()
-        fig.savefig(tmp / "reconstructions.png", dpi=120, bbox_inches="tight")  # keeps the two-line titles
-        plt.close(fig)
+        plot_fit_curves(runs, metrics, source, tmp / "psnr.png")
+        plot_reconstructions(runs, metrics, target, tmp / "reconstructions.png")
         iio.imwrite(tmp / "target.png", (np.clip(target, 0, 1) * 255 + 0.5).astype(np.uint8))
         for run, m in zip(runs, metrics):
             shutil.copyfile(run / "reconstruction.png", tmp / f"{m['variant']}.png")
@@ -168,18 +149,52 @@ def ablation_report(runs: list[tuple[str, Path, Path]], out_dir: Path) -> dict:
             ("iteration", "psnr_vs_steps.png", "training step"),
         ):
             plot_curves(curves, axis, label, tmp / name)
-        first = sorted((Path(runs[0][2]) / "renders").glob("*.png"))[0].name
-        strip = [iio.imread(Path(e) / "renders" / first) for _, _, e in runs]
-        fig, axes = plt.subplots(len(strip), 1, figsize=(4, 2.1 * len(strip)))
-        for ax, img, (variant, _, _) in zip(np.atleast_1d(axes), strip, runs):
-            ax.imshow(img)
-            ax.set_title(f"{variant}: {summary[variant]['psnr']:.2f} dB (prediction | truth)", fontsize=8)
-            ax.axis("off")
-        fig.tight_layout()
-        fig.savefig(tmp / "renders.png", dpi=120, bbox_inches="tight")
-        plt.close(fig)
+        plot_render_strip(runs, summary, tmp / "renders.png")
         write_json(tmp / "metrics.json", {"variants": summary})
     return summary
+
+
+def plot_fit_curves(runs: list[Path], metrics: list[dict], source: str, path: Path) -> None:
+    """PSNR against iterations of each 2D-fit variant."""
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for run, m in zip(runs, metrics):
+        log = read_csv(run / "log.csv")
+        ax.plot([r["iteration"] for r in log], [r["psnr"] for r in log], label=m["variant"])
+    ax.set(xlabel="iteration", ylabel="PSNR (dB), whole image", title=f"2D fit of {source}")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_reconstructions(runs: list[Path], metrics: list[dict], target: np.ndarray, path: Path) -> None:
+    """The target beside each variant's reconstruction."""
+    fig, axes = plt.subplots(1, len(runs) + 1, figsize=(2.6 * (len(runs) + 1), 2.9))
+    axes[0].imshow(target)
+    axes[0].set_title(f"target\n{target.shape[1]}×{target.shape[0]}", fontsize=9)
+    for ax, run, m in zip(axes[1:], runs, metrics):
+        ax.imshow(iio.imread(run / "reconstruction.png"))
+        ax.set_title(f"{m['variant']}\n{m['psnr']:.2f} dB", fontsize=9)
+    for ax in axes:
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120, bbox_inches="tight")  # keeps the two-line titles
+    plt.close(fig)
+
+
+def plot_render_strip(runs: list[tuple[str, Path, Path]], summary: dict, path: Path) -> None:
+    """The first test view of every variant, prediction beside truth, one above the other."""
+    first = sorted((Path(runs[0][2]) / "renders").glob("*.png"))[0].name
+    strip = [iio.imread(Path(e) / "renders" / first) for _, _, e in runs]
+    fig, axes = plt.subplots(len(strip), 1, figsize=(4, 2.1 * len(strip)))
+    for ax, img, (variant, _, _) in zip(np.atleast_1d(axes), strip, runs):
+        ax.imshow(img)
+        ax.set_title(f"{variant}: {summary[variant]['psnr']:.2f} dB (prediction | truth)", fontsize=8)
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
 
 
 def plot_curves(curves: list[tuple[str, list[dict]]], axis: str, label: str, path: Path) -> None:

@@ -270,6 +270,8 @@ class OccupancyGrid(nn.Module):
         Returns:
             the kept :class:`Samples`, sorted by ray then k.
         """
+        # Long: one loop of one algorithm (blockwise march with early stop); its state (alive rays,
+        # transmittance, the dense result arrays) would have to travel through any split.
         device, R = rays_o.device, rays_o.shape[0]
         n = steps.n
         first = torch.zeros_like(n)

@@ -151,6 +151,8 @@ class TensoRF(RadianceModel):
         distortion_weight: float,
         tv_weight: float,
     ):
+        # Long on purpose: one keyword per config key (ruff format puts each on its own line),
+        # then the spec and the parts; splitting it would scatter what a checkpoint rebuilds.
         # No hyper-parameter has a default here: they all come from workflow/config.yaml (through
         # from_settings) or from a checkpoint's spec, so there is one source per default.
         super().__init__()
