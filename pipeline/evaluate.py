@@ -29,6 +29,7 @@ from pipeline.io import atomic_dir, write_json
 from pipeline.metrics import psnr, ssim
 from pipeline.progress import bar
 from pipeline.provenance import runtime, versions
+from pipeline.records import MetricsRecord, check_run
 from pipeline.render import render_image
 from pipeline.report import StageClock, write_report
 
@@ -88,8 +89,11 @@ def evaluate(
         if train_log is not None and Path(train_log).exists():
             shutil.copyfile(train_log, tmp / "train_log.csv")
         metrics = metrics_record(per_view, render_seconds, split, cfg, state, model, video)
+        # Checked before writing: a key the readers would refuse is a bug here, not a stale file.
+        MetricsRecord.from_json(metrics, tmp / "metrics.json", STAGE, writing=True)
         write_json(tmp / "metrics.json", metrics)
-        write_json(tmp / "run.json", run_record(state, settings, device))
+        run = check_run(run_record(state, settings, device), tmp / "run.json", STAGE, writing=True)
+        write_json(tmp / "run.json", run)
         # Written inside the same temporary folder, so the page and what it shows appear together.
         write_report(
             tmp,

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -21,6 +22,7 @@ import numpy as np  # noqa: E402
 
 from pipeline import PipelineError  # noqa: E402
 from pipeline.io import atomic_dir, write_json  # noqa: E402
+from pipeline.records import MetricsRecord
 
 
 def read_json(path: Path, stage: str) -> dict:
@@ -104,7 +106,7 @@ def ablation_report(runs: list[tuple[str, Path, Path]], out_dir: Path) -> dict:
     stage = "ablation_report"
     rows, curves, summary = [], [], {}
     for variant, train_dir, eval_dir in runs:
-        m = read_json(Path(eval_dir) / "metrics.json", stage)
+        m = dataclasses.asdict(MetricsRecord.read(Path(eval_dir) / "metrics.json", stage))
         log = read_csv(Path(train_dir) / "train_log.csv")
         summary[variant] = {
             k: m[k]

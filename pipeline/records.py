@@ -1,7 +1,9 @@
-"""The files the capture stages hand on, as checked records: ``frames.json`` and ``sfm.json``.
+"""The files the stages hand on, as checked records: ``frames.json`` and ``sfm.json`` (the
+capture stages), ``metrics.json`` and ``run.json`` (evaluate).
 
 ``extract_frames`` writes ``frames.json`` (read by ``sfm`` and the report); ``sfm`` writes
-``sfm.json`` (read by ``to_transforms`` and the report). Each file stays the plain JSON it
+``sfm.json`` (read by ``to_transforms`` and the report); ``evaluate`` writes ``metrics.json``
+(read by the ablation report and the benchmarks) and ``run.json``. Each file stays the plain JSON it
 always was: the writers build the dicts, in the same key order as before. This module says
 which keys each file holds and of what type (the ``*_KEYS`` tables below, taken from the
 writers), checks a dict against that just before it is written and just after it is read,
@@ -522,3 +524,103 @@ def _image(check: _Check, obj: dict, where: str) -> SfmImage:
     return SfmImage(
         **_fields(SfmImage, obj, reason_code=check.code(obj, "reason_code", "status", IMAGE_REASONS, where))
     )
+
+
+# ----------------------------------------------------------------------------- metrics.json, run.json
+
+EVALUATE_WRITER = "evaluate"
+
+METRICS_KEYS = {
+    "psnr": NUMBER,
+    "ssim": optional(NUMBER),
+    "num_views": INT,
+    "views": list_of(STR),
+    "test_views_total": INT,
+    "every": INT,
+    "per_view": list_of(OBJECT),
+    "image_size": list_of(INT, 2),
+    "model": STR,
+    "iterations": INT,
+    "train_seconds": NUMBER,
+    "render_seconds_per_view": NUMBER,
+    "samples_per_ray": optional(INT),  # None: the model steps through a grid (its own keys say how)
+    "appearance": optional(OBJECT),
+    "video": optional(OBJECT),
+    "ssim_settings": STR,
+    "lpips": optional(NUMBER),
+    "pipeline_version": STR,
+    "torch_version": STR,
+}
+VIEW_KEYS = {"view": STR, "psnr": NUMBER}
+VIDEO_KEYS = {"path": STR, "frames": INT, "fps": NUMBER, "size": list_of(INT, 2)}
+RUN_KEYS = {
+    "versions": OBJECT,
+    "train_settings": optional(OBJECT),
+    "evaluate_settings": OBJECT,
+    "model_spec": OBJECT,
+    "train_runtime": optional(OBJECT),
+    "evaluate_runtime": OBJECT,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class MetricsRecord:
+    """evaluate's ``metrics.json``: the scores of the test views and how they were made. The
+    model's own sampling keys (``model.sampling()``: steps, grid size, ...) stay in ``extra``."""
+
+    psnr: float
+    ssim: float | None
+    num_views: int
+    views: list[str]
+    test_views_total: int
+    every: int
+    per_view: list[dict]  # {"view", "psnr", ["ssim"], [appearance scores]} per scored view
+    image_size: list[int]  # [height, width]
+    model: str
+    iterations: int
+    train_seconds: float
+    render_seconds_per_view: float
+    samples_per_ray: int | None
+    appearance: dict | None  # the appearance protocol and its scores (None: no per-image codes)
+    video: dict | None  # {"path", "frames", "fps", "size"} (None: no video)
+    ssim_settings: str
+    lpips: float | None
+    pipeline_version: str
+    torch_version: str
+    extra: dict = dataclasses.field(default_factory=dict)
+
+    @classmethod
+    def from_json(cls, obj: dict, path: str | Path, stage: str, writing: bool = False) -> MetricsRecord:
+        """Check ``obj`` (metrics.json's content) and type it; ``writing``: evaluate is about to write it."""
+        check = _Check(Path(path), stage, EVALUATE_WRITER, writing)
+        if not isinstance(obj, dict):
+            raise check.fail("it is not a JSON object")
+        check.keys(obj, METRICS_KEYS, "the file")
+        for i, row in enumerate(obj["per_view"]):
+            check.keys(row, VIEW_KEYS, f"per_view {i}")
+        if len(obj["per_view"]) != obj["num_views"] or len(obj["views"]) != obj["num_views"]:
+            raise check.fail(f"num_views is {obj['num_views']} but {len(obj['per_view'])} views are listed")
+        if obj["video"] is not None:
+            check.keys(obj["video"], VIDEO_KEYS, "'video'")
+        extra = {k: v for k, v in obj.items() if k not in METRICS_KEYS}
+        return cls(**_fields(cls, obj, extra=extra))
+
+    @classmethod
+    def read(cls, path: str | Path, stage: str) -> MetricsRecord:
+        """metrics.json at ``path``, checked (a PipelineError of ``stage`` if it is not one)."""
+        return cls.from_json(_load(Path(path), _Check(Path(path), stage, EVALUATE_WRITER, False)), path, stage)
+
+
+def check_run(obj: dict, path: str | Path, stage: str, writing: bool = False) -> dict:
+    """Check evaluate's ``run.json`` (what a result was made with: versions, both stages'
+    settings, the model spec, the runtimes); returns it unchanged."""
+    check = _Check(Path(path), stage, EVALUATE_WRITER, writing)
+    if not isinstance(obj, dict):
+        raise check.fail("it is not a JSON object")
+    check.keys(obj, RUN_KEYS, "the file")
+    return obj
+
+
+def read_run(path: str | Path, stage: str) -> dict:
+    """run.json at ``path``, checked."""
+    return check_run(_load(Path(path), _Check(Path(path), stage, EVALUATE_WRITER, False)), path, stage)

@@ -289,3 +289,31 @@ def test_the_code_tables_are_what_the_module_says():
         for i, a in enumerate(openings):
             assert not any(b.startswith(a) for b in openings[i + 1 :]), a
     assert set(records.FRAME_REASONS) == {"blurry", "sharpest", "sharper_in_window", "photo", "unreadable"}
+
+
+def test_evaluate_writes_metrics_and_run_that_read_back_and_an_edited_one_is_refused(
+    synthetic_dataset, tmp_path, tiny_settings
+):
+    import json
+
+    from pipeline.evaluate import evaluate
+    from pipeline.records import MetricsRecord, read_run
+    from pipeline.train import train
+
+    settings = tiny_settings("train.iterations=0", "evaluate.video_frames=0")
+    train(synthetic_dataset, tmp_path / "train", settings, progress=False)
+    evaluate(tmp_path / "train" / "model.pt", synthetic_dataset, tmp_path / "eval", settings, progress=False)
+    path = tmp_path / "eval" / "metrics.json"
+    record = MetricsRecord.read(path, "ablation_report")
+    assert record.num_views == len(record.per_view) == 2 and record.model == "nerf"
+    assert "coarse_samples" in record.extra  # the model's own sampling keys are kept
+    assert read_run(tmp_path / "eval" / "run.json", "report")["model_spec"]["width"] > 0
+    # An edited file: a key gone, a count that disagrees with the list.
+    obj = json.loads(path.read_text())
+    for broken, key in (
+        ({k: v for k, v in obj.items() if k != "psnr"}, "'psnr'"),
+        ({**obj, "num_views": 3}, "num_views"),
+    ):
+        path.write_text(json.dumps(broken))
+        with pytest.raises(PipelineError, match=rf"{key}.*rerun the evaluate stage"):
+            MetricsRecord.read(path, "ablation_report")
