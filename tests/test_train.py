@@ -55,9 +55,11 @@ def test_a_killed_run_resumes_from_its_last_checkpoint(synthetic_dataset, tmp_pa
         "--no-progress",
     ] + [
         a
-        for s in TINY + ["train.iterations=2000", "train.checkpoint_every=50", "train.log_every=50"]
+        for s in TINY + ["train.iterations=600", "train.checkpoint_every=50", "train.log_every=50"]
         for a in ("--set", s)
     ]
+    # 600 steps: long enough that the kill lands mid-run (0.5 s after the first checkpoint), short
+    # enough that the resumed part ends well inside its timeout on a loaded 2-core machine.
     proc = subprocess.Popen(cmd, env=subprocess_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     ckpt = out / "checkpoints" / "last.pt"
     deadline = time.time() + 120
@@ -68,14 +70,14 @@ def test_a_killed_run_resumes_from_its_last_checkpoint(synthetic_dataset, tmp_pa
     proc.wait()
     assert ckpt.exists() and not (out / "model.pt").exists()
     killed_at = load_state(ckpt)["step"]
-    assert 0 < killed_at < 2000
+    assert 0 < killed_at < 600
     rerun = subprocess.run(cmd, env=subprocess_env, capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stdout + rerun.stderr
     assert f"resuming from {ckpt} at iteration {killed_at}" in rerun.stdout
-    assert "2000 iterations" in rerun.stdout and f"(resumed from iteration {killed_at})" in rerun.stdout
+    assert "600 iterations" in rerun.stdout and f"(resumed from iteration {killed_at})" in rerun.stdout
     iters = [int(r["iteration"]) for r in read_log(out / "train_log.csv")]
-    assert iters == list(range(50, 2001, 50))  # one continuous log, no restart, no duplicates
-    assert load_state(out / "model.pt")["step"] == 2000
+    assert iters == list(range(50, 601, 50))  # one continuous log, no restart, no duplicates
+    assert load_state(out / "model.pt")["step"] == 600
 
 
 def interrupt_at_step_20(dataset, out, settings) -> None:
