@@ -53,6 +53,19 @@ nerf:
   activation: relu       # relu (with positional encoding) | siren | garf (use with pe_freqs: 0)
   siren_w0: 30.0         # SIREN's frequency factor omega_0
   garf_sigma: 0.1        # GARF's Gaussian width
+  # Occupancy (as the fast model): even steps through the scene box instead of train/evaluate.samples stratified
+  # samples from near to far; a mask skips empty space and rays stop once opaque, so the MLP runs with gradients
+  # only on samples that can matter. Bounded scenes only; not with fine_samples > 0.
+  occupancy: false       # true: march the occupancy estimator (pipeline/occupancy.py); false: the seed's sampling
+  occupancy_aabb: null   # box the rays are clipped to and the mask covers, [[x, y, z] min, [x, y, z] max];
+                         # null: the scene box
+  occupancy_resolution: 64 # mask points per axis (all occupied until the first update)
+  occupancy_step: 0.01   # march step, a fraction of the box diagonal (Lego's 3^3 box: 0.052 world units, ~1 mask cell)
+  occupancy_steps: [50, 100, 200, 400, 700]  # iterations after which the mask is rebuilt from the field's density ...
+  occupancy_every: 1000  # ... and also every this many iterations (0: only at occupancy_steps)
+  occupancy_threshold: 1.0e-2 # a mask point is occupied if its alpha over one step exceeds min(this, mean alpha),
+                         # then dilated by one point
+  occupancy_early_stop: 1.0e-3 # stop a ray once its transmittance is below this
 
 # The fast model (model: tensorf): TensoRF vector-matrix grids + occupancy mask + a small MLP
 # (pipeline/models/tensorf.py). Samples per ray follow from step_ratio and the grid, not from
@@ -213,6 +226,7 @@ ablation:
     hierarchical: {model: nerf, train: {batch_rays: 256, samples: 32}, evaluate: {samples: 32}, nerf: {fine_samples: 32}}
     siren: {model: nerf, train: {batch_rays: 256, samples: 32, lr: 2.0e-4, lr_final: 2.0e-5}, evaluate: {samples: 32}, nerf: {activation: siren, pe_freqs: 0}}
     garf: {model: nerf, train: {batch_rays: 256, samples: 32}, evaluate: {samples: 32}, nerf: {activation: garf, pe_freqs: 0}}
+    occupancy: {model: nerf, train: {batch_rays: 256, samples: 32}, evaluate: {samples: 32}, nerf: {occupancy: true}}
     fast: {model: tensorf}
 
 # Per-scene overrides. The demo capture (84 training views of 640×360, a room around the table)

@@ -77,6 +77,20 @@ $defs:
           activation: {type: string, enum: [relu, siren, garf]}
           siren_w0: {$ref: "#/$defs/positive_number"}
           garf_sigma: {$ref: "#/$defs/positive_number"}
+          occupancy: {type: boolean}
+          occupancy_aabb:
+            oneOf:
+              - {type: "null"}
+              - type: array
+                minItems: 2
+                maxItems: 2
+                items: {type: array, minItems: 3, maxItems: 3, items: {type: number}}
+          occupancy_resolution: {type: integer, minimum: 2, maximum: 512}
+          occupancy_step: {type: number, exclusiveMinimum: 0, maximum: 1}
+          occupancy_steps: {type: array, items: {$ref: "#/$defs/positive_int"}, uniqueItems: true}
+          occupancy_every: {type: integer, minimum: 0}
+          occupancy_threshold: {type: number, minimum: 0, exclusiveMaximum: 1}
+          occupancy_early_stop: {type: number, minimum: 0, exclusiveMaximum: 1}
       tensorf:
         type: object
         additionalProperties: false
