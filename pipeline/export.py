@@ -145,29 +145,9 @@ def write_mesh(mesh: dict, folder: Path) -> None:
     tm.export(folder / "mesh.glb")
 
 
-def export_scene(
-    model_path: str | Path, data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress: bool = True
-) -> dict:
-    """Mesh, dense points and cameras of a trained model (see the module docstring)."""
-    t0 = time.perf_counter()
-    cfg = settings["export"]
-    device = pick_device(settings["device"])
-    model = model_from_state(load_state(Path(model_path))).to(device).eval()
-    split = load_split(
-        data_dir, "train", settings["downscale"], settings["background"], settings["near"], settings["far"]
-    )
-    lo, hi = split.aabb.double().numpy()
-    mesh = surface_mesh(model, lo, hi, cfg["resolution"], cfg["density_threshold"])
-    points, colours = dense_points(
-        model,
-        split,
-        cfg["point_stride"],
-        cfg["min_opacity"],
-        settings["evaluate"]["chunk"],
-        settings["evaluate"]["samples"],
-        progress,
-    )
-    summary = {
+def export_summary(model_path, data_dir, mesh: dict, points, cfg: dict, lo, hi, views: int) -> dict:
+    """export.json's contents (the stage adds its seconds)."""
+    return {
         "stage": STAGE,
         "model": str(model_path),
         "data": str(data_dir),
@@ -182,10 +162,35 @@ def export_scene(
             "count": int(len(points)),
             "stride": cfg["point_stride"],
             "min_opacity": cfg["min_opacity"],
-            "views": len(split),
+            "views": views,
         },
-        "cameras": len(split),
+        "cameras": views,
     }
+
+
+def export_scene(
+    model_path: str | Path, data_dir: str | Path, out_dir: str | Path, settings: dict, *, progress: bool = True
+) -> dict:
+    """Mesh, dense points and cameras of a trained model (see the module docstring)."""
+    t0 = time.perf_counter()
+    cfg = settings["export"]
+    device = pick_device(settings["device"])
+    model = model_from_state(load_state(Path(model_path)), model_path).to(device).eval()
+    split = load_split(
+        data_dir, "train", settings["downscale"], settings["background"], settings["near"], settings["far"]
+    )
+    lo, hi = split.aabb.double().numpy()
+    mesh = surface_mesh(model, lo, hi, cfg["resolution"], cfg["density_threshold"])
+    points, colours = dense_points(
+        model,
+        split,
+        cfg["point_stride"],
+        cfg["min_opacity"],
+        settings["evaluate"]["chunk"],
+        settings["evaluate"]["samples"],
+        progress,
+    )
+    summary = export_summary(model_path, data_dir, mesh, points, cfg, lo, hi, len(split))
     with atomic_dir(out_dir) as tmp:
         write_mesh(mesh, tmp)
         write_ply_points(tmp / "points.ply", points, colours)
