@@ -25,6 +25,10 @@ STAGES: dict[str, tuple[str, str]] = {
         "checkpoint -> PSNR/SSIM on test views, renders, depth, orbit video, report.html",
     ),
     "export": ("pipeline.export", "checkpoint -> coloured mesh (PLY, GLB), dense point cloud, cameras"),
+    "view": (
+        "pipeline.viewer",
+        "trained scene -> a local web viewer (cameras, sparse points, the field rendered live)",
+    ),
     "fit_image": ("pipeline.image2d", "fit a 2D image with an MLP on encoded pixel coordinates (one variant)"),
     "report": ("pipeline.experiments", "tables and plots of the 2D-fit variants or the NeRF ablation"),
 }

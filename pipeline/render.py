@@ -6,7 +6,13 @@ weights and per-sample values in, pixels out. Shapes: R rays, N samples per ray.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
+
+
+class RenderCancelled(Exception):
+    """:func:`render_image` stopped between two chunks because its ``cancel`` said so."""
 
 
 def sample_deltas(t: torch.Tensor, far: torch.Tensor | float, dirs: torch.Tensor | None = None) -> torch.Tensor:
@@ -155,10 +161,13 @@ def render_image(
     background: float | None,
     chunk: int = 4096,
     device: torch.device | str = "cpu",
+    cancel: Callable[[], bool] | None = None,
 ) -> dict[str, torch.Tensor]:
     """Render a whole H×W view with ``model`` (a :class:`pipeline.models.RadianceModel`).
 
-    Rays go through the model ``chunk`` at a time, deterministically (bin midpoints).
+    Rays go through the model ``chunk`` at a time, deterministically (bin midpoints). If
+    ``cancel`` is given, it is asked before each chunk and a True raises
+    :class:`RenderCancelled` (the viewer drops a view whose camera has moved on).
 
     Returns:
         dict with ``rgb`` (H, W, 3), ``depth`` (H, W) and ``acc`` (H, W), on the CPU.
@@ -169,6 +178,8 @@ def render_image(
     origins, dirs = origins.reshape(-1, 3), dirs.reshape(-1, 3)
     parts: dict[str, list[torch.Tensor]] = {"rgb": [], "depth": [], "acc": []}
     for i in range(0, origins.shape[0], chunk):
+        if cancel is not None and cancel():
+            raise RenderCancelled
         o, d = origins[i : i + chunk].to(device), dirs[i : i + chunk].to(device)
         n = torch.full((o.shape[0],), near, device=device)
         f = torch.full((o.shape[0],), far, device=device)

@@ -5,58 +5,26 @@ specification) and checked against the shape."""
 from __future__ import annotations
 
 import json
-import math
 import struct
 import subprocess
 import sys
 from pathlib import Path
 
-import imageio.v3 as iio
 import numpy as np
 import pytest
-import torch
-from model_fixtures import tensorf
+from model_fixtures import BOX, COLOUR, HALF, box_field, box_scene
 from plyfile import PlyData
 
-from pipeline import PipelineError, synthetic
-from pipeline.checkpoint import save_state
+from pipeline import PipelineError
 from pipeline.export import export_scene, surface_mesh
-from pipeline.io import write_json
-from pipeline.models.tensorf import TensoRF
 from tests.capture_fixtures import default_settings
 
-HALF = np.array([0.4, 0.3, 0.5])  # the box |x| <= 0.4, |y| <= 0.3, |z| <= 0.5
-BOX = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
-COLOUR = (0.8, 0.2, 0.4)
 
-
-def box_field() -> TensoRF:
-    """σ ≈ 10 inside the box, ≈ 5e-5 outside (one rank-1 plane·line pair), and one colour
-    everywhere (the colour MLP's weights zero, its output bias the logit of COLOUR)."""
-    model = tensorf(
-        BOX,
-        [41, 41, 41],
-        density_scale=1.0,
-        density_rank=4,
-        app_rank=4,
-        app_dim=8,
-        feat_pe=0,
-        view_pe=0,
-        mlp_width=16,
-        march_block=32,
-        early_stop=1e-4,
-    )
-    axis = torch.linspace(-1.0, 1.0, 41)
-    ind = lambda half: (axis.abs() <= half + 1e-6).float()  # noqa: E731
-    with torch.no_grad():
-        for p in model.field.density.parameters():
-            p.zero_()
-        model.field.density.planes[0][0, 0] = 20.0 * ind(HALF[1])[:, None] * ind(HALF[0])[None, :]
-        model.field.density.lines[0][0, 0, :, 0] = ind(HALF[2])
-        for p in model.field.decoder.parameters():
-            p.zero_()
-        model.field.decoder.net[-1].bias.copy_(torch.logit(torch.tensor(COLOUR)))
-    return model.eval()
+@pytest.fixture
+def scene(tmp_path) -> tuple[Path, Path]:
+    """The box field as a checkpoint, and a dataset of 6 cameras around it (blank images: the
+    export reads only the cameras)."""
+    return box_scene(tmp_path)
 
 
 def box_distance(x: np.ndarray) -> np.ndarray:
@@ -64,28 +32,6 @@ def box_distance(x: np.ndarray) -> np.ndarray:
     q = np.abs(x) - HALF
     outside = np.linalg.norm(np.maximum(q, 0), axis=-1)
     return np.where(outside > 0, outside, -q.max(-1))
-
-
-@pytest.fixture
-def scene(tmp_path) -> tuple[Path, Path]:
-    """The box field as a checkpoint, and a dataset of 6 cameras around it (blank images: the
-    export reads only the cameras)."""
-    model = box_field()
-    model_path = tmp_path / "model.pt"
-    save_state(model_path, {"model_name": model.name, "model_spec": model.spec(), "model": model.state_dict()})
-    data = tmp_path / "data"
-    (data / "train").mkdir(parents=True)
-    w, h = 48, 36
-    K = synthetic.intrinsics_for(w, h, 50.0)
-    frames = []
-    for i, c2w in enumerate(synthetic.orbit_cameras(6, radius=3.0, elevation_deg=30.0)):
-        iio.imwrite(data / "train" / f"{i}.png", np.zeros((h, w, 3), np.uint8))
-        frames.append({"file_path": f"train/{i}", "transform_matrix": c2w.tolist()})
-    write_json(
-        data / "transforms_train.json",
-        {"camera_angle_x": 2 * math.atan(w / (2 * K[0, 0])), "near": 1.0, "far": 5.0, "aabb": BOX, "frames": frames},
-    )
-    return model_path, data
 
 
 def settings(**export) -> dict:
