@@ -12,6 +12,10 @@ Writes ``out_dir`` (atomically, ``export.json`` last):
   ``export.point_stride``-th pixel of each training view where the field is opaque.
 * ``cameras.json``: each training camera (name, OpenGL camera-to-world, K, size).
 
+Colours: the PLY files carry sRGB, as MeshLab and Blender read PLY; the GLB carries linear
+values, since glTF 2.0 defines COLOR_0 as linear (a viewer that follows it, three.js in the
+browser, would otherwise show every colour washed out).
+
 PLY (binary) is what MeshLab, Blender and Open3D read; GLB (binary glTF) also opens in a
 browser. trimesh writes the mesh files.
 """
@@ -130,19 +134,32 @@ def camera_records(split) -> list[dict]:
     ]
 
 
+def srgb_to_linear(colours: np.ndarray) -> np.ndarray:
+    """uint8 sRGB -> uint8 linear light (the sRGB transfer function inverted).
+
+    >>> srgb_to_linear(np.array([0, 188, 255], np.uint8))  # sRGB 188 is half the light of 255
+    array([  0, 128, 255], dtype=uint8)
+    """
+    c = colours.astype(np.float64) / 255.0
+    linear = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    return np.round(linear * 255.0).astype(np.uint8)
+
+
 def write_mesh(mesh: dict, folder: Path) -> None:
-    """``mesh.ply`` and ``mesh.glb`` (vertex colours) into ``folder``."""
+    """``mesh.ply`` (sRGB vertex colours) and ``mesh.glb`` (linear ones) into ``folder``."""
     import trimesh
 
-    tm = trimesh.Trimesh(
-        mesh["vertices"],
-        mesh["faces"],
-        vertex_normals=mesh["normals"],
-        vertex_colors=np.concatenate([mesh["colours"], np.full((len(mesh["colours"]), 1), 255, np.uint8)], 1),
-        process=False,
-    )
-    tm.export(folder / "mesh.ply", encoding="binary")
-    tm.export(folder / "mesh.glb")
+    def with_colours(rgb: np.ndarray):
+        return trimesh.Trimesh(
+            mesh["vertices"],
+            mesh["faces"],
+            vertex_normals=mesh["normals"],
+            vertex_colors=np.concatenate([rgb, np.full((len(rgb), 1), 255, np.uint8)], 1),
+            process=False,
+        )
+
+    with_colours(mesh["colours"]).export(folder / "mesh.ply", encoding="binary")
+    with_colours(srgb_to_linear(mesh["colours"])).export(folder / "mesh.glb")
 
 
 def export_summary(model_path, data_dir, mesh: dict, points, cfg: dict, lo, hi, views: int) -> dict:

@@ -39,6 +39,9 @@ STAGE = "view"
 LEVELS = (8, 4, 2, 1)  # divisors of the target size, coarse first
 THUMBNAIL_HEIGHT = 96  # px of the photos shown in the frustums
 MAX_POINTS = 200_000  # sparse points sent to the browser at most
+# What a page shows at first (the GUI toggles each): the rendered field, the training cameras, the
+# SfM points, and the export stage's mesh and dense points when results/export/<scene> exists.
+DEFAULT_LAYERS = {"field": True, "cameras": True, "sparse points": True, "mesh": False, "dense points": False}
 NEAR_FLOOR = 0.01  # the nearest a ray starts, x the content radius (a camera inside the content)
 # Where a new tab's camera starts: (x the first training camera's place, + this x its distance up).
 START_BOUNDED, START_UNBOUNDED = (1.5, 0.5), (1.0, 0.15)
@@ -58,8 +61,9 @@ class ViewCamera:
 @dataclass
 class ViewerScene:
     """What the viewer shows: the model, its training cameras (OpenGL c2w (N, 4, 4), vertical
-    fov, aspect, (N, h, w, 3) uint8 thumbnails, names), the sparse points (P, 3) and colours
-    (P, 3) uint8 or None, whether the scene is unbounded (a capture), and how to render:
+    fov, aspect, (N, h, w, 3) uint8 thumbnails, names), a capture's sparse points (positions,
+    colours) or None, the export stage's ``mesh.glb`` (bytes) and ``points.ply`` (positions,
+    colours) if there is an export, whether the scene is unbounded (a capture), and how to render:
     ``radius`` (the content lies within it of the centre, see :func:`view_bounds`),
     background, samples, chunk, device."""
 
@@ -70,8 +74,9 @@ class ViewerScene:
     aspect: float
     thumbnails: np.ndarray
     names: list[str]
-    points: np.ndarray | None
-    colours: np.ndarray | None
+    sparse: tuple[np.ndarray, np.ndarray] | None
+    mesh_glb: bytes | None
+    dense: tuple[np.ndarray, np.ndarray] | None
     radius: float
     unbounded: bool
     background: float
@@ -104,18 +109,33 @@ def resolve_inputs(target: str | Path | None, model: str | Path | None, data: st
     return model, data
 
 
-def load_scene(model_path: Path, data_dir: Path, settings: dict) -> ViewerScene:
-    """The model on its device (eval mode), the training cameras and the sparse points."""
+def export_folder(target: str | Path | None, export: str | Path | None) -> Path | None:
+    """The export stage's folder to show beside the field: ``export``, or for ``results/<scene>``
+    ``results/export/<scene>`` if it has been made (None: nothing to show)."""
+    if export is not None:
+        if not (Path(export) / "mesh.glb").is_file():
+            raise PipelineError(STAGE, f"{export} has no mesh.glb: run snakemake -c2 results/export/<scene> first")
+        return Path(export)
+    if target is None or Path(target).suffix == ".pt":
+        return None
+    folder = Path(target).parent / "export" / Path(target).name
+    return folder if (folder / "mesh.glb").is_file() else None
+
+
+def load_scene(model_path: Path, data_dir: Path, settings: dict, export_dir: Path | None = None) -> ViewerScene:
+    """The model on its device (eval mode), the training cameras, the sparse points and, from
+    ``export_dir``, the exported mesh and dense points."""
     device = pick_device(settings["device"])
     model = model_from_state(load_state(model_path), model_path).to(device).eval()
     split = load_split(
         data_dir, "train", settings["downscale"], settings["background"], settings["near"], settings["far"]
     )
+    from pipeline.transforms import NERFSTUDIO_PLY
+
     fy = float(split.K[0, 1, 1])
     # The training cameras see content from near to far: within this of the centre.
     distance = float(np.median(np.linalg.norm(split.c2w[:, :3, 3].double().numpy(), axis=1)))
     radius = max(distance - split.near, split.far - distance)
-    points, colours = sparse_points(data_dir)
     return ViewerScene(
         model=model,
         name=data_dir.name,
@@ -124,8 +144,9 @@ def load_scene(model_path: Path, data_dir: Path, settings: dict) -> ViewerScene:
         aspect=split.width / split.height,
         thumbnails=thumbnails(split.images),
         names=[Path(n).stem for n in split.names],
-        points=points,
-        colours=colours,
+        sparse=read_points(data_dir / NERFSTUDIO_PLY),  # a capture's SfM points (to_transforms)
+        mesh_glb=(export_dir / "mesh.glb").read_bytes() if export_dir else None,
+        dense=read_points(export_dir / "points.ply") if export_dir else None,
         radius=radius,
         unbounded=split.unbounded,
         background=1.0 if settings["background"] == "white" else 0.0,
@@ -143,15 +164,11 @@ def thumbnails(images: torch.Tensor) -> np.ndarray:
     return (small.permute(0, 2, 3, 1).clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy()
 
 
-def sparse_points(data_dir: Path) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """The capture's SfM points in the dataset's frame (``sparse_pc.ply``, written by
-    to_transforms), every k-th if there are more than MAX_POINTS; (None, None) for a dataset
-    without them (Lego)."""
-    from pipeline.transforms import NERFSTUDIO_PLY
-
-    path = data_dir / NERFSTUDIO_PLY
+def read_points(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """Positions (P, 3) and uint8 colours (P, 3) of a PLY point cloud (grey where it has none),
+    every k-th point if there are more than MAX_POINTS; None if the file does not exist."""
     if not path.is_file():
-        return None, None
+        return None
     xyz, rgb = read_ply(path, STAGE)
     step = max(1, math.ceil(len(xyz) / MAX_POINTS))
     rgb = np.full((len(xyz), 3), 200, np.uint8) if rgb is None else rgb
@@ -248,7 +265,9 @@ class ClientView:
         self._camera: ViewCamera | None = None
         self._version = 0
         self._closed = False
-        self._status = client.gui.add_markdown("render: waiting for the camera")
+        self._status = client.gui.add_markdown(
+            "render: waiting for the camera" if viewer.layers["field"] else "render: off"
+        )
         self._thread = threading.Thread(target=self._loop, name=f"view-{client.client_id}", daemon=True)
         self._thread.start()
 
@@ -260,6 +279,9 @@ class ClientView:
             self._version += 1
             self._wake.notify()
 
+    def show_status(self, text: str) -> None:
+        self._status.content = text
+
     def close(self) -> None:
         with self._wake:
             self._closed = True
@@ -268,7 +290,11 @@ class ClientView:
     def _next(self, version: int, level: int) -> tuple[ViewCamera, int, int] | None:
         """Wait until there is something to render: (camera, version, level), or None once closed."""
         with self._wake:
-            while not self._closed and (self._camera is None or (self._version == version and level >= len(LEVELS))):
+            while not self._closed and (
+                self._camera is None
+                or not self.viewer.layers["field"]
+                or (self._version == version and level >= len(LEVELS))
+            ):
                 self._wake.wait()
             if self._closed:
                 return None
@@ -296,17 +322,18 @@ class ClientView:
             self.client.scene.set_background_image(frame["rgb"], format="jpeg", jpeg_quality=90, depth=frame["depth"])
             H, W = frame["rgb"].shape[:2]
             self.viewer.sent(FrameRecord(H, W, level, seconds), frame["rgb"])
-            self._status.content = f"render: {W}×{H} px in {seconds:.2f} s (level {level + 1} of {len(LEVELS)})"
+            self.show_status(f"render: {W}×{H} px in {seconds:.2f} s (level {level + 1} of {len(LEVELS)})")
             level += 1
 
 
 class Viewer:
     """A running viewer of ``scene`` at http://host:port (see :func:`serve`)."""
 
-    def __init__(self, scene: ViewerScene, host: str, port: int, long_side: int):
+    def __init__(self, scene: ViewerScene, host: str, port: int, long_side: int, layers: dict[str, bool]):
         import viser
 
         self.scene, self.long_side = scene, long_side
+        self.layers = {**DEFAULT_LAYERS, **layers}
         self.render_lock = threading.Lock()
         self.clients: dict[int, ClientView] = {}
         self.frames: list[FrameRecord] = []  # every frame sent so far, to any tab
@@ -338,7 +365,7 @@ class Viewer:
         centres = s.c2w[:, :3, 3]
         # Frustums about 1/20 of the cameras' distance from the scene centre.
         scale = 0.05 * float(np.median(np.linalg.norm(centres, axis=1))) or 0.1
-        self.frustums = []
+        self.frustums = []  # (the "cameras" layer)
         for i, c2w in enumerate(s.c2w):
             wxyz, position = viser_pose(c2w)
             self.frustums.append(
@@ -356,11 +383,23 @@ class Viewer:
                     color=(255, 140, 0),
                 )
             )
-        self.points = None
-        if s.points is not None:
-            self.points = api.add_point_cloud(
-                "/sparse_points", s.points.astype(np.float32), s.colours, point_size=0.01 * scale / 0.05
+        # Scene nodes of each layer the GUI toggles (the field is the background image instead).
+        self.nodes: dict[str, list] = {"cameras": self.frustums, "sparse points": [], "mesh": [], "dense points": []}
+        if s.sparse is not None:
+            xyz, rgb = s.sparse
+            self.nodes["sparse points"].append(
+                api.add_point_cloud("/sparse_points", xyz.astype(np.float32), rgb, point_size=0.2 * scale)
             )
+        if s.mesh_glb is not None:
+            self.nodes["mesh"].append(api.add_glb("/export/mesh", s.mesh_glb))  # the export's own GLB file
+        if s.dense is not None:
+            xyz, rgb = s.dense
+            self.nodes["dense points"].append(
+                api.add_point_cloud("/export/points", xyz.astype(np.float32), rgb, point_size=0.04 * scale)
+            )
+        for name, handles in self.nodes.items():
+            for handle in handles:
+                handle.visible = self.layers[name]
         # A new tab looks at the scene centre (the object, or a capture's focus). An object is seen
         # from behind and above the first training camera, so the frustums sit below it, not
         # around it; a capture's room from just above the first camera.
@@ -375,11 +414,14 @@ class Viewer:
         gui = self.server.gui
         gui.add_markdown(
             f"**{self.scene.name}**: {len(self.scene.names)} training cameras"
-            + (f", {len(self.scene.points):,} sparse points" if self.scene.points is not None else "")
+            + (f", {len(self.scene.sparse[0]):,} sparse points" if self.scene.sparse is not None else "")
         )
         size = gui.add_slider("resolution (px)", min=64, max=2048, step=16, initial_value=self.long_side)
-        cameras = gui.add_checkbox("training cameras", initial_value=True)
-        points = gui.add_checkbox("sparse points", initial_value=True, disabled=self.points is None)
+        field = gui.add_checkbox("radiance field", initial_value=self.layers["field"])
+        toggles = {
+            name: gui.add_checkbox(name, initial_value=self.layers[name] and bool(handles), disabled=not handles)
+            for name, handles in self.nodes.items()
+        }
         goto = gui.add_dropdown("go to camera", options=("-", *self.scene.names), initial_value="-")
 
         @size.on_update
@@ -388,15 +430,23 @@ class Viewer:
             for view in list(self.clients.values()):
                 view.camera_moved()
 
-        @cameras.on_update
+        @field.on_update
         def _(_event) -> None:
-            for handle in self.frustums:
-                handle.visible = cameras.value
+            self.layers["field"] = field.value
+            for view in list(self.clients.values()):
+                if field.value:
+                    view.camera_moved()
+                else:
+                    view.client.scene.set_background_image(None)
+                    view.show_status("render: off (radiance field unticked)")
 
-        @points.on_update
-        def _(_event) -> None:
-            if self.points is not None:
-                self.points.visible = points.value
+        for name, box in toggles.items():
+
+            @box.on_update
+            def _(_event, name=name, box=box) -> None:
+                self.layers[name] = box.value
+                for handle in self.nodes[name]:
+                    handle.visible = box.value
 
         @goto.on_update
         def _(event) -> None:
@@ -427,9 +477,12 @@ class Viewer:
             view.close()
 
 
-def serve(scene: ViewerScene, host: str = "127.0.0.1", port: int = 8080, long_side: int = 640) -> Viewer:
-    """Start the viewer (in background threads) and return it; :meth:`Viewer.stop` ends it."""
-    return Viewer(scene, host, port, long_side)
+def serve(
+    scene: ViewerScene, host: str = "127.0.0.1", port: int = 8080, long_side: int = 640, **layers: bool
+) -> Viewer:
+    """Start the viewer (in background threads) and return it; :meth:`Viewer.stop` ends it.
+    ``layers`` switch what a new page shows (keys of DEFAULT_LAYERS, spaces as underscores)."""
+    return Viewer(scene, host, port, long_side, {k.replace("_", " "): v for k, v in layers.items()})
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -438,6 +491,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("target", nargs="?", help="results/<scene> (or a model.pt with --data)")
     parser.add_argument("--model", default=None, help="model.pt (default: results/train/<scene>/model.pt)")
     parser.add_argument("--data", default=None, help="the dataset it was trained on (default: data/<scene>)")
+    parser.add_argument(
+        "--export", default=None, help="export folder to show too (default: results/export/<scene> if made)"
+    )
     parser.add_argument(
         "--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)"
     )
@@ -456,7 +512,7 @@ def run(args: argparse.Namespace) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     model_path, data_dir = resolve_inputs(args.target, args.model, args.data)
-    scene = load_scene(model_path, data_dir, settings_from_args(args))
+    scene = load_scene(model_path, data_dir, settings_from_args(args), export_folder(args.target, args.export))
     long_side = args.resolution or (1280 if scene.device.type == "cuda" else 640)
     viewer = serve(scene, args.host, args.port, long_side)
     if args.host not in ("127.0.0.1", "localhost", "::1"):

@@ -88,7 +88,17 @@ def test_the_mesh_of_a_box_field_is_the_box_in_its_colour(scene, tmp_path):
     assert position["count"] == len(xyz) and position["type"] == "VEC3"
     assert np.allclose(position["min"], xyz.min(0), atol=1e-5) and np.allclose(position["max"], xyz.max(0), atol=1e-5)
     assert meta["accessors"][primitive["indices"]]["count"] == 3 * summary["mesh"]["faces"]
-    assert "COLOR_0" in primitive["attributes"] and len(blob) > 0
+    # glTF's COLOR_0 is linear light: the box's sRGB colour, linearised.
+    colour = meta["accessors"][primitive["attributes"]["COLOR_0"]]
+    view = meta["bufferViews"][colour["bufferView"]]
+    assert colour["componentType"] == 5121 and colour["normalized"]  # UNSIGNED_BYTE, [0, 1]
+    width = {"VEC3": 3, "VEC4": 4}[colour["type"]]
+    start = view.get("byteOffset", 0) + colour.get("byteOffset", 0)
+    stride = view.get("byteStride", width)
+    values = np.frombuffer(blob[start : start + stride * colour["count"]], np.uint8).reshape(-1, stride)[:, :3]
+    linear = (np.array(COLOUR) + 0.055) / 1.055
+    linear = np.where(np.array(COLOUR) <= 0.04045, np.array(COLOUR) / 12.92, linear**2.4) * 255
+    assert np.abs(values.astype(float) - linear).max() <= 1.5
 
 
 def test_dense_points_lie_on_the_box_and_cameras_are_the_training_ones(scene, tmp_path):

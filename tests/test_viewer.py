@@ -15,6 +15,7 @@ import viser.transforms as vtf
 from model_fixtures import COLOUR, HALF, box_scene
 
 from pipeline import PipelineError, viewer
+from pipeline.export import export_scene
 from pipeline.render import RenderCancelled, render_image
 from tests.browser import Browser, find_chromium, wait_for
 from tests.capture_fixtures import default_settings
@@ -137,6 +138,31 @@ def test_a_browser_shows_the_field_coarse_first_then_sharp_and_again_after_a_mov
                 client.camera.wxyz, client.camera.position = wxyz, position
             wait_for(lambda: sharp()[-1] >= seen, 120, "a full-size frame of the moved camera")
             assert v.frames[seen].level == 0
+    finally:
+        v.stop()
+
+
+@pytest.mark.slow
+def test_the_exported_mesh_opens_in_a_browser_in_the_fields_colour(tmp_path, chromium):
+    # The export's own GLB, read by three.js's glTF loader in the page, the field switched off:
+    # what shows is the file. Shaded, so compared by hue: the box's red/green and blue/green
+    # ratios (4 and 2) against the frustums' orange and the white page.
+    model, data = box_scene(tmp_path)
+    settings = default_settings()
+    settings["export"].update({"resolution": 48, "density_threshold": 1.0, "point_stride": 2})
+    export_scene(model, data, tmp_path / "export", settings, progress=False)
+    scene = viewer.load_scene(model, data, default_settings(), viewer.export_folder(None, tmp_path / "export"))
+    v = viewer.serve(scene, port=0, field=False, mesh=True)
+    try:
+        with Browser(v.url, 1100, 700, chromium) as browser:
+
+            def box_hued() -> int:
+                rgb = iio.imread(browser.screenshot(tmp_path / "mesh.png"))[..., :3].astype(float) + 1.0
+                r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+                return int(((r > 2.5 * g) & (b > 1.4 * g) & (r > 1.4 * b)).sum())
+
+            wait_for(lambda: box_hued() > 500, 60, "the exported box in a screenshot of the page")
+        assert v.frames == []  # nothing rendered: the field was off
     finally:
         v.stop()
 
