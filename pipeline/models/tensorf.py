@@ -84,6 +84,21 @@ AUTO_FAINT_STEPS = 100
 RENDER_WEIGHT_THRESHOLD = 1e-3
 # Submodules of the field that older checkpoints kept on the model itself.
 FIELD_PARTS = ("density.", "appearance.", "basis.", "decoder.", "codes.")
+# The spec keys the field (pipeline.fields.vm.TensoRFField) is built from; the rest steer sampling,
+# the schedule and the losses.
+FIELD_KEYS = (
+    "density_rank",
+    "app_rank",
+    "app_dim",
+    "feat_pe",
+    "view_pe",
+    "mlp_width",
+    "decoder",
+    "density_shift",
+    "density_scale",
+    "num_images",
+    "appearance_dim",
+)
 
 __all__ = ["TensoRF"]
 
@@ -198,20 +213,7 @@ class TensoRF(RadianceModel):
             distortion_weight=float(distortion_weight),
             tv_weight=float(tv_weight),
         )
-        self.field = TensoRFField(
-            resolution,
-            density_rank=density_rank,
-            app_rank=app_rank,
-            app_dim=app_dim,
-            feat_pe=feat_pe,
-            view_pe=view_pe,
-            mlp_width=mlp_width,
-            decoder=decoder,
-            density_shift=density_shift,
-            density_scale=density_scale,
-            num_images=num_images,
-            appearance_dim=appearance_dim,
-        )
+        self.field = TensoRFField(resolution, **{key: self._spec[key] for key in FIELD_KEYS})
         self.register_buffer("aabb", torch.tensor(self._spec["aabb"]), persistent=False)
         self.estimator = OccupancyGrid(
             self._spec["mask_aabb"], mask_resolution, contracted=bool(unbounded), steps=self._spec["mask_steps"]
