@@ -123,7 +123,7 @@ class RaySteps:
 
     def rows(self, idx: torch.Tensor) -> "RaySteps":
         """The plan of the rays ``idx`` only."""
-        pick = lambda v: None if v is None else v[idx]  # noqa: E731
+        pick = lambda v: None if v is None else v.index_select(0, idx)  # noqa: E731
         return RaySteps(*(pick(getattr(self, f)) for f in ("t0", "step_t", "n_lin", "n", "rate", "du", "u_far")))
 
     def t_at(self, kf: torch.Tensor) -> torch.Tensor:

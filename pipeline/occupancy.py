@@ -286,34 +286,44 @@ class OccupancyGrid(nn.Module):
         # Results go into dense (R, total) arrays, so that nonzero() returns them sorted.
         keep_all = torch.zeros(R, total, dtype=torch.bool, device=device)
         sigma_all = torch.zeros(R, total, device=device)
+        # Rows are picked with index_select throughout: advanced indexing (aten::index) took ~17 %
+        # of a capture's render, several times index_select's time for the same gather.
         for start in range(0, total, block):
             if alive.numel() == 0:
                 break
             stop = min(start + block, total)
+
+            def live(v: torch.Tensor, alive=alive) -> torch.Tensor:
+                return v.index_select(0, alive)
+
             sub = steps.rows(alive)  # (A,) plans of the live rays
-            k = first[alive, None] + torch.arange(start, stop, device=device, dtype=first.dtype)  # (A, K)
-            t = sub.t_at(k + offset[alive, None])
-            valid = (k < n[alive, None]) & (t < t_end[alive, None])
+            k = live(first)[:, None] + torch.arange(start, stop, device=device, dtype=first.dtype)  # (A, K)
+            t = sub.t_at(k + live(offset)[:, None])
+            valid = (k < live(n)[:, None]) & (t < live(t_end)[:, None])
             if self.has_mask:
                 valid &= self.lookup(
-                    self.sample_mask_coords(g_rays[alive], rays_o[alive], rays_d[alive], t, t_end[alive]), clamp=False
+                    self.sample_mask_coords(live(g_rays), live(rays_o), live(rays_d), t, live(t_end)), clamp=False
                 )
-            r_idx, k_idx = torch.nonzero(valid, as_tuple=True)
+            flat = torch.nonzero(valid.reshape(-1)).squeeze(1)  # valid samples, row-major (A·K)
             sigma = torch.zeros(t.shape, device=device)
-            if r_idx.numel():
-                sigma[r_idx, k_idx] = sigma_fn(alive[r_idx], t[r_idx, k_idx])
+            if flat.numel():
+                r_idx = torch.div(flat, t.shape[1], rounding_mode="floor")
+                values = sigma_fn(alive.index_select(0, r_idx), t.reshape(-1).index_select(0, flat))
+                sigma.view(-1).index_copy_(0, flat, values)
             deltas = torch.full_like(sigma, step_world)
-            t_first = trans[alive, None]  # transmittance in front of this block
-            keep_all[alive, start:stop] = valid & (t_first * transmittance(sigma, deltas) > early_stop_eps)
-            sigma_all[alive, start:stop] = sigma
+            t_first = live(trans)[:, None]  # transmittance in front of this block
+            kept = valid & (t_first * transmittance(sigma, deltas) > early_stop_eps)
+            keep_all[:, start:stop].index_copy_(0, alive, kept)
+            sigma_all[:, start:stop].index_copy_(0, alive, sigma)
             t_after = t_first[:, 0] * torch.exp(-(sigma * deltas).sum(-1))
-            trans[alive] = t_after
-            alive = alive[(t_after > early_stop_eps) & (n_left[alive] > stop)]
+            trans.index_copy_(0, alive, t_after)
+            alive = alive[(t_after > early_stop_eps) & (live(n_left) > stop)]
         ray, j = torch.nonzero(keep_all, as_tuple=True)
-        k = first.long()[ray] + j
+        k = first.long().index_select(0, ray) + j
         sub = steps.rows(ray)
-        t = sub.t_at(k + offset[ray])
-        return Samples(ray, k, t, torch.full_like(t, step_world), sigma_all[ray, j])
+        t = sub.t_at(k + offset.index_select(0, ray))
+        sigma = sigma_all.reshape(-1).index_select(0, ray * total + j)
+        return Samples(ray, k, t, torch.full_like(t, step_world), sigma)
 
     def sample_mask_coords(self, g_rays, rays_o, rays_d, t, t_end) -> torch.Tensor:
         """(A, K, 3) mask coordinates of the candidate samples at t (A, K) of A rays (their

@@ -420,7 +420,7 @@ class TensoRF(RadianceModel):
             mask_o, mask_d = origins, dirs
 
         def sigma_fn(ray, t):
-            return self.sigma_norm(self.field_points(rays_f[ray], t))
+            return self.sigma_norm(self.field_points(rays_f.index_select(0, ray), t))
 
         return self.estimator.sampling(
             mask_o,
@@ -453,7 +453,7 @@ class TensoRF(RadianceModel):
         col, M = packed_to_padded(ray, R)
         M = max(M, 1)
         with record_function("tensorf.density"):
-            xn = self.field_points(rays_f[ray], s.t)  # samples in grid coordinates
+            xn = self.field_points(rays_f.index_select(0, ray), s.t)  # samples in grid coordinates
             sigma = self.sigma_norm(xn) if torch.is_grad_enabled() else s.sigma
 
         # Padded (R, M) layout for the shared compositing functions: a padding slot has σ = 0,
@@ -471,13 +471,15 @@ class TensoRF(RadianceModel):
             threshold = FAINT_WEIGHT_THRESHOLD if self._spec.get("faint") else self._spec["weight_threshold"]
             if not torch.is_grad_enabled():
                 threshold = max(threshold, RENDER_WEIGHT_THRESHOLD)
-            show = weights.detach()[ray, col] > threshold
+            # (index_select: several times faster than advanced indexing for the same gathers)
+            show = torch.nonzero(weights.detach().reshape(-1).index_select(0, ray * M + col) > threshold).squeeze(1)
             rgb = torch.zeros(R, M, 3, device=device)
-            if show.any():
-                shown = ray[show]
+            if show.numel():
+                shown = ray.index_select(0, show)
                 viewdir = dirs / dirs.norm(dim=-1, keepdim=True)  # (R, 3): per ray, see AppearanceMLP
                 rgb = rgb.index_put(
-                    (shown, col[show]), self.rgb_norm(xn[show], viewdir, self.codes_for(R, image_index), shown)
+                    (shown, col.index_select(0, show)),
+                    self.rgb_norm(xn.index_select(0, show), viewdir, self.codes_for(R, image_index), shown),
                 )
         with record_function("tensorf.composite"):
             out = composite(weights, rgb, t_pad, None if self.unbounded else background)
@@ -485,10 +487,10 @@ class TensoRF(RadianceModel):
             # Positions in bins (about one grid voxel each, in contracted space), scaled so a ray
             # across the whole grid spans ~2.
             unit = self._spec["step_ratio"] / (sum(self._spec["resolution"]) / 3 - 1)
-            s_pad = torch.zeros(R, M, device=device).index_put((ray, col), (s.k + offset[ray]) * unit)
+            s_pad = torch.zeros(R, M, device=device).index_put((ray, col), (s.k + offset.index_select(0, ray)) * unit)
             out["distortion"] = distortion(weights, s_pad, torch.full_like(s_pad, unit))
         # Work done for this batch, for logs and benchmarks (not part of the model's state).
-        self.last_counts = (int(ray.shape[0]), int(show.sum()), R)
+        self.last_counts = (int(ray.shape[0]), int(show.numel()), R)
         return out
 
     # --- training ----------------------------------------------------------------------------
