@@ -23,3 +23,4 @@ dependencies:
       - jsonschema>=4.20
       - pillow-heif>=0.18
       - trimesh>=4.0
+      - viser>=1.0,<2
