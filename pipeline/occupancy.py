@@ -412,3 +412,16 @@ def packed_to_padded(ray: torch.Tensor, num_rays: int):
     first = torch.cumsum(counts, 0) - counts
     col = torch.arange(ray.shape[0], device=ray.device) - first[ray]
     return col, int(counts.max()) if ray.numel() else 0
+
+
+def padded(values: torch.Tensor, ray: torch.Tensor, col: torch.Tensor, num_rays: int, width: int) -> torch.Tensor:
+    """Packed per-sample ``values`` (P, ...) placed at (``ray``, ``col``) of a zero (R, M, ...)
+    array (see :func:`packed_to_padded`); padding slots stay 0 (σ = 0 neither absorbs nor shows).
+
+    >>> padded(torch.tensor([1.0, 2.0, 3.0]), torch.tensor([0, 0, 2]), torch.tensor([0, 1, 0]), 3, 2)
+    tensor([[1., 2.],
+            [0., 0.],
+            [3., 0.]])
+    """
+    out = torch.zeros(num_rays, width, *values.shape[1:], device=values.device, dtype=values.dtype)
+    return out.index_put((ray, col), values)

@@ -30,6 +30,13 @@ import numpy as np
 import torch
 
 from pipeline import PipelineError
+from pipeline.cameras import (
+    c2w_opencv_to_opengl,
+    c2w_opengl_to_opencv,
+    focal_from_fov,
+    fov_from_focal,
+    intrinsics_matrix,
+)
 from pipeline.checkpoint import load_state, model_from_state, pick_device
 from pipeline.dataset import load_split
 from pipeline.io import read_ply
@@ -45,7 +52,6 @@ DEFAULT_LAYERS = {"field": True, "cameras": True, "sparse points": True, "mesh":
 NEAR_FLOOR = 0.01  # the nearest a ray starts, x the content radius (a camera inside the content)
 # Where a new tab's camera starts: (x the first training camera's place, + this x its distance up).
 START_BOUNDED, START_UNBOUNDED = (1.5, 0.5), (1.0, 0.15)
-GL_TO_CV = np.diag([1.0, -1.0, -1.0])  # OpenGL camera axes (y up, z back) <-> OpenCV (y down, z forward)
 
 
 @dataclass
@@ -132,7 +138,6 @@ def load_scene(model_path: Path, data_dir: Path, settings: dict, export_dir: Pat
     )
     from pipeline.transforms import NERFSTUDIO_PLY
 
-    fy = float(split.K[0, 1, 1])
     # The training cameras see content from near to far: within this of the centre.
     distance = float(np.median(np.linalg.norm(split.c2w[:, :3, 3].double().numpy(), axis=1)))
     radius = max(distance - split.near, split.far - distance)
@@ -140,7 +145,7 @@ def load_scene(model_path: Path, data_dir: Path, settings: dict, export_dir: Pat
         model=model,
         name=data_dir.name,
         c2w=split.c2w.double().numpy(),
-        fov_y=2.0 * math.atan(split.height / (2.0 * fy)),
+        fov_y=fov_from_focal(split.height, float(split.K[0, 1, 1])),
         aspect=split.width / split.height,
         thumbnails=thumbnails(split.images),
         names=[Path(n).stem for n in split.names],
@@ -180,17 +185,18 @@ def viser_pose(c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """OpenGL camera-to-world (4, 4) -> viser's (wxyz (4,), position (3,)), OpenCV axes."""
     import viser.transforms as vtf
 
-    return vtf.SO3.from_matrix(c2w[:3, :3] @ GL_TO_CV).wxyz, np.asarray(c2w[:3, 3], dtype=np.float64)
+    cv = c2w_opengl_to_opencv(c2w)
+    return vtf.SO3.from_matrix(cv[:3, :3]).wxyz, cv[:3, 3]
 
 
 def c2w_from_viser(wxyz, position) -> np.ndarray:
     """viser's camera (wxyz, position; OpenCV axes) -> OpenGL camera-to-world (4, 4)."""
     import viser.transforms as vtf
 
-    c2w = np.eye(4)
-    c2w[:3, :3] = vtf.SO3(np.asarray(wxyz, dtype=np.float64)).as_matrix() @ GL_TO_CV
-    c2w[:3, 3] = position
-    return c2w
+    cv = np.eye(4)
+    cv[:3, :3] = vtf.SO3(np.asarray(wxyz, dtype=np.float64)).as_matrix()
+    cv[:3, 3] = position
+    return c2w_opencv_to_opengl(cv)
 
 
 def view_size(aspect: float, long_side: int, divisor: int) -> tuple[int, int]:
@@ -199,12 +205,6 @@ def view_size(aspect: float, long_side: int, divisor: int) -> tuple[int, int]:
     if aspect >= 1.0:
         return max(1, round(side / aspect)), side
     return side, max(1, round(side * aspect))
-
-
-def intrinsics(fov_y: float, height: int, width: int) -> np.ndarray:
-    """(3, 3) pinhole K of a view of vertical field of view ``fov_y`` (radians), centred."""
-    f = height / (2.0 * math.tan(fov_y / 2.0))
-    return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
 
 
 def view_bounds(scene: ViewerScene, camera: ViewCamera) -> tuple[float, float]:
@@ -220,7 +220,8 @@ def render_view(scene: ViewerScene, camera: ViewCamera, long_side: int, divisor:
     """Render ``camera`` at (long_side / divisor) px: ``rgb`` (H, W, 3) uint8 and ``depth``
     (H, W) float32, the camera-z distance of the surface (far where the ray found none)."""
     H, W = view_size(camera.aspect, long_side, divisor)
-    K = torch.from_numpy(intrinsics(camera.fov_y, H, W)).float()
+    f = focal_from_fov(H, camera.fov_y)
+    K = torch.from_numpy(intrinsics_matrix(f, f, W / 2.0, H / 2.0)).float()
     near, far = view_bounds(scene, camera)
     with torch.no_grad():
         out = render_image(

@@ -15,24 +15,13 @@ import viser.transforms as vtf
 from model_fixtures import COLOUR, HALF, box_scene
 
 from pipeline import PipelineError, viewer
+from pipeline.cameras import focal_from_fov, intrinsics_matrix, look_at
 from pipeline.export import export_scene
 from pipeline.render import RenderCancelled, render_image
 from tests.browser import Browser, find_chromium, wait_for
 from tests.capture_fixtures import default_settings
 
 PINK = np.array(COLOUR) * 255  # the box's colour as the page shows it
-
-
-def look_at(position, target=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """OpenGL camera-to-world of a camera at ``position`` looking at ``target``, +z up."""
-    position = np.asarray(position, dtype=np.float64)
-    forward = np.asarray(target) - position
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    c2w = np.eye(4)
-    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, np.cross(right, forward), -forward, position
-    return c2w
 
 
 @pytest.fixture
@@ -42,7 +31,7 @@ def scene(tmp_path) -> viewer.ViewerScene:
 
 
 def test_viser_cameras_and_ours_are_the_same_camera():
-    c2w = look_at([3.0, 1.0, 2.0])
+    c2w = look_at([3.0, 1.0, 2.0], [0.0, 0.0, 0.0])
     wxyz, position = viewer.viser_pose(c2w)
     R = vtf.SO3(wxyz).as_matrix()  # viser: OpenCV axes, +z where the camera looks, +y down the image
     assert np.allclose(R[:, 2], -c2w[:3, 2]) and np.allclose(R[:, 1], -c2w[:3, 1])
@@ -53,7 +42,7 @@ def test_viser_cameras_and_ours_are_the_same_camera():
 def test_a_camera_beyond_the_datasets_far_sees_the_scene_at_its_depth(scene):
     # The dataset's rays end at far = 5; this camera is 8 units out, looking at the box's
     # x = +0.4 face.
-    camera = viewer.ViewCamera(look_at([8.0, 0.0, 0.0]), scene.fov_y, 4 / 3)
+    camera = viewer.ViewCamera(look_at([8.0, 0.0, 0.0], [0.0, 0.0, 0.0]), scene.fov_y, 4 / 3)
     frame = viewer.render_view(scene, camera, 64, 1)
     H, W = frame["rgb"].shape[:2]
     assert (H, W) == (48, 64)
@@ -70,8 +59,9 @@ def test_a_render_stops_between_chunks_once_cancelled(scene):
         asked.append(1)
         return len(asked) == 3
 
-    K = torch.tensor(viewer.intrinsics(scene.fov_y, 20, 20), dtype=torch.float32)
-    c2w = torch.tensor(look_at([3.0, 0.0, 0.0]), dtype=torch.float32)
+    f = focal_from_fov(20, scene.fov_y)
+    K = torch.tensor(intrinsics_matrix(f, f, 10.0, 10.0), dtype=torch.float32)
+    c2w = torch.tensor(look_at([3.0, 0.0, 0.0], [0.0, 0.0, 0.0]), dtype=torch.float32)
     kw = dict(num_samples=16, background=1.0, chunk=100, device="cpu")  # 400 rays: 4 chunks
     with pytest.raises(RenderCancelled):
         render_image(scene.model, 20, 20, K, c2w, 1.0, 5.0, cancel=cancel, **kw)
@@ -133,7 +123,7 @@ def test_a_browser_shows_the_field_coarse_first_then_sharp_and_again_after_a_mov
             # the browser, and its view starts over, coarse.
             seen = len(v.frames)
             client = next(iter(v.server.get_clients().values()))
-            wxyz, position = viewer.viser_pose(look_at([0.0, -4.0, 1.0]))
+            wxyz, position = viewer.viser_pose(look_at([0.0, -4.0, 1.0], [0.0, 0.0, 0.0]))
             with client.atomic():
                 client.camera.wxyz, client.camera.position = wxyz, position
             wait_for(lambda: sharp()[-1] >= seen, 120, "a full-size frame of the moved camera")

@@ -25,7 +25,7 @@ from pipeline.contraction import even_steps
 from pipeline.encoding import encoded_size, positional_encoding
 from pipeline.fields.mlp import MLPField
 from pipeline.models.base import RadianceModel
-from pipeline.occupancy import OccupancyGrid, packed_to_padded, ray_box
+from pipeline.occupancy import OccupancyGrid, packed_to_padded, padded, ray_box
 from pipeline.render import composite, compositing_weights, render_samples
 from pipeline.sampling import sample_pdf, stratified_samples
 
@@ -238,7 +238,7 @@ class Nerf(RadianceModel):
         steps = even_steps(t0, t_end, step_world / dirs.norm(dim=-1))
 
         def sigma_fn(ray, t):
-            return self.density_at(torch.addcmul(origins[ray], t[:, None], dirs[ray]))
+            return self.density_at(torch.addcmul(origins.index_select(0, ray), t[:, None], dirs.index_select(0, ray)))
 
         return self.estimator.sampling(
             origins,
@@ -261,13 +261,10 @@ class Nerf(RadianceModel):
         M = max(M, 1)
         # The field with gradients on the kept samples only (P of them); with none the call still
         # links the output to the weights, so backward() works on a batch that kept nothing.
-        sigma, rgb = self.query(torch.addcmul(origins[s.ray], s.t[:, None], dirs[s.ray]), dirs[s.ray])
-        # Padded (R, M) layout: a padding slot has σ = 0, so it neither absorbs nor shows colour;
-        # each kept sample stands for one step (σ per world unit, δ in world units).
-        idx = (s.ray, col)
-        sigma_pad = torch.zeros(R, M, device=device, dtype=sigma.dtype).index_put(idx, sigma)
-        rgb_pad = torch.zeros(R, M, 3, device=device, dtype=rgb.dtype).index_put(idx, rgb)
-        t_pad = torch.zeros(R, M, device=device).index_put(idx, s.t)
+        sample_dirs = dirs.index_select(0, s.ray)
+        sigma, rgb = self.query(torch.addcmul(origins.index_select(0, s.ray), s.t[:, None], sample_dirs), sample_dirs)
+        # Padded (R, M) layout; each kept sample stands for one step (σ per world unit, δ in world units).
+        sigma_pad, rgb_pad, t_pad = (padded(v, s.ray, col, R, M) for v in (sigma, rgb, s.t))
         weights = compositing_weights(sigma_pad, torch.full((R, M), self.step_size(), device=device))
         self.last_counts = (int(s.ray.shape[0]), int(s.ray.shape[0]), R)  # for logs and benchmarks
         return composite(weights, rgb_pad, t_pad, background)

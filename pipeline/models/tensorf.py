@@ -57,6 +57,7 @@ from pipeline.models.base import RadianceModel
 from pipeline.occupancy import (
     OccupancyGrid,
     packed_to_padded,
+    padded,
     ray_box,
 )
 from pipeline.render import composite, compositing_weights, distortion
@@ -460,9 +461,9 @@ class TensoRF(RadianceModel):
         # so it neither absorbs nor shows colour; each kept sample stands for one step of length δ
         # (in the contracted shell too: density there is per contracted step, see pipeline.contraction).
         with record_function("tensorf.composite"):
-            sigma_pad = torch.zeros(R, M, device=device).index_put((ray, col), sigma)
+            sigma_pad = padded(sigma, ray, col, R, M)
             deltas = torch.full((R, M), self.step_size(), device=device)
-            t_pad = torch.zeros(R, M, device=device).index_put((ray, col), s.t)
+            t_pad = padded(s.t, ray, col, R, M)
             weights = compositing_weights(sigma_pad, deltas)
 
         # Colour only where the weight can be seen; elsewhere it would be multiplied by ~0.
@@ -487,7 +488,7 @@ class TensoRF(RadianceModel):
             # Positions in bins (about one grid voxel each, in contracted space), scaled so a ray
             # across the whole grid spans ~2.
             unit = self._spec["step_ratio"] / (sum(self._spec["resolution"]) / 3 - 1)
-            s_pad = torch.zeros(R, M, device=device).index_put((ray, col), (s.k + offset.index_select(0, ray)) * unit)
+            s_pad = padded((s.k + offset.index_select(0, ray)) * unit, ray, col, R, M)
             out["distortion"] = distortion(weights, s_pad, torch.full_like(s_pad, unit))
         # Work done for this batch, for logs and benchmarks (not part of the model's state).
         self.last_counts = (int(ray.shape[0]), int(show.numel()), R)
