@@ -5,7 +5,7 @@
 
 Makes an SDR clip of a few real photos (the shared kitchen capture by default), re-encodes it
 the way an iPhone records HDR (HEVC Main 10, BT.2020 primaries, HLG transfer, tagged in the
-container; ``tests/test_video.py::write_hlg_copy``), then decodes the HLG clip twice: as it is
+container; ``tests/capture_fixtures.py::write_hlg_copy``), then decodes the HLG clip twice: as it is
 (OpenCV, what a pipeline unaware of the transfer gets) and through ``extract_frames`` (which
 reads the tags and tone-maps to SDR BT.709). Prints the mean absolute error of each against the
 SDR frames (0-255 per channel) and saves one frame of each side by side: original | as decoded |
@@ -21,14 +21,13 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))  # the test modules import their fixtures by plain name
 
 import cv2  # noqa: E402
 import imageio.v3 as iio  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pipeline import config, video  # noqa: E402
-from tests.test_video import write_hlg_copy  # noqa: E402
+from tests.capture_fixtures import write_hlg_copy  # noqa: E402
 
 KITCHEN = ROOT.parent / "shared" / "data" / "captures" / "kitchen" / "photos"
 

@@ -6,12 +6,13 @@ Everything is generated in code (pipeline.synthetic); nothing is downloaded.
 from __future__ import annotations
 
 import json
+import subprocess
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from pipeline import config, synthetic
+from pipeline import config, synthetic, video
 from pipeline.cameras import c2w_opengl_to_opencv, project
 from pipeline.geometry import rotation_angle_deg, umeyama
 
@@ -220,3 +221,32 @@ def pose_accuracy(dataset_dir: Path, frames_json: Path, truth: dict, frame_scale
         "median_pixel_err": float(np.median(pixel_err)),
         "p95_pixel_err": float(np.percentile(pixel_err, 95)),
     }
+
+
+def write_hlg_copy(sdr: Path, out: Path) -> None:
+    """``sdr`` re-encoded as an iPhone-style HDR clip: HEVC Main 10, BT.2020 primaries and HLG
+    transfer (100 nits as the SDR white), tagged so in the container, by imageio-ffmpeg's ffmpeg."""
+    chain = "zscale=tin=bt709:pin=bt709:min=bt709:t=arib-std-b67:p=bt2020:m=bt2020nc:npl=100,format=yuv420p10le"
+    subprocess.run(
+        [
+            video.ffmpeg_exe(),
+            "-hide_banner",
+            "-loglevel",
+            "error",
+            "-y",
+            "-i",
+            str(sdr),
+            "-vf",
+            chain,
+            "-c:v",
+            "libx265",
+            "-crf",
+            "12",
+            "-tag:v",
+            "hvc1",
+            "-x265-params",
+            "colorprim=bt2020:transfer=arib-std-b67:colormatrix=bt2020nc:log-level=error",
+            str(out),
+        ],
+        check=True,
+    )

@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from capture_fixtures import default_settings, write_orbit_photos, write_orbit_video
+from capture_fixtures import default_settings, write_hlg_copy, write_orbit_photos, write_orbit_video
 
 from pipeline import PipelineError, synthetic, video
 
@@ -197,35 +197,6 @@ def test_exif_orientation_is_applied(tmp_path):
     out = cv2.imread(str(tmp_path / "images" / "P0.png"))
     assert out.shape == (96, 64, 3)  # upright: portrait
     assert out[:15].mean() > 200 and out[-30:].mean() < 30  # the left band is now on top
-
-
-def write_hlg_copy(sdr: Path, out: Path) -> None:
-    """``sdr`` re-encoded as an iPhone-style HDR clip: HEVC Main 10, BT.2020 primaries and HLG
-    transfer (100 nits as the SDR white), tagged so in the container, by imageio-ffmpeg's ffmpeg."""
-    chain = "zscale=tin=bt709:pin=bt709:min=bt709:t=arib-std-b67:p=bt2020:m=bt2020nc:npl=100,format=yuv420p10le"
-    subprocess.run(
-        [
-            video.ffmpeg_exe(),
-            "-hide_banner",
-            "-loglevel",
-            "error",
-            "-y",
-            "-i",
-            str(sdr),
-            "-vf",
-            chain,
-            "-c:v",
-            "libx265",
-            "-crf",
-            "12",
-            "-tag:v",
-            "hvc1",
-            "-x265-params",
-            "colorprim=bt2020:transfer=arib-std-b67:colormatrix=bt2020nc:log-level=error",
-            str(out),
-        ],
-        check=True,
-    )
 
 
 def test_an_hdr_video_is_tone_mapped_to_the_colours_of_its_sdr_original(tmp_path):
