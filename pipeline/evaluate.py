@@ -25,7 +25,7 @@ from matplotlib import colormaps
 from pipeline import PipelineError, __version__, appearance, camera_path
 from pipeline.checkpoint import load_state, model_from_state, pick_device
 from pipeline.dataset import load_split, read_split
-from pipeline.io import atomic_dir, write_json
+from pipeline.io import atomic_dir, to_uint8, write_json
 from pipeline.metrics import psnr, ssim
 from pipeline.progress import bar
 from pipeline.provenance import runtime, versions
@@ -34,10 +34,6 @@ from pipeline.render import render_image
 from pipeline.report import StageClock, write_report
 
 STAGE = "evaluate"
-
-
-def to_uint8(img: np.ndarray) -> np.ndarray:
-    return (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
 def colorize_depth(depth: np.ndarray, acc: np.ndarray, near: float, far: float) -> np.ndarray:

@@ -21,7 +21,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pipeline import PipelineError  # noqa: E402
-from pipeline.io import atomic_dir, write_json  # noqa: E402
+from pipeline.io import atomic_dir, to_uint8, write_json  # noqa: E402
 from pipeline.records import MetricsRecord
 
 
@@ -93,7 +93,7 @@ def image2d_report(runs: list[Path], out_dir: Path) -> dict:
         )
         plot_fit_curves(runs, metrics, source, tmp / "psnr.png")
         plot_reconstructions(runs, metrics, target, tmp / "reconstructions.png")
-        iio.imwrite(tmp / "target.png", (np.clip(target, 0, 1) * 255 + 0.5).astype(np.uint8))
+        iio.imwrite(tmp / "target.png", to_uint8(target))
         for run, m in zip(runs, metrics):
             shutil.copyfile(run / "reconstruction.png", tmp / f"{m['variant']}.png")
         summary = {"source": source, "size": size, "variants": {m["variant"]: m for m in metrics}}

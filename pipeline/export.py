@@ -33,7 +33,7 @@ import torch
 from pipeline import PipelineError
 from pipeline.checkpoint import load_state, model_from_state, pick_device
 from pipeline.dataset import load_split
-from pipeline.io import atomic_dir, write_json, write_ply_points
+from pipeline.io import atomic_dir, to_uint8, write_json, write_ply_points
 from pipeline.progress import bar
 from pipeline.rays import get_rays
 
@@ -90,7 +90,7 @@ def surface_mesh(model, lo: np.ndarray, hi: np.ndarray, resolution: int, thresho
         "faces": faces,
         "normals": normals,
         "level": level,
-        "colours": (rgb.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8),
+        "colours": to_uint8(rgb.numpy()),
     }
 
 
@@ -123,7 +123,7 @@ def dense_points(
         t = depth / acc.clamp_min(1e-6)
         keep = (acc >= min_opacity) & (t > 0) & (t <= split.far)
         xyz.append((o[keep] + t[keep, None] * d[keep]).numpy())
-        rgb.append((colour[keep].clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8))
+        rgb.append(to_uint8(colour[keep].numpy()))
     return np.concatenate(xyz), np.concatenate(rgb)
 
 

@@ -23,7 +23,7 @@ from pipeline import PipelineError
 from pipeline.checkpoint import pick_device
 from pipeline.encoding import encoded_size, positional_encoding
 from pipeline.fields.mlp import make_activation, siren_init_
-from pipeline.io import atomic_file, write_json
+from pipeline.io import atomic_file, to_uint8, write_json
 from pipeline.metrics import mse_to_psnr
 from pipeline.progress import bar
 
@@ -149,7 +149,7 @@ def fit_image(source: str, out_dir: str | Path, settings: dict, variant: str, *,
     }
     out_dir.mkdir(parents=True, exist_ok=True)
     with atomic_file(out_dir / "reconstruction.png") as tmp:
-        iio.imwrite(tmp, (np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8), extension=".png")
+        iio.imwrite(tmp, to_uint8(image), extension=".png")
     with atomic_file(out_dir / "log.csv") as tmp, open(tmp, "w", newline="") as fh:
         csv.writer(fh).writerows([["iteration", "seconds", "loss", "psnr"], *rows])
     write_json(out_dir / "metrics.json", metrics)  # last: its presence means the run is complete

@@ -40,6 +40,15 @@ PAUSE_SECONDS = 600.0
 _PARKED = "x"
 
 
+def to_uint8(img) -> np.ndarray:
+    """Colours in [0, 1] (an array or a CPU tensor, any shape) -> uint8, clipped and rounded.
+
+    >>> to_uint8(np.array([-0.1, 0.5, 1.2], np.float32))
+    array([  0, 128, 255], dtype=uint8)
+    """
+    return (np.clip(np.asarray(img), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

@@ -39,7 +39,7 @@ from pipeline.cameras import (
 )
 from pipeline.checkpoint import load_state, model_from_state, pick_device
 from pipeline.dataset import load_split
-from pipeline.io import read_ply
+from pipeline.io import read_ply, to_uint8
 from pipeline.render import RenderCancelled, render_image
 
 STAGE = "view"
@@ -166,7 +166,7 @@ def thumbnails(images: torch.Tensor) -> np.ndarray:
     height = min(THUMBNAIL_HEIGHT, images.shape[1])
     width = max(1, round(images.shape[2] * height / images.shape[1]))
     small = torch.nn.functional.interpolate(images.permute(0, 3, 1, 2), size=(height, width), mode="area")
-    return (small.permute(0, 2, 3, 1).clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy()
+    return to_uint8(small.permute(0, 2, 3, 1).numpy())
 
 
 def read_points(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
@@ -242,7 +242,7 @@ def render_view(scene: ViewerScene, camera: ViewCamera, long_side: int, divisor:
     # Directions have unit depth, so the expected t is the camera-z depth; normalised by the
     # opacity, and pushed to the far end where the ray met (almost) nothing.
     depth = np.where(acc > 0.5, out["depth"].numpy() / np.maximum(acc, 1e-6), far * 10.0)
-    rgb = (out["rgb"].clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+    rgb = to_uint8(out["rgb"].numpy())
     return {"rgb": rgb, "depth": depth.astype(np.float32)}
 
 
