@@ -464,13 +464,11 @@ class Viewer:
         view = ClientView(self, client)
         self.clients[client.client_id] = view
 
-        @client.camera.on_update
-        def _(camera) -> None:
+        def moved(camera) -> None:  # a viser CameraHandle
             view.camera_moved(ViewCamera(c2w_from_viser(camera.wxyz, camera.position), camera.fov, camera.aspect))
 
-        # The first camera message may have arrived before this handler: render what is known.
-        camera = client.camera
-        view.camera_moved(ViewCamera(c2w_from_viser(camera.wxyz, camera.position), camera.fov, camera.aspect))
+        client.camera.on_update(moved)
+        moved(client.camera)  # the first camera message may have arrived before this handler
 
     def _disconnect(self, client) -> None:
         view = self.clients.pop(client.client_id, None)
