@@ -23,7 +23,7 @@ import torch
 
 from pipeline.metrics import psnr, ssim
 from pipeline.rays import rays_from_pixels
-from pipeline.render import render_image
+from pipeline.render import render_rays
 
 FIT_STEPS = 100
 FIT_RAYS = 1024
@@ -40,11 +40,11 @@ def has_codes(model) -> bool:
     return getattr(model, "mean_code", None) is not None and model.mean_code() is not None
 
 
-def left_half_rays(H: int, W: int, K: torch.Tensor, c2w: torch.Tensor):
-    """Rays (P, 3), (P, 3) of the pixels in columns 0 … W//2 − 1, row-major."""
-    v, u = torch.meshgrid(
-        torch.arange(H, dtype=torch.float32) + 0.5, torch.arange(W // 2, dtype=torch.float32) + 0.5, indexing="ij"
-    )
+def half_rays(H: int, W: int, K: torch.Tensor, c2w: torch.Tensor, right: bool = False):
+    """Rays (P, 3), (P, 3) of the pixels in columns 0 … W//2 − 1 (``right``: W//2 … W − 1),
+    row-major."""
+    columns = torch.arange(W // 2, W) if right else torch.arange(W // 2)
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32) + 0.5, columns.float() + 0.5, indexing="ij")
     return rays_from_pixels(u.reshape(-1), v.reshape(-1), K, c2w)
 
 
@@ -63,7 +63,7 @@ def fit_test_code(
     """The code (appearance_dim,) that best explains the left half of ``image`` (H, W, 3),
     the model's weights untouched (see the module docstring)."""
     H, W = image.shape[:2]
-    origins, dirs = left_half_rays(H, W, K, c2w)
+    origins, dirs = half_rays(H, W, K, c2w)
     target = image[:, : W // 2].reshape(-1, 3)
     code = model.mean_code().clone().to(device).requires_grad_(True)
     optimizer = torch.optim.Adam([code], lr=FIT_LR)
@@ -105,16 +105,17 @@ def appearance_scores(model, pred: np.ndarray, split, i: int, render: dict, with
         background=render["background"],
         device=render["device"],
     )
+    # Only the right half is scored, so only it is rendered again.
+    origins, dirs = half_rays(split.height, W, split.K[i], split.c2w[i], right=True)
     with model.using_code(code):
-        fitted = render_image(model, split.height, W, split.K[i], split.c2w[i], split.near, split.far, **render)[
-            "rgb"
-        ].numpy()
+        fitted = render_rays(model, origins, dirs, split.near, split.far, **render)["rgb"]
     right = (slice(None), slice(W // 2, None))
-    gt = gt.numpy()
-    row = {"psnr_right_mean": psnr(pred[right], gt[right]), "psnr_right_fitted": psnr(fitted[right], gt[right])}
+    fitted = fitted.reshape(split.height, W - W // 2, 3).numpy()
+    gt = gt.numpy()[right]
+    row = {"psnr_right_mean": psnr(pred[right], gt), "psnr_right_fitted": psnr(fitted, gt)}
     if with_ssim:
-        row["ssim_right_mean"] = ssim(pred[right], gt[right])
-        row["ssim_right_fitted"] = ssim(fitted[right], gt[right])
+        row["ssim_right_mean"] = ssim(pred[right], gt)
+        row["ssim_right_fitted"] = ssim(fitted, gt)
     return row
 
 

@@ -163,11 +163,8 @@ def render_image(
     device: torch.device | str = "cpu",
     cancel: Callable[[], bool] | None = None,
 ) -> dict[str, torch.Tensor]:
-    """Render a whole H×W view with ``model`` (a :class:`pipeline.models.RadianceModel`).
-
-    Rays go through the model ``chunk`` at a time, deterministically (bin midpoints). If
-    ``cancel`` is given, it is asked before each chunk and a True raises
-    :class:`RenderCancelled` (the viewer drops a view whose camera has moved on).
+    """Render a whole H×W view with ``model`` (a :class:`pipeline.models.RadianceModel`):
+    :func:`render_rays` of all its pixels, row-major.
 
     Returns:
         dict with ``rgb`` (H, W, 3), ``depth`` (H, W) and ``acc`` (H, W), on the CPU.
@@ -175,7 +172,42 @@ def render_image(
     from pipeline.rays import get_rays
 
     origins, dirs = get_rays(H, W, K, c2w)
-    origins, dirs = origins.reshape(-1, 3), dirs.reshape(-1, 3)
+    out = render_rays(
+        model,
+        origins.reshape(-1, 3),
+        dirs.reshape(-1, 3),
+        near,
+        far,
+        num_samples=num_samples,
+        background=background,
+        chunk=chunk,
+        device=device,
+        cancel=cancel,
+    )
+    return {"rgb": out["rgb"].reshape(H, W, 3), "depth": out["depth"].reshape(H, W), "acc": out["acc"].reshape(H, W)}
+
+
+@torch.no_grad()
+def render_rays(
+    model,
+    origins: torch.Tensor,
+    dirs: torch.Tensor,
+    near: float,
+    far: float,
+    *,
+    num_samples: int,
+    background: float | None,
+    chunk: int = 4096,
+    device: torch.device | str = "cpu",
+    cancel: Callable[[], bool] | None = None,
+) -> dict[str, torch.Tensor]:
+    """Render rays (R, 3), (R, 3) ``chunk`` at a time, deterministically (bin midpoints). If
+    ``cancel`` is given, it is asked before each chunk and a True raises
+    :class:`RenderCancelled` (the viewer drops a view whose camera has moved on).
+
+    Returns:
+        dict with ``rgb`` (R, 3), ``depth`` (R,) and ``acc`` (R,), on the CPU.
+    """
     parts: dict[str, list[torch.Tensor]] = {"rgb": [], "depth": [], "acc": []}
     for i in range(0, origins.shape[0], chunk):
         if cancel is not None and cancel():
@@ -186,11 +218,7 @@ def render_image(
         out = model(o, d, n, f, num_samples=num_samples, perturb=False, background=background)
         for key in parts:
             parts[key].append(out[key].cpu())
-    return {
-        "rgb": torch.cat(parts["rgb"]).reshape(H, W, 3),
-        "depth": torch.cat(parts["depth"]).reshape(H, W),
-        "acc": torch.cat(parts["acc"]).reshape(H, W),
-    }
+    return {key: torch.cat(values) for key, values in parts.items()}
 
 
 def distortion(weights: torch.Tensor, s: torch.Tensor, width: torch.Tensor) -> torch.Tensor:

@@ -13,7 +13,8 @@ gives up. Phases (each timed in ``sfm.json``):
    ``CameraMode.SINGLE``), matches and maps; features are extracted once per SIFT setting and
    matches are added to the same database, so a later attempt redoes only what it changes.
    The first attempt uses the resolved settings; while the best model so far registers fewer
-   than ``sfm.good_ratio`` of the frames (or its camera is implausible), the next one adds one
+   than ``sfm.good_ratio`` of the frames (``auto``: all of a capture of up to
+   ``EXHAUSTIVE_MAX_FRAMES``, 95 % of a longer video) or its camera is implausible, the next one adds one
    change (:data:`LADDER`): the SIMPLE_RADIAL camera, relaxed initial-pair thresholds, more
    pairs (exhaustive), finer features (upsampled or more), the global mapper. At most
    ``sfm.attempts`` attempts: the stage is bounded by a count, not by the clock, so its result
@@ -105,6 +106,9 @@ EXHAUSTIVE_MAX_FRAMES = 35
 # sequential matching), else it doubles the sequential overlap and adds the quadratic one
 # (exhaustive on 150 frames is 11,175 pairs).
 EXHAUSTIVE_LADDER_MAX_FRAMES = 2 * EXHAUSTIVE_MAX_FRAMES
+
+# sfm.good_ratio: auto on captures of more than EXHAUSTIVE_MAX_FRAMES frames (see choose_good_ratio).
+LONG_VIDEO_GOOD_RATIO = 0.95
 
 # A model whose camera has these is not accepted: focal lengths that disagree (real sensors
 # have square pixels), or COLMAP's own bounds (focal 0.1-10x the longer side, |distortion| <= 1).
@@ -230,6 +234,21 @@ def choose_mapper(setting: str, n_frames: int) -> tuple[str, str]:
     if n_frames > LONG_CAPTURE:
         return "global", f"{n_frames} frames > {LONG_CAPTURE}: global mapping (incremental BA grows with every frame)"
     return "incremental", f"{n_frames} frames <= {LONG_CAPTURE}: incremental mapping"
+
+
+def choose_good_ratio(setting, n_frames: int) -> tuple[float, str]:
+    """(good_ratio, why). ``auto``: every frame of a capture of up to EXHAUSTIVE_MAX_FRAMES
+    frames (photos, a short clip: each sees what its neighbours do not, and a further attempt on
+    so few frames takes seconds; kitchen: 24 of 25 photos after attempt 3, all 25 with attempt
+    4's 4,096 features, 24 s more), LONG_VIDEO_GOOD_RATIO of a longer one (a dropped frame's
+    neighbours are a fraction of a second away, and each attempt on 150 frames takes minutes)."""
+    if setting != "auto":
+        return float(setting), "as configured"
+    if n_frames <= EXHAUSTIVE_MAX_FRAMES:
+        return 1.0, f"{n_frames} frames <= {EXHAUSTIVE_MAX_FRAMES}: every frame (each covers views the others miss)"
+    return LONG_VIDEO_GOOD_RATIO, (
+        f"{n_frames} frames > {EXHAUSTIVE_MAX_FRAMES}: {LONG_VIDEO_GOOD_RATIO:.0%} (neighbours cover a dropped frame)"
+    )
 
 
 def choose_camera_model(setting: str, n_frames: int) -> tuple[str, str]:
@@ -911,6 +930,7 @@ def _first_attempt(
     first_octave, octave_why = choose_first_octave(settings["first_octave"], probe)
     mapper, mapper_why = choose_mapper(settings["mapper"], len(names))
     camera_model, camera_why = choose_camera_model(settings["camera_model"], len(names))
+    good_ratio, good_why = choose_good_ratio(settings["good_ratio"], len(names))
     first = Attempt(
         "as configured",
         first_octave,
@@ -926,6 +946,7 @@ def _first_attempt(
         "matcher": {"setting": settings["matcher"], "value": matcher, "why": matcher_why},
         "mapper": {"setting": settings["mapper"], "value": mapper, "why": mapper_why},
         "camera_model": {"setting": settings["camera_model"], "value": camera_model, "why": camera_why},
+        "good_ratio": {"setting": settings["good_ratio"], "value": good_ratio, "why": good_why},
     }
     if probe is not None:
         resolved["first_octave"]["probe_median_features"] = probe
@@ -1094,7 +1115,8 @@ def run_sfm(
             first, resolved = _first_attempt(settings, tmp, images_dir, names, run.source_kind, run.threads, run.device)
         prior = _focal_prior(frames)
         workspace = Workspace(tmp / "work", images_dir, names, settings, run.threads, run.device, prior[0])
-        best, tried = run_ladder(first, workspace, run.seconds, settings, progress)
+        good_ratio = resolved["good_ratio"]["value"]
+        best, tried = run_ladder(first, workspace, run.seconds, {**settings, "good_ratio": good_ratio}, progress)
         _require_good(run, best, tried)
         camera, pinhole, blank = _keep_best(run, best, workspace, tmp, progress)
         report = _sfm_report(run, resolved, prior, best, tried, camera, pinhole, blank)

@@ -1,4 +1,5 @@
-"""Shared fixtures. Lego is read by path (env LEGO_DIR, default ../shared/data/nerf_synthetic/lego)."""
+"""Shared fixtures. Lego is read by path (env LEGO_DIR, default ../shared/data/nerf_synthetic/lego),
+the real captures too (env CAPTURES_DIR, default ../shared/data/captures)."""
 
 from __future__ import annotations
 
@@ -13,18 +14,31 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 LEGO_DIR = Path(os.environ.get("LEGO_DIR", REPO.parent / "shared" / "data" / "nerf_synthetic" / "lego"))
+CAPTURES_DIR = Path(os.environ.get("CAPTURES_DIR", REPO.parent / "shared" / "data" / "captures"))
+
+
+def shared_data(path: Path, what: str, hint: str) -> Path:
+    """``path`` if it exists; else skip saying why, except under CI (CI=true), where missing
+    shared data is a broken set-up that must fail the run, not shrink it."""
+    if not path.exists():
+        message = f"{what} not found at {path} ({hint})"
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"{message}. Under CI=true these tests must run, not skip.", pytrace=False)
+        pytest.skip(message)
+    return path
 
 
 @pytest.fixture(scope="session")
 def lego_dir() -> Path:
-    """The Lego dataset; missing, its tests skip, except under CI (CI=true), where a missing
-    dataset is a broken set-up that must fail the run, not shrink it."""
-    if not (LEGO_DIR / "transforms_train.json").exists():
-        message = f"Lego data not found at {LEGO_DIR} (no transforms_train.json there; set LEGO_DIR)"
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"{message}. Under CI=true the Lego tests must run, not skip.", pytrace=False)
-        pytest.skip(message)
+    """The Lego dataset (see :func:`shared_data`)."""
+    shared_data(LEGO_DIR / "transforms_train.json", "Lego data", "set LEGO_DIR")
     return LEGO_DIR
+
+
+@pytest.fixture(scope="session")
+def kitchen_photos() -> Path:
+    """The real kitchen capture's 25 photos (see ../shared/data/README.md and :func:`shared_data`)."""
+    return shared_data(CAPTURES_DIR / "kitchen" / "photos", "the kitchen capture's photos", "set CAPTURES_DIR")
 
 
 def make_lego_subset(src: Path, dst: Path, counts: dict[str, int]) -> Path:

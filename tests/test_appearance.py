@@ -13,7 +13,7 @@ import torch
 from model_fixtures import tensorf
 
 from pipeline import PipelineError
-from pipeline.appearance import PROTOCOL, fit_test_code
+from pipeline.appearance import PROTOCOL, fit_test_code, half_rays
 from pipeline.cameras import focal_from_fov, orbit_poses
 from pipeline.checkpoint import load_state
 from pipeline.dataset import load_split
@@ -128,6 +128,19 @@ def test_codes_absorb_exposure_and_a_fitted_code_explains_a_held_out_view():
     # The fit leaves the model alone.
     assert all(p.requires_grad for p in with_codes.parameters())
     assert psnr_of(with_codes, o[right], d[right], img[right]) == mean_psnr
+
+
+@pytest.mark.parametrize("W", [16, 17])
+def test_the_half_views_rays_are_those_of_the_whole_views_columns(W):
+    """The fit reads the left half and the score renders only the right half: each half's rays
+    must be the whole view's rays of those columns (an odd width: the middle column is right)."""
+    H = 6
+    K = torch.tensor([[20.0, 0, W / 2], [0, 20.0, H / 2], [0, 0, 1.0]])
+    c2w = torch.from_numpy(orbit_poses(5, 3.0, 30.0)[2]).float()
+    o, d = get_rays(H, W, K, c2w)
+    for right, columns in ((False, slice(0, W // 2)), (True, slice(W // 2, W))):
+        ho, hd = half_rays(H, W, K, c2w, right=right)
+        assert torch.allclose(ho, o[:, columns].reshape(-1, 3)) and torch.allclose(hd, d[:, columns].reshape(-1, 3))
 
 
 def write_unbounded_dataset(root, size=24):

@@ -54,6 +54,14 @@ def test_first_octave_auto_upsamples_only_frames_with_few_features():
     assert sfm.choose_first_octave(-1, 1e5) == (-1, "as configured")
 
 
+def test_good_ratio_auto_wants_every_frame_of_a_short_capture_and_most_of_a_long_one():
+    few, many = sfm.EXHAUSTIVE_MAX_FRAMES, sfm.EXHAUSTIVE_MAX_FRAMES + 1
+    assert sfm.choose_good_ratio("auto", 25)[0] == 1.0  # the kitchen photos
+    assert sfm.choose_good_ratio("auto", few)[0] == 1.0
+    assert sfm.choose_good_ratio("auto", many)[0] == sfm.LONG_VIDEO_GOOD_RATIO < 1.0
+    assert sfm.choose_good_ratio(0.8, 25) == (0.8, "as configured")
+
+
 def test_a_camera_with_disagreeing_focal_lengths_or_wild_distortion_is_implausible():
     cam = pycolmap.Camera.create_from_model_name(1, "OPENCV", 300.0, 320, 180)
     assert sfm.camera_problem(cam) is None
@@ -793,3 +801,28 @@ def test_capture_rules_run_a_video_scene_end_to_end_and_leave_lego_to_its_rule(t
     )
     planned = again.stdout + again.stderr
     assert "rule to_transforms:" in planned and "rule sfm:" not in planned and "rule extract_frames:" not in planned
+
+
+# ----------------------------------------------------------------------------- a real capture
+
+
+@pytest.mark.slow
+def test_every_kitchen_photo_registers_with_the_defaults(kitchen_photos, tmp_path):
+    """The real kitchen capture (25 photos of a bulldozer on a table): stock COLMAP settings
+    register every photo, so must the defaults. Before good_ratio's auto (0.95 for all), the
+    ladder stopped at 24/25 after attempt 3; attempt 4 (more SIFT features) registers the 25th."""
+    frames = video.extract_frames(
+        kitchen_photos, tmp_path / "images", tmp_path / "frames.json", default_settings()["frames"], progress=False
+    )
+    assert frames["summary"]["kept"] == 25
+    report = sfm.run_sfm(
+        tmp_path / "images",
+        tmp_path / "colmap",
+        tmp_path / "undistorted",
+        default_settings()["sfm"],
+        tmp_path / "frames.json",
+        progress=False,
+    )
+    assert report["registered"] == report["total"] == 25, [a["summary"] for a in report["attempts"]]
+    assert report["auto"]["good_ratio"]["value"] == 1.0
+    assert report["mean_reprojection_error_px"] < 1.0

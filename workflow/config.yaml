@@ -145,7 +145,8 @@ sfm:
   max_num_features: 2048 # SIFT features kept per image (whole scale levels: upsampled frames keep up to ~2x); matching costs ~its square per pair
   first_octave: auto     # SIFT first octave; -1 (COLMAP's default) doubles images first: more small features, ~3x slower on CPU; auto: -1 when 8 probed frames give < 1,250 median features at 0
   attempts: 6            # at most this many tries (1: the configured settings only); each adds one change: SIMPLE_RADIAL camera, relaxed initial pair, more pairs, upsampled/more SIFT, global mapper
-  good_ratio: 0.95       # stop trying once a model registers this fraction of the frames with a plausible camera; else the best attempt is kept
+  good_ratio: auto       # stop trying once a model registers this fraction of the frames with a plausible camera; else the best attempt is kept;
+                         # auto: 1 (every frame) for captures of <= 35 frames (photos: each covers views the others miss), 0.95 for longer videos
   min_registered_ratio: 0.5  # fail below this fraction of frames registered (by the best attempt); above it, go on without the others
   threads: -1            # COLMAP's CPU threads (-1: all the rule is given); 1: repeatable poses (sfm.json says "repeatable")
   seed: 0                # random seed of COLMAP (with threads: 1, mapping is then repeatable)

@@ -198,7 +198,10 @@ $defs:
               - {type: integer, minimum: -1, maximum: 4}
               - {type: string, enum: [auto]}
           attempts: {type: integer, minimum: 1, maximum: 6}
-          good_ratio: {type: number, exclusiveMinimum: 0, maximum: 1}
+          good_ratio:
+            oneOf:
+              - {type: number, exclusiveMinimum: 0, maximum: 1}
+              - {type: string, enum: [auto]}
           min_registered_ratio: {type: number, exclusiveMinimum: 0, maximum: 1}
           threads: {type: integer, minimum: -1, not: {const: 0}}
           seed: {type: integer, minimum: 0}
