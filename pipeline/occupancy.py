@@ -171,8 +171,8 @@ class OccupancyGrid(nn.Module):
             top = torch.tensor(self.occupancy.shape, device=g.device, dtype=g.dtype) - 1
             g = torch.minimum(g.clamp(min=0.0), top)
         # +1: the padding. A float flat index is exact below 2^24 points (else float64 strides).
-        flat = torch.matmul((g + 1.0).round_().to(strides.dtype), strides)
-        return flat_mask[flat.long()]
+        flat = torch.matmul((g + 1.0).round_().to(strides.dtype), strides).long()
+        return flat_mask.index_select(0, flat.reshape(-1)).reshape(flat.shape)
 
     def occupied(self, x: torch.Tensor) -> torch.Tensor:
         """(..., 3) grid-space points -> (...) bool: in an occupied mask cell (True without a mask)."""
@@ -369,13 +369,14 @@ class OccupancyGrid(nn.Module):
         some = torch.nonzero(n_lin > 0).squeeze(1)  # rays with an even part at all
         first = torch.zeros_like(steps.n) if steps.outer else torch.zeros_like(n_lin)
         n_out = steps.n.clone() if steps.outer else torch.zeros_like(n_lin)
-        t0, t1, step_t, off = (v[some] for v in (steps.t0, t_lin, steps.step_t, offset))
-        n_some = n_lin[some]
-        dt = SKIP / g_rays[some, 3:].norm(dim=-1).clamp(min=1e-9)  # (R,) coarse spacing in t
+        t0, t1, step_t, off = (v.index_select(0, some) for v in (steps.t0, t_lin, steps.step_t, offset))
+        n_some = n_lin.index_select(0, some)
+        g_rays, rays_o, rays_d, t_end = (v.index_select(0, some) for v in (g_rays, rays_o, rays_d, t_end))
+        dt = SKIP / g_rays[:, 3:].norm(dim=-1).clamp(min=1e-9)  # (R,) coarse spacing in t
         n_coarse = int(torch.ceil(((t1 - t0) / dt).clamp(min=0)).max()) + 1 if t0.numel() else 1
         j = torch.arange(n_coarse, device=t0.device, dtype=t0.dtype)
         tc = torch.minimum(torch.addcmul(t0[:, None], j, dt[:, None]), t1[:, None])  # (R, C)
-        g = self.sample_mask_coords(g_rays[some], rays_o[some], rays_d[some], tc, t_end[some])
+        g = self.sample_mask_coords(g_rays, rays_o, rays_d, tc, t_end)
         occ = self.lookup(g, clamp=False, dilate=SKIP)
         hit = occ.any(dim=1)
         j_first = torch.argmax(occ.to(torch.uint8), dim=1).to(t0.dtype)
@@ -410,7 +411,7 @@ def packed_to_padded(ray: torch.Tensor, num_rays: int):
     """
     counts = torch.bincount(ray, minlength=num_rays)
     first = torch.cumsum(counts, 0) - counts
-    col = torch.arange(ray.shape[0], device=ray.device) - first[ray]
+    col = torch.arange(ray.shape[0], device=ray.device) - first.index_select(0, ray)
     return col, int(counts.max()) if ray.numel() else 0
 
 

@@ -100,7 +100,8 @@ class VMGrid(nn.Module):
             along = x[:, LINE_AXES[i]]
             # A line is a (r, L, 1) image read at (0, x_l): grid_sample does the linear interpolation.
             line_coords = torch.stack([torch.zeros_like(along), along], dim=-1)
-            out.append(grid_read(self.planes[i], x[:, (a, b)]) * grid_read(self.lines[i], line_coords))
+            plane_coords = torch.stack([x[:, a], x[:, b]], dim=-1)  # (several times faster than x[:, (a, b)])
+            out.append(grid_read(self.planes[i], plane_coords) * grid_read(self.lines[i], line_coords))
         return out
 
     def summed(self, x: torch.Tensor) -> torch.Tensor:
@@ -199,7 +200,7 @@ class AppearanceMLP(nn.Module):
         per_ray = [positional_encoding(viewdir, self.view_pe)] + ([code] if code is not None else [])
         ray_term = torch.addmm(first.bias, torch.cat(per_ray, -1), first.weight[:, self.feat_in :].T)
         if ray is not None:
-            ray_term = ray_term[ray]
+            ray_term = ray_term.index_select(0, ray)  # (~10x faster than ray_term[ray], forward and backward)
         hidden = torch.addmm(ray_term, positional_encoding(feat, self.feat_pe), first.weight[:, : self.feat_in].T)
         return torch.sigmoid(self.net[2:](torch.relu_(hidden)))
 
@@ -242,7 +243,7 @@ class AppearanceSH(nn.Module):
         """(P, 27) features and unit directions (P, 3), or (R, 3) with ``ray`` (P,) -> (P, 3) colours in [0, 1]."""
         coeffs = feat.reshape(-1, 3, 9)
         basis = sh_basis(viewdir)
-        return torch.sigmoid(torch.einsum("pcm,pm->pc", coeffs, basis if ray is None else basis[ray]))
+        return torch.sigmoid(torch.einsum("pcm,pm->pc", coeffs, basis if ray is None else basis.index_select(0, ray)))
 
 
 class TensoRFField(nn.Module):
