@@ -15,8 +15,9 @@ A camera-to-world pose maps as ``c2w_n = T @ c2w`` with its rotation columns div
 ``aabb`` from the spread of the normalised points (both robust percentiles, padded);
 ``unbounded: true`` says the images show background beyond that box (see :mod:`pipeline.dataset`).
 
-Splits: every ``transforms.test_every``-th registered frame (name order, from the first) is a
-test view, the rest train; ``val`` holds the same views as ``test`` (too few frames to spare
+Splits: every ``transforms.test_every``-th frame of the capture (name order, from the first,
+counted over all frames sfm was given) is a test view if it registered, the rest train
+(:func:`split_of_frames`); ``val`` holds the same views as ``test`` (too few frames to spare
 for a third split; val only steers nothing here).
 
 Intrinsics are those of the undistorted pinhole frames written by ``sfm`` (``sfm.json``):
@@ -57,8 +58,25 @@ NERFSTUDIO_PLY = "sparse_pc.ply"  # the name ns-process-data gives it
 # ----------------------------------------------------------------------------- the stage
 
 
-def _split_of(k: int, test_every: int) -> str:
-    return "test" if k % test_every == 0 else "train"
+def split_of_frames(frames: list[str], registered: list[str], test_every: int) -> dict[str, str]:
+    """``{name: "train" | "test"}`` for the ``registered`` frames: every ``test_every``-th of
+    all the capture's ``frames`` (name order, from the first) is a test view if it registered.
+
+    Counted over all frames, not the registered ones, so that a frame more or less registered
+    does not move the test set (the kitchen's 25 photos: 00, 08, 16, 24 whether photo 01
+    registers or not; counted over the registered ones, 00, 09, 17 without it). If none of
+    those registered, the first registered frame is the test view.
+
+    >>> split_of_frames(["a", "b", "c", "d"], ["a", "c", "d"], 2)
+    {'a': 'test', 'c': 'test', 'd': 'train'}
+    >>> split_of_frames(["a", "b", "c"], ["b", "c"], 2)
+    {'b': 'train', 'c': 'test'}
+    """
+    position = {name: i for i, name in enumerate(sorted(set(frames) | set(registered)))}
+    split = {name: "test" if position[name] % test_every == 0 else "train" for name in registered}
+    if registered and "test" not in split.values():
+        split[min(registered)] = "test"
+    return split
 
 
 # Per frame, at most this many of its sparse points go into the JSON as depth samples (those
@@ -121,7 +139,9 @@ def colmap_to_transforms(
         sfm, colmap_dir, norm, near, far, _aabb(points_n, settings), len(images), settings["radius"]
     )
     rel = Path(os.path.relpath(undistorted_dir.resolve(), out_dir.resolve()))  # file_path's folder
-    out = _split_frames(common, rel, images, c2w_n, seen, frame_depths, settings["test_every"])
+    frames = [entry.name for entry in sfm.images]  # every frame sfm was given, registered or not
+    splits = split_of_frames(frames, [im.name for im in images], settings["test_every"])
+    out = _split_frames(common, rel, images, c2w_n, seen, frame_depths, splits)
     colours = np.array([p.color for p in rec.points3D.values()], np.uint8).reshape(-1, 3)
     write_ply_points(out_dir / NERFSTUDIO_PLY, points_n, colours)
     # One unit, train last: later stages look for transforms_train.json.
@@ -237,22 +257,23 @@ def _common_fields(
 
 
 def _split_frames(
-    common: dict, rel: Path, images: list, c2w_n: np.ndarray, seen: list, frame_depths: list, test_every: int
+    common: dict, rel: Path, images: list, c2w_n: np.ndarray, seen: list, frame_depths: list, splits: dict[str, str]
 ) -> dict[str, dict]:
-    """The three split JSONs: ``common`` and each registered frame in its split (val: the test
-    views), its image at ``rel/<name>``; ``seen``/``frame_depths``: per frame, its observed
-    points with their errors (:func:`observations`) and depths."""
+    """The three split JSONs: ``common`` and each registered frame in its split (``splits``, see
+    :func:`split_of_frames`; val: the test views), its image at ``rel/<name>``;
+    ``seen``/``frame_depths``: per frame, its observed points with their errors
+    (:func:`observations`) and depths."""
     cam = common
     K = intrinsics_matrix(cam["fl_x"], cam["fl_y"], cam["cx"], cam["cy"])
     out = {name: {**common, "split": name, "frames": []} for name in SPLITS}
-    for k, (im, pose, (pts, errors), depth) in enumerate(zip(images, c2w_n, seen, frame_depths)):
+    for im, pose, (pts, errors), depth in zip(images, c2w_n, seen, frame_depths):
         frame = {
             "file_path": (rel / im.name).as_posix(),
             "transform_matrix": pose.tolist(),
             "colmap_image_id": int(im.image_id),
             "sparse_depth": sparse_depth(pts, errors, depth, pose, K, cam["w"], cam["h"]),
         }
-        split = _split_of(k, test_every)
+        split = splits[im.name]
         out[split]["frames"].append(frame)
         if split == "test":
             out["val"]["frames"].append(frame)

@@ -61,7 +61,7 @@ EXIF_IFD, EXIF_FOCAL_35MM = 0x8769, 0xA405
 FOCAL_AGREEMENT = 0.01
 
 # frames.min_frames: auto, the fewest frames the later stages can use: to_transforms holds out
-# every TEST_EVERY-th registered frame (transforms.test_every's default) as a test view, and a
+# every TEST_EVERY-th frame (transforms.test_every's default) as a test view, and a
 # radiance field needs MIN_TRAIN_VIEWS views or so to train on; SfM itself registers as few as 2.
 TEST_EVERY = 8
 MIN_TRAIN_VIEWS = 7

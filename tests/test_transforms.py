@@ -27,7 +27,7 @@ from pipeline.geometry import (
     undo_on_poses,
 )
 from pipeline.io import write_json
-from pipeline.transforms import colmap_to_transforms
+from pipeline.transforms import colmap_to_transforms, split_of_frames
 
 
 def random_rotation(rng) -> np.ndarray:
@@ -155,6 +155,22 @@ def converted(tmp_path_factory):
         "settings": settings,
         "pts_true": pts_true,
     }
+
+
+def test_a_frame_that_did_not_register_does_not_move_the_test_views():
+    """The test views are every 8th frame of the capture, counted over all frames: the kitchen's
+    25 photos give 00, 08, 16, 24 with photo 01 registered or not (counted over the registered
+    frames, its loss made them 00, 09, 17)."""
+    photos = [f"{i:02d}.png" for i in range(25)]
+    test = lambda splits: sorted(n for n, s in splits.items() if s == "test")  # noqa: E731
+    assert test(split_of_frames(photos, photos, 8)) == ["00.png", "08.png", "16.png", "24.png"]
+    without_01 = [p for p in photos if p != "01.png"]
+    splits = split_of_frames(photos, without_01, 8)
+    assert test(splits) == ["00.png", "08.png", "16.png", "24.png"] and set(splits) == set(without_01)
+    # A test frame that did not register is simply not there; with none left, the first
+    # registered frame is the test view (a model always has one).
+    assert test(split_of_frames(photos, [p for p in photos if p != "08.png"], 8)) == ["00.png", "16.png", "24.png"]
+    assert test(split_of_frames(photos, photos[1:8], 8)) == ["01.png"]
 
 
 def test_json_has_every_key_and_the_splits(converted):

@@ -153,7 +153,7 @@ sfm:
   verbose: false         # show COLMAP's own log lines
 
 transforms:
-  test_every: 8          # every k-th registered frame (name order, from the first) is a test view; val = the test views
+  test_every: 8          # every k-th frame (name order, from the first, counted over all frames: registered or not) is a test view if it registered; val = the test views
   center: focus          # focus: the point nearest all optical axes (object-centric captures; falls back to poses if ill-posed) | poses: mean camera position
   radius: 4.0            # after scaling, the cameras' mean distance from the centre (the Lego cameras sit at ~4)
   depth_percentiles: [1.0, 99.0]  # near/far from these percentiles of the sparse points' depths in the cameras ...
