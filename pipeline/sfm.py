@@ -888,10 +888,11 @@ def good_enough(outcome: Outcome, n_frames: int, good_ratio: float) -> bool:
 
 
 def run_ladder(
-    first: Attempt, workspace: Workspace, seconds: dict, settings: dict, progress: bool
+    first: Attempt, workspace: Workspace, seconds: dict, settings: dict, good_ratio: float, progress: bool
 ) -> tuple[Outcome, list[Outcome]]:
-    """Try ``first``, then one ladder step more each time, until an outcome is good enough or
-    ``sfm.attempts`` are spent; returns (the best outcome, all of them in order)."""
+    """Try ``first``, then one ladder step more each time, until an outcome registers
+    ``good_ratio`` of the frames (the resolved ``sfm.good_ratio``) or ``sfm.attempts`` are
+    spent; returns (the best outcome, all of them in order)."""
     n = len(workspace.names)
     steps, tried = list(LADDER), []
     attempt, best = first, None
@@ -910,7 +911,7 @@ def run_ladder(
             best = outcome
         else:
             outcome.rec = None
-        if good_enough(best, n, settings["good_ratio"]) or len(tried) >= settings["attempts"]:
+        if good_enough(best, n, good_ratio) or len(tried) >= settings["attempts"]:
             break
         attempt = next_attempt(attempt, steps, n, outcome)
     return best, tried
@@ -1116,7 +1117,7 @@ def run_sfm(
         prior = _focal_prior(frames)
         workspace = Workspace(tmp / "work", images_dir, names, settings, run.threads, run.device, prior[0])
         good_ratio = resolved["good_ratio"]["value"]
-        best, tried = run_ladder(first, workspace, run.seconds, {**settings, "good_ratio": good_ratio}, progress)
+        best, tried = run_ladder(first, workspace, run.seconds, settings, good_ratio, progress)
         _require_good(run, best, tried)
         camera, pinhole, blank = _keep_best(run, best, workspace, tmp, progress)
         report = _sfm_report(run, resolved, prior, best, tried, camera, pinhole, blank)

@@ -811,15 +811,16 @@ def test_every_kitchen_photo_registers_with_the_defaults(kitchen_photos, tmp_pat
     """The real kitchen capture (25 photos of a bulldozer on a table): stock COLMAP settings
     register every photo, so must the defaults. Before good_ratio's auto (0.95 for all), the
     ladder stopped at 24/25 after attempt 3; attempt 4 (more SIFT features) registers the 25th."""
+    settings = default_settings()
     frames = video.extract_frames(
-        kitchen_photos, tmp_path / "images", tmp_path / "frames.json", default_settings()["frames"], progress=False
+        kitchen_photos, tmp_path / "images", tmp_path / "frames.json", settings["frames"], progress=False
     )
     assert frames["summary"]["kept"] == 25
     report = sfm.run_sfm(
         tmp_path / "images",
         tmp_path / "colmap",
         tmp_path / "undistorted",
-        default_settings()["sfm"],
+        settings["sfm"],
         tmp_path / "frames.json",
         progress=False,
     )
