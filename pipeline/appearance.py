@@ -68,18 +68,24 @@ def fit_test_code(
     code = model.mean_code().clone().to(device).requires_grad_(True)
     optimizer = torch.optim.Adam([code], lr=FIT_LR)
     generator = torch.Generator().manual_seed(seed)  # the same pixels on every run
+    picks = [torch.randint(0, target.shape[0], (FIT_RAYS,), generator=generator) for _ in range(FIT_STEPS)]
+    # The model is frozen and the code only enters the colour network, so each step's
+    # geometry and appearance features are computed once, without gradients; a step then runs
+    # the colour network alone (on a capture, ~1/5 of the fit's time before).
+    n = torch.full((FIT_RAYS,), near, device=device)
+    batches = [
+        model.frozen_rays(origins[idx].to(device), dirs[idx].to(device), n, n * 0 + far, background=background)
+        for idx in picks
+    ]
     frozen = [p for p in model.parameters() if p.requires_grad]
     for p in frozen:
         p.requires_grad_(False)
     try:
         with torch.enable_grad():
-            for _ in range(FIT_STEPS):
-                idx = torch.randint(0, target.shape[0], (FIT_RAYS,), generator=generator)
-                o, d = origins[idx].to(device), dirs[idx].to(device)
-                n = torch.full((FIT_RAYS,), near, device=device)
-                with model.using_code(code):
-                    out = model(o, d, n, n * 0 + far, num_samples=0, perturb=False, background=background)
-                loss = torch.mean((out["rgb"] - target[idx].to(device)) ** 2)
+            for idx, recolour in zip(picks, batches):
+                loss = torch.mean((recolour(code)["rgb"] - target[idx].to(device)) ** 2)
+                if not loss.requires_grad:
+                    continue  # no sample of these rays is coloured: the code changes nothing
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()

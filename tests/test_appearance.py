@@ -54,7 +54,7 @@ def training_views(count: int = 6):
     return torch.cat(origins), torch.cat(dirs), torch.cat(target), torch.cat(index)
 
 
-def small_model(appearance_dim: int, num_images: int = 6) -> TensoRF:
+def small_model(appearance_dim: int, num_images: int = 6, **overrides) -> TensoRF:
     return tensorf(
         BOX,
         [16, 16, 16],
@@ -67,6 +67,7 @@ def small_model(appearance_dim: int, num_images: int = 6) -> TensoRF:
         mlp_width=32,
         num_images=num_images,
         appearance_dim=appearance_dim,
+        **overrides,
     )
 
 
@@ -128,6 +129,30 @@ def test_codes_absorb_exposure_and_a_fitted_code_explains_a_held_out_view():
     # The fit leaves the model alone.
     assert all(p.requires_grad for p in with_codes.parameters())
     assert psnr_of(with_codes, o[right], d[right], img[right]) == mean_psnr
+
+
+@pytest.mark.parametrize("unbounded", [False, True])
+def test_frozen_rays_recoloured_with_a_code_render_what_the_model_renders_with_it(unbounded):
+    """The fit computes each batch's geometry once and recolours it with the code it is
+    optimising: that must be the model's own render with that code, colour, depth and opacity,
+    bounded (background behind the box) and unbounded."""
+    torch.manual_seed(0)
+    origins, dirs, target, index = training_views()
+    # (unbounded: a field that starts denser, so a short fit already colours samples everywhere)
+    model = small_model(4, unbounded=unbounded, **({"density_shift": -3.0} if unbounded else {}))
+    fit(model, origins, dirs, target, index, steps=60)
+    model.eval()
+    idx = torch.arange(0, origins.shape[0], 7)
+    o, d = origins[idx], dirs[idx]
+    n = torch.full((o.shape[0],), 1.0)
+    recolour = model.frozen_rays(o, d, n, n + 4.0, background=1.0)
+    for code in (model.mean_code(), model.field.codes.weight[1].detach(), torch.randn(4)):
+        with torch.no_grad(), model.using_code(code):
+            want = model(o, d, n, n + 4.0, background=1.0)
+        got = recolour(code)
+        assert model.last_counts[1] > 50  # some samples were coloured
+        for key in ("rgb", "depth", "acc"):
+            assert torch.allclose(got[key], want[key], atol=1e-6), key
 
 
 @pytest.mark.parametrize("W", [16, 17])

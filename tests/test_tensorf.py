@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from model_fixtures import tensorf
 
+from pipeline import PipelineError
 from pipeline.cameras import focal_from_fov, orbit_poses
 from pipeline.checkpoint import load_state, model_from_state
 from pipeline.evaluate import evaluate
@@ -346,6 +347,29 @@ def test_an_unbounded_field_renders_what_lies_beyond_its_inner_box():
     assert s.ray.numel() > 0 and up[s.ray].all() and (x[:, 2] > 1.5).all()
 
 
+def test_training_shows_a_random_colour_where_an_unbounded_field_lets_light_through():
+    """random_background: in training (perturb) the light a ray does not absorb lands on a
+    random colour per ray, so a field cannot fit a photo with translucent fog over black; the
+    ceiling's opaque rays show the same colour either way, and a render still ends on black."""
+    origins, dirs, up = up_and_down_rays()
+    n = torch.full((origins.shape[0],), 0.05)
+    torch.manual_seed(0)
+    plain = ceiling_model(random_background=False)(origins, dirs, n, n + 4.0, num_samples=0, perturb=True)
+    for random in (True, False):
+        torch.manual_seed(0)  # the same colour network as `plain`'s
+        model = ceiling_model(random_background=random)
+        out = model(origins, dirs, n, n + 4.0, num_samples=0, perturb=True, background=1.0)
+        down = out["rgb"][~up].detach()
+        if random:
+            # Nothing below: each ray down shows its own uniform random colour.
+            assert down.std(0).min() > 0.2 and (down.mean(0) - 0.5).abs().max() < 0.1, down.mean(0)
+        else:
+            assert (down < 0.01).all()
+        # Up: the ceiling absorbs > 99 % of the light, so at most 1 % of a colour shows behind it.
+        assert (out["rgb"][up] - plain["rgb"][up]).abs().max() < 0.01
+        assert (render_rays(model, origins, dirs)["rgb"][~up] < 0.01).all()
+
+
 def test_a_capture_split_chooses_the_unbounded_field(tiny_settings):
     from pipeline.dataset import Split
 
@@ -365,7 +389,7 @@ def test_a_capture_split_chooses_the_unbounded_field(tiny_settings):
     spec = model.spec()
     assert spec["unbounded"] and spec["num_images"] == 5 and spec["appearance_dim"] == 8 and model.per_image
     assert spec["faint_steps"] == 100 and spec["faint"] and spec["weight_threshold"] == 1e-3
-    assert spec["distortion_weight"] > 0 and spec["tv_weight"] > 0
+    assert spec["distortion_weight"] > 0 and spec["tv_weight"] > 0 and spec["random_background"]
     lo, hi = torch.tensor(spec["aabb"])
     centres = poses[:, :3, 3]
     assert (centres > lo).all() and (centres < hi).all()  # the cameras are in the inner box
@@ -374,6 +398,9 @@ def test_a_capture_split_chooses_the_unbounded_field(tiny_settings):
     assert not bounded["unbounded"] and bounded["aabb"] == BOX and bounded["appearance_dim"] == 0
     assert bounded["weight_threshold"] == 1e-3 and bounded["faint_steps"] == 0 and not bounded["faint"]
     assert bounded["distortion_weight"] == bounded["tv_weight"] == 0
+    assert not bounded["random_background"]
+    with pytest.raises(PipelineError, match="random_background: true is for unbounded scenes"):
+        TensoRF.from_settings(tiny_settings("model=tensorf", "tensorf.random_background=true"), scene.aabb, scene=scene)
     forced = TensoRF.from_settings(
         tiny_settings("model=tensorf", "tensorf.unbounded=true", "tensorf.appearance_dim=0"), scene.aabb, scene=scene
     ).spec()

@@ -333,7 +333,17 @@ class TensoRFField(nn.Module):
         """(P, 3) grid coordinates, unit view directions and (P, appearance_dim) codes -> (P, 3)
         colours; with ``ray`` (P,), ``viewdir`` and ``code`` have a row per ray instead (see
         :class:`AppearanceMLP`)."""
-        return self.decoder(self.basis(self.appearance.features(xn)), viewdir, code, ray)
+        return self.decode(self.colour_features(xn), viewdir, code, ray)
+
+    def colour_features(self, xn: torch.Tensor) -> torch.Tensor:
+        """(P, 3) grid coordinates -> (P, app_dim) appearance features, the decoder's input."""
+        return self.basis(self.appearance.features(xn))
+
+    def decode(
+        self, features: torch.Tensor, viewdir: torch.Tensor, code: torch.Tensor | None = None, ray: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """(P, app_dim) features -> (P, 3) colours (the arguments as :meth:`rgb`'s)."""
+        return self.decoder(features, viewdir, code, ray)
 
     def codes_for(
         self, count: int, image_index: torch.Tensor | None, test_code: torch.Tensor | None = None

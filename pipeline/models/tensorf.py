@@ -26,8 +26,12 @@ Two kinds of scene (``unbounded``, chosen from the dataset by default):
   the grids span the contracted space of :mod:`pipeline.contraction` ([−2, 2]³, the inner box
   in its middle half), so the room around the object is part of the field and no ray is
   dropped. Samples are even in t inside the inner box and even in disparity beyond, out to
-  ``FAR_FACTOR`` × the box's size. What a ray has not absorbed by then is black: the field
-  must cover every pixel itself. (Measured on kitchen: with a learned constant colour there
+  ``FAR_FACTOR`` × the box's size. What a ray has not absorbed by then is black in a render
+  and, in training (``random_background``), a random colour per ray: every pixel of a photo
+  shows something, so light that passes through the whole field is an error. Black alone let
+  it leak: the colosseum's aerial frames were fitted by a translucent fog, each ray keeping
+  ~80 samples and 30 % of its light at step 700 (13 samples and none with the random colour,
+  2.5× faster steps and +0.5 dB). (Measured on kitchen: with a learned constant colour there
   instead, a third of each view stayed transparent, painted by that colour where it happened
   to match the tablecloth, and held-out views lost 1 dB.) So that colours are learnt from the
   start, when every sample is faint, unbounded scenes colour samples down to a weight of
@@ -45,11 +49,13 @@ and the ray's length; the ``num_samples`` argument of ``forward`` is unused.
 from __future__ import annotations
 
 from contextlib import contextmanager
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 from torch.profiler import record_function  # phase labels for bench/bench_profile.py
 
+from pipeline import PipelineError
 from pipeline.config import model_settings
 from pipeline.contraction import OUTER, contract, even_steps, inner_box, lin_disp_steps
 from pipeline.fields.vm import TensoRFField, resolution_for
@@ -104,6 +110,22 @@ FIELD_KEYS = (
 __all__ = ["TensoRF"]
 
 
+@dataclass
+class ShadedSamples:
+    """What :meth:`TensoRF.shaded_samples` gives :meth:`TensoRF.shade`: S kept samples of R rays,
+    padded to M slots a ray."""
+
+    ray: torch.Tensor  # (S,) each sample's ray
+    col: torch.Tensor  # (S,) its slot in the padded layout
+    M: int
+    k: torch.Tensor  # (S,) its bin index along the ray (for the distortion loss)
+    xn: torch.Tensor | None  # (S, 3) grid coordinates
+    weights: torch.Tensor  # (R, M) compositing weights (0 in padding)
+    t: torch.Tensor  # (R, M) ray parameters
+    show: torch.Tensor  # (C,) indices of the samples to colour (weight above the threshold)
+    viewdir: torch.Tensor  # (R, 3) unit view directions
+
+
 class TensoRF(RadianceModel):
     """The fast model (``model: tensorf``). All constructor arguments are plain values, and
     the ones that change during training (``aabb``, ``resolution``, ``mask_*``) describe the
@@ -116,6 +138,8 @@ class TensoRF(RadianceModel):
         mask_aabb, mask_resolution: box (grid space: world, or the contracted cube when
             unbounded) and size of the occupancy mask; [1, 1, 1] means no mask yet.
         final_voxels, upsample_steps, mask_steps, shrink: the training schedule (see config).
+        random_background: training composites what an unbounded scene's rays do not absorb
+            onto a random colour per ray (see the module docstring); renders onto black.
         faint_steps, faint: training colours samples down to FAINT_WEIGHT_THRESHOLD while
             ``faint`` (None: ``faint_steps`` > 0), until ``faint_steps`` steps are done.
         unbounded: model all of space by contraction (see the module docstring); no shrinking.
@@ -126,7 +150,7 @@ class TensoRF(RadianceModel):
     name = "tensorf"
     # Keys that checkpoints from before they existed lack, with the value that reproduces how
     # those models behaved (see pipeline.checkpoint.model_from_state).
-    legacy_spec = {"faint_steps": 0}
+    legacy_spec = {"faint_steps": 0, "random_background": False}
     uses_scene = True  # from_settings reads the training split (see pipeline.models.build_model)
 
     def __init__(
@@ -166,6 +190,7 @@ class TensoRF(RadianceModel):
         appearance_dim: int,
         distortion_weight: float,
         tv_weight: float,
+        random_background: bool,
     ):
         # Long on purpose: one keyword per config key (ruff format puts each on its own line),
         # then the spec and the parts; splitting it would scatter what a checkpoint rebuilds.
@@ -213,6 +238,7 @@ class TensoRF(RadianceModel):
             appearance_dim=appearance_dim,
             distortion_weight=float(distortion_weight),
             tv_weight=float(tv_weight),
+            random_background=bool(random_background),
         )
         self.field = TensoRFField(resolution, **{key: self._spec[key] for key in FIELD_KEYS})
         self.register_buffer("aabb", torch.tensor(self._spec["aabb"]), persistent=False)
@@ -241,6 +267,16 @@ class TensoRF(RadianceModel):
         tv_weight = cfg.pop("tv_weight", 0.0)
         if tv_weight == "auto":
             tv_weight = AUTO_TV_WEIGHT if unbounded else 0.0
+        random_background = cfg.pop("random_background", False)
+        if random_background == "auto":
+            random_background = unbounded
+        elif random_background and not unbounded:
+            raise PipelineError(
+                "train",
+                "tensorf.random_background: true is for unbounded scenes (captures): a bounded scene's images "
+                "are composited onto the `background` colour, which a random colour behind its rays would "
+                "contradict. Set tensorf.random_background: auto or false.",
+            )
         box = aabb.reshape(2, 3).float()
         if unbounded and scene is not None:
             box = torch.from_numpy(inner_box(scene.c2w[:, :3, 3].double().numpy(), box.double().numpy())).float()
@@ -252,6 +288,7 @@ class TensoRF(RadianceModel):
             appearance_dim=int(appearance_dim),
             distortion_weight=float(distortion_weight),
             tv_weight=float(tv_weight),
+            random_background=bool(random_background),
             **cfg,
         )
 
@@ -439,14 +476,37 @@ class TensoRF(RadianceModel):
         """Render rays (see :class:`RadianceModel`); ``num_samples`` is unused (step-based).
 
         ``image_index`` (R,): each ray's training image, for its appearance code (None: the
-        test code, see :meth:`codes_for`). Unbounded scenes ignore ``background`` (their
-        rays end on black) and reach at least ``FAR_FACTOR`` half-sizes.
+        test code, see :meth:`codes_for`). Unbounded scenes ignore ``background``: their
+        rays end on black, or with ``perturb`` (training) and ``random_background`` on a random
+        colour each, and reach at least ``FAR_FACTOR`` half-sizes.
 
         Returns the usual ``rgb`` (R, 3), ``depth`` (R,), ``acc`` (R,). Sets ``last_counts``:
         (density samples, coloured samples, rays) of this batch, for logs.
         """
         R, device = origins.shape[0], origins.device
         offset = torch.rand(R, device=device) if perturb else torch.full((R,), 0.5, device=device)
+        if self.unbounded:
+            random = perturb and self._spec["random_background"]
+            background = torch.rand(R, 3, device=device) if random else None
+        g = self.shaded_samples(origins, dirs, near, far, offset)
+        with record_function("tensorf.colour"):
+            features = self.field.colour_features(g.xn.index_select(0, g.show))
+        out = self.shade(g, features, self.codes_for(R, image_index), background)
+        if self._spec["distortion_weight"] > 0 and torch.is_grad_enabled():
+            # Positions in bins (about one grid voxel each, in contracted space), scaled so a ray
+            # across the whole grid spans ~2.
+            unit = self._spec["step_ratio"] / (sum(self._spec["resolution"]) / 3 - 1)
+            s_pad = padded((g.k + offset.index_select(0, g.ray)) * unit, g.ray, g.col, R, g.M)
+            out["distortion"] = distortion(out["weights"], s_pad, torch.full_like(s_pad, unit))
+        # Work done for this batch, for logs and benchmarks (not part of the model's state).
+        self.last_counts = (int(g.ray.shape[0]), int(g.show.numel()), R)
+        return out
+
+    def shaded_samples(self, origins, dirs, near, far, offset) -> "ShadedSamples":
+        """The geometry of a render: march rays (R, 3) from near to far (R,) at ``offset`` (R,)
+        within their bins, composite the density into weights and pick the samples worth
+        colouring (density with gradients when they are enabled)."""
+        R, device = origins.shape[0], origins.device
         rays_f = self.rays_in_grid(origins, dirs)
         with record_function("tensorf.march"):
             s = self.march(origins, dirs, near, far, offset, rays_f)
@@ -467,32 +527,40 @@ class TensoRF(RadianceModel):
             weights = compositing_weights(sigma_pad, deltas)
 
         # Colour only where the weight can be seen; elsewhere it would be multiplied by ~0.
+        # "faint": the first faint_steps training steps (see FAINT_WEIGHT_THRESHOLD)
+        threshold = FAINT_WEIGHT_THRESHOLD if self._spec.get("faint") else self._spec["weight_threshold"]
+        if not torch.is_grad_enabled():
+            threshold = max(threshold, RENDER_WEIGHT_THRESHOLD)
+        # (index_select: several times faster than advanced indexing for the same gathers)
+        show = torch.nonzero(weights.detach().reshape(-1).index_select(0, ray * M + col) > threshold).squeeze(1)
+        viewdir = dirs / dirs.norm(dim=-1, keepdim=True)  # (R, 3): per ray, see AppearanceMLP
+        return ShadedSamples(ray, col, M, s.k, xn, weights, t_pad, show, viewdir)
+
+    def shade(self, g: "ShadedSamples", features: torch.Tensor, codes: torch.Tensor | None, background=None) -> dict:
+        """Colour the samples ``g.show`` from their appearance ``features`` (S, app_dim) and the
+        rays' ``codes`` (R, appearance_dim) and composite: the ``rgb``, ``depth``, ``acc`` of
+        :meth:`forward`. Split from :meth:`shaded_samples` so that a fixed model's geometry can
+        be computed once and shaded with many codes (:mod:`pipeline.appearance`)."""
+        R = g.weights.shape[0]
         with record_function("tensorf.colour"):
-            # "faint": the first faint_steps training steps (see FAINT_WEIGHT_THRESHOLD)
-            threshold = FAINT_WEIGHT_THRESHOLD if self._spec.get("faint") else self._spec["weight_threshold"]
-            if not torch.is_grad_enabled():
-                threshold = max(threshold, RENDER_WEIGHT_THRESHOLD)
-            # (index_select: several times faster than advanced indexing for the same gathers)
-            show = torch.nonzero(weights.detach().reshape(-1).index_select(0, ray * M + col) > threshold).squeeze(1)
-            rgb = torch.zeros(R, M, 3, device=device)
-            if show.numel():
-                shown = ray.index_select(0, show)
-                viewdir = dirs / dirs.norm(dim=-1, keepdim=True)  # (R, 3): per ray, see AppearanceMLP
-                rgb = rgb.index_put(
-                    (shown, col.index_select(0, show)),
-                    self.rgb_norm(xn.index_select(0, show), viewdir, self.codes_for(R, image_index), shown),
-                )
+            rgb = torch.zeros(R, g.M, 3, device=g.weights.device)
+            if g.show.numel():
+                shown = g.ray.index_select(0, g.show)
+                rgb = rgb.index_put((shown, g.col.index_select(0, g.show)), self.field.decode(features, g.viewdir, codes, shown))
         with record_function("tensorf.composite"):
-            out = composite(weights, rgb, t_pad, None if self.unbounded else background)
-        if self._spec["distortion_weight"] > 0 and torch.is_grad_enabled():
-            # Positions in bins (about one grid voxel each, in contracted space), scaled so a ray
-            # across the whole grid spans ~2.
-            unit = self._spec["step_ratio"] / (sum(self._spec["resolution"]) / 3 - 1)
-            s_pad = padded((s.k + offset.index_select(0, ray)) * unit, ray, col, R, M)
-            out["distortion"] = distortion(weights, s_pad, torch.full_like(s_pad, unit))
-        # Work done for this batch, for logs and benchmarks (not part of the model's state).
-        self.last_counts = (int(ray.shape[0]), int(show.numel()), R)
-        return out
+            return composite(g.weights, rgb, g.t, background)
+
+    @torch.no_grad()
+    def frozen_rays(self, origins, dirs, near, far, background=None):
+        """A render's geometry and appearance features, computed once: ``recolour(code)`` on the
+        result composites rays (R, 3) with any appearance code without reading a grid again
+        (as :meth:`forward` without ``perturb``; the model must not change in between)."""
+        R = origins.shape[0]
+        g = self.shaded_samples(origins, dirs, near, far, torch.full((R,), 0.5, device=origins.device))
+        features = self.field.colour_features(g.xn.index_select(0, g.show))
+        g = ShadedSamples(g.ray, g.col, g.M, g.k, None, g.weights, g.t, g.show, g.viewdir)  # xn no longer needed
+        background = None if self.unbounded else background
+        return lambda code: self.shade(g, features, None if code is None else code.expand(R, -1), background)
 
     # --- training ----------------------------------------------------------------------------
     def loss(self, out: dict[str, torch.Tensor], target: torch.Tensor) -> torch.Tensor:

@@ -139,6 +139,10 @@ $defs:
             oneOf:
               - {type: string, enum: [auto]}
               - {type: number, minimum: 0}
+          random_background:
+            oneOf:
+              - {type: string, enum: [auto]}
+              - {type: boolean}
       evaluate:
         type: object
         additionalProperties: false
