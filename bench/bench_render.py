@@ -3,6 +3,7 @@
     python bench/bench_render.py --model results/train/lego/model.pt          # 10 test views
     python bench/bench_render.py --model run/model.pt --views 200 --threads 2
     python bench/bench_render.py --model results/train/kitchen/model.pt --data data/kitchen
+    python bench/bench_render.py --model results/train/colosseum/model.pt --data data/colosseum --appearance
 
 Renders test views at full size exactly as ``evaluate`` does (``render_image``, the config's
 ``evaluate.chunk``), and prints seconds per view (mean, min, max), this process's peak
@@ -10,7 +11,10 @@ resident memory and, for models that count their work (``last_counts``, the fast
 samples per pixel: density samples the march kept and samples that got a colour. Those two
 numbers are what a view costs, whatever the machine: an unbounded capture has something in
 every pixel, so its pixels cost more than Lego's, whose background rays end empty.
-Training's peak memory: run the train stage under ``/usr/bin/time -v``.
+With ``--appearance`` (a model with per-image codes), it also times what ``evaluate`` adds per
+view for the appearance protocol (:func:`pipeline.appearance.appearance_scores`: the code fitted
+on the left half, the right half rendered with it). Training's peak memory: run the train stage
+under ``/usr/bin/time -v``.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ import torch  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from pipeline import config  # noqa: E402
+from pipeline import appearance, config  # noqa: E402
 from pipeline.checkpoint import (  # noqa: E402
     load_state,
     model_from_state,  # noqa: E402
@@ -67,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
     p.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    p.add_argument("--appearance", action="store_true", help="also time the appearance protocol per view")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -80,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     background = 1.0 if settings["background"] == "white" else 0.0
     cfg = settings["evaluate"]
     indices = np.linspace(0, len(split) - 1, min(args.views, len(split))).round().astype(int).tolist()
-    seconds, scores = [], []
+    seconds, scores, fit_seconds = [], [], []
+    render = dict(num_samples=cfg["samples"], background=background, chunk=cfg["chunk"], device=device)
     for i in indices:
         t0 = time.perf_counter()
         out = render_image(
@@ -98,6 +104,10 @@ def main(argv: list[str] | None = None) -> int:
         )
         seconds.append(time.perf_counter() - t0)
         scores.append(psnr(out["rgb"].numpy(), split.images[i].numpy()))
+        if args.appearance and appearance.has_codes(model.model):
+            t0 = time.perf_counter()
+            appearance.appearance_scores(model.model, out["rgb"].numpy(), split, i, render, cfg["ssim"])
+            fit_seconds.append(time.perf_counter() - t0)
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     rays = max(model.counts[2], 1)
     result = {
@@ -114,6 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         "unbounded": bool(state["model_spec"].get("unbounded", False)),
         "threads": torch.get_num_threads(),
         "device": str(device),
+        "appearance_seconds_per_view": float(np.mean(fit_seconds)) if fit_seconds else None,
     }
     print(
         f"[bench_render] {result['model']}: {result['seconds_per_view']:.2f} s/view "
@@ -122,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{result['threads']} threads on {device}; per pixel {result['density_samples_per_pixel']:.1f} "
         f"density / {result['colour_samples_per_pixel']:.1f} colour samples"
         f"{' (unbounded)' if result['unbounded'] else ''}"
+        + (f"; appearance protocol {result['appearance_seconds_per_view']:.2f} s/view" if fit_seconds else "")
     )
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")

@@ -119,8 +119,16 @@ BOGUS_EXTRA_PARAM = 1.0
 # Incremental mapping, where bundle adjustment dominates: a global adjustment each time the
 # model grows by 30 % (COLMAP: 10 %; the final global adjustment still runs). On the 100-frame
 # capture bench (bench/bench_capture.py's frames, pycolmap 4.2.1) mapping took 45.1 s instead of
-# 62.1 s, 100/100 registered either way, 0.574 against 0.573 px.
-MAPPER_BA_RATIOS = {"ba_global_frames_ratio": 1.3, "ba_global_points_ratio": 1.3}
+# 62.1 s, 100/100 registered either way, 0.574 against 0.573 px. Each adjustment is also run
+# once, not repeated after re-triangulating and filtering (COLMAP: up to 5 global and 2 local
+# rounds, until the model stops changing): on the same frames 24.5 and 22.6 s instead of 30.4
+# and 30.7 s (two rounds, interleaved), 100/100 either way, 0.572 against 0.573 px.
+MAPPER_BA = {
+    "ba_global_frames_ratio": 1.3,
+    "ba_global_points_ratio": 1.3,
+    "ba_global_max_refinements": 1,
+    "ba_local_max_refinements": 1,
+}
 # Long captures (more than LONG_CAPTURE frames) also cap each global adjustment at 20 iterations
 # (10 for the local ones). On the colosseum (150 frames; with the ratios above) the same 150
 # frames register with the same reprojection error (0.411 px) in 915 s instead of 1,391 s on the
@@ -782,7 +790,7 @@ def map_frames(
     options = pycolmap.IncrementalPipelineOptions()
     options.random_seed = seed
     options.num_threads = threads
-    for key, value in {**MAPPER_BA_RATIOS, **(MAPPER_SPEED if n_frames > LONG_CAPTURE else {})}.items():
+    for key, value in {**MAPPER_BA, **(MAPPER_SPEED if n_frames > LONG_CAPTURE else {})}.items():
         setattr(options, key, value)
     if attempt.relaxed:
         for key, value in RELAXED_MAPPER.items():

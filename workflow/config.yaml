@@ -234,11 +234,11 @@ ablation:
     fast: {model: tensorf}
 
 # Per-scene overrides. The demo capture (84 training views of 640×360, a room around the table)
-# trains at half size (320×180) for 2,000 steps of 1,024 rays (+ 256 through SfM points) and
-# renders a shorter video, so `snakemake` on the embedded default ends within 15 minutes: every
-# ray of a room crosses it, some 3x the samples of a Lego ray (3,000 steps took ~11 minutes).
+# trains at half size (320×180) with 1,024 rays a step (+ 256 through SfM points) and renders a
+# shorter video, so `snakemake` on the embedded default ends well within 15 minutes (its 3,000
+# steps: ~6 minutes of training; 2,048 + 512 rays for 2,000 steps scored the same 21.9 dB).
 scenes:
   demo:
     downscale: 2
-    train: {iterations: 2000, batch_rays: 1024, depth_rays: 256}
+    train: {batch_rays: 1024, depth_rays: 256}
     evaluate: {video_frames: 24}

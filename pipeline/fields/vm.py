@@ -340,7 +340,11 @@ class TensoRFField(nn.Module):
         return self.basis(self.appearance.features(xn))
 
     def decode(
-        self, features: torch.Tensor, viewdir: torch.Tensor, code: torch.Tensor | None = None, ray: torch.Tensor | None = None
+        self,
+        features: torch.Tensor,
+        viewdir: torch.Tensor,
+        code: torch.Tensor | None = None,
+        ray: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """(P, app_dim) features -> (P, 3) colours (the arguments as :meth:`rgb`'s)."""
         return self.decoder(features, viewdir, code, ray)

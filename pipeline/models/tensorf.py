@@ -546,7 +546,9 @@ class TensoRF(RadianceModel):
             rgb = torch.zeros(R, g.M, 3, device=g.weights.device)
             if g.show.numel():
                 shown = g.ray.index_select(0, g.show)
-                rgb = rgb.index_put((shown, g.col.index_select(0, g.show)), self.field.decode(features, g.viewdir, codes, shown))
+                rgb = rgb.index_put(
+                    (shown, g.col.index_select(0, g.show)), self.field.decode(features, g.viewdir, codes, shown)
+                )
         with record_function("tensorf.composite"):
             return composite(g.weights, rgb, g.t, background)
 
