@@ -119,10 +119,10 @@ class ShadedSamples:
     col: torch.Tensor  # (S,) its slot in the padded layout
     M: int
     k: torch.Tensor  # (S,) its bin index along the ray (for the distortion loss)
-    xn: torch.Tensor | None  # (S, 3) grid coordinates
     weights: torch.Tensor  # (R, M) compositing weights (0 in padding)
     t: torch.Tensor  # (R, M) ray parameters
     show: torch.Tensor  # (C,) indices of the samples to colour (weight above the threshold)
+    features: torch.Tensor  # (C, app_dim) their appearance features, the colour decoder's input
     viewdir: torch.Tensor  # (R, 3) unit view directions
 
 
@@ -485,13 +485,9 @@ class TensoRF(RadianceModel):
         """
         R, device = origins.shape[0], origins.device
         offset = torch.rand(R, device=device) if perturb else torch.full((R,), 0.5, device=device)
-        if self.unbounded:
-            random = perturb and self._spec["random_background"]
-            background = torch.rand(R, 3, device=device) if random else None
+        background = self.background_behind(R, background, perturb)
         g = self.shaded_samples(origins, dirs, near, far, offset)
-        with record_function("tensorf.colour"):
-            features = self.field.colour_features(g.xn.index_select(0, g.show))
-        out = self.shade(g, features, self.codes_for(R, image_index), background)
+        out = self.shade(g, self.codes_for(R, image_index), background)
         if self._spec["distortion_weight"] > 0 and torch.is_grad_enabled():
             # Positions in bins (about one grid voxel each, in contracted space), scaled so a ray
             # across the whole grid spans ~2.
@@ -502,10 +498,21 @@ class TensoRF(RadianceModel):
         self.last_counts = (int(g.ray.shape[0]), int(g.show.numel()), R)
         return out
 
+    def background_behind(self, R: int, background, perturb: bool):
+        """What shows behind R rays: ``background`` for a bounded scene; for an unbounded one
+        black (None), or in training (``perturb``) with ``random_background`` a random colour
+        per ray, (R, 3)."""
+        if not self.unbounded:
+            return background
+        if perturb and self._spec["random_background"]:
+            return torch.rand(R, 3, device=self.aabb.device)
+        return None
+
     def shaded_samples(self, origins, dirs, near, far, offset) -> "ShadedSamples":
-        """The geometry of a render: march rays (R, 3) from near to far (R,) at ``offset`` (R,)
-        within their bins, composite the density into weights and pick the samples worth
-        colouring (density with gradients when they are enabled)."""
+        """The geometry of a render and what colouring it needs: march rays (R, 3) from near to
+        far (R,) at ``offset`` (R,) within their bins, composite the density into weights, pick
+        the samples worth colouring and read their appearance features (with gradients when
+        they are enabled)."""
         R, device = origins.shape[0], origins.device
         rays_f = self.rays_in_grid(origins, dirs)
         with record_function("tensorf.march"):
@@ -533,21 +540,23 @@ class TensoRF(RadianceModel):
             threshold = max(threshold, RENDER_WEIGHT_THRESHOLD)
         # (index_select: several times faster than advanced indexing for the same gathers)
         show = torch.nonzero(weights.detach().reshape(-1).index_select(0, ray * M + col) > threshold).squeeze(1)
+        with record_function("tensorf.colour"):
+            features = self.field.colour_features(xn.index_select(0, show))
         viewdir = dirs / dirs.norm(dim=-1, keepdim=True)  # (R, 3): per ray, see AppearanceMLP
-        return ShadedSamples(ray, col, M, s.k, xn, weights, t_pad, show, viewdir)
+        return ShadedSamples(ray, col, M, s.k, weights, t_pad, show, features, viewdir)
 
-    def shade(self, g: "ShadedSamples", features: torch.Tensor, codes: torch.Tensor | None, background=None) -> dict:
-        """Colour the samples ``g.show`` from their appearance ``features`` (S, app_dim) and the
-        rays' ``codes`` (R, appearance_dim) and composite: the ``rgb``, ``depth``, ``acc`` of
-        :meth:`forward`. Split from :meth:`shaded_samples` so that a fixed model's geometry can
-        be computed once and shaded with many codes (:mod:`pipeline.appearance`)."""
+    def shade(self, g: "ShadedSamples", codes: torch.Tensor | None, background=None) -> dict:
+        """Colour the samples ``g.show`` from their appearance features and the rays' ``codes``
+        (R, appearance_dim) and composite: the ``rgb``, ``depth``, ``acc`` of :meth:`forward`.
+        Split from :meth:`shaded_samples` so that a fixed model's geometry can be computed once
+        and shaded with many codes (:mod:`pipeline.appearance`)."""
         R = g.weights.shape[0]
         with record_function("tensorf.colour"):
             rgb = torch.zeros(R, g.M, 3, device=g.weights.device)
             if g.show.numel():
                 shown = g.ray.index_select(0, g.show)
                 rgb = rgb.index_put(
-                    (shown, g.col.index_select(0, g.show)), self.field.decode(features, g.viewdir, codes, shown)
+                    (shown, g.col.index_select(0, g.show)), self.field.decode(g.features, g.viewdir, codes, shown)
                 )
         with record_function("tensorf.composite"):
             return composite(g.weights, rgb, g.t, background)
@@ -559,10 +568,8 @@ class TensoRF(RadianceModel):
         (as :meth:`forward` without ``perturb``; the model must not change in between)."""
         R = origins.shape[0]
         g = self.shaded_samples(origins, dirs, near, far, torch.full((R,), 0.5, device=origins.device))
-        features = self.field.colour_features(g.xn.index_select(0, g.show))
-        g = ShadedSamples(g.ray, g.col, g.M, g.k, None, g.weights, g.t, g.show, g.viewdir)  # xn no longer needed
-        background = None if self.unbounded else background
-        return lambda code: self.shade(g, features, None if code is None else code.expand(R, -1), background)
+        background = self.background_behind(R, background, perturb=False)
+        return lambda code: self.shade(g, self.field.codes_for(R, None, code), background)
 
     # --- training ----------------------------------------------------------------------------
     def loss(self, out: dict[str, torch.Tensor], target: torch.Tensor) -> torch.Tensor:
