@@ -350,11 +350,13 @@ def test_an_unbounded_field_renders_what_lies_beyond_its_inner_box():
 def test_training_shows_a_random_colour_where_an_unbounded_field_lets_light_through():
     """random_background: in training (perturb) the light a ray does not absorb lands on a
     random colour per ray, so a field cannot fit a photo with translucent fog over black; the
-    ceiling's opaque rays show the same colour either way, and a render still ends on black."""
+    ceiling's opaque rays show the same colour either way, and a render ends on that colour's
+    mean, 0.5 grey (black without the random colour)."""
     origins, dirs, up = up_and_down_rays()
     n = torch.full((origins.shape[0],), 0.05)
     torch.manual_seed(0)
-    plain = ceiling_model(random_background=False)(origins, dirs, n, n + 4.0, num_samples=0, perturb=True)
+    plain_model = ceiling_model(random_background=False)
+    plain = plain_model(origins, dirs, n, n + 4.0, num_samples=0, perturb=True)
     for random in (True, False):
         torch.manual_seed(0)  # the same colour network as `plain`'s
         model = ceiling_model(random_background=random)
@@ -367,7 +369,9 @@ def test_training_shows_a_random_colour_where_an_unbounded_field_lets_light_thro
             assert (down < 0.01).all()
         # Up: the ceiling absorbs > 99 % of the light, so at most 1 % of a colour shows behind it.
         assert (out["rgb"][up] - plain["rgb"][up]).abs().max() < 0.01
-        assert (render_rays(model, origins, dirs)["rgb"][~up] < 0.01).all()
+        rendered = render_rays(model, origins, dirs)["rgb"]
+        assert ((rendered[~up] - (0.5 if random else 0.0)).abs() < 0.01).all()
+        assert (rendered[up] - render_rays(plain_model, origins, dirs)["rgb"][up]).abs().max() < 0.01
 
 
 def test_a_capture_split_chooses_the_unbounded_field(tiny_settings):

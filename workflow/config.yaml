@@ -102,7 +102,7 @@ tensorf:
   distortion_weight: auto  # Mip-NeRF 360's distortion loss (against floaters and fog along rays); auto: 0.01 when unbounded, else 0 | a number
   tv_weight: auto        # total variation of the grids' planes (smooth geometry and colour from few views); auto: 1.0 when unbounded, else 0 | a number.
                          # Off (0) at 3,000 steps: kitchen 17.82 dB (on: 17.89), demo 21.05 dB (on: 21.42), ~5 % faster steps
-  random_background: auto # training composites what a ray does not absorb onto a random colour (a render: black), so light
+  random_background: auto # training composites what a ray does not absorb onto a random colour (a render: its mean, grey), so light
                          # passing through the whole field is an error; auto: true when unbounded (every pixel of a capture shows
                          # something; without it the colosseum trained a translucent fog), false otherwise | true | false
 

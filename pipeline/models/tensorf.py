@@ -26,9 +26,10 @@ Two kinds of scene (``unbounded``, chosen from the dataset by default):
   the grids span the contracted space of :mod:`pipeline.contraction` ([−2, 2]³, the inner box
   in its middle half), so the room around the object is part of the field and no ray is
   dropped. Samples are even in t inside the inner box and even in disparity beyond, out to
-  ``FAR_FACTOR`` × the box's size. What a ray has not absorbed by then is black in a render
-  and, in training (``random_background``), a random colour per ray: every pixel of a photo
-  shows something, so light that passes through the whole field is an error. Black alone let
+  ``FAR_FACTOR`` × the box's size. What a ray has not absorbed by then lands, in training
+  (``random_background``), on a random colour per ray: every pixel of a photo shows
+  something, so light that passes through the whole field is an error. A render shows that
+  colour's mean, 0.5 grey (black without ``random_background``). Black alone let
   it leak: the colosseum's aerial frames were fitted by a translucent fog, each ray keeping
   ~80 samples and 30 % of its light at step 700 (13 samples and none with the random colour,
   2.5× faster steps and +0.5 dB). (Measured on kitchen: with a learned constant colour there
@@ -70,6 +71,8 @@ from pipeline.render import composite, compositing_weights, distortion
 
 # Unbounded scenes: rays end this many inner-box half-sizes away (contracted radius 2 − ~1e-3).
 FAR_FACTOR = 1e3
+# The mean of the uniform random background of training: what a render shows behind its rays.
+RANDOM_BACKGROUND_MEAN = 0.5
 # Config values resolved from the dataset when "auto", for unbounded scenes (bounded: 0):
 # appearance code size, the weights of the distortion loss (Mip-NeRF 360's value) and of the
 # total variation of the grids' planes.
@@ -139,7 +142,7 @@ class TensoRF(RadianceModel):
             unbounded) and size of the occupancy mask; [1, 1, 1] means no mask yet.
         final_voxels, upsample_steps, mask_steps, shrink: the training schedule (see config).
         random_background: training composites what an unbounded scene's rays do not absorb
-            onto a random colour per ray (see the module docstring); renders onto black.
+            onto a random colour per ray (see the module docstring); renders onto its mean, 0.5 grey.
         faint_steps, faint: training colours samples down to FAINT_WEIGHT_THRESHOLD while
             ``faint`` (None: ``faint_steps`` > 0), until ``faint_steps`` steps are done.
         unbounded: model all of space by contraction (see the module docstring); no shrinking.
@@ -476,9 +479,8 @@ class TensoRF(RadianceModel):
         """Render rays (see :class:`RadianceModel`); ``num_samples`` is unused (step-based).
 
         ``image_index`` (R,): each ray's training image, for its appearance code (None: the
-        test code, see :meth:`codes_for`). Unbounded scenes ignore ``background``: their
-        rays end on black, or with ``perturb`` (training) and ``random_background`` on a random
-        colour each, and reach at least ``FAR_FACTOR`` half-sizes.
+        test code, see :meth:`codes_for`). Unbounded scenes ignore ``background`` (see
+        :meth:`background_behind`); their rays reach at least ``FAR_FACTOR`` half-sizes.
 
         Returns the usual ``rgb`` (R, 3), ``depth`` (R,), ``acc`` (R,). Sets ``last_counts``:
         (density samples, coloured samples, rays) of this batch, for logs.
@@ -500,12 +502,16 @@ class TensoRF(RadianceModel):
 
     def background_behind(self, R: int, background, perturb: bool):
         """What shows behind R rays: ``background`` for a bounded scene; for an unbounded one
-        black (None), or in training (``perturb``) with ``random_background`` a random colour
-        per ray, (R, 3)."""
+        black (None), or with ``random_background`` a random colour per ray in training
+        (``perturb``, (R, 3)) and that colour's mean, 0.5 grey, in a render."""
         if not self.unbounded:
             return background
-        if perturb and self._spec["random_background"]:
-            return torch.rand(R, 3, device=self.aabb.device)
+        if self._spec["random_background"]:
+            # Training taught the field that light it lets through lands on an unknown colour, so
+            # a render shows that colour's expectation: what a ray into a part of the room no
+            # training photo saw is best guessed as. Black, the darkest guess, cost the kitchen's
+            # views that look past every training photo's top edge 0.5-1.5 dB.
+            return torch.rand(R, 3, device=self.aabb.device) if perturb else RANDOM_BACKGROUND_MEAN
         return None
 
     def shaded_samples(self, origins, dirs, near, far, offset) -> "ShadedSamples":
