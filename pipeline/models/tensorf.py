@@ -509,8 +509,8 @@ class TensoRF(RadianceModel):
         if self._spec["random_background"]:
             # Training taught the field that light it lets through lands on an unknown colour, so
             # a render shows that colour's expectation: what a ray into a part of the room no
-            # training photo saw is best guessed as. Black, the darkest guess, cost the kitchen's
-            # views that look past every training photo's top edge 0.5-1.5 dB.
+            # training photo saw is best guessed as. Black, the darkest guess, cost the two kitchen
+            # views that look past every nearby training photo's top edge 0.9 and 1.5 dB.
             return torch.rand(R, 3, device=self.aabb.device) if perturb else RANDOM_BACKGROUND_MEAN
         return None
 
