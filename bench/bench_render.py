@@ -42,6 +42,7 @@ from pipeline.checkpoint import (  # noqa: E402
     pick_device,
 )
 from pipeline.dataset import load_split  # noqa: E402
+from pipeline.evaluate import render_options  # noqa: E402
 from pipeline.metrics import psnr  # noqa: E402
 from pipeline.render import render_image  # noqa: E402
 
@@ -82,11 +83,10 @@ def main(argv: list[str] | None = None) -> int:
     split = load_split(
         args.data, "test", settings["downscale"], settings["background"], settings["near"], settings["far"]
     )
-    background = 1.0 if settings["background"] == "white" else 0.0
     cfg = settings["evaluate"]
     indices = np.linspace(0, len(split) - 1, min(args.views, len(split))).round().astype(int).tolist()
     seconds, scores, fit_seconds = [], [], []
-    render = dict(num_samples=cfg["samples"], background=background, chunk=cfg["chunk"], device=device)
+    render = render_options(settings, device)  # exactly as evaluate renders
     for i in indices:
         t0 = time.perf_counter()
         out = render_image(
@@ -97,10 +97,7 @@ def main(argv: list[str] | None = None) -> int:
             split.c2w[i],
             split.near,
             split.far,
-            num_samples=cfg["samples"],
-            background=background,
-            chunk=cfg["chunk"],
-            device=device,
+            **render,
         )
         seconds.append(time.perf_counter() - t0)
         scores.append(psnr(out["rgb"].numpy(), split.images[i].numpy()))

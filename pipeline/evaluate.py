@@ -73,12 +73,7 @@ def evaluate(
     state = load_state(Path(model_path))
     model = model_from_state(state, model_path).to(device).eval()
     split = load_test_split(data_dir, settings, state)
-    render = dict(
-        num_samples=cfg["samples"],
-        background=1.0 if settings["background"] == "white" else 0.0,
-        chunk=cfg["chunk"],
-        device=device,
-    )
+    render = render_options(settings, device)
     with atomic_dir(out_dir) as tmp:
         per_view, render_seconds = score_test_views(model, split, cfg, render, tmp, progress)
         video = render_video(model, split, cfg, render, data_dir, settings["downscale"], tmp)
@@ -104,6 +99,17 @@ def evaluate(
             title=Path(out_dir).name,
         )
     return metrics
+
+
+def render_options(settings: dict, device) -> dict:
+    """The keyword arguments of :func:`pipeline.render.render_image` for a test view, from the
+    settings (``evaluate.samples``, ``evaluate.chunk``, ``background``)."""
+    return dict(
+        num_samples=settings["evaluate"]["samples"],
+        background=1.0 if settings["background"] == "white" else 0.0,
+        chunk=settings["evaluate"]["chunk"],
+        device=device,
+    )
 
 
 def load_test_split(data_dir, settings: dict, state: dict):
