@@ -33,6 +33,8 @@ from torch.profiler import ProfilerActivity, profile, schedule
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from profiling import phase_table, top_operators  # noqa: E402  (bench/profiling.py)
+
 from pipeline import config  # noqa: E402  (after the path is set)
 from pipeline.train import train  # noqa: E402
 
@@ -103,31 +105,14 @@ def main() -> int:
 
     (w0, c0, s0), (w1, c1, s1) = window["start"], window["end"]
     events = prof.key_averages()
-    by_name = {e.key: e for e in events}
-    profiled_us = sum(by_name[p].cpu_time_total for p in PHASES if p in by_name)
     print(
         f"profiled steps {args.after + 1}-{total}: {args.steps / (s1 - s0):.2f} steps/s (training clock), "
         f"{(c1 - c0) / (w1 - w0):.2f} CPU cores used, {args.threads} threads"
     )
-    print(f"\n{'phase':<22}{'ms/step':>10}{'share':>8}")
-    phases = {}
-    for p in PHASES:
-        ms = by_name[p].cpu_time_total / 1e3 / args.steps if p in by_name else 0.0
-        phases[p] = ms
-        print(f"{p:<22}{ms:>10.1f}{ms * 1e3 * args.steps / max(profiled_us, 1):>8.1%}")
+    phases = phase_table(events, PHASES, args.steps, "step")
     step_ms = 1e3 * (s1 - s0) / args.steps
-    print(f"{'(whole step)':<22}{step_ms:>10.1f}")
-    ops = sorted(
-        (e for e in events if e.key.startswith("aten::") or "Backward" in e.key),
-        key=lambda e: e.self_cpu_time_total,
-        reverse=True,
-    )[: args.top]
-    print(f"\n{'operator (self time)':<44}{'ms/step':>10}{'calls/step':>12}")
-    top = []
-    for e in ops:
-        ms = e.self_cpu_time_total / 1e3 / args.steps
-        top.append({"op": e.key, "ms_per_step": round(ms, 2), "calls_per_step": e.count / args.steps})
-        print(f"{e.key[:43]:<44}{ms:>10.1f}{e.count / args.steps:>12.1f}")
+    print(f"{'(whole step)':<22}{step_ms:>12.1f}")
+    top = top_operators(events, args.steps, "step", args.top)
     args.out.mkdir(parents=True, exist_ok=True)
     result = {
         "after": args.after,

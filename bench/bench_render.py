@@ -4,6 +4,7 @@
     python bench/bench_render.py --model run/model.pt --views 200 --threads 2
     python bench/bench_render.py --model results/train/kitchen/model.pt --data data/kitchen
     python bench/bench_render.py --model results/train/colosseum/model.pt --data data/colosseum --appearance
+    python bench/bench_render.py --model results/train/lego/model.pt --views 3 --profile  # where a view's time goes
 
 Renders test views at full size exactly as ``evaluate`` does (``render_image``, the config's
 ``evaluate.chunk``), and prints seconds per view (mean, min, max), this process's peak
@@ -24,16 +25,21 @@ import json
 import os
 import resource
 import sys
+import threading
 import time
+from contextlib import nullcontext
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # no spinning threads on a shared CPU
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from torch.profiler import ProfilerActivity, profile  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+from profiling import phase_table, top_operators  # noqa: E402  (bench/profiling.py)
 
 from pipeline import appearance, config  # noqa: E402
 from pipeline.checkpoint import (  # noqa: E402
@@ -47,46 +53,41 @@ from pipeline.metrics import psnr  # noqa: E402
 from pipeline.render import render_image  # noqa: E402
 
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "nerf_synthetic" / "lego"
+# The record_function labels of a render (pipeline/models/tensorf.py; the march's parts, within
+# tensorf.march, from pipeline/occupancy.py).
+PHASES = (
+    "tensorf.march",
+    "occupancy.skip_empty",
+    "occupancy.lookup",
+    "occupancy.sigma",
+    "tensorf.density",
+    "tensorf.colour",
+    "tensorf.composite",
+)
 
 
 class Counted(torch.nn.Module):
-    """The model, adding up its ``last_counts`` (density samples, coloured samples, rays) per call."""
+    """The model, adding up the ``counts`` of its outputs (density samples, coloured samples,
+    rays) per call (from several rendering threads: render_rays' workers)."""
 
     def __init__(self, model: torch.nn.Module):
         super().__init__()
         self.model = model
         self.counts = [0, 0, 0]
+        self.lock = threading.Lock()
 
     def forward(self, *args, **kwargs):
         out = self.model(*args, **kwargs)
-        for i, c in enumerate(getattr(self.model, "last_counts", (0, 0, 0))):
-            self.counts[i] += c
+        with self.lock:
+            for i, c in enumerate(out.get("counts", (0, 0, 0))):
+                self.counts[i] += c
         return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", type=Path, required=True, help="model.pt written by the train stage")
-    p.add_argument("--data", type=Path, default=DEFAULT_DATA)
-    p.add_argument("--views", type=int, default=10, help="number of test views, evenly spread")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
-    p.add_argument("--json", type=Path, default=None, help="also write the figures here")
-    p.add_argument("--appearance", action="store_true", help="also time the appearance protocol per view")
-    args = p.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    settings = config.resolve(overrides=args.set)
-    device = pick_device(settings["device"])
-    state = load_state(args.model)
-    model = Counted(model_from_state(state).to(device).eval())
-    split = load_split(
-        args.data, "test", settings["downscale"], settings["background"], settings["near"], settings["far"]
-    )
-    cfg = settings["evaluate"]
-    indices = np.linspace(0, len(split) - 1, min(args.views, len(split))).round().astype(int).tolist()
+def render_views(model, split, indices: list[int], render: dict, with_appearance: bool, cfg: dict):
+    """Render the test views ``indices`` as evaluate does: (seconds, PSNR, appearance-protocol
+    seconds) per view."""
     seconds, scores, fit_seconds = [], [], []
-    render = render_options(settings, device)  # exactly as evaluate renders
     for i in indices:
         t0 = time.perf_counter()
         out = render_image(
@@ -101,10 +102,47 @@ def main(argv: list[str] | None = None) -> int:
         )
         seconds.append(time.perf_counter() - t0)
         scores.append(psnr(out["rgb"].numpy(), split.images[i].numpy()))
-        if args.appearance and appearance.has_codes(model.model):
+        if with_appearance and appearance.has_codes(model.model):
             t0 = time.perf_counter()
             appearance.appearance_scores(model.model, out["rgb"].numpy(), split, i, render, cfg["ssim"])
             fit_seconds.append(time.perf_counter() - t0)
+    return seconds, scores, fit_seconds
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", type=Path, required=True, help="model.pt written by the train stage")
+    p.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    p.add_argument("--views", type=int, default=10, help="number of test views, evenly spread")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    p.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    p.add_argument("--appearance", action="store_true", help="also time the appearance protocol per view")
+    p.add_argument("--profile", action="store_true", help="also print where a view's time goes (torch.profiler)")
+    p.add_argument("--top", type=int, default=12, help="operators to list with --profile")
+    args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    settings = config.resolve(overrides=args.set)
+    device = pick_device(settings["device"])
+    state = load_state(args.model)
+    model = Counted(model_from_state(state).to(device).eval())
+    split = load_split(
+        args.data, "test", settings["downscale"], settings["background"], settings["near"], settings["far"]
+    )
+    cfg = settings["evaluate"]
+    indices = np.linspace(0, len(split) - 1, min(args.views, len(split))).round().astype(int).tolist()
+    render = render_options(settings, device)  # exactly as evaluate renders
+    # The profiler slows small operators: with --profile every figure printed is under it.
+    prof = profile(activities=[ProfilerActivity.CPU]) if args.profile else nullcontext()
+    with prof:
+        seconds, scores, fit_seconds = render_views(model, split, indices, render, args.appearance, cfg)
+    if args.profile:
+        events = prof.key_averages()
+        print(f"[bench_render] under torch.profiler, {len(indices)} views:")
+        phase_table(events, PHASES, len(indices), "view")
+        print(f"{'(whole view)':<22}{1e3 * float(np.mean(seconds)):>12.1f}")
+        top_operators(events, len(indices), "view", args.top)
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     rays = max(model.counts[2], 1)
     result = {

@@ -26,6 +26,7 @@ from typing import Callable
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.profiler import record_function  # phase labels for bench/bench_render.py --profile
 
 from pipeline.contraction import RaySteps, contract
 from pipeline.render import transmittance
@@ -277,7 +278,8 @@ class OccupancyGrid(nn.Module):
         first = torch.zeros_like(n)
         g_rays = self.mask_rays(rays_o, rays_d) if self.has_mask else None
         if self.has_mask:
-            first, n = self.skip_empty(g_rays, rays_o, rays_d, steps, offset, t_end)
+            with record_function("occupancy.skip_empty"):
+                first, n = self.skip_empty(g_rays, rays_o, rays_d, steps, offset, t_end)
         # March k = first + j, j = 0, 1, …: count j, the samples left after the empty prefix.
         n_left = (n - first).clamp(min=0)
         total = int(n_left.max()) if n_left.numel() else 0
@@ -301,14 +303,16 @@ class OccupancyGrid(nn.Module):
             t = sub.t_at(k + live(offset)[:, None])
             valid = (k < live(n)[:, None]) & (t < live(t_end)[:, None])
             if self.has_mask:
-                valid &= self.lookup(
-                    self.sample_mask_coords(live(g_rays), live(rays_o), live(rays_d), t, live(t_end)), clamp=False
-                )
+                with record_function("occupancy.lookup"):
+                    valid &= self.lookup(
+                        self.sample_mask_coords(live(g_rays), live(rays_o), live(rays_d), t, live(t_end)), clamp=False
+                    )
             flat = torch.nonzero(valid.reshape(-1)).squeeze(1)  # valid samples, row-major (A·K)
             sigma = torch.zeros(t.shape, device=device)
             if flat.numel():
                 r_idx = torch.div(flat, t.shape[1], rounding_mode="floor")
-                values = sigma_fn(alive.index_select(0, r_idx), t.reshape(-1).index_select(0, flat))
+                with record_function("occupancy.sigma"):
+                    values = sigma_fn(alive.index_select(0, r_idx), t.reshape(-1).index_select(0, flat))
                 sigma.view(-1).index_copy_(0, flat, values)
             deltas = torch.full_like(sigma, step_world)
             t_first = live(trans)[:, None]  # transmittance in front of this block

@@ -1,10 +1,14 @@
 import math
 
+import pytest
 import torch
+from model_fixtures import tensorf
 
 from pipeline.render import (
+    RenderCancelled,
     composite,
     compositing_weights,
+    render_rays,
     render_samples,
     sample_deltas,
 )
@@ -80,3 +84,36 @@ def test_weights_never_exceed_one():
     out = render_samples(sigma, torch.rand(64, 32, 3), t, torch.randn(64, 3), 6.0, background=1.0)
     assert torch.all(out["acc"] <= 1 + 1e-6) and torch.all(out["weights"] >= 0)
     assert torch.allclose(out["acc"], out["weights"].sum(-1))
+
+
+def test_chunks_rendered_side_by_side_give_the_image_one_thread_renders():
+    # A random field (density_shift 0: visible) seen by 400 rays from a point outside its box,
+    # in 8 chunks: two worker threads must give one thread's image bit for bit, and hand the
+    # thread count back.
+    torch.manual_seed(0)
+    model = tensorf([[-1.0] * 3, [1.0] * 3], [24, 24, 24], density_shift=0.0).eval()
+    dirs = torch.nn.functional.normalize(torch.randn(400, 3) * 0.3 + torch.tensor([0.0, 0.0, -1.0]), dim=-1)
+    origins = torch.tensor([0.0, 0.0, 3.0]).expand(400, 3)
+    kw = dict(num_samples=16, background=1.0, chunk=50)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        alone = render_rays(model, origins, dirs, 1.0, 5.0, workers=1, **kw)
+        torch.set_num_threads(2)
+        side_by_side = render_rays(model, origins, dirs, 1.0, 5.0, workers=2, **kw)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(threads)
+    assert 0.1 < float(alone["acc"].mean()) < 0.9  # the field is neither empty nor opaque
+    for key in ("rgb", "depth", "acc"):
+        assert torch.equal(alone[key], side_by_side[key]), key
+
+    asked = []
+
+    def cancel() -> bool:
+        asked.append(1)
+        return len(asked) == 3
+
+    with pytest.raises(RenderCancelled):
+        render_rays(model, origins, dirs, 1.0, 5.0, workers=2, cancel=cancel, **kw)
+    assert len(asked) == 3  # the third answer stopped it: no chunk asked (or started) after that

@@ -253,7 +253,8 @@ class Nerf(RadianceModel):
         )
 
     def _render_occupancy(self, origins, dirs, near, far, perturb, background):
-        """Render rays (R, 3) with the occupancy march; sets ``last_counts`` (samples, samples, R)."""
+        """Render rays (R, 3) with the occupancy march; sets ``last_counts`` (samples, samples, R),
+        also the output's ``counts``."""
         R, device = origins.shape[0], origins.device
         offset = torch.rand(R, device=device) if perturb else torch.full((R,), 0.5, device=device)
         s = self.march(origins, dirs, near, far, offset)
@@ -267,7 +268,7 @@ class Nerf(RadianceModel):
         sigma_pad, rgb_pad, t_pad = (padded(v, s.ray, col, R, M) for v in (sigma, rgb, s.t))
         weights = compositing_weights(sigma_pad, torch.full((R, M), self.step_size(), device=device))
         self.last_counts = (int(s.ray.shape[0]), int(s.ray.shape[0]), R)  # for logs and benchmarks
-        return composite(weights, rgb_pad, t_pad, background)
+        return {**composite(weights, rgb_pad, t_pad, background), "counts": self.last_counts}
 
     @torch.no_grad()
     def update_mask(self) -> bool:

@@ -483,7 +483,8 @@ class TensoRF(RadianceModel):
         :meth:`background_behind`); their rays reach at least ``FAR_FACTOR`` half-sizes.
 
         Returns the usual ``rgb`` (R, 3), ``depth`` (R,), ``acc`` (R,). Sets ``last_counts``:
-        (density samples, coloured samples, rays) of this batch, for logs.
+        (density samples, coloured samples, rays) of this batch, for logs; also the output's
+        ``counts`` (a model renders chunks in several threads at once, see render_rays).
         """
         R, device = origins.shape[0], origins.device
         offset = torch.rand(R, device=device) if perturb else torch.full((R,), 0.5, device=device)
@@ -498,6 +499,7 @@ class TensoRF(RadianceModel):
             out["distortion"] = distortion(out["weights"], s_pad, torch.full_like(s_pad, unit))
         # Work done for this batch, for logs and benchmarks (not part of the model's state).
         self.last_counts = (int(g.ray.shape[0]), int(g.show.numel()), R)
+        out["counts"] = self.last_counts
         return out
 
     def background_behind(self, R: int, background, perturb: bool):
