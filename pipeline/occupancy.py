@@ -59,20 +59,23 @@ def ray_box(origins: torch.Tensor, dirs: torch.Tensor, aabb: torch.Tensor):
 
 
 def dilate_mask(mask: torch.Tensor, radius: int) -> torch.Tensor:
-    """(X, Y, Z) bool -> the same, True within Chebyshev distance ``radius`` of a True point
-    (one max-pool per axis: separable, so cost grows with radius, not radius³).
+    """(X, Y, Z) bool -> the same, True within Chebyshev distance ``radius`` of a True point.
+
+    Separable: along each axis in turn, the OR of the mask shifted by −radius … radius (in bool,
+    in place: a 130×200×110 mask dilated by 4 took 7 ms, against 252 ms as three float
+    max-pools, the same result).
 
     >>> dilate_mask(torch.tensor([[[False, False, True, False]]]), 1).int().tolist()
     [[[0, 1, 1, 1]]]
     """
-    x = mask[None, None].float()
-    for axis in range(3):
-        kernel = [1, 1, 1]
-        kernel[axis] = 2 * radius + 1
-        pad = [0, 0, 0]
-        pad[axis] = radius
-        x = F.max_pool3d(x, kernel, stride=1, padding=pad)
-    return x[0, 0] > 0
+    out = mask.clone()
+    for axis in range(mask.dim()):
+        before = out.clone()  # the mask dilated along the axes done so far
+        n = mask.shape[axis]
+        for k in range(1, min(radius, n - 1) + 1):
+            out.narrow(axis, k, n - k).logical_or_(before.narrow(axis, 0, n - k))
+            out.narrow(axis, 0, n - k).logical_or_(before.narrow(axis, k, n - k))
+    return out
 
 
 @dataclass

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from pipeline.contraction import contract, even_steps, lin_disp_steps, uncontract
-from pipeline.occupancy import OccupancyGrid, ray_box
+from pipeline.occupancy import OccupancyGrid, dilate_mask, ray_box
 from pipeline.render import compositing_weights, transmittance
 
 BOX = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
@@ -25,6 +25,18 @@ def test_ray_box_by_hand():
     assert t_in[0] == 4.0 and t_out[0] == 6.0
     assert t_out[1] <= t_in[1]  # misses
     assert t_in[2] == -1.5 and t_out[2] == 0.5  # starts inside: leaves after 0.5
+
+
+@pytest.mark.parametrize("radius", [1, 2, 4, 9])
+def test_dilation_marks_every_point_within_its_chebyshev_radius_of_an_occupied_one(radius):
+    mask = torch.zeros(7, 40, 5, dtype=torch.bool)  # two axes shorter than 2·9 + 1
+    mask[1, 3, 0] = mask[5, 30, 4] = mask[6, 31, 2] = True
+    points = torch.stack(torch.meshgrid(*[torch.arange(n) for n in mask.shape], indexing="ij"), -1).reshape(-1, 3)
+    occupied = torch.nonzero(mask)
+    chebyshev = (points[:, None, :] - occupied[None, :, :]).abs().amax(-1)  # (all, occupied)
+    expected = (chebyshev <= radius).any(1).reshape(mask.shape)
+    assert 0 < int(expected.sum()) < mask.numel()
+    assert torch.equal(dilate_mask(mask, radius), expected)
 
 
 def test_update_marks_what_is_opaque_dilated_and_keeps_the_old_mask_when_nothing_is():
