@@ -109,9 +109,8 @@ def main() -> int:
         f"profiled steps {args.after + 1}-{total}: {args.steps / (s1 - s0):.2f} steps/s (training clock), "
         f"{(c1 - c0) / (w1 - w0):.2f} CPU cores used, {args.threads} threads"
     )
-    phases = phase_table(events, PHASES, args.steps, "step")
     step_ms = 1e3 * (s1 - s0) / args.steps
-    print(f"{'(whole step)':<22}{step_ms:>12.1f}")
+    phases = phase_table(events, PHASES, args.steps, "step", step_ms)
     top = top_operators(events, args.steps, "step", args.top)
     args.out.mkdir(parents=True, exist_ok=True)
     result = {

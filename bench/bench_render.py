@@ -4,7 +4,7 @@
     python bench/bench_render.py --model run/model.pt --views 200 --threads 2
     python bench/bench_render.py --model results/train/kitchen/model.pt --data data/kitchen
     python bench/bench_render.py --model results/train/colosseum/model.pt --data data/colosseum --appearance
-    python bench/bench_render.py --model results/train/lego/model.pt --views 3 --profile  # where a view's time goes
+    python bench/bench_render.py --model results/train/lego/model.pt --views 4 --threads 1 --profile  # its time
 
 Renders test views at full size exactly as ``evaluate`` does (``render_image``, the config's
 ``evaluate.chunk``), and prints seconds per view (mean, min, max), this process's peak
@@ -118,7 +118,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
     p.add_argument("--json", type=Path, default=None, help="also write the figures here")
     p.add_argument("--appearance", action="store_true", help="also time the appearance protocol per view")
-    p.add_argument("--profile", action="store_true", help="also print where a view's time goes (torch.profiler)")
+    p.add_argument(
+        "--profile",
+        action="store_true",
+        help="also print where a view's time goes (torch.profiler; CPU time summed over threads: "
+        "--threads 1 shows one core's work)",
+    )
     p.add_argument("--top", type=int, default=12, help="operators to list with --profile")
     args = p.parse_args(argv)
     if args.threads:
@@ -140,8 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.profile:
         events = prof.key_averages()
         print(f"[bench_render] under torch.profiler, {len(indices)} views:")
-        phase_table(events, PHASES, len(indices), "view")
-        print(f"{'(whole view)':<22}{1e3 * float(np.mean(seconds)):>12.1f}")
+        phase_table(events, PHASES, len(indices), "view", 1e3 * float(np.mean(seconds)))
         top_operators(events, len(indices), "view", args.top)
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     rays = max(model.counts[2], 1)

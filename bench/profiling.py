@@ -5,17 +5,19 @@ a rendered view)."""
 from __future__ import annotations
 
 
-def phase_table(events, phases: tuple[str, ...], per: int, unit: str) -> dict[str, float]:
-    """Print ms per ``unit`` and share of each phase in ``phases`` over ``per`` units of
-    profiled work (``events``: ``prof.key_averages()``); returns {phase: ms per unit}."""
+def phase_table(events, phases: tuple[str, ...], per: int, unit: str, whole_ms: float) -> dict[str, float]:
+    """Print ms per ``unit`` of each phase in ``phases`` over ``per`` units of profiled work
+    (``events``: ``prof.key_averages()``; CPU time, summed over threads) and its share of
+    ``whole_ms``, the wall time of a unit; returns {phase: ms per unit}. A phase may hold others
+    (its share includes theirs)."""
     by_name = {e.key: e for e in events}
-    profiled_us = sum(by_name[p].cpu_time_total for p in phases if p in by_name)
     print(f"\n{'phase':<22}{'ms/' + unit:>12}{'share':>8}")
     table = {}
     for p in phases:
         ms = by_name[p].cpu_time_total / 1e3 / per if p in by_name else 0.0
         table[p] = ms
-        print(f"{p:<22}{ms:>12.1f}{ms * 1e3 * per / max(profiled_us, 1):>8.1%}")
+        print(f"{p:<22}{ms:>12.1f}{ms / max(whole_ms, 1e-9):>8.1%}")
+    print(f"{'(whole ' + unit + ', wall)':<22}{whole_ms:>12.1f}")
     return table
 
 
