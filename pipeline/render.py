@@ -215,7 +215,7 @@ def render_rays(
     each chunk's operators on one core: a chunk is mostly small operators that torch runs on
     one thread anyway (a Lego view kept 1.24 of 2 cores busy rendered chunk after chunk; two at
     a time, 0.80 against 1.17 s). The image is the one a single thread renders chunk after
-    chunk, bit for bit. The first chunk runs alone, with all threads, so that the caches a
+    chunk, bit for bit. The first chunk runs alone (on one core too), so that the caches a
     model builds on first use (the summed density volume, the dilated mask) are built once.
 
     Returns:
