@@ -34,6 +34,7 @@ from pipeline.rays import rays_from_pixels
 from pipeline.render import sparse_depth_loss
 
 STAGE = "train"
+# lr: the rate of the optimizer's first parameter group (the fast model: its grids').
 LOG_COLUMNS = ["iteration", "seconds", "loss", "train_psnr", "lr"]
 # The settings that decide what training computes; a checkpoint made with others is not resumed.
 TRAINING_KEYS = ("seed", "model", "downscale", "background", "near", "far", "train")
@@ -279,8 +280,9 @@ def train_loop(run: TrainingRun, progress: bool, on_log) -> int:
     bar = training_bar(run, budget, progress)
     step = run.start
     t_last = time.perf_counter()
+    lr_final = cfg["lr"] * run.model.lr_decay(cfg)
     for step in range(run.start, run.total):
-        lr = learning_rate(training_progress(step, run.total, run.seconds, budget), cfg["lr"], cfg["lr_final"])
+        lr = learning_rate(training_progress(step, run.total, run.seconds, budget), cfg["lr"], lr_final)
         loss, mse = train_step(run, step, lr)
         now = time.perf_counter()
         run.seconds += now - t_last
@@ -288,7 +290,7 @@ def train_loop(run: TrainingRun, progress: bool, on_log) -> int:
         done = step + 1
         bar.update(min(run.seconds, budget) - bar.n if budget is not None else 1)
         if done % cfg["log_every"] == 0 or done == run.total:
-            run.rows.append([done, round(run.seconds, 3), loss, mse_to_psnr(mse), lr])
+            run.rows.append([done, round(run.seconds, 3), loss, mse_to_psnr(mse), run.optimizer.param_groups[0]["lr"]])
             bar.set_postfix(it=done, loss=f"{loss:.4f}", psnr=f"{mse_to_psnr(mse):.2f}")
             if on_log is not None:
                 on_log(done, run.seconds, run.model)

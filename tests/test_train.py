@@ -12,7 +12,7 @@ from pipeline import PipelineError
 from pipeline.checkpoint import load_state
 from pipeline.evaluate import evaluate
 from pipeline.train import learning_rate, train, training_progress
-from tests.conftest import TINY
+from tests.conftest import TINY, TINY_TENSORF
 
 
 def read_log(path):
@@ -39,6 +39,25 @@ def test_learning_rate_decays_exponentially_by_steps_or_by_time_budget():
     # a run that its time budget will end at 10 s is halfway at 5 s, whatever its step count
     assert training_progress(10, 1000, 5.0, 10.0) == pytest.approx(0.5)
     assert training_progress(900, 1000, 5.0, 10.0) == pytest.approx(0.9)
+
+
+@pytest.mark.parametrize(
+    "model, overrides, start, final",
+    [
+        # the classic NeRF: train.lr -> train.lr_final (TINY: 0.005 -> 0.001)
+        ("nerf", [], 0.005, 0.001),
+        # the fast model: its grids' own rate, decayed to tensorf.lr_decay of it; train.lr_final is not its
+        ("tensorf", TINY_TENSORF + ["tensorf.grid_lr=0.04", "tensorf.lr_decay=0.5"], 0.04, 0.02),
+    ],
+)
+def test_each_model_decays_its_own_learning_rate(
+    synthetic_dataset, tmp_path, tiny_settings, model, overrides, start, final
+):
+    settings = tiny_settings(*overrides, "train.iterations=20", "train.log_every=10")
+    train(synthetic_dataset, tmp_path / "run", settings, progress=False)
+    rows = read_log(tmp_path / "run" / "train_log.csv")
+    # the rate of step 19 (the row of iteration 20), progress 19/20 of the way from start to final
+    assert float(rows[-1]["lr"]) == pytest.approx(start * (final / start) ** (19 / 20), rel=1e-6)
 
 
 def test_a_killed_run_resumes_from_its_last_checkpoint(synthetic_dataset, tmp_path, subprocess_env):

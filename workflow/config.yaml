@@ -27,8 +27,8 @@ train:
   iterations: null       # null: the model's own step count (tensorf.iterations or nerf.iterations)
   batch_rays: auto       # rays per step, drawn at random across all training images; auto: 4096, or 2048 for
                          # an unbounded scene (a capture; see pipeline/train.py AUTO_BATCH_RAYS)
-  lr: 5.0e-4             # Adam learning rate at step 0 ...
-  lr_final: 5.0e-5       # ... decayed exponentially to this at the last step
+  lr: 5.0e-4             # Adam learning rate at step 0 ... (the classic NeRF; the fast model has its own
+  lr_final: 5.0e-5       # ... decayed exponentially to this at the last step   rates: tensorf.grid_lr, network_lr, lr_decay)
   samples: 64            # stratified samples per ray
   depth_weight: 0.1      # captures: weight of the sparse-depth loss on rays through the SfM points (0: off);
                          # without it 21 views of a room fit their images with fog just in front of each camera
@@ -92,8 +92,10 @@ tensorf:
   faint_steps: auto      # ... except in the first steps, which colour down to 1e-5: a scene that starts black must colour its faint
                          # first samples to learn; auto: 100 when unbounded, else 0 (a bounded scene starts on its background)
   mask_threshold: 1.0e-2 # a grid point is occupied if its alpha over one step exceeds min(this, mean alpha); then dilated by 1
-  grid_lr: 0.02          # Adam rate of the grids at step 0 (decays like train.lr -> train.lr_final)
-  network_lr: 1.0e-3     # Adam rate of the basis and MLP at step 0 (same decay)
+  grid_lr: 0.03          # Adam rate of the grids at step 0 ...
+  network_lr: 2.0e-3     # ... and of the basis, MLP and appearance codes; both decay exponentially ...
+  lr_decay: 0.2          # ... to this fraction of their start at the last step. TensoRF's 0.02 / 1e-3 / 0.1 are tuned for
+                         # 30,000 steps; at 3,000 these gave Lego 33.02 dB over 200 views against 31.89 (README, Lego)
   l1_weight: 8.0e-5      # L1 sparsity weight on the density factors before the first mask ...
   l1_weight_masked: 4.0e-5  # ... and after it
   march_block: 32        # samples per ray marched at once in the gradient-free pass (fewer: less work past a ray's end, more steps)

@@ -70,6 +70,11 @@ class RadianceModel(nn.Module):
         """Optimizer parameter groups; models with grids give them their own learning rates."""
         return [{"params": [p for p in self.parameters() if p.requires_grad], "lr": lr}]
 
+    def lr_decay(self, train_settings: dict) -> float:
+        """Learning rate at the last step over the rate at step 0 (the trainer decays
+        exponentially between them): ``train.lr_final / train.lr`` unless a model has its own."""
+        return train_settings["lr_final"] / train_settings["lr"]
+
     def loss(self, out: dict[str, torch.Tensor], target: torch.Tensor) -> torch.Tensor:
         """Training loss of a batch; the photometric MSE unless a model adds terms."""
         return torch.mean((out["rgb"] - target) ** 2)

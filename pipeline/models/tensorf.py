@@ -153,7 +153,9 @@ class TensoRF(RadianceModel):
     name = "tensorf"
     # Keys that checkpoints from before they existed lack, with the value that reproduces how
     # those models behaved (see pipeline.checkpoint.model_from_state).
-    legacy_spec = {"faint_steps": 0, "random_background": False}
+    # Keys checkpoints from before them lack, at the value those checkpoints trained with
+    # (lr_decay: the shared train.lr -> train.lr_final, 0.1x, before the fast model had its own).
+    legacy_spec = {"faint_steps": 0, "random_background": False, "lr_decay": 0.1}
     uses_scene = True  # from_settings reads the training split (see pipeline.models.build_model)
 
     def __init__(
@@ -186,6 +188,7 @@ class TensoRF(RadianceModel):
         shrink: bool,
         grid_lr: float,
         network_lr: float,
+        lr_decay: float,
         l1_weight: float,
         l1_weight_masked: float,
         march_block: int,
@@ -233,6 +236,7 @@ class TensoRF(RadianceModel):
             shrink=shrink,
             grid_lr=grid_lr,
             network_lr=network_lr,
+            lr_decay=float(lr_decay),
             l1_weight=l1_weight,
             l1_weight_masked=l1_weight_masked,
             march_block=march_block,
@@ -317,6 +321,11 @@ class TensoRF(RadianceModel):
             {"params": grids, "lr": self._spec["grid_lr"], "lr_scale": self._spec["grid_lr"] / lr},
             {"params": nets, "lr": self._spec["network_lr"], "lr_scale": self._spec["network_lr"] / lr},
         ]
+
+    def lr_decay(self, train_settings: dict) -> float:
+        """Both groups decay to ``tensorf.lr_decay`` of their start: the fast model's own
+        schedule, tuned for its few thousand steps (train.lr / lr_final are the classic NeRF's)."""
+        return self._spec["lr_decay"]
 
     def sampling(self, num_samples: int) -> dict:
         """Steps of a fixed length through the occupied grid, not ``num_samples`` per ray."""

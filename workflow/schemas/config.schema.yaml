@@ -120,6 +120,7 @@ $defs:
           mask_threshold: {type: number, minimum: 0, exclusiveMaximum: 1}
           grid_lr: {$ref: "#/$defs/positive_number"}
           network_lr: {$ref: "#/$defs/positive_number"}
+          lr_decay: {type: number, exclusiveMinimum: 0, maximum: 1}
           l1_weight: {type: number, minimum: 0}
           l1_weight_masked: {type: number, minimum: 0}
           march_block: {type: integer, minimum: 1, maximum: 65536}
