@@ -67,7 +67,7 @@ def main() -> int:
             optimizer.step()
             if r:
                 times[threshold].append(time.perf_counter() - t0)
-            counts[threshold] = model.last_counts
+            counts[threshold] = out["counts"]
     print(f"{args.model}: {args.rays} rays a step, {args.threads} threads, median of {args.rounds - 1} steps")
     for threshold, ts in times.items():
         density, coloured, rays = counts[threshold]

@@ -8,7 +8,7 @@
 
 Renders test views at full size exactly as ``evaluate`` does (``render_image``, the config's
 ``evaluate.chunk``), and prints seconds per view (mean, min, max), this process's peak
-resident memory and, for models that count their work (``last_counts``, the fast model), the
+resident memory and, for models that count their work (their outputs' ``counts``: the fast model), the
 samples per pixel: density samples the march kept and samples that got a colour. Those two
 numbers are what a view costs, whatever the machine: an unbounded capture has something in
 every pixel, so its pixels cost more than Lego's, whose background rays end empty.

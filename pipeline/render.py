@@ -191,6 +191,9 @@ def render_image(
     return {"rgb": out["rgb"].reshape(H, W, 3), "depth": out["depth"].reshape(H, W), "acc": out["acc"].reshape(H, W)}
 
 
+RENDERED = ("rgb", "depth", "acc")  # what render_rays returns of a model's output
+
+
 @torch.no_grad()
 def render_rays(
     model,
@@ -236,7 +239,7 @@ def render_rays(
             n = torch.full((o.shape[0],), near, device=device)
             f = torch.full((o.shape[0],), far, device=device)
             out = model(o, d, n, f, num_samples=num_samples, perturb=False, background=background)
-            return {key: out[key].cpu() for key in ("rgb", "depth", "acc")}
+            return {key: out[key].cpu() for key in RENDERED}
         except BaseException:
             stop.set()
             raise
@@ -259,7 +262,7 @@ def render_rays(
 
 def concat_chunks(outs: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
     """Chunks' ``rgb``, ``depth`` and ``acc``, in order, as one result."""
-    return {key: torch.cat([out[key] for out in outs]) for key in ("rgb", "depth", "acc")}
+    return {key: torch.cat([out[key] for out in outs]) for key in RENDERED}
 
 
 def distortion(weights: torch.Tensor, s: torch.Tensor, width: torch.Tensor) -> torch.Tensor:

@@ -150,7 +150,7 @@ def test_frozen_rays_recoloured_with_a_code_render_what_the_model_renders_with_i
         with torch.no_grad(), model.using_code(code):
             want = model(o, d, n, n + 4.0, background=1.0)
         got = recolour(code)
-        assert model.last_counts[1] > 50  # some samples were coloured
+        assert want["counts"][1] > 50  # some samples were coloured
         for key in ("rgb", "depth", "acc"):
             assert torch.allclose(got[key], want[key], atol=1e-6), key
 

@@ -43,7 +43,7 @@ def test_an_empty_field_with_occupancy_renders_exactly_the_background():
             out = model(origins, dirs, near, far, num_samples=0, perturb=False, background=background)
             assert torch.equal(out["rgb"], torch.as_tensor(background).expand(128, 3).float())
             assert torch.equal(out["acc"], torch.zeros(128))
-    assert model.last_counts[0] > 0  # the rays that cross the box were marched
+            assert out["counts"][0] > 0  # the rays that cross the box were marched
 
 
 def test_the_occupancy_march_renders_the_same_integral_as_dense_stratified_sampling():

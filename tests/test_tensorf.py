@@ -508,7 +508,7 @@ def test_the_first_faint_steps_colour_faint_samples_and_then_training_colours_li
 
     def coloured() -> tuple[int, torch.Tensor]:
         out = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
-        return model.last_counts[1], out["weights"].detach()
+        return out["counts"][1], out["weights"].detach()
 
     for step in range(2):
         count, weights = coloured()
@@ -536,10 +536,10 @@ def test_a_render_colours_no_sample_below_the_render_threshold_and_training_does
     dirs = torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]])
     n, f = torch.full((2,), 1.0), torch.full((2,), 5.0)
     train_out = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
-    trained_colours = model.last_counts[1]
+    trained_colours = train_out["counts"][1]
     weights = train_out["weights"].detach()
     assert trained_colours == int((weights > 1e-5).sum())
     with torch.no_grad():
         render_out = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
-    assert model.last_counts[1] == int((weights > RENDER_WEIGHT_THRESHOLD).sum()) < trained_colours
+    assert render_out["counts"][1] == int((weights > RENDER_WEIGHT_THRESHOLD).sum()) < trained_colours
     torch.testing.assert_close(render_out["rgb"], train_out["rgb"].detach(), atol=2e-2, rtol=0)

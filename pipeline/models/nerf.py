@@ -139,7 +139,6 @@ class Nerf(RadianceModel):
                 steps=s["occupancy_steps"],
                 every=s["occupancy_every"],
             )
-        self.last_counts: tuple[int, int, int] | None = None  # see forward
 
     @classmethod
     def from_settings(cls, settings: dict, aabb: torch.Tensor, scene=None) -> "Nerf":
@@ -253,8 +252,8 @@ class Nerf(RadianceModel):
         )
 
     def _render_occupancy(self, origins, dirs, near, far, perturb, background):
-        """Render rays (R, 3) with the occupancy march; sets ``last_counts`` (samples, samples, R),
-        also the output's ``counts``."""
+        """Render rays (R, 3) with the occupancy march; the output's ``counts`` are (samples,
+        samples, R): every marched sample gets a colour."""
         R, device = origins.shape[0], origins.device
         offset = torch.rand(R, device=device) if perturb else torch.full((R,), 0.5, device=device)
         s = self.march(origins, dirs, near, far, offset)
@@ -267,8 +266,8 @@ class Nerf(RadianceModel):
         # Padded (R, M) layout; each kept sample stands for one step (σ per world unit, δ in world units).
         sigma_pad, rgb_pad, t_pad = (padded(v, s.ray, col, R, M) for v in (sigma, rgb, s.t))
         weights = compositing_weights(sigma_pad, torch.full((R, M), self.step_size(), device=device))
-        self.last_counts = (int(s.ray.shape[0]), int(s.ray.shape[0]), R)  # for logs and benchmarks
-        return {**composite(weights, rgb_pad, t_pad, background), "counts": self.last_counts}
+        counts = (int(s.ray.shape[0]), int(s.ray.shape[0]), R)  # for logs and benchmarks
+        return {**composite(weights, rgb_pad, t_pad, background), "counts": counts}
 
     @torch.no_grad()
     def update_mask(self) -> bool:

@@ -491,9 +491,9 @@ class TensoRF(RadianceModel):
         test code, see :meth:`codes_for`). Unbounded scenes ignore ``background`` (see
         :meth:`background_behind`); their rays reach at least ``FAR_FACTOR`` half-sizes.
 
-        Returns the usual ``rgb`` (R, 3), ``depth`` (R,), ``acc`` (R,). Sets ``last_counts``:
-        (density samples, coloured samples, rays) of this batch, for logs; also the output's
-        ``counts`` (a model renders chunks in several threads at once, see render_rays).
+        Returns the usual ``rgb`` (R, 3), ``depth`` (R,), ``acc`` (R,), and ``counts``: (density
+        samples, coloured samples, rays) of this batch, for logs and benchmarks (in the output,
+        not on the model: render_rays renders chunks in several threads at once).
         """
         R, device = origins.shape[0], origins.device
         offset = torch.rand(R, device=device) if perturb else torch.full((R,), 0.5, device=device)
@@ -506,9 +506,7 @@ class TensoRF(RadianceModel):
             unit = self._spec["step_ratio"] / (sum(self._spec["resolution"]) / 3 - 1)
             s_pad = padded((g.k + offset.index_select(0, g.ray)) * unit, g.ray, g.col, R, g.M)
             out["distortion"] = distortion(out["weights"], s_pad, torch.full_like(s_pad, unit))
-        # Work done for this batch, for logs and benchmarks (not part of the model's state).
-        self.last_counts = (int(g.ray.shape[0]), int(g.show.numel()), R)
-        out["counts"] = self.last_counts
+        out["counts"] = (int(g.ray.shape[0]), int(g.show.numel()), R)
         return out
 
     def background_behind(self, R: int, background, perturb: bool):
