@@ -543,3 +543,26 @@ def test_a_render_colours_no_sample_below_the_render_threshold_and_training_does
         render_out = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
     assert render_out["counts"][1] == int((weights > RENDER_WEIGHT_THRESHOLD).sum()) < trained_colours
     torch.testing.assert_close(render_out["rgb"], train_out["rgb"].detach(), atol=2e-2, rtol=0)
+
+
+@pytest.mark.parametrize("make", [box_model, ceiling_model], ids=["bounded", "unbounded"])
+def test_a_render_gives_what_a_training_pass_gives_when_both_colour_the_same_samples(make):
+    """A render composites the density the gradient-free march read; a training pass reads it
+    again at every kept sample, with gradients. With the render's weight threshold for both (and
+    no faint steps), the two must be the same computation."""
+    from pipeline.models.tensorf import RENDER_WEIGHT_THRESHOLD
+
+    model = make(weight_threshold=RENDER_WEIGHT_THRESHOLD, faint_steps=0, faint=False, random_background=False)
+    torch.manual_seed(0)
+    with torch.no_grad():  # colours that vary in space, so a sample read at the wrong place shows
+        for p in model.field.appearance.parameters():
+            p.copy_(torch.randn_like(p) * 0.5)
+    origins, dirs = up_and_down_rays(64)[:2] if model.unbounded else camera_rays(2, 8)
+    R = origins.shape[0]
+    n, f = torch.full((R,), 0.2), torch.full((R,), 6.0)
+    trained = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
+    with torch.no_grad():
+        rendered = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
+    assert rendered["counts"] == trained["counts"] and rendered["counts"][1] > 20
+    for key in ("rgb", "depth", "acc"):
+        torch.testing.assert_close(rendered[key], trained[key].detach(), atol=1e-6, rtol=0)
