@@ -3,6 +3,9 @@
     python bench/bench_models.py                      # 600 s each (~25 min in all)
     python bench/bench_models.py --budget 120         # a quick look
     python bench/bench_models.py --budget tensorf=120 --budget nerf=1500   # a budget per model
+    # two settings of one model: a run is LABEL=MODEL, its overrides --set LABEL:KEY=VALUE
+    python bench/bench_models.py --models tensorf,old=tensorf --budget 300 \
+        --set old:tensorf.grid_lr=0.02 --set old:tensorf.network_lr=1e-3 --set old:tensorf.lr_decay=0.1
 
 Each model trains with its config defaults (``model=<name>``, plus ``--set`` overrides) and
 ``train.time_budget_s`` = its budget (a benchmark measures time, so here, unlike in the
@@ -12,9 +15,12 @@ excluded from the budget) the model is evaluated on the same fixed pixels of the
 test views: ``--pixels`` random pixels (seed 0) of every ``--every``-th test view, PSNR per view
 from those pixels, averaged over the views (``--pixels 0``: whole images, slow for NeRF).
 
-Writes ``bench/out/models.csv`` (model, seconds, iteration, psnr), ``bench/out/models.png``
-(PSNR against seconds, log x) and ``bench/out/models.json`` (the times to reach ``--target``
-dB and their ratio; if the classic model never gets there, the ratio is a lower bound).
+Prints, per run, its steps, steps a second, the CPU cores its training kept busy (process CPU
+time over training time, the evaluations left out) and its PSNR at each evaluation: PSNR against
+seconds and against steps. Writes ``bench/out/models.csv`` (model, seconds, iteration, psnr; a
+run's label as its model), ``bench/out/models.png`` (PSNR against seconds, log x) and
+``bench/out/models.json`` (per run: steps, steps/s, cores; the times to reach ``--target`` dB and
+the classic/fast ratio; if the classic model never gets there, the ratio is a lower bound).
 """
 
 from __future__ import annotations
@@ -112,30 +118,47 @@ def time_to_reach(rows: list[dict], target: float) -> float | None:
     return None
 
 
-def run_model(name: str, args, views: FixedViews) -> list[dict]:
+def run_model(name: str, args, views: FixedViews) -> tuple[list[dict], dict]:
+    """Train run ``name`` (a label; its model is ``args.model_of[name]``) for its budget,
+    evaluating at log-spaced times: (the rows, its figures)."""
     budget = args.budget[name]
+    model_name = args.model_of[name]
+    # The classic model keeps the seed's batch of 1024 rays (the config's 4096 suit the fast
+    # model; at 4096 the 8x256 MLP manages a step every ~8 s here); --set LABEL:... overrides.
+    classic = ["train.batch_rays=1024"] if model_name == "nerf" else []
     # The step count only has to be out of the budget's reach: the clock ends this run.
-    overrides = [
-        f"model={name}",
-        f"downscale={args.downscale}",
-        f"train.time_budget_s={budget}",
-        "train.iterations=10000000",
-        "train.log_every=1",
-        "train.checkpoint_every=1000000",
-    ] + args.set.get(name, [])
+    overrides = (
+        [
+            f"model={model_name}",
+            f"downscale={args.downscale}",
+            f"train.time_budget_s={budget}",
+            "train.iterations=10000000",
+            "train.log_every=1",
+            "train.checkpoint_every=1000000",
+        ]
+        + classic
+        + args.set.get(name, [])
+    )
     settings = config.resolve(overrides=overrides)
     points = time_points(budget, args.first)
     rows: list[dict] = []
     eval_seconds = [0.0]
+    # CPU time of training between the first and the last step (log_every=1: on_log sees every
+    # step), the evaluations' CPU time taken out: the cores training kept busy.
+    cpu = {"first": None, "last": None, "seconds": None, "eval": 0.0}
 
     def on_log(step: int, seconds: float, model) -> None:
+        if cpu["first"] is None:
+            cpu["first"], cpu["seconds0"] = time.process_time(), seconds
+        cpu["last"], cpu["seconds"] = time.process_time(), seconds
         if not points or seconds < points[0]:
             return
         while points and seconds >= points[0]:
             points.pop(0)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         psnr = views.psnr(model, settings["evaluate"]["samples"])
         eval_seconds[0] += time.perf_counter() - t0
+        cpu["eval"] += time.process_time() - c0
         rows.append({"model": name, "seconds": round(seconds, 2), "iteration": step, "psnr": round(psnr, 3)})
         print(f"[bench] {name:8s} {seconds:7.1f} s  it {step:6d}  PSNR {psnr:6.2f} dB", flush=True)
 
@@ -165,7 +188,30 @@ def run_model(name: str, args, views: FixedViews) -> list[dict]:
         f"of training; {eval_seconds[0]:.0f} s of evaluation not counted",
         flush=True,
     )
-    return rows
+    span = (cpu["seconds"] or 0.0) - cpu.get("seconds0", 0.0)
+    figures = {
+        "model": model_name,
+        "overrides": args.set.get(name, []),
+        "iterations": summary["iterations"],
+        "train_seconds": round(summary["train_seconds"], 2),
+        "steps_per_s": round(summary["iterations"] / max(summary["train_seconds"], 1e-9), 3),
+        "cores": round((cpu["last"] - cpu["first"] - cpu["eval"]) / span, 2) if span > 0 else None,
+        "final_psnr": rows[-1]["psnr"],
+    }
+    return rows, figures
+
+
+def print_table(figures: dict[str, dict], rows: list[dict], target: float) -> None:
+    """The runs side by side: steps, steps/s, cores, PSNR at the end and when ``target`` was reached."""
+    head = f"{'run':12s} {'model':8s} {'steps':>7s} {'steps/s':>8s} {'cores':>6s} {'PSNR':>7s}"
+    print(f"[bench] {head} {'s to ' + str(target):>9s}")
+    for name, f in figures.items():
+        reach = time_to_reach([r for r in rows if r["model"] == name], target)
+        print(
+            f"[bench] {name:12s} {f['model']:8s} {f['iterations']:7d} {f['steps_per_s']:8.2f} "
+            f"{f['cores'] if f['cores'] is not None else float('nan'):6.2f} {f['final_psnr']:7.2f} "
+            f"{reach if reach is not None else float('nan'):9.1f}"
+        )
 
 
 def plot(rows: list[dict], path: Path, target: float) -> None:
@@ -204,6 +250,20 @@ def parse_budgets(items: list[str], names: list[str]) -> dict[str, float]:
     return budgets
 
 
+def parse_runs(models: str) -> dict[str, str]:
+    """``"tensorf,old=tensorf"`` -> ``{"tensorf": "tensorf", "old": "tensorf"}``: label -> model.
+
+    >>> parse_runs("tensorf, nerf,old=tensorf")
+    {'tensorf': 'tensorf', 'nerf': 'nerf', 'old': 'tensorf'}
+    """
+    runs = {}
+    for item in (i.strip() for i in models.split(",")):
+        if item:
+            label, _, model = item.rpartition("=")
+            runs[label or model] = model
+    return runs
+
+
 def parse_sets(items: list[str]) -> dict[str, list[str]]:
     """``["tensorf:train.batch_rays=2048"]`` -> ``{"tensorf": ["train.batch_rays=2048"]}``."""
     out: dict[str, list[str]] = {}
@@ -224,7 +284,11 @@ def main(argv: list[str] | None = None) -> int:
         metavar="[MODEL=]SECONDS",
         help="training seconds of every model, or of one (repeatable; default 600)",
     )
-    p.add_argument("--models", default="tensorf,nerf", help="comma-separated model names")
+    p.add_argument(
+        "--models",
+        default="tensorf,nerf",
+        help="comma-separated runs: a model name, or LABEL=MODEL (overridden by --set LABEL:...)",
+    )
     p.add_argument("--every", type=int, default=25, help="evaluate every k-th test view (25: 8 views)")
     p.add_argument("--pixels", type=int, default=4096, help="random pixels per view (0: all)")
     p.add_argument("--first", type=float, default=5.0, help="first evaluation time (s)")
@@ -234,21 +298,23 @@ def main(argv: list[str] | None = None) -> int:
         "--set",
         action="append",
         default=[],
-        metavar="MODEL:KEY=VALUE",
-        help="config override for one model, e.g. nerf:train.batch_rays=2048",
+        metavar="RUN:KEY=VALUE",
+        help="config override for one run, e.g. nerf:train.batch_rays=2048",
     )
     args = p.parse_args(argv)
-    # The classic model keeps the seed's batch of 1024 rays (the config's 4096 suit the fast
-    # model; at 4096 the 8x256 MLP manages a step every ~8 s here); --set nerf:... overrides.
-    args.set = parse_sets(["nerf:train.batch_rays=1024"] + args.set)
+    args.set = parse_sets(args.set)
     args.out.mkdir(parents=True, exist_ok=True)
 
-    names = [n.strip() for n in args.models.split(",") if n.strip()]
+    args.model_of = parse_runs(args.models)
+    names = list(args.model_of)
     args.budget = parse_budgets(args.budget, names)
     views = FixedViews(args.data, args.every, args.pixels, config.resolve(overrides=[f"downscale={args.downscale}"]))
     rows: list[dict] = []
+    figures: dict[str, dict] = {}
     for name in names:
-        rows += run_model(name, args, views)
+        run_rows, figures[name] = run_model(name, args, views)
+        rows += run_rows
+    print_table(figures, rows, args.target)
 
     with open(args.out / "models.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=["model", "seconds", "iteration", "psnr"])
@@ -258,6 +324,7 @@ def main(argv: list[str] | None = None) -> int:
 
     reach = {n: time_to_reach([r for r in rows if r["model"] == n], args.target) for n in names}
     summary = {
+        "runs": figures,
         "budget_s": args.budget,
         "target_psnr": args.target,
         "time_to_target_s": reach,
