@@ -200,6 +200,13 @@ def resolve(
 
 
 # Keys of a model's config section that the trainer reads, not the model's constructor.
+# The settings each stage's result depends on (with `model`, also the chosen model's own
+# section): the Snakefile passes each rule these, and run.json records them.
+STAGE_KEYS = {
+    "train": ("seed", "device", "model", "downscale", "background", "near", "far", "train"),
+    "evaluate": ("device", "downscale", "background", "near", "far", "evaluate"),
+    "export": ("device", "downscale", "background", "near", "far", "evaluate", "export"),
+}
 TRAINER_KEYS = ("iterations",)
 
 

@@ -24,6 +24,7 @@ from matplotlib import colormaps
 
 from pipeline import PipelineError, __version__, appearance, camera_path
 from pipeline.checkpoint import load_state, model_from_state, pick_device
+from pipeline.config import STAGE_KEYS
 from pipeline.dataset import load_split, read_split
 from pipeline.io import atomic_dir, to_uint8, write_json
 from pipeline.metrics import psnr, ssim
@@ -196,7 +197,8 @@ def run_record(state: dict, settings: dict, device) -> dict:
     return {
         "versions": versions(),
         "train_settings": json.loads(state["settings"]) if "settings" in state else None,
-        "evaluate_settings": settings,
+        # what this stage read (the training's own settings are above, from the checkpoint)
+        "evaluate_settings": {key: settings[key] for key in STAGE_KEYS["evaluate"]},
         "model_spec": state["model_spec"],
         # threads, device, CUDA/cuDNN: what else decides the weights' last bits (provenance.py)
         "train_runtime": state.get("runtime"),

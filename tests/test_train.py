@@ -10,6 +10,7 @@ import torch
 
 from pipeline import PipelineError
 from pipeline.checkpoint import load_state
+from pipeline.config import STAGE_KEYS
 from pipeline.evaluate import evaluate
 from pipeline.train import learning_rate, train, training_progress
 from tests.conftest import TINY, TINY_TENSORF
@@ -144,7 +145,10 @@ def test_evaluate_writes_metrics_renders_depth_and_video(synthetic_dataset, tmp_
     assert iio.imread(tmp_path / "res" / "video.mp4").shape[0] == 2
     assert (tmp_path / "res" / "train_log.csv").exists()
     run = json.loads((tmp_path / "res" / "run.json").read_text())
-    assert run["train_settings"]["train"]["iterations"] == 30 and run["evaluate_settings"] == settings
+    assert run["train_settings"]["train"]["iterations"] == 30
+    # what evaluate read, not the defaults of what it did not (train.*: the training's, above)
+    assert run["evaluate_settings"] == {key: settings[key] for key in STAGE_KEYS["evaluate"]}
+    assert "train" not in run["evaluate_settings"]
     for lib in ("pipeline", "torch", "pycolmap", "opencv", "numpy"):
         assert run["versions"][lib]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".res")]  # no temp folders left

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from snakemake_interface_executor_plugins.settings import DeploymentMethod
 
-from pipeline.config import parse_scalar, scene_config, variant_settings
+from pipeline.config import STAGE_KEYS, parse_scalar, scene_config, variant_settings
 from pipeline.lego import source_fingerprint
 from pipeline.video import find_capture
 
@@ -28,9 +28,7 @@ if DeploymentMethod.CONDA in workflow.deployment_settings.deployment_method:
 #                    command's text, the code trigger, is the same whatever the values.
 # A time cap is operational too: a capped run is not reproducible anyway, so after changing
 # one, `--forcerun train` retrains. tests/test_workflow.py checks this with real dry runs.
-TRAIN_KEYS = ["seed", "device", "model", "downscale", "background", "near", "far", "train"]
-EVALUATE_KEYS = ["device", "downscale", "background", "near", "far", "evaluate"]
-EXPORT_KEYS = ["device", "downscale", "background", "near", "far", "evaluate", "export"]
+TRAIN_KEYS, EVALUATE_KEYS, EXPORT_KEYS = (list(STAGE_KEYS[stage]) for stage in ("train", "evaluate", "export"))
 OPERATIONAL = {
     # device: CPU and CUDA agree to rounding; log_every/checkpoint_every: rows of train_log.csv
     # and resumable checkpoints (train.fingerprint ignores them too).
