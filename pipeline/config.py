@@ -199,7 +199,6 @@ def resolve(
     return scene_config(config, scene) if scene else scene_config(config, "")
 
 
-# Keys of a model's config section that the trainer reads, not the model's constructor.
 # The settings each stage's result depends on (with `model`, also the chosen model's own
 # section): the Snakefile passes each rule these, and run.json records them.
 STAGE_KEYS = {
@@ -207,6 +206,7 @@ STAGE_KEYS = {
     "evaluate": ("device", "downscale", "background", "near", "far", "evaluate"),
     "export": ("device", "downscale", "background", "near", "far", "evaluate", "export"),
 }
+# Keys of a model's config section that the trainer reads, not the model's constructor.
 TRAINER_KEYS = ("iterations",)
 
 

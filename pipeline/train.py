@@ -23,7 +23,7 @@ from torch.profiler import (
 
 from pipeline import PipelineError
 from pipeline.checkpoint import load_state, model_from_state, pick_device, save_state
-from pipeline.config import model_settings, training_steps
+from pipeline.config import STAGE_KEYS, model_settings, training_steps
 from pipeline.dataset import Split, load_split
 from pipeline.io import atomic_file
 from pipeline.metrics import mse_to_psnr
@@ -36,8 +36,9 @@ from pipeline.render import sparse_depth_loss
 STAGE = "train"
 # lr: the rate of the optimizer's first parameter group (the fast model: its grids').
 LOG_COLUMNS = ["iteration", "seconds", "loss", "train_psnr", "lr"]
-# The settings that decide what training computes; a checkpoint made with others is not resumed.
-TRAINING_KEYS = ("seed", "model", "downscale", "background", "near", "far", "train")
+# The settings that decide what training computes; a checkpoint made with others is not resumed
+# (the device is not one: CPU and CUDA agree to rounding, and a run may resume on the other).
+TRAINING_KEYS = tuple(key for key in STAGE_KEYS["train"] if key != "device")
 
 
 def fingerprint(settings: dict) -> str:

@@ -152,9 +152,8 @@ class TensoRF(RadianceModel):
 
     name = "tensorf"
     # Keys that checkpoints from before they existed lack, with the value that reproduces how
-    # those models behaved (see pipeline.checkpoint.model_from_state).
-    # Keys checkpoints from before them lack, at the value those checkpoints trained with
-    # (lr_decay: the shared train.lr -> train.lr_final, 0.1x, before the fast model had its own).
+    # those models behaved (see pipeline.checkpoint.model_from_state; lr_decay: the shared
+    # train.lr -> train.lr_final, 0.1x, before the fast model had rates of its own).
     legacy_spec = {"faint_steps": 0, "random_background": False, "lr_decay": 0.1}
     uses_scene = True  # from_settings reads the training split (see pipeline.models.build_model)
 
