@@ -27,8 +27,8 @@ train:
   iterations: null       # null: the model's own step count (tensorf.iterations or nerf.iterations)
   batch_rays: auto       # rays per step, drawn at random across all training images; auto: 4096, or 2048 for
                          # an unbounded scene (a capture; see pipeline/train.py AUTO_BATCH_RAYS)
-  lr: 5.0e-4             # Adam learning rate at step 0 ... (the classic NeRF; the fast model has its own
-  lr_final: 5.0e-5       # ... decayed exponentially to this at the last step   rates: tensorf.grid_lr, network_lr, lr_decay)
+  lr: 5.0e-4             # the classic NeRF's Adam rate at step 0 ... (the fast model's: tensorf.grid_lr, network_lr,
+  lr_final: 5.0e-5       # ... decayed exponentially to this at the last step      lr_decay)
   samples: 64            # stratified samples per ray
   depth_weight: 0.1      # captures: weight of the sparse-depth loss on rays through the SfM points (0: off);
                          # without it 21 views of a room fit their images with fog just in front of each camera
