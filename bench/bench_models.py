@@ -145,12 +145,13 @@ def run_model(name: str, args, views: FixedViews) -> tuple[list[dict], dict]:
     eval_seconds = [0.0]
     # CPU time of training between the first and the last step (log_every=1: on_log sees every
     # step), the evaluations' CPU time taken out: the cores training kept busy.
-    cpu = {"first": None, "last": None, "seconds": None, "eval": 0.0}
+    marks: dict[str, tuple[float, float]] = {}  # "first" / "last" step: (CPU seconds, training seconds)
+    eval_cpu = [0.0]
 
     def on_log(step: int, seconds: float, model) -> None:
-        if cpu["first"] is None:
-            cpu["first"], cpu["seconds0"] = time.process_time(), seconds
-        cpu["last"], cpu["seconds"] = time.process_time(), seconds
+        now = (time.process_time(), seconds)
+        marks.setdefault("first", now)
+        marks["last"] = now
         if not points or seconds < points[0]:
             return
         while points and seconds >= points[0]:
@@ -158,7 +159,7 @@ def run_model(name: str, args, views: FixedViews) -> tuple[list[dict], dict]:
         t0, c0 = time.perf_counter(), time.process_time()
         psnr = views.psnr(model, settings["evaluate"]["samples"])
         eval_seconds[0] += time.perf_counter() - t0
-        cpu["eval"] += time.process_time() - c0
+        eval_cpu[0] += time.process_time() - c0
         rows.append({"model": name, "seconds": round(seconds, 2), "iteration": step, "psnr": round(psnr, 3)})
         print(f"[bench] {name:8s} {seconds:7.1f} s  it {step:6d}  PSNR {psnr:6.2f} dB", flush=True)
 
@@ -188,29 +189,29 @@ def run_model(name: str, args, views: FixedViews) -> tuple[list[dict], dict]:
         f"of training; {eval_seconds[0]:.0f} s of evaluation not counted",
         flush=True,
     )
-    span = (cpu["seconds"] or 0.0) - cpu.get("seconds0", 0.0)
+    (cpu_first, s_first), (cpu_last, s_last) = marks["first"], marks["last"]
     figures = {
         "model": model_name,
         "overrides": args.set.get(name, []),
         "iterations": summary["iterations"],
         "train_seconds": round(summary["train_seconds"], 2),
         "steps_per_s": round(summary["iterations"] / max(summary["train_seconds"], 1e-9), 3),
-        "cores": round((cpu["last"] - cpu["first"] - cpu["eval"]) / span, 2) if span > 0 else None,
+        "cores": round((cpu_last - cpu_first - eval_cpu[0]) / (s_last - s_first), 2) if s_last > s_first else None,
         "final_psnr": rows[-1]["psnr"],
     }
     return rows, figures
 
 
-def print_table(figures: dict[str, dict], rows: list[dict], target: float) -> None:
-    """The runs side by side: steps, steps/s, cores, PSNR at the end and when ``target`` was reached."""
+def print_table(figures: dict[str, dict], reach: dict[str, float | None], target: float) -> None:
+    """The runs side by side: steps, steps/s, cores, PSNR at the end and ``reach``, the seconds
+    each took to ``target`` dB."""
     head = f"{'run':12s} {'model':8s} {'steps':>7s} {'steps/s':>8s} {'cores':>6s} {'PSNR':>7s}"
     print(f"[bench] {head} {'s to ' + str(target):>9s}")
     for name, f in figures.items():
-        reach = time_to_reach([r for r in rows if r["model"] == name], target)
         print(
             f"[bench] {name:12s} {f['model']:8s} {f['iterations']:7d} {f['steps_per_s']:8.2f} "
             f"{f['cores'] if f['cores'] is not None else float('nan'):6.2f} {f['final_psnr']:7.2f} "
-            f"{reach if reach is not None else float('nan'):9.1f}"
+            f"{reach[name] if reach[name] is not None else float('nan'):9.1f}"
         )
 
 
@@ -314,7 +315,8 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         run_rows, figures[name] = run_model(name, args, views)
         rows += run_rows
-    print_table(figures, rows, args.target)
+    reach = {n: time_to_reach([r for r in rows if r["model"] == n], args.target) for n in names}
+    print_table(figures, reach, args.target)
 
     with open(args.out / "models.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=["model", "seconds", "iteration", "psnr"])
@@ -322,7 +324,6 @@ def main(argv: list[str] | None = None) -> int:
         writer.writerows(rows)
     plot(rows, args.out / "models.png", args.target)
 
-    reach = {n: time_to_reach([r for r in rows if r["model"] == n], args.target) for n in names}
     summary = {
         "runs": figures,
         "budget_s": args.budget,
