@@ -52,6 +52,34 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--scene", default=None, help="apply the `scenes:` overrides of this scene")
 
 
+def thread_count(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def add_threads_argument(parser: argparse.ArgumentParser) -> None:
+    """``--threads N`` of the stages that run torch on the CPU (see :func:`use_threads`)."""
+    parser.add_argument(
+        "--threads",
+        type=thread_count,
+        default=None,
+        metavar="N",
+        help="CPU threads for torch (the workflow passes its rule's threads, which --cores caps; "
+        "default: torch's own, every core). Training's last bits depend on it",
+    )
+
+
+def use_threads(args: argparse.Namespace) -> None:
+    """Apply ``--threads`` before any torch work: Snakemake runs several jobs side by side on
+    the cores it was given, and each must stay within its rule's share."""
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+
+
 def settings_from_args(args: argparse.Namespace) -> dict:
     from pipeline import config
 

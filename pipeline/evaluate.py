@@ -267,7 +267,7 @@ def write_video(path: Path, model, split, cameras: dict, render: dict) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from pipeline.cli import add_config_arguments
+    from pipeline.cli import add_config_arguments, add_threads_argument
 
     parser.add_argument("--model", required=True, help="model.pt written by the train stage")
     parser.add_argument("--data", required=True, help="Lego-style dataset folder (transforms_test.json)")
@@ -285,13 +285,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="TSV",
         help="a Snakemake benchmark file of an earlier stage of the scene (repeatable)",
     )
+    add_threads_argument(parser)
     parser.add_argument("--no-progress", action="store_true")
     add_config_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> None:
-    from pipeline.cli import settings_from_args
+    from pipeline.cli import settings_from_args, use_threads
 
+    use_threads(args)
     if not Path(args.model).exists():
         raise PipelineError(STAGE, f"{args.model} does not exist: run the train stage first")
     metrics = evaluate(

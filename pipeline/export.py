@@ -225,19 +225,18 @@ def export_scene(
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from pipeline.cli import add_config_arguments
+    from pipeline.cli import add_config_arguments, add_threads_argument
 
     parser.add_argument("--model", required=True, help="model.pt of the train stage")
     parser.add_argument("--data", required=True, help="the dataset it was trained on (data/<scene>)")
     parser.add_argument("--out", required=True, help="output folder, e.g. results/export/<scene>")
-    parser.add_argument("--threads", type=int, default=None, help="CPU threads for torch")
+    add_threads_argument(parser)
     parser.add_argument("--no-progress", action="store_true")
     add_config_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> None:
-    from pipeline.cli import settings_from_args
+    from pipeline.cli import settings_from_args, use_threads
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    use_threads(args)
     export_scene(args.model, args.data, args.out, settings_from_args(args), progress=not args.no_progress)

@@ -157,26 +157,20 @@ def fit_image(source: str, out_dir: str | Path, settings: dict, variant: str, *,
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from pipeline.cli import add_config_arguments
+    from pipeline.cli import add_config_arguments, add_threads_argument
 
     parser.add_argument("--image", required=True, help="image file, or skimage:<name> (e.g. skimage:astronaut)")
     parser.add_argument("--variant", required=True, help="a key of image2d.variants")
     parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument(
-        "--threads",
-        type=int,
-        default=None,
-        help="CPU threads for torch (the workflow passes its rule's threads; default: torch's own)",
-    )
+    add_threads_argument(parser)
     parser.add_argument("--no-progress", action="store_true")
     add_config_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> None:
-    from pipeline.cli import settings_from_args
+    from pipeline.cli import settings_from_args, use_threads
 
-    if args.threads:
-        torch.set_num_threads(args.threads)  # several fits at once must not each take every core
+    use_threads(args)  # several fits at once must not each take every core
     m = fit_image(args.image, args.out, settings_from_args(args), args.variant, progress=not args.no_progress)
     print(
         f"[fit_image] {m['variant']}: PSNR {m['psnr']:.2f} dB after {m['iterations']} iterations "

@@ -445,17 +445,19 @@ def check_finite(model: torch.nn.Module, step: int, ckpt_path: Path) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from pipeline.cli import add_config_arguments
+    from pipeline.cli import add_config_arguments, add_threads_argument
 
     parser.add_argument("--data", required=True, help="Lego-style dataset folder (transforms_train.json)")
     parser.add_argument("--out", required=True, help="output folder: model.pt, train_log.csv, checkpoints/")
+    add_threads_argument(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> None:
-    from pipeline.cli import settings_from_args
+    from pipeline.cli import settings_from_args, use_threads
 
+    use_threads(args)
     summary = train(args.data, args.out, settings_from_args(args), progress=not args.no_progress)
     resumed = f" (resumed from iteration {summary['resumed_from']})" if summary["resumed_from"] is not None else ""
     print(f"[train] {summary['iterations']} iterations in {summary['train_seconds']:.1f} s{resumed} -> {args.out}")

@@ -114,3 +114,37 @@ def test_every_rule_runs_a_stage_whose_parser_takes_the_rules_arguments(tmp_path
     )
     lego = next(c for c in by_rule["evaluate"] if "--data data/lego" in c)
     assert "--frames-json" not in lego and "--benchmark results/benchmarks/lego/train.tsv" in lego
+
+
+def test_threads_reach_torch_and_the_run_record(synthetic_dataset, tmp_path, capsys):
+    """`--threads N` (what the rules pass) sets torch's thread count before training, and the
+    model records it; 0 is refused by the parser, naming the flag."""
+    import torch
+
+    from pipeline.checkpoint import load_state
+    from tests.conftest import TINY
+
+    threads = torch.get_num_threads()
+    other = 1 if threads != 1 else 2
+    overrides = [a for kv in [*TINY, "train.iterations=2"] for a in ("--set", kv)]
+    try:
+        code = main(
+            [
+                "train",
+                "--data",
+                str(synthetic_dataset),
+                "--out",
+                str(tmp_path / "run"),
+                "--threads",
+                str(other),
+                "--no-progress",
+                *overrides,
+            ]
+        )
+    finally:
+        torch.set_num_threads(threads)
+    assert code == 0
+    assert load_state(tmp_path / "run" / "model.pt")["runtime"]["threads"] == other
+    with pytest.raises(SystemExit):
+        main(["train", "--data", str(synthetic_dataset), "--out", str(tmp_path / "r2"), "--threads", "0"])
+    assert "--threads: must be at least 1" in capsys.readouterr().err

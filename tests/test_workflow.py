@@ -151,6 +151,33 @@ def test_operational_settings_retrain_and_re_evaluate_nothing_but_reach_the_stag
     assert "log_every" not in train_cmd.split("--config-json")[1].split("--set")[0]  # not in params.settings
 
 
+def test_training_and_evaluation_run_on_the_cores_snakemake_gives_them(lego_run):
+    """train and evaluate get their rule's threads capped by --cores as --threads: under
+    `--cores 1` neither takes both cores beside another job. The thread count decides how a
+    stage runs (and the last bits of training), so a new --cores reruns nothing."""
+    work, src, env = lego_run
+    assert (
+        jobs_planned(snakemake(work, env, "results/lego", "-n", "--cores", "1", "--config", f"lego_source={src}"))
+        == set()
+    )
+    for cores in ("1", "2"):
+        forced = snakemake(
+            work,
+            env,
+            "results/lego",
+            "-n",
+            "-p",
+            "--cores",
+            cores,
+            "--forcerun",
+            "train",
+            "--config",
+            f"lego_source={src}",
+        )
+        for rule in ("train", "evaluate"):
+            assert f" --threads {cores} " in job_field(forced, rule, "shell"), (rule, cores)
+
+
 def lego_test_settings(**override) -> dict:
     """The workflow test's settings (.test/config.yaml over the defaults) for scene lego."""
     config = deep_merge(load_defaults(), yaml.safe_load((REPO / ".test" / "config.yaml").read_text()))

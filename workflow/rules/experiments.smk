@@ -79,7 +79,7 @@ rule ablation_train:
     shell:
         "python -m pipeline train --data data/{wildcards.scene}"
         " --out results/ablation/runs/{wildcards.scene}/{wildcards.variant}"
-        " --config-json {params.settings:q} {params.runtime:q} 2>&1 | tee {log:q}"
+        " --threads {threads} --config-json {params.settings:q} {params.runtime:q} 2>&1 | tee {log:q}"
 
 
 rule ablation_evaluate:
@@ -103,7 +103,8 @@ rule ablation_evaluate:
         "../envs/pipeline.yaml"
     shell:
         "python -m pipeline evaluate --model {input.model:q} --data data/{wildcards.scene}"
-        " --out {output:q} --config-json {params.settings:q} {params.runtime:q} 2>&1 | tee {log:q}"
+        " --out {output:q} --threads {threads} --config-json {params.settings:q} {params.runtime:q}"
+        " 2>&1 | tee {log:q}"
 
 
 rule ablation_report:

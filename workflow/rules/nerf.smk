@@ -25,7 +25,7 @@ rule train:
         "../envs/pipeline.yaml"
     shell:
         "python -m pipeline train --data data/{wildcards.scene} --out results/train/{wildcards.scene}"
-        " --config-json {params.settings:q} {params.runtime:q} 2>&1 | tee {log:q}"
+        " --threads {threads} --config-json {params.settings:q} {params.runtime:q} 2>&1 | tee {log:q}"
 
 
 rule evaluate:
@@ -56,7 +56,7 @@ rule evaluate:
         "../envs/pipeline.yaml"
     shell:
         "python -m pipeline evaluate --model {input.model:q} --data data/{wildcards.scene}"
-        " --out {output:q} --train-log {input.train_log:q} --config-json {params.settings:q}"
+        " --out {output:q} --train-log {input.train_log:q} --threads {threads} --config-json {params.settings:q}"
         " {params.runtime:q} {params.capture:q} {params.benchmarks:q} 2>&1 | tee {log:q}"
 
 
