@@ -11,7 +11,9 @@ Renders test views at full size exactly as ``evaluate`` does (``render_image``, 
 resident memory and, for models that count their work (their outputs' ``counts``: the fast model), the
 samples per pixel: density samples the march kept and samples that got a colour. Those two
 numbers are what a view costs, whatever the machine: an unbounded capture has something in
-every pixel, so its pixels cost more than Lego's, whose background rays end empty.
+every pixel, so its pixels cost more than Lego's, whose background rays end empty. The first
+render is timed apart: it builds what the model caches for rendering (the summed density
+volume, the dilated mask, the baked appearance features), once per ``evaluate`` run.
 With ``--appearance`` (a model with per-image codes), it also times what ``evaluate`` adds per
 view for the appearance protocol (:func:`pipeline.appearance.appearance_scores`: the code fitted
 on the left half, the right half rendered with it). Training's peak memory: run the train stage
@@ -138,6 +140,12 @@ def main(argv: list[str] | None = None) -> int:
     cfg = settings["evaluate"]
     indices = np.linspace(0, len(split) - 1, min(args.views, len(split))).round().astype(int).tolist()
     render = render_options(settings, device)  # exactly as evaluate renders
+    # The first render builds what a model caches for rendering (the summed density volume, the
+    # dilated mask, the baked appearance features): once per evaluate run, so timed on its own.
+    t0 = time.perf_counter()
+    render_views(model, split, indices[:1], render, False, cfg)
+    first_s = time.perf_counter() - t0
+    model.counts = [0, 0, 0]
     # The profiler slows small operators: with --profile every figure printed is under it.
     prof = profile(activities=[ProfilerActivity.CPU]) if args.profile else nullcontext()
     with prof:
@@ -164,6 +172,7 @@ def main(argv: list[str] | None = None) -> int:
         "threads": torch.get_num_threads(),
         "device": str(device),
         "appearance_seconds_per_view": float(np.mean(fit_seconds)) if fit_seconds else None,
+        "first_render_s": first_s,
     }
     print(
         f"[bench_render] {result['model']}: {result['seconds_per_view']:.2f} s/view "
@@ -173,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         f"density / {result['colour_samples_per_pixel']:.1f} colour samples"
         f"{' (unbounded)' if result['unbounded'] else ''}"
         + (f"; appearance protocol {result['appearance_seconds_per_view']:.2f} s/view" if fit_seconds else "")
+        + f"; the first render, with the caches, {first_s:.2f} s"
     )
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")

@@ -566,3 +566,59 @@ def test_a_render_gives_what_a_training_pass_gives_when_both_colour_the_same_sam
     assert rendered["counts"] == trained["counts"] and rendered["counts"][1] > 20
     for key in ("rgb", "depth", "acc"):
         torch.testing.assert_close(rendered[key], trained[key].detach(), atol=1e-6, rtol=0)
+
+
+def test_a_baked_grid_reads_what_trilinear_grid_sample_reads_and_says_what_it_lacks():
+    """BakedGrid: values stored at grid points and read as a weighted sum of a cell's 8 corners
+    are grid_sample's trilinear reads (align_corners=True); a point outside the grid, or with a
+    corner not kept, is reported missing instead of read wrong."""
+    from pipeline.fields.baked import BakedGrid
+
+    torch.manual_seed(0)
+    volume = torch.randn(1, 4, 5, 7, 6)  # (1, C, Z, Y, X)
+
+    def values_at(x):  # (P, 3) grid coordinates -> (P, C), the exact read
+        return F.grid_sample(volume, x.reshape(1, -1, 1, 1, 3), align_corners=True).reshape(4, -1).T
+
+    points = torch.cat([torch.rand(3000, 3) * 2 - 1, torch.tensor([[1.0, 1.0, 1.0], [-1.0, -1.0, -1.0]])])
+    full = BakedGrid(torch.ones(5, 7, 6, dtype=torch.bool), values_at)
+    values, missing = full.read(points)
+    assert not missing.any()
+    torch.testing.assert_close(values, values_at(points), atol=1e-5, rtol=0)
+    outside = torch.tensor([[1.05, 0.0, 0.0], [0.0, -1.2, 0.0], [0.0, 0.0, 3.0]])
+    assert full.read(outside)[1].all()
+
+    keep = torch.ones(5, 7, 6, dtype=torch.bool)
+    keep[2, 3, 4] = False  # grid point z=2, y=3, x=4: at grid coordinates (0.6, 0, 0)
+    sparse = BakedGrid(keep, values_at)
+    values, missing = sparse.read(points)
+    u = (points + 1) / 2 * torch.tensor([5.0, 6.0, 4.0])  # in grid points, x, y, z
+    touches = ((u - torch.tensor([4.0, 3.0, 2.0])).abs() < 1).all(dim=1)  # a cell with that corner
+    assert torch.equal(missing, touches) and touches.sum() > 20
+    torch.testing.assert_close(values[~missing], values_at(points[~missing]), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("make", [box_model, ceiling_model], ids=["bounded", "unbounded"])
+def test_a_fixed_model_renders_from_baked_features_what_its_grids_give(make):
+    """A model in eval mode reads a render's appearance features from its baked grid (only the
+    corners of cells dense enough to be coloured are stored); the images are those of the
+    grids' reads (train mode, no gradients) to rounding."""
+    from pipeline.models.tensorf import RENDER_WEIGHT_THRESHOLD
+
+    model = make(weight_threshold=RENDER_WEIGHT_THRESHOLD, faint_steps=0, faint=False, random_background=False)
+    torch.manual_seed(0)
+    with torch.no_grad():  # colours that vary in space, so a feature read at the wrong place shows
+        for p in model.field.appearance.parameters():
+            p.copy_(torch.randn_like(p) * 0.5)
+    origins, dirs = up_and_down_rays(64)[:2] if model.unbounded else camera_rays(2, 8)
+    R = origins.shape[0]
+    n, f = torch.full((R,), 0.2), torch.full((R,), 6.0)
+    with torch.no_grad():
+        from_grids = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
+        model.eval()
+        baked = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
+    cache = model.field._baked[1]
+    assert cache is not None and 0 < cache.table.shape[0] < cache.rows.numel() // 2  # sparse, not empty
+    assert baked["counts"] == from_grids["counts"] and baked["counts"][1] > 20
+    for key in ("rgb", "depth", "acc"):
+        torch.testing.assert_close(baked[key], from_grids[key], atol=1e-5, rtol=0)

@@ -18,11 +18,16 @@ import torch.nn.functional as F
 from torch import nn
 
 from pipeline.encoding import encoded_size, positional_encoding
+from pipeline.fields.baked import BakedGrid
+from pipeline.occupancy import dilate_mask
 
 # Plane i spans axes PLANE_AXES[i]; its line runs along LINE_AXES[i] (the remaining axis).
 PLANE_AXES = ((0, 1), (0, 2), (1, 2))
 LINE_AXES = (2, 1, 0)
 GRID_READ_SPLIT = 4  # batch items per grid read (see grid_read)
+# Most memory the baked appearance features of a render may take (TensoRFField.baked_colour):
+# Lego's default grid keeps ~3.1 M of its 7.7 M points, 339 MB.
+BAKED_LIMIT_BYTES = 1 << 30
 
 __all__ = [
     "GRID_READ_SPLIT",
@@ -335,9 +340,41 @@ class TensoRFField(nn.Module):
         :class:`AppearanceMLP`)."""
         return self.decode(self.colour_features(xn), viewdir, code, ray)
 
-    def colour_features(self, xn: torch.Tensor) -> torch.Tensor:
-        """(P, 3) grid coordinates -> (P, app_dim) appearance features, the decoder's input."""
+    def colour_features(self, xn: torch.Tensor, min_sigma: float | None = None) -> torch.Tensor:
+        """(P, 3) grid coordinates -> (P, app_dim) appearance features, the decoder's input.
+
+        ``min_sigma``: when rendering a fixed model, the density below which the caller colours
+        no sample; the features are then read from :meth:`baked_colour` (the same values to
+        rounding, several times faster), points it lacks from the grids.
+        """
+        if min_sigma is not None and not self.training and not torch.is_grad_enabled():
+            baked = self.baked_colour(min_sigma)
+            if baked is not None:
+                values, missing = baked.read(xn)
+                if bool(missing.any()):
+                    lacking = torch.nonzero(missing).squeeze(1)
+                    values.index_copy_(0, lacking, self.basis(self.appearance.features(xn.index_select(0, lacking))))
+                return values
         return self.basis(self.appearance.features(xn))
+
+    def baked_colour(self, min_sigma: float) -> BakedGrid | None:
+        """The appearance features at every grid point that is a corner of a cell where the
+        density reaches ``min_sigma`` (a sample's density is at most its cell's largest corner
+        density: trilinear, then monotone), cached until the grids change; None if they would
+        take more than ``BAKED_LIMIT_BYTES`` (the grids are read instead)."""
+        params = [*self.density.parameters(), *self.appearance.parameters(), *self.basis.parameters()]
+        key = (tuple((p.data_ptr(), p._version) for p in params), float(min_sigma))
+        cache = getattr(self, "_baked", None)
+        if cache is None or cache[0] != key:
+            seen = self.activate(self.density_volume()[0, 0]) >= min_sigma * (1.0 - 1e-4)  # (Z, Y, X), margin: rounding
+            keep = dilate_mask(seen, 1)
+            row_bytes = self.basis.out_features * 4 + 4
+            baked = None
+            if int(keep.sum()) * row_bytes <= BAKED_LIMIT_BYTES:
+                baked = BakedGrid(keep, lambda x: self.basis(self.appearance.features(x)))
+            cache = (key, baked)
+            self._baked = cache
+        return cache[1]
 
     def decode(
         self,

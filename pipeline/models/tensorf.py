@@ -49,6 +49,7 @@ and the ray's length; the ``num_samples`` argument of ``forward`` is unused.
 
 from __future__ import annotations
 
+import math
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -554,8 +555,10 @@ class TensoRF(RadianceModel):
             threshold = max(threshold, RENDER_WEIGHT_THRESHOLD)
         # (index_select: several times faster than advanced indexing for the same gathers)
         show = torch.nonzero(weights.detach().reshape(-1).index_select(0, ray * M + col) > threshold).squeeze(1)
+        # A render's features come from the baked grid: no sample below this density is coloured.
+        min_sigma = None if torch.is_grad_enabled() else -math.log1p(-threshold) / self.step_size()
         with record_function("tensorf.colour"):
-            features = self.field.colour_features(xn.index_select(0, show))
+            features = self.field.colour_features(xn.index_select(0, show), min_sigma)
         viewdir = dirs / dirs.norm(dim=-1, keepdim=True)  # (R, 3): per ray, see AppearanceMLP
         return ShadedSamples(ray, col, M, s.k, weights, t_pad, show, features, viewdir)
 

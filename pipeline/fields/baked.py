@@ -1,0 +1,83 @@
+"""A fixed field's values stored at some of its grid's points and read trilinearly.
+
+For rendering a trained model. TensoRF's appearance features are sums of plane·line products
+(bilinear times linear), and its linear basis keeps them so: inside each grid cell they are
+trilinear. Their values at the cell's eight corners, interpolated trilinearly, are therefore the
+same features to rounding, read as one weighted sum of eight rows (``embedding_bag``) instead of
+three plane reads, three line reads and a matrix product (a Lego view's colour features: 2.5x
+less time on one core, see docs/measurements.md).
+
+Only the points a render can ask for are stored (the caller says which: for TensoRF, the
+corners of cells where the density is high enough for a sample to get a colour); a point with a
+corner not stored, or outside the grid, is reported missing and read the slow way by the caller,
+so what is stored decides the speed, never the values.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+import torch.nn.functional as F
+
+__all__ = ["BakedGrid"]
+
+
+class BakedGrid:
+    """Values (C per point) of a field at the ``keep`` points of a grid over [−1, 1]³.
+
+    Args:
+        keep: (Z, Y, X) bool, the grid points to store (x fastest, as ``VMGrid.dense``).
+        values_at: (P, 3) grid coordinates -> (P, C) values (the slow, exact read).
+        chunk: points per ``values_at`` call while baking.
+    """
+
+    def __init__(self, keep: torch.Tensor, values_at: Callable[[torch.Tensor], torch.Tensor], chunk: int = 1 << 16):
+        Z, Y, X = keep.shape
+        if min(keep.shape) < 2:
+            raise ValueError(f"a baked grid needs at least 2 points per axis, not {tuple(keep.shape)}")
+        device = keep.device
+        self.shape = (X, Y, Z)
+        self.top = torch.tensor([X - 1, Y - 1, Z - 1], dtype=torch.float32, device=device)
+        flat = torch.nonzero(keep.reshape(-1)).squeeze(1)  # (N,) kept points, x fastest
+        # (N, C), filled chunk by chunk so that baking adds little beyond the table to peak memory;
+        # with nothing kept, one row that every read reports missing.
+        self.table = torch.zeros(1, 1, device=device)
+        for i in range(0, flat.numel(), chunk):
+            part = flat[i : i + chunk]
+            ijk = torch.stack([part % X, (part // X) % Y, part // (X * Y)], dim=1)
+            values = values_at(ijk.float() * (2.0 / self.top) - 1.0)
+            if i == 0:
+                self.table = values.new_empty(flat.numel(), values.shape[1])
+            self.table[i : i + part.numel()] = values
+        # Row of each grid point in the table, −1 where not stored.
+        self.rows = torch.full((keep.numel(),), -1, dtype=torch.int32, device=device)
+        self.rows[flat] = torch.arange(flat.numel(), dtype=torch.int32, device=device)
+        # Flat offsets of a cell's 8 corners, in the order of :meth:`read`'s weights (z, y, x bits).
+        self.offsets = torch.tensor(
+            [(dz * Y + dy) * X + dx for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)], device=device
+        )
+
+    @property
+    def nbytes(self) -> int:
+        return self.table.numel() * self.table.element_size() + self.rows.numel() * self.rows.element_size()
+
+    def read(self, xn: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(P, 3) grid coordinates -> (P, C) trilinear values (as ``grid_sample`` with
+        ``align_corners=True``) and (P,) bool ``missing``: points whose values are not valid here
+        (a corner not stored, or outside the grid)."""
+        X, Y, _ = self.shape
+        P = xn.shape[0]
+        u = (xn + 1.0) * (0.5 * self.top)  # (P, 3) in grid points
+        inside = ((u >= 0) & (u <= self.top)).all(dim=1)
+        i0 = torch.minimum(u.floor(), (self.top - 1).clamp(min=0)).clamp(min=0)  # the cell's low corner
+        f = u - i0  # (P, 3) in [0, 1] for points inside
+        i0 = i0.long()
+        base = (i0[:, 2] * Y + i0[:, 1]) * X + i0[:, 0]
+        corners = (base[:, None] + self.offsets).clamp_(0, self.rows.numel() - 1)  # (P, 8)
+        rows = self.rows.index_select(0, corners.reshape(-1)).reshape(P, 8)
+        g = torch.stack([1.0 - f, f], dim=1)  # (P, 2, 3): weight of the low / high corner per axis
+        weights = (g[:, :, None, None, 2] * g[:, None, :, None, 1] * g[:, None, None, :, 0]).reshape(P, 8)
+        missing = ~inside | (rows < 0).any(dim=1)
+        values = F.embedding_bag(rows.clamp(min=0), self.table, per_sample_weights=weights, mode="sum")
+        return values, missing
