@@ -5,7 +5,8 @@ As in nerfstudio, a *field* maps points (and view directions) to density and col
 answers with :mod:`pipeline.render`.
 
 * :mod:`pipeline.fields.mlp`: the classic NeRF's MLP (:class:`MLPField`);
-* :mod:`pipeline.fields.vm`: TensoRF's factorised grids and colour decoders (:class:`TensoRFField`).
+* :mod:`pipeline.fields.vm`: TensoRF's factorised grids and colour decoders (:class:`TensoRFField`);
+* :mod:`pipeline.fields.baked`: a fixed field's values stored at grid points for fast renders.
 """
 
 from pipeline.fields.mlp import MLPField
