@@ -39,6 +39,30 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> tuple[
     return s, R, mu_d - s * R @ mu_s
 
 
+def camera_similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity (s, R, t) taking cameras ``src`` (N, 4, 4 camera-to-world) onto ``dst``.
+
+    R is the rotation nearest Σ R_dst R_srcᵀ (the cameras' orientations agree best), then s and
+    t minimise Σ |c_dst − (s R c_src + t)|² over the camera centres. Unlike :func:`umeyama` on
+    the centres alone, this stays well posed when the centres lie near a line (a straight
+    forward path), where the turn about that line is otherwise free.
+
+    >>> R = np.array([[0., -1, 0], [1, 0, 0], [0, 0, 1]])
+    >>> src = np.stack([np.eye(4)] * 3); src[:, 0, 3] = [0.0, 1.0, 2.0]  # on a line
+    >>> dst = src.copy(); dst[:, :3, :3] = R; dst[:, :3, 3] = 2 * src[:, :3, 3] @ R.T + [1, 2, 3]
+    >>> s, R2, t = camera_similarity(src, dst)
+    >>> round(s, 6), np.allclose(R2, R), np.allclose(t, [1, 2, 3])
+    (2.0, True, True)
+    """
+    src, dst = np.asarray(src, float), np.asarray(dst, float)
+    U, _, Vt = np.linalg.svd(np.einsum("nij,nkj->ik", dst[:, :3, :3], src[:, :3, :3]))
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    cs, cd = src[:, :3, 3], dst[:, :3, 3]
+    xs, xd = cs - cs.mean(0), cd - cd.mean(0)
+    s = float(np.sum((xs @ R.T) * xd) / max(float(np.sum(xs**2)), 1e-12))
+    return s, R, cd.mean(0) - s * R @ cs.mean(0)
+
+
 def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The smallest rotation (3×3) taking direction ``a`` onto direction ``b``."""
     a = np.asarray(a, float) / np.linalg.norm(a)

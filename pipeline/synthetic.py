@@ -98,6 +98,13 @@ class Scene:
     texture: Texture = Texture()
     room: Room | None = None
 
+    def objects_box(self) -> list[list[float]]:
+        """[low, high] corners of a box around the boxes and spheres: where the subject is."""
+        extents = [(b.center, (math.hypot(b.half[0], b.half[1]),) * 2 + (b.half[2],)) for b in self.boxes]
+        extents += [(s.center, (s.radius,) * 3) for s in self.spheres]
+        centres, halves = np.array([e[0] for e in extents]), np.array([e[1] for e in extents])
+        return [(centres - halves).min(0).tolist(), (centres + halves).max(0).tolist()]
+
 
 STILL_LIFE = Scene()
 # The demo: the still life on a table in a room, background in every pixel.
@@ -411,6 +418,7 @@ def render_orbit(
             "seed": seed,
             "look_at": LOOK_AT.tolist(),
         },
+        objects_box=scene.objects_box(),
     )
     if supersample == 1:
         return truth, (render_view(c, K, width, height, seed, scene) for c in c2ws)
@@ -502,6 +510,7 @@ def render_forward(
             "fov_x_deg": fov_x_deg,
             "seed": seed,
         },
+        objects_box=scene.objects_box(),
     )
     return truth, (render_view(c, K, width, height, seed, scene) for c in c2ws)
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from pipeline import config, synthetic, video
 from pipeline.cameras import c2w_opengl_to_opencv, project
-from pipeline.geometry import rotation_angle_deg, umeyama
+from pipeline.geometry import camera_similarity, rotation_angle_deg
 
 
 def default_settings() -> dict:
@@ -179,18 +179,19 @@ def pose_accuracy(dataset_dir: Path, frames_json: Path, truth: dict, frame_scale
     """Recovered (normalised) cameras against the ground truth after a Sim(3) alignment.
 
     ``frame_scale``: written frame size / video size (the truth's K is at video size).
-    Returns errors and the aligned cameras, with 3D test points and their projections.
+    The alignment takes the cameras' orientations and centres (:func:`camera_similarity`: well
+    posed on a straight path too). Returns the errors, the pixel errors of 3D points around
+    the subject as the true and the recovered cameras project them.
     """
     meta, pairs = frame_truth(dataset_dir, frames_json, truth)
     est = np.stack([p[0] for p in pairs])
     gt = np.stack([p[1] for p in pairs])
-    s, R, t = umeyama(est[:, :3, 3], gt[:, :3, 3])
+    s, R, t = camera_similarity(est, gt)
     aligned = est.copy()
     aligned[:, :3, :3] = np.einsum("ij,njk->nik", R, est[:, :3, :3])
     aligned[:, :3, 3] = s * est[:, :3, 3] @ R.T + t
     rot_err = np.array([rotation_angle_deg(a[:3, :3], g[:3, :3]) for a, g in zip(aligned, gt)])
-    # Rotation between consecutive cameras: independent of the alignment, which is ill-posed
-    # about the axis of a nearly straight path.
+    # Rotation between consecutive cameras: independent of any alignment.
     rel_err = np.array(
         [
             rotation_angle_deg(a0[:3, :3].T @ a1[:3, :3], g0[:3, :3].T @ g1[:3, :3])
@@ -203,11 +204,18 @@ def pose_accuracy(dataset_dir: Path, frames_json: Path, truth: dict, frame_scale
 
     K_true = np.array(truth["K"]) * np.array([[frame_scale], [frame_scale], [1.0]])
     K_est = np.array([[meta["fl_x"], 0, meta["cx"]], [0, meta["fl_y"], meta["cy"]], [0, 0, 1.0]])
-    rng = np.random.default_rng(0)
-    points = rng.uniform([-1.0, -1.0, 0.0], [1.0, 1.0, 1.0], (200, 3))  # inside the still life
-    pixel_err = np.concatenate(
-        [np.linalg.norm(project(points, g, K_true) - project(points, a, K_est), axis=1) for a, g in zip(aligned, gt)]
-    )
+    # Points where the subject is (the truth's box around the objects; older truths: the still
+    # life's), scored in each camera that sees them: in front of it and inside its frame.
+    low, high = truth.get("objects_box", ([-1.0, -1.0, 0.0], [1.0, 1.0, 1.0]))
+    points = np.random.default_rng(0).uniform(low, high, (200, 3))
+    size = np.array([truth["w"], truth["h"]]) * frame_scale
+    pixel_err = []
+    for a, g in zip(aligned, gt):
+        in_front = (points - g[:3, 3]) @ -g[:3, 2] > 0.1  # OpenGL: the camera looks along −z
+        true_px = project(points[in_front], g, K_true)
+        seen = ((true_px >= 0) & (true_px < size)).all(axis=1)
+        pixel_err.append(np.linalg.norm(true_px[seen] - project(points[in_front][seen], a, K_est), axis=1))
+    pixel_err = np.concatenate(pixel_err)
     # Centre errors relative to the capture's size: the orbit radius or the path length.
     radius = truth["orbit"]["radius"] if "orbit" in truth else truth["path"]["length"]
     return {
