@@ -545,21 +545,28 @@ def test_a_render_colours_no_sample_below_the_render_threshold_and_training_does
     torch.testing.assert_close(render_out["rgb"], train_out["rgb"].detach(), atol=2e-2, rtol=0)
 
 
+def coloured_scene(make):
+    """``make``'s model at the render's weight threshold (no faint steps, no random background),
+    with appearance grids of random values (colours that vary in space, so a sample read at the
+    wrong place shows), and rays through it: (model, origins, dirs, near, far)."""
+    from pipeline.models.tensorf import RENDER_WEIGHT_THRESHOLD
+
+    model = make(weight_threshold=RENDER_WEIGHT_THRESHOLD, faint_steps=0, faint=False, random_background=False)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for p in model.field.appearance.parameters():
+            p.copy_(torch.randn_like(p) * 0.5)
+    origins, dirs = up_and_down_rays(64)[:2] if model.unbounded else camera_rays(2, 8)
+    R = origins.shape[0]
+    return model, origins, dirs, torch.full((R,), 0.2), torch.full((R,), 6.0)
+
+
 @pytest.mark.parametrize("make", [box_model, ceiling_model], ids=["bounded", "unbounded"])
 def test_a_render_gives_what_a_training_pass_gives_when_both_colour_the_same_samples(make):
     """A render composites the density the gradient-free march read; a training pass reads it
     again at every kept sample, with gradients. With the render's weight threshold for both (and
     no faint steps), the two must be the same computation."""
-    from pipeline.models.tensorf import RENDER_WEIGHT_THRESHOLD
-
-    model = make(weight_threshold=RENDER_WEIGHT_THRESHOLD, faint_steps=0, faint=False, random_background=False)
-    torch.manual_seed(0)
-    with torch.no_grad():  # colours that vary in space, so a sample read at the wrong place shows
-        for p in model.field.appearance.parameters():
-            p.copy_(torch.randn_like(p) * 0.5)
-    origins, dirs = up_and_down_rays(64)[:2] if model.unbounded else camera_rays(2, 8)
-    R = origins.shape[0]
-    n, f = torch.full((R,), 0.2), torch.full((R,), 6.0)
+    model, origins, dirs, n, f = coloured_scene(make)
     trained = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
     with torch.no_grad():
         rendered = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
@@ -603,16 +610,7 @@ def test_a_fixed_model_renders_from_baked_features_what_its_grids_give(make):
     """A model in eval mode reads a render's appearance features from its baked grid (only the
     corners of cells dense enough to be coloured are stored); the images are those of the
     grids' reads (train mode, no gradients) to rounding."""
-    from pipeline.models.tensorf import RENDER_WEIGHT_THRESHOLD
-
-    model = make(weight_threshold=RENDER_WEIGHT_THRESHOLD, faint_steps=0, faint=False, random_background=False)
-    torch.manual_seed(0)
-    with torch.no_grad():  # colours that vary in space, so a feature read at the wrong place shows
-        for p in model.field.appearance.parameters():
-            p.copy_(torch.randn_like(p) * 0.5)
-    origins, dirs = up_and_down_rays(64)[:2] if model.unbounded else camera_rays(2, 8)
-    R = origins.shape[0]
-    n, f = torch.full((R,), 0.2), torch.full((R,), 6.0)
+    model, origins, dirs, n, f = coloured_scene(make)
     with torch.no_grad():
         from_grids = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
         model.eval()
