@@ -620,3 +620,17 @@ def test_a_fixed_model_renders_from_baked_features_what_its_grids_give(make):
     assert baked["counts"] == from_grids["counts"] and baked["counts"][1] > 20
     for key in ("rgb", "depth", "acc"):
         torch.testing.assert_close(baked[key], from_grids[key], atol=1e-5, rtol=0)
+
+
+def test_a_grid_too_big_to_bake_is_read_from_its_grids(monkeypatch):
+    """Above BAKED_LIMIT_BYTES nothing is baked: a render reads the grids, the same image."""
+    from pipeline.fields import vm
+
+    monkeypatch.setattr(vm, "BAKED_LIMIT_BYTES", 0)
+    model, origins, dirs, n, f = coloured_scene(box_model)
+    with torch.no_grad():
+        from_grids = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
+        model.eval()
+        rendered = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
+    assert model.field._baked[1] is None
+    torch.testing.assert_close(rendered["rgb"], from_grids["rgb"], atol=1e-6, rtol=0)

@@ -26,7 +26,7 @@ PLANE_AXES = ((0, 1), (0, 2), (1, 2))
 LINE_AXES = (2, 1, 0)
 GRID_READ_SPLIT = 4  # batch items per grid read (see grid_read)
 # Most memory the baked appearance features of a render may take (TensoRFField.baked_colour):
-# Lego's default grid keeps ~3.1 M of its 7.7 M points, 339 MB.
+# Lego's default grid keeps 2.7 M of its 7.7 M points, 292 MB of features and a 31 MB index.
 BAKED_LIMIT_BYTES = 1 << 30
 
 __all__ = [
@@ -368,9 +368,9 @@ class TensoRFField(nn.Module):
         if cache is None or cache[0] != key:
             seen = self.activate(self.density_volume()[0, 0]) >= min_sigma * (1.0 - 1e-4)  # (Z, Y, X), margin: rounding
             keep = dilate_mask(seen, 1)
-            row_bytes = self.basis.out_features * 4 + 4
+            size = int(keep.sum()) * self.basis.out_features * 4 + keep.numel() * 4  # features + row index
             baked = None
-            if int(keep.sum()) * row_bytes <= BAKED_LIMIT_BYTES:
+            if size <= BAKED_LIMIT_BYTES:
                 baked = BakedGrid(keep, lambda x: self.basis(self.appearance.features(x)))
             cache = (key, baked)
             self._baked = cache
