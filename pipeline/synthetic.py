@@ -632,6 +632,7 @@ def render_demo(settings: dict, workers: int = 1) -> tuple[dict, Iterator[np.nda
             "look_at": LOOK_AT.tolist(),
             "room": bool(settings["room"]),
         },
+        objects_box=scene.objects_box(),
     )
     for f, g in zip(truth["frames"], gains):
         f["colour_gain"] = g.tolist()

@@ -204,9 +204,9 @@ def pose_accuracy(dataset_dir: Path, frames_json: Path, truth: dict, frame_scale
 
     K_true = np.array(truth["K"]) * np.array([[frame_scale], [frame_scale], [1.0]])
     K_est = np.array([[meta["fl_x"], 0, meta["cx"]], [0, meta["fl_y"], meta["cy"]], [0, 0, 1.0]])
-    # Points where the subject is (the truth's box around the objects; older truths: the still
-    # life's), scored in each camera that sees them: in front of it and inside its frame.
-    low, high = truth.get("objects_box", ([-1.0, -1.0, 0.0], [1.0, 1.0, 1.0]))
+    # Points where the subject is (the truth's box around the objects), scored in each camera
+    # that sees them: in front of it and inside its frame.
+    low, high = truth["objects_box"]
     points = np.random.default_rng(0).uniform(low, high, (200, 3))
     size = np.array([truth["w"], truth["h"]]) * frame_scale
     pixel_err = []

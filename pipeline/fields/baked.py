@@ -58,10 +58,6 @@ class BakedGrid:
             [(dz * Y + dy) * X + dx for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)], device=device
         )
 
-    @property
-    def nbytes(self) -> int:
-        return self.table.numel() * self.table.element_size() + self.rows.numel() * self.rows.element_size()
-
     def read(self, xn: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(P, 3) grid coordinates -> (P, C) trilinear values (as ``grid_sample`` with
         ``align_corners=True``) and (P,) bool ``missing``: points whose values are not valid here

@@ -353,8 +353,12 @@ class TensoRFField(nn.Module):
                 values, missing = baked.read(xn)
                 if bool(missing.any()):
                     lacking = torch.nonzero(missing).squeeze(1)
-                    values.index_copy_(0, lacking, self.basis(self.appearance.features(xn.index_select(0, lacking))))
+                    values.index_copy_(0, lacking, self.grid_features(xn.index_select(0, lacking)))
                 return values
+        return self.grid_features(xn)
+
+    def grid_features(self, xn: torch.Tensor) -> torch.Tensor:
+        """:meth:`colour_features` read from the grids and the basis (exact, with gradients)."""
         return self.basis(self.appearance.features(xn))
 
     def baked_colour(self, min_sigma: float) -> BakedGrid | None:
@@ -371,7 +375,7 @@ class TensoRFField(nn.Module):
             size = int(keep.sum()) * self.basis.out_features * 4 + keep.numel() * 4  # features + row index
             baked = None
             if size <= BAKED_LIMIT_BYTES:
-                baked = BakedGrid(keep, lambda x: self.basis(self.appearance.features(x)))
+                baked = BakedGrid(keep, self.grid_features)
             cache = (key, baked)
             self._baked = cache
         return cache[1]
