@@ -195,7 +195,8 @@ demo:
 image2d:
   size: 256              # the target is centre-cropped square and resized to size × size
   iterations: 10000
-  batch: 2048            # random pixels per step (the score is always on the whole image)
+  batch: 1024            # random pixels per step (the score is always on the whole image); 1,024 so the five
+                         # fits take ~12 core-minutes (2,048: ~25, over the target's 10-minute goal on 2 cores)
   log_every: 500         # steps between whole-image scores in log.csv (each costs ~10-20 steps' time)
   defaults:              # every variant starts from these (the seed's baseline model) ...
     pe_freqs: 6          # L of the positional encoding (0: raw coordinates)

@@ -19,9 +19,10 @@ rule fit_image:
         "results/logs/image2d/{name}/{variant}.log",
     benchmark:
         "results/benchmarks/image2d/{name}/{variant}.tsv"
-    # One thread each, so `-c2` fits two variants at once: a 2048×256 MLP step keeps two
-    # threads only ~70 % busy (bench/bench_image2d.py --threads 1 vs 2: 23.0 vs 16.4 ms a
-    # baseline step), two fits side by side do ~1.4× the steps a second.
+    # One thread each, so `-c2` fits two variants at once: a 1024×256 MLP step keeps two
+    # threads only ~55-75 % busy (bench/bench_image2d.py --threads 1 vs 2, 2026-12-20: 7.5-8.1
+    # vs 5.9-8.7 ms a baseline step, 22.2-23.2 vs 14.4-14.6 a SIREN step); two fits side by
+    # side do ~1.4-1.9x the steps a second of one fit on two threads.
     threads: 1
     resources:
         mem_mb=2000,
