@@ -61,6 +61,31 @@ def load_target(source: str, size: int) -> np.ndarray:
     return cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
 
 
+def variant_config(cfg: dict, variant: str) -> dict:
+    """The settings of one variant: ``cfg["defaults"]`` (the ``image2d`` section's) with what
+    ``cfg["variants"][variant]`` overrides."""
+    if variant not in cfg["variants"]:
+        raise PipelineError(STAGE, f"no variant {variant!r} in image2d.variants ({', '.join(cfg['variants'])})")
+    return {**cfg["defaults"], **cfg["variants"][variant]}
+
+
+def layer_sizes(pe_freqs: int, include_input: bool, hidden: int, width: int) -> list[int]:
+    """Widths from the (encoded) input through ``hidden`` hidden layers to the 3 colours.
+
+    >>> layer_sizes(6, True, 1, 256)
+    [26, 256, 256, 3]
+    """
+    return [encoded_size(2, pe_freqs, include_input)] + [width] * (hidden + 1) + [3]
+
+
+def multiply_adds(v: dict) -> int:
+    """Multiply-adds of one pixel through variant ``v``'s MLP (its :func:`variant_config`).
+    The matrix products are most of a step, so this ranks the variants by what their fits cost:
+    the workflow starts the costliest first, and two cores stay busy to the end."""
+    dims = layer_sizes(v["pe_freqs"], v["include_input"], v["hidden"], v["width"])
+    return sum(a * b for a, b in zip(dims[:-1], dims[1:]))
+
+
 class ImageMLP(nn.Module):
     """(P, 2) coordinates in [−1, 1] -> (P, 3) colours: encoding, ``hidden`` hidden layers."""
 
@@ -76,8 +101,8 @@ class ImageMLP(nn.Module):
     ):
         super().__init__()
         self.pe_freqs, self.include_input = pe_freqs, include_input
-        dims = [encoded_size(2, pe_freqs, include_input)] + [width] * (hidden + 1)
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+        dims = layer_sizes(pe_freqs, include_input, hidden, width)
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-2], dims[1:-1]))
         self.out = nn.Linear(width, 3)
         self.act = make_activation(activation, siren_w0, garf_sigma)
         if activation == "siren":
@@ -106,9 +131,7 @@ def fit_image(source: str, out_dir: str | Path, settings: dict, variant: str, *,
     """Fit variant ``variant`` of ``settings["image2d"]`` to the image; write ``out_dir``:
     ``reconstruction.png``, ``log.csv`` (iteration, seconds, loss, psnr) and ``metrics.json``."""
     cfg = settings["image2d"]
-    if variant not in cfg["variants"]:
-        raise PipelineError(STAGE, f"no variant {variant!r} in image2d.variants ({', '.join(cfg['variants'])})")
-    v = {**cfg["defaults"], **cfg["variants"][variant]}
+    v = variant_config(cfg, variant)
     out_dir = Path(out_dir)
     device = pick_device(settings["device"])
     torch.manual_seed(settings["seed"])

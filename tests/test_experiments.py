@@ -7,12 +7,13 @@ import re
 import subprocess
 
 import pytest
+import torch
 
 from pipeline import PipelineError
 from pipeline.config import resolve, variant_settings
 from pipeline.evaluate import evaluate
 from pipeline.experiments import ablation_report, image2d_report
-from pipeline.image2d import fit_image, load_target
+from pipeline.image2d import ImageMLP, fit_image, load_target, multiply_adds, variant_config
 from pipeline.train import train
 from tests.conftest import REPO, TINY
 
@@ -97,7 +98,6 @@ def test_garf_gaussian_matches_autograd_and_is_exactly_zero_past_the_cutoff():
     """The hand-written forward and backward of GARF's activation (one autograd Function, for
     speed) against torch's own autograd of the same formula, and exact zeros (no subnormals,
     which slow a CPU ~100x) where the exponent is below the cutoff."""
-    import torch
 
     from pipeline.fields.mlp import GAUSSIAN_CUTOFF, Gaussian
 
@@ -145,14 +145,31 @@ def test_experiment_targets_plan_every_variant(subprocess_env, tmp_path):
         timeout=300,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    jobs, rule = [], None
+    jobs, rule, priority = [], None, {}
     for line in (proc.stdout + proc.stderr).splitlines():  # each job: "rule X:" ... "wildcards: ..."
         if m := re.match(r"^(?:local)?rule (\w+):", line):
             rule = m[1]
         elif (m := re.match(r"^\s+wildcards: (.*)", line)) and rule:
             jobs.append((rule, m[1]))
+        elif (m := re.match(r"^\s+priority: (\d+)", line)) and rule == "fit_image":
+            priority[re.search(r"variant=(\w+)", jobs[-1][1])[1]] = int(m[1])
     fits = {w for rule, w in jobs if rule == "fit_image"}
     trains = {w for rule, w in jobs if rule == "ablation_train"}
     settings = resolve()
     assert len(fits) == len(settings["image2d"]["variants"])
     assert len(trains) == len(settings["ablation"]["variants"])
+    # The costliest fits start first (so -c2 never ends on one alone): each variant's priority
+    # is its MLP's multiply-adds, which order the fits as their measured step times do.
+    cfg = settings["image2d"]
+    assert priority == {v: multiply_adds(variant_config(cfg, v)) for v in cfg["variants"]}
+    assert min(priority["siren"], priority["garf"]) > priority["improved"] > priority["baseline"]
+    assert priority["baseline"] > priority["no_encoding"]
+
+
+def test_multiply_adds_count_what_the_mlp_multiplies():
+    cfg = resolve()["image2d"]
+    for variant in cfg["variants"]:
+        v = variant_config(cfg, variant)
+        model = ImageMLP(v["pe_freqs"], v["include_input"], v["hidden"], v["width"], v["activation"])
+        weights = [m.weight for m in model.modules() if isinstance(m, torch.nn.Linear)]
+        assert multiply_adds(v) == sum(w.numel() for w in weights), variant

@@ -205,6 +205,14 @@ def image2d_json(variant):
     return json.dumps(settings, sort_keys=True)
 
 
+def image2d_priority(wildcards):
+    """The costliest fits first (pipeline.image2d.multiply_adds), so that with -c2 the last
+    one does not run alone: 9 min 19 s for the five when SIREN happened to start last."""
+    from pipeline.image2d import multiply_adds, variant_config
+
+    return multiply_adds(variant_config(config["image2d"], wildcards.variant))
+
+
 def ablation_settings(wildcards):
     return variant_settings(scene_config(config, wildcards.scene), wildcards.variant)
 

@@ -24,6 +24,7 @@ rule fit_image:
     # vs 5.9-8.7 ms a baseline step, 22.2-23.2 vs 14.4-14.6 a SIREN step); two fits side by
     # side do ~1.4-1.9x the steps a second of one fit on two threads.
     threads: 1
+    priority: image2d_priority
     resources:
         mem_mb=2000,
         runtime=30,
