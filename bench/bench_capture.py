@@ -74,7 +74,7 @@ def main() -> int:
     total = sum(timings.values())
 
     size = frames["summary"]["size"]
-    accuracy = pose_accuracy(work, work / "frames.json", truth, size[0] / args.width)
+    accuracy = pose_accuracy(work, work / "frames.json", truth, size[0] / args.width, report["camera"])
     result = {
         "video": {"frames": args.frames, "width": args.width, "height": args.height, "render_s": round(render_s, 2)},
         "frames_written": frames["summary"]["kept"],

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pycolmap
 
 from pipeline import config, synthetic, video
 from pipeline.cameras import c2w_opengl_to_opencv, project
@@ -175,13 +176,15 @@ def frame_truth(dataset_dir: Path, frames_json: Path, truth: dict, split_names=(
     return meta, [pair[1:] for pair in sorted(pairs, key=lambda pair: pair[0])]  # in capture order
 
 
-def pose_accuracy(dataset_dir: Path, frames_json: Path, truth: dict, frame_scale: float) -> dict:
+def pose_accuracy(dataset_dir: Path, frames_json: Path, truth: dict, frame_scale: float, camera: dict) -> dict:
     """Recovered (normalised) cameras against the ground truth after a Sim(3) alignment.
 
     ``frame_scale``: written frame size / video size (the truth's K is at video size).
+    ``camera``: the camera SfM estimated for the frames (its report's ``camera``).
     The alignment takes the cameras' orientations and centres (:func:`camera_similarity`: well
-    posed on a straight path too). Returns the errors, the pixel errors of 3D points around
-    the subject as the true and the recovered cameras project them.
+    posed on a straight path too). Returns the errors, and the pixel errors of 3D points around
+    the subject: where the recovered camera projects each into its (undistorted) image, against
+    where the point truly is in that image.
     """
     meta, pairs = frame_truth(dataset_dir, frames_json, truth)
     est = np.stack([p[0] for p in pairs])
@@ -204,6 +207,14 @@ def pose_accuracy(dataset_dir: Path, frames_json: Path, truth: dict, frame_scale
 
     K_true = np.array(truth["K"]) * np.array([[frame_scale], [frame_scale], [1.0]])
     K_est = np.array([[meta["fl_x"], 0, meta["cx"]], [0, meta["fl_y"], meta["cy"]], [0, 0, 1.0]])
+    # The recovered camera's image is the frame undistorted, and cropped to what the frame
+    # covers (575×322 of a 576×324 frame: its principal point half a pixel and a pixel off the
+    # frame's). A point truly shows there where the frame shows it, its true pixel, undistorted
+    # by the camera SfM estimated for the frames: the undistortion maps the whole image so.
+    # (Comparing with the true pixel in the frame itself read the crop as a 1.1 px error.)
+    frame_camera = pycolmap.Camera(
+        model=camera["model"], width=camera["width"], height=camera["height"], params=camera["params"]
+    )
     # Points where the subject is (the truth's box around the objects), scored in each camera
     # that sees them: in front of it and inside its frame.
     low, high = truth["objects_box"]
@@ -214,7 +225,9 @@ def pose_accuracy(dataset_dir: Path, frames_json: Path, truth: dict, frame_scale
         in_front = (points - g[:3, 3]) @ -g[:3, 2] > 0.1  # OpenGL: the camera looks along −z
         true_px = project(points[in_front], g, K_true)
         seen = ((true_px >= 0) & (true_px < size)).all(axis=1)
-        pixel_err.append(np.linalg.norm(true_px[seen] - project(points[in_front][seen], a, K_est), axis=1))
+        normalised = frame_camera.cam_from_img(true_px[seen].astype(np.float64))  # (N, 2), x/z and y/z
+        true_there = normalised * [meta["fl_x"], meta["fl_y"]] + [meta["cx"], meta["cy"]]
+        pixel_err.append(np.linalg.norm(true_there - project(points[in_front][seen], a, K_est), axis=1))
     pixel_err = np.concatenate(pixel_err)
     # Centre errors relative to the capture's size: the orbit radius or the path length.
     radius = truth["orbit"]["radius"] if "orbit" in truth else truth["path"]["length"]

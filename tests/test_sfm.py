@@ -268,7 +268,7 @@ def video_path_run(tmp_path_factory):
         threads=1,
     )
     out = transforms.colmap_to_transforms(root / "colmap", root / "images_undistorted", root, settings["transforms"])
-    accuracy = pose_accuracy(root, root / "frames.json", truth, MAX_SIDE / VIDEO_W)
+    accuracy = pose_accuracy(root, root / "frames.json", truth, MAX_SIDE / VIDEO_W, report["camera"])
     print(
         "\nvideo path accuracy:",
         json.dumps(
@@ -299,16 +299,10 @@ def test_video_path_recovers_the_true_cameras(video_path_run):
 
 @pytest.mark.slow
 def test_projection_with_the_recovered_camera_lands_on_the_true_pixel(video_path_run):
+    """In the recovered camera's own (undistorted, cropped) image: the 1.36-1.69 px this test
+    read from 2026-12-17 on (an XFAIL) were the crop, a true pixel taken in the frame and
+    compared with a pixel of the 575×322 undistorted image (see pose_accuracy)."""
     acc = video_path_run["accuracy"]
-    if 1.0 < acc["median_pixel_err"] <= 2.0 and acc["p95_pixel_err"] <= 4.0:
-        # Seen 2026-12-17: 1.657 px median with this code and with the landed df5e289 alike, on
-        # OpenCV 5.1 and 4.14: the environment moved (it passed at <= 1 px on 2026-12-16); 1.36-1.69 px
-        # since the alignment takes the orientations too (2026-12-20). Said loudly, not hidden;
-        # find what moved (ffmpeg, pycolmap build) and restore the 1 px bound.
-        pytest.xfail(
-            f"median reprojection of true points {acc['median_pixel_err']:.3f} px (> 1 px), "
-            f"p95 {acc['p95_pixel_err']:.3f} px: the environment's drift, see the comment"
-        )
     assert acc["median_pixel_err"] <= 1.0 and acc["p95_pixel_err"] <= 2.0
 
 
@@ -360,7 +354,7 @@ def demo_capture_run(tmp_path_factory):
         threads=1,
     )
     transforms.colmap_to_transforms(root / "colmap", root / "images_undistorted", root, settings["transforms"])
-    accuracy = pose_accuracy(root, root / "frames.json", truth, 1.0)
+    accuracy = pose_accuracy(root, root / "frames.json", truth, 1.0, report["camera"])
     print(
         "\ndemo capture accuracy:",
         json.dumps({"registered": f"{report['registered']}/{report['total']}", **accuracy, "camera": report["camera"]}),
@@ -465,7 +459,7 @@ def reconstruct(root: Path, truth: dict, sfm_settings: dict, out: str) -> tuple[
     transforms.colmap_to_transforms(
         root / out, root / f"{out}_und", root / f"{out}_data", default_settings()["transforms"]
     )
-    return report, pose_accuracy(root / f"{out}_data", root / "frames.json", truth, 1.0), ""
+    return report, pose_accuracy(root / f"{out}_data", root / "frames.json", truth, 1.0, report["camera"]), ""
 
 
 def shortfalls(report: dict | None, acc: dict | None) -> list[str]:
