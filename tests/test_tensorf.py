@@ -107,10 +107,11 @@ def test_the_field_overfits_a_small_synthetic_scene(decoder):
     assert after > 24.0 and after > before + 10.0, (before, after)
 
 
-def box_model(**kw) -> TensoRF:
-    """A field that is exactly a box |x| ≤ 0.4, |y| ≤ 0.3, |z| ≤ 0.5 of σ = softplus(10) ≈ 10
-    (α ≈ 0.2 per step: rays cross several samples before they turn opaque) in near-empty
-    space (σ ≈ 5e-5): one rank-1 plane·line pair, indicator × indicator."""
+def box_model(half: tuple[float, float, float] | None = None, **kw) -> TensoRF:
+    """A field that is exactly a box |x| ≤ 0.4, |y| ≤ 0.3, |z| ≤ 0.5 (or ``half``) of σ =
+    softplus(10) ≈ 10 (α ≈ 0.2 per step: rays cross several samples before they turn opaque) in
+    near-empty space (σ ≈ 5e-5): one rank-1 plane·line pair, indicator × indicator."""
+    hx, hy, hz = half or (0.4, 0.3, 0.5)
     model = tensorf(BOX, [41, 41, 41], density_scale=1.0, **{**SMALL, **kw})
     axis = torch.linspace(-1.0, 1.0, 41)
     ind = lambda half: (axis.abs() <= half + 1e-6).float()  # noqa: E731
@@ -118,8 +119,8 @@ def box_model(**kw) -> TensoRF:
         for p in model.field.density.parameters():
             p.zero_()
         # Plane 0 spans (x, y), stored as (1, r, res_y, res_x); line 0 runs along z.
-        model.field.density.planes[0][0, 0] = 20.0 * ind(0.3)[:, None] * ind(0.4)[None, :]
-        model.field.density.lines[0][0, 0, :, 0] = ind(0.5)
+        model.field.density.planes[0][0, 0] = 20.0 * ind(hy)[:, None] * ind(hx)[None, :]
+        model.field.density.lines[0][0, 0, :, 0] = ind(hz)
     return model
 
 
@@ -620,6 +621,55 @@ def test_a_fixed_model_renders_from_baked_features_what_its_grids_give(make):
     assert baked["counts"] == from_grids["counts"] and baked["counts"][1] > 20
     for key in ("rgb", "depth", "acc"):
         torch.testing.assert_close(baked[key], from_grids[key], atol=1e-5, rtol=0)
+
+
+def speck_rays(n: int = 3000):
+    """Rays from a sphere of radius 3 aimed within ±0.12 of the centre (where :func:`box_model`
+    with ``half=0.05`` puts a speck a few grid points wide), each sampled at its own offset."""
+    g = torch.Generator().manual_seed(3)
+    origins = torch.randn(n, 3, generator=g)
+    origins = 3.0 * origins / origins.norm(dim=-1, keepdim=True)
+    dirs = (torch.rand(n, 3, generator=g) * 2 - 1) * 0.12 - origins
+    return origins, dirs / dirs.norm(dim=-1, keepdim=True), torch.rand(n, generator=g)
+
+
+@pytest.mark.parametrize("scene", ["box", "speck"])
+def test_a_fixed_model_with_a_mask_marches_in_the_compiled_loop_what_the_torch_march_keeps(scene, monkeypatch):
+    """A render of a fixed bounded model with a mask marches with pipeline.compiled_march: the
+    samples, densities and image of the torch march (the reference, which training uses). The
+    speck, a few mask points across met by rays at every offset, finds a skip that jumps a bin
+    too far."""
+    from pipeline import compiled_march
+    from pipeline.models import tensorf as tensorf_module
+
+    half = (0.05, 0.05, 0.05) if scene == "speck" else None
+    model, _, _, _, _ = coloured_scene(lambda **kw: box_model(half=half, **kw))
+    if scene == "box":
+        origins, dirs = camera_rays(4, 24)
+        offset = torch.full((origins.shape[0],), 0.5)
+    else:
+        origins, dirs, offset = speck_rays()
+    R = origins.shape[0]
+    n, f = torch.full((R,), 0.2), torch.full((R,), 6.0)
+    model.update_mask(shrink=False)
+    model.eval()
+    calls = []
+    real = compiled_march.march
+    monkeypatch.setattr(compiled_march, "march", lambda *a, **kw: calls.append(1) or real(*a, **kw))
+    with torch.no_grad():
+        compiled = model.march(origins, dirs, n, f, offset)
+        image = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
+        assert len(calls) == 2  # both marched in the compiled loop
+        monkeypatch.setattr(tensorf_module, "COMPILED_MARCH", False)
+        reference = model.march(origins, dirs, n, f, offset)
+        expected = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
+    assert len(calls) == 2 and reference.ray.numel() > 3000
+    torch.testing.assert_close(compiled.ray, reference.ray, rtol=0, atol=0)
+    torch.testing.assert_close(compiled.k, reference.k, rtol=0, atol=0)
+    torch.testing.assert_close(compiled.t, reference.t, rtol=0, atol=0)
+    torch.testing.assert_close(compiled.sigma, reference.sigma, rtol=1e-4, atol=1e-6)  # float64 against float32 reads
+    for key in ("rgb", "depth", "acc"):
+        torch.testing.assert_close(image[key], expected[key], atol=1e-5, rtol=0)
 
 
 def test_a_grid_too_big_to_bake_is_read_from_its_grids(monkeypatch):

@@ -17,6 +17,7 @@ dependencies:
       - imageio-ffmpeg>=0.5
       - scikit-image>=0.22
       - scipy>=1.11
+      - numba>=0.61
       - matplotlib>=3.8
       - tqdm>=4.66
       - pyyaml>=6

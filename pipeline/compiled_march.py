@@ -1,0 +1,133 @@
+"""A render's march as one compiled loop per ray (numba): bounded scenes, a fixed model, the CPU.
+
+:meth:`pipeline.occupancy.OccupancyGrid.sampling` marches rays in blocks of torch operators over
+(rays, block) arrays of candidate samples: a Lego view is ~15,000 operators and ~9 M mask reads,
+0.47 s of a 1.1 s render on one core (docs/measurements.md, "Where the march's work goes").
+:func:`march` walks each ray bin by bin instead, the same march: a sample at t0 + (k + offset)
+· step_t is kept if its nearest mask point is occupied and the light before it exceeds
+``early_stop``; its density is the summed density volume read trilinearly (``grid_sample``'s
+weights, ``align_corners=True``, zero outside), through the field's softplus; the ray stops
+once its transmittance is below ``early_stop``. Empty space is skipped exactly: where the mask
+dilated by SKIP reads empty at a sample's nearest point, the next ⌊(SKIP − 1) / L⌋ bins (L: mask
+points per bin) lie within SKIP points of it and are empty too.
+
+The samples are the torch march's but for the rounding of a few: float64 arithmetic here, and
+T as a running product instead of per-block sums (Lego: 3-7 samples of ~0.95 M a view differ,
+images within 2e-3). So only renders of a fixed model use it (:meth:`TensoRF.march` in eval mode,
+on the CPU, with a mask); training, contracted scenes and CUDA march with torch, the reference.
+Compiled on first use and cached beside this file (``cache=True``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from numba import njit
+
+from pipeline.occupancy import SKIP, Samples
+
+
+@njit(cache=True, nogil=True)
+def _march(go, gd, fo, fd, t0, step_t, n, t_end, offset, mask, dilated, size, strides, volume, shift, scale,
+           step_world, early_stop, skip, out_ray, out_k, out_sigma):  # fmt: skip
+    """Fill out_* (cap,) with the kept samples of every ray, in ray then bin order; return how
+    many, or -1 when they do not fit (the caller retries with more room)."""
+    Z, Y, X = volume.shape
+    count, cap = 0, out_ray.shape[0]
+    for r in range(go.shape[0]):
+        trans = 1.0
+        per_bin = step_t[r] * math.sqrt(gd[r, 0] ** 2 + gd[r, 1] ** 2 + gd[r, 2] ** 2)  # mask points a bin
+        jump = int(math.floor((skip - 1.0) / per_bin)) if per_bin > 0.0 else 0
+        k, bins = 0, int(n[r])
+        while k < bins:
+            t = t0[r] + (k + offset[r]) * step_t[r]
+            if t >= t_end[r]:
+                break
+            # The nearest mask point, +1 for the padding; beyond the padding reads empty.
+            ix = int(np.rint(go[r, 0] + t * gd[r, 0])) + 1
+            iy = int(np.rint(go[r, 1] + t * gd[r, 1])) + 1
+            iz = int(np.rint(go[r, 2] + t * gd[r, 2])) + 1
+            if ix < 0 or iy < 0 or iz < 0 or ix >= size[0] or iy >= size[1] or iz >= size[2]:
+                k += 1
+                continue
+            flat = ix * strides[0] + iy * strides[1] + iz * strides[2]
+            if jump > 0 and not dilated[flat]:
+                k += jump + 1
+                continue
+            if not mask[flat]:
+                k += 1
+                continue
+            # Trilinear read of the density volume at grid coordinates in [−1, 1].
+            x = (fo[r, 0] + t * fd[r, 0] + 1.0) * 0.5 * (X - 1)
+            y = (fo[r, 1] + t * fd[r, 1] + 1.0) * 0.5 * (Y - 1)
+            z = (fo[r, 2] + t * fd[r, 2] + 1.0) * 0.5 * (Z - 1)
+            x0, y0, z0 = int(math.floor(x)), int(math.floor(y)), int(math.floor(z))
+            f = 0.0
+            for dz in range(2):
+                zz = z0 + dz
+                if zz < 0 or zz >= Z:
+                    continue
+                wz = z - z0 if dz else 1.0 - (z - z0)
+                for dy in range(2):
+                    yy = y0 + dy
+                    if yy < 0 or yy >= Y:
+                        continue
+                    wy = y - y0 if dy else 1.0 - (y - y0)
+                    for dx in range(2):
+                        xx = x0 + dx
+                        if xx < 0 or xx >= X:
+                            continue
+                        wx = x - x0 if dx else 1.0 - (x - x0)
+                        f += wz * wy * wx * volume[zz, yy, xx]
+            a = f + shift
+            sigma = (a if a > 20.0 else math.log1p(math.exp(a))) * scale  # torch's softplus (threshold 20)
+            if trans > early_stop:
+                if count == cap:
+                    return -1
+                out_ray[count], out_k[count], out_sigma[count] = r, k, sigma
+                count += 1
+            trans *= math.exp(-sigma * step_world)
+            if trans <= early_stop:
+                break
+            k += 1
+    return count
+
+
+def march(
+    estimator, field, steps, offset, t_end, mask_rays, grid_rays, step_world: float, early_stop: float
+) -> Samples:
+    """The kept samples of R bounded rays, as :meth:`OccupancyGrid.sampling` returns them.
+
+    Args:
+        estimator: the model's :class:`pipeline.occupancy.OccupancyGrid` (it must have a mask).
+        field: its :class:`pipeline.fields.vm.TensoRFField` (the summed density volume).
+        steps: the rays' even bins (:func:`pipeline.contraction.even_steps`); offset, t_end: (R,).
+        mask_rays, grid_rays: (R, 6) the rays in mask and in grid coordinates.
+    """
+    flat_mask, strides = estimator.padded_mask(0)
+    dilated, _ = estimator.padded_mask(SKIP)
+    size = np.array([s + 2 for s in estimator.occupancy.shape], dtype=np.int64)
+    volume = field.density_volume()[0, 0]
+
+    def cpu(v: torch.Tensor) -> np.ndarray:
+        return v.detach().contiguous().numpy()
+
+    R = mask_rays.shape[0]
+    args = (
+        cpu(mask_rays[:, :3]), cpu(mask_rays[:, 3:]), cpu(grid_rays[:, :3]), cpu(grid_rays[:, 3:]),
+        cpu(steps.t0), cpu(steps.step_t), cpu(steps.n), cpu(t_end), cpu(offset),
+        cpu(flat_mask), cpu(dilated), size, strides.to(torch.int64).numpy(), cpu(volume),
+        float(field.density_shift), float(field.density_scale), float(step_world), float(early_stop), float(SKIP),
+    )  # fmt: skip
+    cap = 16 * R + 1024
+    while True:
+        ray, k, sigma = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.float32)
+        count = _march(*args, ray, k, sigma)
+        if count >= 0:
+            break
+        cap *= 4
+    ray, k, sigma = (torch.from_numpy(v[:count].copy()) for v in (ray, k, sigma))
+    t = steps.t0.index_select(0, ray) + (k + offset.index_select(0, ray)) * steps.step_t.index_select(0, ray)
+    return Samples(ray, k, t, torch.full_like(t, step_world), sigma)
