@@ -1,4 +1,4 @@
-"""A render's march as one compiled loop per ray (numba): bounded scenes, a fixed model, the CPU.
+"""A render's march as one compiled loop per ray (numba): a fixed model on the CPU.
 
 :meth:`pipeline.occupancy.OccupancyGrid.sampling` marches rays in blocks of torch operators over
 (rays, block) arrays of candidate samples: a Lego view is ~15,000 operators and ~9 M mask reads,
@@ -9,12 +9,15 @@
 weights, ``align_corners=True``, zero outside), through the field's softplus; the ray stops
 once its transmittance is below ``early_stop``. Empty space is skipped exactly: where the mask
 dilated by SKIP reads empty at a sample's nearest point, the next ⌊(SKIP − 1) / L⌋ bins (L: mask
-points per bin) lie within SKIP points of it and are empty too.
+points per bin) lie within SKIP points of it and are empty too. For a contracted scene the even
+bins are skipped so (their length counted 4/3: the contraction moves a coordinate at most that
+much faster than the point) and the disparity bins beyond the inner box are read one by one, as
+the torch march does.
 
 The samples are the torch march's but for the rounding of a few: float64 arithmetic here, and
 T as a running product instead of per-block sums (Lego: 3-7 samples of ~0.95 M a view differ,
 images within 2e-3). So only renders of a fixed model use it (:meth:`TensoRF.march` in eval mode,
-on the CPU, with a mask); training, contracted scenes and CUDA march with torch, the reference.
+on the CPU, with a mask); training and CUDA march with torch, the reference.
 Compiled on first use and cached beside this file (``cache=True``).
 """
 
@@ -30,39 +33,70 @@ from pipeline.occupancy import SKIP, Samples
 
 
 @njit(cache=True, nogil=True)
-def _march(go, gd, fo, fd, t0, step_t, n, t_end, offset, mask, dilated, size, strides, volume, shift, scale,
-           step_world, early_stop, skip, out_ray, out_k, out_sigma):  # fmt: skip
+def _march(mo, md, fo, fd, contracted, lo, scale, t0, step_t, n_lin, n, rate, du, u_far, t_end, offset,
+           mask, dilated, size, strides, volume, shift, softplus_scale, step_world, early_stop, skip,
+           out_ray, out_k, out_sigma):  # fmt: skip
     """Fill out_* (cap,) with the kept samples of every ray, in ray then bin order; return how
-    many, or -1 when they do not fit (the caller retries with more room)."""
+    many, or -1 when they do not fit (the caller retries with more room).
+
+    Bounded (``contracted`` False): mo, md are the rays in mask coordinates, fo, fd in grid
+    coordinates. Contracted: both are the rays in normalised coordinates; a point x is at
+    contract(x) in the [−2, 2]³ of the mask (frame lo, scale) and contract(x) / 2 in the grid.
+    """
     Z, Y, X = volume.shape
     count, cap = 0, out_ray.shape[0]
-    for r in range(go.shape[0]):
+    g = np.empty(3)
+    q = np.empty(3)
+    for r in range(mo.shape[0]):
         trans = 1.0
-        per_bin = step_t[r] * math.sqrt(gd[r, 0] ** 2 + gd[r, 1] ** 2 + gd[r, 2] ** 2)  # mask points a bin
+        # Mask points a bin along the even part, at most: the L∞ contraction moves a point's
+        # coordinates at most 4/3 as far as the point moves (its Jacobian's largest row sum,
+        # (4m − 3) / m² at ‖x‖∞ = m = 1.5), so a contracted ray's bins count 4/3 as long.
+        per_bin = (
+            step_t[r]
+            * math.sqrt((md[r, 0] * scale[0]) ** 2 + (md[r, 1] * scale[1]) ** 2 + (md[r, 2] * scale[2]) ** 2)
+            * (4.0 / 3.0 if contracted else 1.0)
+        )
         jump = int(math.floor((skip - 1.0) / per_bin)) if per_bin > 0.0 else 0
-        k, bins = 0, int(n[r])
+        k, bins, even = 0, int(n[r]), int(n_lin[r])
         while k < bins:
-            t = t0[r] + (k + offset[r]) * step_t[r]
+            kf = k + offset[r]
+            if kf <= n_lin[r]:
+                t = t0[r] + kf * step_t[r]
+            else:  # beyond the inner box: even in disparity (pipeline.contraction.RaySteps.t_at)
+                u = max(1.0 - (kf - n_lin[r]) * du[r], u_far[r])
+                t = t0[r] + n_lin[r] * step_t[r] + (1.0 / u - 1.0) / rate[r]
             if t >= t_end[r]:
                 break
+            if contracted:
+                m = 1.0
+                for a in range(3):
+                    q[a] = mo[r, a] + t * md[r, a]
+                    m = max(m, abs(q[a]))
+                for a in range(3):
+                    q[a] = (2.0 - 1.0 / m) * q[a] / m  # contract(x), L∞
+                    g[a] = (q[a] - lo[a]) * scale[a]
+            else:
+                for a in range(3):
+                    g[a] = mo[r, a] + t * md[r, a]
             # The nearest mask point, +1 for the padding; beyond the padding reads empty.
-            ix = int(np.rint(go[r, 0] + t * gd[r, 0])) + 1
-            iy = int(np.rint(go[r, 1] + t * gd[r, 1])) + 1
-            iz = int(np.rint(go[r, 2] + t * gd[r, 2])) + 1
+            ix, iy, iz = int(np.rint(g[0])) + 1, int(np.rint(g[1])) + 1, int(np.rint(g[2])) + 1
             if ix < 0 or iy < 0 or iz < 0 or ix >= size[0] or iy >= size[1] or iz >= size[2]:
                 k += 1
                 continue
             flat = ix * strides[0] + iy * strides[1] + iz * strides[2]
-            if jump > 0 and not dilated[flat]:
-                k += jump + 1
+            if jump > 0 and k < even and not dilated[flat]:
+                k = min(k + jump + 1, even)  # the even bins within SKIP − 1 points are empty too
                 continue
             if not mask[flat]:
                 k += 1
                 continue
             # Trilinear read of the density volume at grid coordinates in [−1, 1].
-            x = (fo[r, 0] + t * fd[r, 0] + 1.0) * 0.5 * (X - 1)
-            y = (fo[r, 1] + t * fd[r, 1] + 1.0) * 0.5 * (Y - 1)
-            z = (fo[r, 2] + t * fd[r, 2] + 1.0) * 0.5 * (Z - 1)
+            if contracted:
+                x, y, z = q[0] / 2.0, q[1] / 2.0, q[2] / 2.0
+            else:
+                x, y, z = fo[r, 0] + t * fd[r, 0], fo[r, 1] + t * fd[r, 1], fo[r, 2] + t * fd[r, 2]
+            x, y, z = (x + 1.0) * 0.5 * (X - 1), (y + 1.0) * 0.5 * (Y - 1), (z + 1.0) * 0.5 * (Z - 1)
             x0, y0, z0 = int(math.floor(x)), int(math.floor(y)), int(math.floor(z))
             f = 0.0
             for dz in range(2):
@@ -82,7 +116,7 @@ def _march(go, gd, fo, fd, t0, step_t, n, t_end, offset, mask, dilated, size, st
                         wx = x - x0 if dx else 1.0 - (x - x0)
                         f += wz * wy * wx * volume[zz, yy, xx]
             a = f + shift
-            sigma = (a if a > 20.0 else math.log1p(math.exp(a))) * scale  # torch's softplus (threshold 20)
+            sigma = (a if a > 20.0 else math.log1p(math.exp(a))) * softplus_scale  # torch's softplus (threshold 20)
             if trans > early_stop:
                 if count == cap:
                     return -1
@@ -98,30 +132,37 @@ def _march(go, gd, fo, fd, t0, step_t, n, t_end, offset, mask, dilated, size, st
 def march(
     estimator, field, steps, offset, t_end, mask_rays, grid_rays, step_world: float, early_stop: float
 ) -> Samples:
-    """The kept samples of R bounded rays, as :meth:`OccupancyGrid.sampling` returns them.
+    """The kept samples of R rays, as :meth:`OccupancyGrid.sampling` returns them.
 
     Args:
         estimator: the model's :class:`pipeline.occupancy.OccupancyGrid` (it must have a mask).
         field: its :class:`pipeline.fields.vm.TensoRFField` (the summed density volume).
-        steps: the rays' even bins (:func:`pipeline.contraction.even_steps`); offset, t_end: (R,).
-        mask_rays, grid_rays: (R, 6) the rays in mask and in grid coordinates.
+        steps: the rays' bins (:class:`pipeline.contraction.RaySteps`); offset, t_end: (R,).
+        mask_rays: (R, 6) the rays as the estimator's march takes them (bounded: already in mask
+            coordinates, :meth:`OccupancyGrid.mask_rays`; contracted: normalised coordinates);
+        grid_rays: (R, 6) the model's rays in grid (bounded) or normalised coordinates.
     """
     flat_mask, strides = estimator.padded_mask(0)
     dilated, _ = estimator.padded_mask(SKIP)
     size = np.array([s + 2 for s in estimator.occupancy.shape], dtype=np.int64)
+    contracted = bool(estimator.contracted)
+    lo, scale = estimator.frame() if contracted else (torch.zeros(3), torch.ones(3))
     volume = field.density_volume()[0, 0]
 
-    def cpu(v: torch.Tensor) -> np.ndarray:
+    def cpu(v: torch.Tensor | None) -> np.ndarray:
+        if v is None:  # a bounded plan has no disparity part
+            return np.zeros(steps.t0.shape[0], np.float32)
         return v.detach().contiguous().numpy()
 
-    R = mask_rays.shape[0]
     args = (
-        cpu(mask_rays[:, :3]), cpu(mask_rays[:, 3:]), cpu(grid_rays[:, :3]), cpu(grid_rays[:, 3:]),
-        cpu(steps.t0), cpu(steps.step_t), cpu(steps.n), cpu(t_end), cpu(offset),
+        cpu(mask_rays[:, :3]), cpu(mask_rays[:, 3:]), cpu(grid_rays[:, :3]), cpu(grid_rays[:, 3:]), contracted,
+        cpu(lo).astype(np.float64), cpu(scale).astype(np.float64),
+        cpu(steps.t0), cpu(steps.step_t), cpu(steps.n_lin), cpu(steps.n), cpu(steps.rate), cpu(steps.du),
+        cpu(steps.u_far), cpu(t_end), cpu(offset),
         cpu(flat_mask), cpu(dilated), size, strides.to(torch.int64).numpy(), cpu(volume),
         float(field.density_shift), float(field.density_scale), float(step_world), float(early_stop), float(SKIP),
     )  # fmt: skip
-    cap = 16 * R + 1024
+    cap = 16 * steps.t0.shape[0] + 1024
     while True:
         ray, k, sigma = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.float32)
         count = _march(*args, ray, k, sigma)
@@ -129,5 +170,5 @@ def march(
             break
         cap *= 4
     ray, k, sigma = (torch.from_numpy(v[:count].copy()) for v in (ray, k, sigma))
-    t = steps.t0.index_select(0, ray) + (k + offset.index_select(0, ray)) * steps.step_t.index_select(0, ray)
+    t = steps.rows(ray).t_at(k + offset.index_select(0, ray))  # as the torch march computes it
     return Samples(ray, k, t, torch.full_like(t, step_world), sigma)

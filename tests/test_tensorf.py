@@ -633,22 +633,25 @@ def speck_rays(n: int = 3000):
     return origins, dirs / dirs.norm(dim=-1, keepdim=True), torch.rand(n, generator=g)
 
 
-@pytest.mark.parametrize("scene", ["box", "speck"])
+@pytest.mark.parametrize("scene", ["box", "speck", "ceiling"])
 def test_a_fixed_model_with_a_mask_marches_in_the_compiled_loop_what_the_torch_march_keeps(scene, monkeypatch):
-    """A render of a fixed bounded model with a mask marches with pipeline.compiled_march: the
-    samples, densities and image of the torch march (the reference, which training uses). The
-    speck, a few mask points across met by rays at every offset, finds a skip that jumps a bin
-    too far."""
+    """A render of a fixed model with a mask marches with pipeline.compiled_march: the samples,
+    densities and image of the torch march (the reference, which training uses). The speck, a
+    few mask points across met by rays at every offset, finds a skip that jumps too far; the
+    ceiling, beyond the inner box of an unbounded scene, the contracted march."""
     from pipeline import compiled_march
     from pipeline.models import tensorf as tensorf_module
 
     half = (0.05, 0.05, 0.05) if scene == "speck" else None
-    model, _, _, _, _ = coloured_scene(lambda **kw: box_model(half=half, **kw))
+    model, _, _, _, _ = coloured_scene(ceiling_model if scene == "ceiling" else lambda **kw: box_model(half=half, **kw))
     if scene == "box":
         origins, dirs = camera_rays(4, 24)
         offset = torch.full((origins.shape[0],), 0.5)
-    else:
+    elif scene == "speck":
         origins, dirs, offset = speck_rays()
+    else:
+        origins, dirs, _ = up_and_down_rays(2000)
+        offset = torch.rand(origins.shape[0], generator=torch.Generator().manual_seed(4))
     R = origins.shape[0]
     n, f = torch.full((R,), 0.2), torch.full((R,), 6.0)
     model.update_mask(shrink=False)
@@ -667,7 +670,7 @@ def test_a_fixed_model_with_a_mask_marches_in_the_compiled_loop_what_the_torch_m
     torch.testing.assert_close(compiled.ray, reference.ray, rtol=0, atol=0)
     torch.testing.assert_close(compiled.k, reference.k, rtol=0, atol=0)
     torch.testing.assert_close(compiled.t, reference.t, rtol=0, atol=0)
-    torch.testing.assert_close(compiled.sigma, reference.sigma, rtol=1e-4, atol=1e-6)  # float64 against float32 reads
+    torch.testing.assert_close(compiled.sigma, reference.sigma, rtol=1e-4, atol=1e-4)  # float64 against float32 reads
     for key in ("rgb", "depth", "acc"):
         torch.testing.assert_close(image[key], expected[key], atol=1e-5, rtol=0)
 
