@@ -57,7 +57,7 @@ import torch
 from torch import nn
 from torch.profiler import record_function  # phase labels for bench/bench_profile.py
 
-from pipeline import PipelineError, compiled_march
+from pipeline import PipelineError
 from pipeline.config import model_settings
 from pipeline.contraction import OUTER, contract, even_steps, inner_box, lin_disp_steps
 from pipeline.fields.vm import TensoRFField, resolution_for
@@ -472,7 +472,10 @@ class TensoRF(RadianceModel):
             steps = even_steps(t0, t_end, step_t)
             mask_o, mask_d = origins, dirs
         if COMPILED_MARCH and not self.training and self.has_mask and origins.device.type == "cpu":
-            # A render of a fixed model: the same march as one compiled loop (pipeline.compiled_march).
+            # A render of a fixed model: the same march as one compiled loop. Imported here: numba
+            # costs a process ~0.3 s and ~50 MB, which training, which never renders so, is spared.
+            from pipeline import compiled_march
+
             mask_rays = rays_f if self.unbounded else self.estimator.mask_rays(origins, dirs)
             return compiled_march.march(
                 self.estimator, self.field, steps, offset, t_end, mask_rays, rays_f, step_world,
