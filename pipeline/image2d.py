@@ -103,7 +103,7 @@ class ImageMLP(nn.Module):
         self.pe_freqs, self.include_input = pe_freqs, include_input
         dims = layer_sizes(pe_freqs, include_input, hidden, width)
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-2], dims[1:-1]))
-        self.out = nn.Linear(width, 3)
+        self.out = nn.Linear(dims[-2], dims[-1])
         self.act = make_activation(activation, siren_w0, garf_sigma)
         if activation == "siren":
             siren_init_(list(self.layers), siren_w0)
