@@ -29,7 +29,7 @@ from torch import nn
 from torch.profiler import record_function  # phase labels for bench/bench_render.py --profile
 
 from pipeline.contraction import RaySteps, contract
-from pipeline.render import transmittance
+from pipeline.render import ray_positions, transmittance
 
 # Coarse step of the empty-space skip, in mask points (see OccupancyGrid.skip_empty).
 SKIP = 4
@@ -403,23 +403,20 @@ class OccupancyGrid(nn.Module):
         return first, n_out
 
 
-def packed_to_padded(ray: torch.Tensor, num_rays: int):
+def packed_to_padded(ray: torch.Tensor):
     """Row and column of each packed sample in an (R, M) padded layout.
 
     Args:
         ray: (P,) ray index of each sample, sorted (samples of a ray contiguous, in order).
-        num_rays: R.
 
     Returns:
         col: (P,) position of each sample within its ray; M: the longest ray's sample count.
 
-    >>> packed_to_padded(torch.tensor([0, 0, 2, 2, 2]), 3)
+    >>> packed_to_padded(torch.tensor([0, 0, 2, 2, 2]))
     (tensor([0, 1, 0, 1, 2]), 3)
     """
-    counts = torch.bincount(ray, minlength=num_rays)
-    first = torch.cumsum(counts, 0) - counts
-    col = torch.arange(ray.shape[0], device=ray.device) - first.index_select(0, ray)
-    return col, int(counts.max()) if ray.numel() else 0
+    col = ray_positions(ray)
+    return col, int(col.max()) + 1 if ray.numel() else 0
 
 
 def padded(values: torch.Tensor, ray: torch.Tensor, col: torch.Tensor, num_rays: int, width: int) -> torch.Tensor:

@@ -105,6 +105,78 @@ def composite(
     return {"rgb": color, "depth": depth, "acc": acc, "weights": weights, "t": t}
 
 
+def packed_compositing_weights(sigma: torch.Tensor, deltas: torch.Tensor, ray: torch.Tensor) -> torch.Tensor:
+    """:func:`compositing_weights` of packed samples: w_i = T_i · α_i along each ray.
+
+    A march keeps a few samples of each ray (a Lego view: ~6 a pixel, up to ~180 on one ray);
+    padding them to (R, max) would compute ten times the samples there are.
+
+    Args:
+        sigma, deltas: (P,) densities and interval lengths of the samples, sorted by ray (a
+            ray's samples contiguous and in order, as :class:`pipeline.occupancy.Samples`).
+        ray: (P,) each sample's ray.
+
+    Returns:
+        (P,) weights; a ray's sum to at most 1.
+
+    >>> packed_compositing_weights(torch.tensor([1e9, 5.0, 0.0, 1e9]), torch.ones(4), torch.tensor([0, 0, 1, 1]))
+    tensor([1., 0., 0., 1.])
+    """
+    sd = sigma * deltas
+    # Exclusive optical depth within each ray: a running sum over all the samples minus its value
+    # at the ray's first sample, in float64 so that the rays before do not swamp a ray's own.
+    before = torch.cumsum(sd.double(), 0) - sd
+    first = torch.arange(ray.shape[0], device=ray.device) - ray_positions(ray)
+    trans = torch.exp(before.index_select(0, first) - before).to(sigma.dtype)
+    return trans * (1.0 - torch.exp(-sd))
+
+
+def ray_positions(ray: torch.Tensor) -> torch.Tensor:
+    """(P,) each packed sample's position within its ray (``ray`` sorted).
+
+    >>> ray_positions(torch.tensor([0, 0, 2, 2, 2]))
+    tensor([0, 1, 0, 1, 2])
+    """
+    if ray.numel() == 0:
+        return ray.clone()
+    counts = torch.bincount(ray)
+    first = torch.cumsum(counts, 0) - counts
+    return torch.arange(ray.shape[0], device=ray.device) - first.index_select(0, ray)
+
+
+def accumulate_along_rays(values: torch.Tensor, ray: torch.Tensor, num_rays: int) -> torch.Tensor:
+    """Per-sample ``values`` (P, ...) summed per ray: (R, ...), 0 for a ray without samples."""
+    return values.new_zeros(num_rays, *values.shape[1:]).index_add(0, ray, values)
+
+
+def composite_packed(
+    weights: torch.Tensor,
+    t: torch.Tensor,
+    ray: torch.Tensor,
+    num_rays: int,
+    rgb: torch.Tensor,
+    coloured: torch.Tensor | None = None,
+    background: torch.Tensor | float | None = None,
+) -> dict[str, torch.Tensor]:
+    """:func:`composite` of packed samples: ``rgb`` (R, 3), ``depth`` (R,) and ``acc`` (R,).
+
+    Args:
+        weights, t, ray: (P,) the samples' weights (:func:`packed_compositing_weights`),
+            parameters and rays.
+        rgb: (C, 3) colours of the samples ``coloured`` (C,) (None: of all P samples); a sample
+            without a colour adds its weight to the opacity only (its colour would be ~0 × it).
+        background: as :func:`composite`'s.
+    """
+    acc = accumulate_along_rays(weights, ray, num_rays)
+    depth = accumulate_along_rays(weights * t, ray, num_rays)
+    if coloured is not None:
+        weights, ray = weights.index_select(0, coloured), ray.index_select(0, coloured)
+    color = accumulate_along_rays(weights[:, None] * rgb, ray, num_rays)
+    if background is not None:
+        color = color + (1.0 - acc)[:, None] * background
+    return {"rgb": color, "depth": depth, "acc": acc}
+
+
 def sparse_depth_loss(weights: torch.Tensor, t: torch.Tensor, depth: torch.Tensor, margin: float = 0.1) -> torch.Tensor:
     """Per-ray loss (R,) of rays through pixels where structure from motion saw a point at
     ``depth`` (R,): the weight the ray puts in front of the point, closer than (1 − ``margin``)

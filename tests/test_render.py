@@ -4,10 +4,13 @@ import pytest
 import torch
 from model_fixtures import tensorf
 
+from pipeline.occupancy import packed_to_padded, padded
 from pipeline.render import (
     RenderCancelled,
     composite,
+    composite_packed,
     compositing_weights,
+    packed_compositing_weights,
     render_rays,
     render_samples,
     sample_deltas,
@@ -84,6 +87,47 @@ def test_weights_never_exceed_one():
     out = render_samples(sigma, torch.rand(64, 32, 3), t, torch.randn(64, 3), 6.0, background=1.0)
     assert torch.all(out["acc"] <= 1 + 1e-6) and torch.all(out["weights"] >= 0)
     assert torch.allclose(out["acc"], out["weights"].sum(-1))
+
+
+def random_packed_samples(num_rays: int, seed: int = 0):
+    """Packed samples of ``num_rays`` rays, 0 to 40 a ray, densities from empty to opaque (a
+    march's output): (ray, sigma, deltas, t), each (P,)."""
+    g = torch.Generator().manual_seed(seed)
+    counts = torch.randint(0, 41, (num_rays,), generator=g)
+    ray = torch.repeat_interleave(torch.arange(num_rays), counts)
+    sigma = torch.rand(ray.shape[0], generator=g) ** 4 * 200.0  # mostly faint, a few opaque
+    deltas = torch.rand(ray.shape[0], generator=g) * 0.05
+    t = torch.rand(ray.shape[0], generator=g) + ray.float()  # any values: composite only sums them
+    return ray, sigma, deltas, t
+
+
+def test_packed_compositing_is_the_padded_one_on_the_same_samples():
+    """A march's samples composited packed (the fast model, the NeRF's occupancy march) give the
+    weights, colour, depth and opacity of the same samples padded into (R, M), in a chunk of
+    4,096 rays whose optical depths add up to ~8·10^4 (the running sum must not swamp a ray's own),
+    gradients included; colouring a subset equals colouring the rest black."""
+    R = 4096
+    ray, sigma, deltas, t = random_packed_samples(R)
+    col, M = packed_to_padded(ray)
+    assert float((sigma * deltas).sum()) > 5e4
+    sigma.requires_grad_(True)
+    rgb = torch.rand(ray.shape[0], 3)
+    weights = packed_compositing_weights(sigma, deltas, ray)
+    ref_weights = compositing_weights(padded(sigma, ray, col, R, M), padded(deltas, ray, col, R, M))
+    torch.testing.assert_close(padded(weights, ray, col, R, M), ref_weights, atol=2e-6, rtol=1e-5)
+
+    out = composite_packed(weights, t, ray, R, rgb, background=1.0)
+    ref = composite(ref_weights, padded(rgb, ray, col, R, M), padded(t, ray, col, R, M), background=1.0)
+    for key in ("rgb", "depth", "acc"):
+        torch.testing.assert_close(out[key], ref[key], atol=1e-5, rtol=1e-5)
+    (grad,) = torch.autograd.grad(out["rgb"].sum() + out["depth"].sum(), sigma)
+    (ref_grad,) = torch.autograd.grad(ref["rgb"].sum() + ref["depth"].sum(), sigma)
+    torch.testing.assert_close(grad, ref_grad, atol=1e-4, rtol=1e-4)
+
+    some = torch.nonzero(torch.rand(ray.shape[0]) < 0.3).squeeze(1)
+    black = torch.zeros_like(rgb).index_copy(0, some, rgb.index_select(0, some))
+    subset = composite_packed(weights, t, ray, R, rgb.index_select(0, some), some, background=1.0)
+    torch.testing.assert_close(subset["rgb"], composite_packed(weights, t, ray, R, black, background=1.0)["rgb"])
 
 
 def test_chunks_rendered_side_by_side_give_the_image_one_thread_renders():

@@ -71,7 +71,7 @@ def test_helpers_by_hand():
         torch.tensor(BOX),
     )
     assert t_in[0] == 4.0 and t_out[0] == 6.0 and t_out[1] <= t_in[1]  # the second ray misses
-    col, longest = packed_to_padded(torch.tensor([1, 1, 1, 3]), 4)
+    col, longest = packed_to_padded(torch.tensor([1, 1, 1, 3]))
     assert col.tolist() == [0, 1, 2, 0] and longest == 3
 
 

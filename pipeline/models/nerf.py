@@ -26,7 +26,7 @@ from pipeline.encoding import encoded_size, positional_encoding
 from pipeline.fields.mlp import MLPField
 from pipeline.models.base import RadianceModel
 from pipeline.occupancy import OccupancyGrid, packed_to_padded, padded, ray_box
-from pipeline.render import composite, compositing_weights, render_samples
+from pipeline.render import composite_packed, packed_compositing_weights, render_samples
 from pipeline.sampling import sample_pdf, stratified_samples
 
 # Samples per ray and block of the gradient-free march: a ray that turns opaque wastes at most
@@ -257,17 +257,18 @@ class Nerf(RadianceModel):
         R, device = origins.shape[0], origins.device
         offset = torch.rand(R, device=device) if perturb else torch.full((R,), 0.5, device=device)
         s = self.march(origins, dirs, near, far, offset)
-        col, M = packed_to_padded(s.ray, R)
-        M = max(M, 1)
         # The field with gradients on the kept samples only (P of them); with none the call still
         # links the output to the weights, so backward() works on a batch that kept nothing.
         sample_dirs = dirs.index_select(0, s.ray)
         sigma, rgb = self.query(torch.addcmul(origins.index_select(0, s.ray), s.t[:, None], sample_dirs), sample_dirs)
-        # Padded (R, M) layout; each kept sample stands for one step (σ per world unit, δ in world units).
-        sigma_pad, rgb_pad, t_pad = (padded(v, s.ray, col, R, M) for v in (sigma, rgb, s.t))
-        weights = compositing_weights(sigma_pad, torch.full((R, M), self.step_size(), device=device))
-        counts = (int(s.ray.shape[0]), int(s.ray.shape[0]), R)  # for logs and benchmarks
-        return {**composite(weights, rgb_pad, t_pad, background), "counts": counts}
+        # Each kept sample stands for one step (σ per world unit, δ in world units).
+        weights = packed_compositing_weights(sigma, torch.full_like(sigma, self.step_size()), s.ray)
+        out = composite_packed(weights, s.t, s.ray, R, rgb, background=background)
+        if torch.is_grad_enabled():  # for the losses on a ray's samples (train.sparse_depth_loss)
+            col, M = packed_to_padded(s.ray)
+            out["weights"], out["t"] = (padded(v, s.ray, col, R, max(M, 1)) for v in (weights, s.t))
+        out["counts"] = (int(s.ray.shape[0]), int(s.ray.shape[0]), R)  # for logs and benchmarks
+        return out
 
     @torch.no_grad()
     def update_mask(self) -> bool:

@@ -68,7 +68,7 @@ from pipeline.occupancy import (
     padded,
     ray_box,
 )
-from pipeline.render import composite, compositing_weights, distortion
+from pipeline.render import composite_packed, distortion, packed_compositing_weights
 
 # Unbounded scenes: rays end this many inner-box half-sizes away (contracted radius 2 − ~1e-3).
 FAR_FACTOR = 1e3
@@ -120,14 +120,12 @@ __all__ = ["TensoRF"]
 @dataclass
 class ShadedSamples:
     """What :meth:`TensoRF.shaded_samples` gives :meth:`TensoRF.shade`: S kept samples of R rays,
-    padded to M slots a ray."""
+    packed (a ray's samples contiguous, in order)."""
 
     ray: torch.Tensor  # (S,) each sample's ray
-    col: torch.Tensor  # (S,) its slot in the padded layout
-    M: int
     k: torch.Tensor  # (S,) its bin index along the ray (for the distortion loss)
-    weights: torch.Tensor  # (R, M) compositing weights (0 in padding)
-    t: torch.Tensor  # (R, M) ray parameters
+    weights: torch.Tensor  # (S,) compositing weights
+    t: torch.Tensor  # (S,) ray parameters
     show: torch.Tensor  # (C,) indices of the samples to colour (weight above the threshold)
     features: torch.Tensor  # (C, app_dim) their appearance features, the colour decoder's input
     viewdir: torch.Tensor  # (R, 3) unit view directions
@@ -513,12 +511,18 @@ class TensoRF(RadianceModel):
         background = self.background_behind(R, background, perturb)
         g = self.shaded_samples(origins, dirs, near, far, offset)
         out = self.shade(g, self.codes_for(R, image_index), background)
-        if self._spec["distortion_weight"] > 0 and torch.is_grad_enabled():
-            # Positions in bins (about one grid voxel each, in contracted space), scaled so a ray
-            # across the whole grid spans ~2.
-            unit = self._spec["step_ratio"] / (sum(self._spec["resolution"]) / 3 - 1)
-            s_pad = padded((g.k + offset.index_select(0, g.ray)) * unit, g.ray, g.col, R, g.M)
-            out["distortion"] = distortion(out["weights"], s_pad, torch.full_like(s_pad, unit))
+        if torch.is_grad_enabled():
+            # The losses on a ray's samples (the distortion below, train.sparse_depth_loss) take
+            # them padded: ``weights`` and ``t`` (R, M), 0 in the padding.
+            col, M = packed_to_padded(g.ray)
+            M = max(M, 1)
+            out["weights"], out["t"] = (padded(v, g.ray, col, R, M) for v in (g.weights, g.t))
+            if self._spec["distortion_weight"] > 0:
+                # Positions in bins (about one grid voxel each, in contracted space), scaled so a
+                # ray across the whole grid spans ~2.
+                unit = self._spec["step_ratio"] / (sum(self._spec["resolution"]) / 3 - 1)
+                s_pad = padded((g.k + offset.index_select(0, g.ray)) * unit, g.ray, col, R, M)
+                out["distortion"] = distortion(out["weights"], s_pad, torch.full_like(s_pad, unit))
         out["counts"] = (int(g.ray.shape[0]), int(g.show.numel()), R)
         return out
 
@@ -541,55 +545,44 @@ class TensoRF(RadianceModel):
         far (R,) at ``offset`` (R,) within their bins, composite the density into weights, pick
         the samples worth colouring and read their appearance features (with gradients when
         they are enabled)."""
-        R, device = origins.shape[0], origins.device
         rays_f = self.rays_in_grid(origins, dirs)
         with record_function("tensorf.march"):
             s = self.march(origins, dirs, near, far, offset, rays_f)
         ray = s.ray
-        col, M = packed_to_padded(ray, R)
-        M = max(M, 1)
         with record_function("tensorf.density"):
             xn = self.field_points(rays_f.index_select(0, ray), s.t)  # samples in grid coordinates
             sigma = self.sigma_norm(xn) if torch.is_grad_enabled() else s.sigma
 
-        # Padded (R, M) layout for the shared compositing functions: a padding slot has σ = 0,
-        # so it neither absorbs nor shows colour; each kept sample stands for one step of length δ
-        # (in the contracted shell too: density there is per contracted step, see pipeline.contraction).
+        # Each kept sample stands for one step of length δ (in the contracted shell too: density
+        # there is per contracted step, see pipeline.contraction).
         with record_function("tensorf.composite"):
-            sigma_pad = padded(sigma, ray, col, R, M)
-            deltas = torch.full((R, M), self.step_size(), device=device)
-            t_pad = padded(s.t, ray, col, R, M)
-            weights = compositing_weights(sigma_pad, deltas)
+            weights = packed_compositing_weights(sigma, torch.full_like(sigma, self.step_size()), ray)
 
         # Colour only where the weight can be seen; elsewhere it would be multiplied by ~0.
         # "faint": the first faint_steps training steps (see FAINT_WEIGHT_THRESHOLD)
         threshold = FAINT_WEIGHT_THRESHOLD if self._spec.get("faint") else self._spec["weight_threshold"]
         if not torch.is_grad_enabled():
             threshold = max(threshold, RENDER_WEIGHT_THRESHOLD)
-        # (index_select: several times faster than advanced indexing for the same gathers)
-        show = torch.nonzero(weights.detach().reshape(-1).index_select(0, ray * M + col) > threshold).squeeze(1)
+        show = torch.nonzero(weights.detach() > threshold).squeeze(1)
         # A render's features come from the baked grid: no sample below this density is coloured.
         min_sigma = None if torch.is_grad_enabled() else -math.log1p(-threshold) / self.step_size()
         with record_function("tensorf.colour"):
             features = self.field.colour_features(xn.index_select(0, show), min_sigma)
         viewdir = dirs / dirs.norm(dim=-1, keepdim=True)  # (R, 3): per ray, see AppearanceMLP
-        return ShadedSamples(ray, col, M, s.k, weights, t_pad, show, features, viewdir)
+        return ShadedSamples(ray, s.k, weights, s.t, show, features, viewdir)
 
     def shade(self, g: "ShadedSamples", codes: torch.Tensor | None, background=None) -> dict:
         """Colour the samples ``g.show`` from their appearance features and the rays' ``codes``
         (R, appearance_dim) and composite: the ``rgb``, ``depth``, ``acc`` of :meth:`forward`.
         Split from :meth:`shaded_samples` so that a fixed model's geometry can be computed once
         and shaded with many codes (:mod:`pipeline.appearance`)."""
-        R = g.weights.shape[0]
+        R = g.viewdir.shape[0]
         with record_function("tensorf.colour"):
-            rgb = torch.zeros(R, g.M, 3, device=g.weights.device)
+            rgb = g.features.new_zeros(0, 3)
             if g.show.numel():
-                shown = g.ray.index_select(0, g.show)
-                rgb = rgb.index_put(
-                    (shown, g.col.index_select(0, g.show)), self.field.decode(g.features, g.viewdir, codes, shown)
-                )
+                rgb = self.field.decode(g.features, g.viewdir, codes, g.ray.index_select(0, g.show))
         with record_function("tensorf.composite"):
-            return composite(g.weights, rgb, g.t, background)
+            return composite_packed(g.weights, g.t, g.ray, R, rgb, g.show, background)
 
     @torch.no_grad()
     def frozen_rays(self, origins, dirs, near, far, background=None):
