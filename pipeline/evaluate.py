@@ -15,6 +15,7 @@ import argparse
 import json
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import imageio.v3 as iio
@@ -125,30 +126,47 @@ def load_test_split(data_dir, settings: dict, state: dict):
 
 def score_test_views(model, split, cfg: dict, render: dict, out: Path, progress: bool):
     """Render every ``evaluate.every``-th test view, score it, write its render beside the
-    ground truth and its depth map under ``out``; returns (per-view rows, seconds per render)."""
+    ground truth and its depth map under ``out``; returns (per-view rows, seconds per render).
+
+    A view's scores and PNGs are made in a second thread while the next view renders (~0.2 s
+    a Lego view of mostly single-threaded encoding and filtering that would otherwise leave a
+    core idle); at most two views wait there, so memory stays flat.
+    """
     (out / "renders").mkdir()
     (out / "depth").mkdir()
-    per_view, render_seconds = [], []
-    for i in bar(range(0, len(split), cfg["every"]), desc="evaluate", disable=not progress):
-        t0 = time.perf_counter()
-        rendered = render_image(
-            model, split.height, split.width, split.K[i], split.c2w[i], split.near, split.far, **render
-        )
-        render_seconds.append(time.perf_counter() - t0)
-        pred, gt = rendered["rgb"].numpy(), split.images[i].numpy()
-        name = view_name(split.names[i])
-        row = {"view": name, "psnr": psnr(pred, gt)}
-        if cfg["ssim"]:
-            row["ssim"] = ssim(pred, gt)
-        if appearance.has_codes(model):  # per-image codes: also score a fitted code (pipeline/appearance.py)
-            row.update(appearance.appearance_scores(model, pred, split, i, render, cfg["ssim"]))
-        per_view.append(row)
-        iio.imwrite(out / "renders" / f"{name}.png", to_uint8(np.concatenate([pred, gt], axis=1)))
-        iio.imwrite(
-            out / "depth" / f"{name}.png",
-            colorize_depth(rendered["depth"].numpy(), rendered["acc"].numpy(), split.near, split.far),
-        )
+    pending, render_seconds = [], []
+    with ThreadPoolExecutor(1) as finisher:
+        for i in bar(range(0, len(split), cfg["every"]), desc="evaluate", disable=not progress):
+            t0 = time.perf_counter()
+            rendered = render_image(
+                model, split.height, split.width, split.K[i], split.c2w[i], split.near, split.far, **render
+            )
+            render_seconds.append(time.perf_counter() - t0)
+            pred, gt = rendered["rgb"].numpy(), split.images[i].numpy()
+            extra = {}
+            if appearance.has_codes(model):  # per-image codes: also score a fitted code (pipeline/appearance.py)
+                extra = appearance.appearance_scores(model, pred, split, i, render, cfg["ssim"])
+            if len(pending) >= 2:
+                pending[-2].result()  # (raises here what failed there)
+            pending.append(
+                finisher.submit(
+                    finish_view, out, view_name(split.names[i]), pred, gt, rendered, split, cfg["ssim"], extra
+                )
+            )
+        per_view = [p.result() for p in pending]
     return per_view, render_seconds
+
+
+def finish_view(out: Path, name: str, pred, gt, rendered: dict, split, with_ssim: bool, extra: dict) -> dict:
+    """Score one rendered test view and write its PNGs: its row of metrics.json's ``per_view``."""
+    row = {"view": name, "psnr": psnr(pred, gt)}
+    if with_ssim:
+        row["ssim"] = ssim(pred, gt)
+    row.update(extra)
+    iio.imwrite(out / "renders" / f"{name}.png", to_uint8(np.concatenate([pred, gt], axis=1)))
+    depth = colorize_depth(rendered["depth"].numpy(), rendered["acc"].numpy(), split.near, split.far)
+    iio.imwrite(out / "depth" / f"{name}.png", depth)
+    return row
 
 
 def render_video(model, split, cfg: dict, render: dict, data_dir, downscale: int, out: Path) -> dict | None:

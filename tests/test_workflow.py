@@ -203,6 +203,35 @@ def test_the_render_chunk_changes_no_result(lego_run, tmp_path):
     assert abs(psnr[0] - psnr[1]) < 1e-4, psnr
 
 
+def test_a_view_that_fails_to_write_stops_evaluate_and_leaves_no_results(lego_run, tmp_path, monkeypatch):
+    """A view's PNGs are written in a second thread while the next view renders: a failure
+    there (here the disk filling up at the third PNG) must stop the stage with that error, and
+    leave neither a results folder nor its temporary one."""
+    import pipeline.evaluate
+
+    work, _, _ = lego_run
+    written = []
+    real = pipeline.evaluate.iio.imwrite
+
+    def imwrite(path, *args, **kwargs):
+        written.append(path)
+        if len(written) == 3:
+            raise OSError(28, "No space left on device", str(path))
+        return real(path, *args, **kwargs)
+
+    monkeypatch.setattr(pipeline.evaluate.iio, "imwrite", imwrite)
+    out = tmp_path / "results" / "lego"
+    with pytest.raises(OSError, match="No space left"):
+        evaluate(
+            work / "results" / "train" / "lego" / "model.pt",
+            work / "data" / "lego",
+            out,
+            lego_test_settings(evaluate={"video_frames": 0}),
+            progress=False,
+        )
+    assert len(written) >= 3 and not out.exists() and list(out.parent.iterdir()) == []
+
+
 def test_the_log_and_checkpoint_intervals_leave_the_weights_bit_identical(lego_run, tmp_path):
     """Why train.log_every and train.checkpoint_every are operational."""
     import torch

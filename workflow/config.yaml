@@ -110,7 +110,7 @@ tensorf:
 
 evaluate:
   every: 1               # evaluate every k-th test view (1: all 200 Lego views)
-  chunk: 4096            # rays per forward pass when rendering
+  chunk: 8192            # rays per forward pass when rendering (two at a time on 2 cores; Lego: 4,096 took 5-15 % longer a view)
   samples: 64            # samples per ray when rendering (deterministic bin midpoints)
   ssim: true             # SSIM with the mip-NeRF settings (11×11 Gaussian, sigma 1.5)
   video_frames: 40       # frames of the video of novel views (0: no video)
