@@ -504,7 +504,9 @@ class TensoRF(RadianceModel):
 
         Returns the usual ``rgb`` (R, 3), ``depth`` (R,), ``acc`` (R,), and ``counts``: (density
         samples, coloured samples, rays) of this batch, for logs and benchmarks (in the output,
-        not on the model: render_rays renders chunks in several threads at once).
+        not on the model: render_rays renders chunks in several threads at once). With
+        gradients enabled also ``weights`` and ``t`` (R, M), the samples padded (0 in the
+        padding), and ``distortion`` (R,) when its weight is set.
         """
         R, device = origins.shape[0], origins.device
         offset = torch.rand(R, device=device) if perturb else torch.full((R,), 0.5, device=device)
