@@ -670,7 +670,8 @@ def test_a_fixed_model_with_a_mask_marches_in_the_compiled_loop_what_the_torch_m
     torch.testing.assert_close(compiled.ray, reference.ray, rtol=0, atol=0)
     torch.testing.assert_close(compiled.k, reference.k, rtol=0, atol=0)
     torch.testing.assert_close(compiled.t, reference.t, rtol=0, atol=0)
-    torch.testing.assert_close(compiled.sigma, reference.sigma, rtol=1e-4, atol=1e-4)  # float64 against float32 reads
+    # float64 against float32 reads; the contracted point moves the ceiling's reads further
+    torch.testing.assert_close(compiled.sigma, reference.sigma, rtol=1e-4, atol=1e-4 if scene == "ceiling" else 1e-6)
     for key in ("rgb", "depth", "acc"):
         torch.testing.assert_close(image[key], expected[key], atol=1e-5, rtol=0)
 
