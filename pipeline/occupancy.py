@@ -430,3 +430,16 @@ def padded(values: torch.Tensor, ray: torch.Tensor, col: torch.Tensor, num_rays:
     """
     out = torch.zeros(num_rays, width, *values.shape[1:], device=values.device, dtype=values.dtype)
     return out.index_put((ray, col), values)
+
+
+def padded_samples(ray: torch.Tensor, num_rays: int, *values: torch.Tensor) -> list[torch.Tensor]:
+    """Packed samples' ``values`` (each (P, ...)) in one (R, M, ...) layout, M ≥ 1 (a batch that
+    kept nothing still has a column): what the losses on a ray's samples take.
+
+    >>> padded_samples(torch.tensor([0, 0, 2]), 3, torch.tensor([1.0, 2.0, 3.0]))
+    [tensor([[1., 2.],
+            [0., 0.],
+            [3., 0.]])]
+    """
+    col, M = packed_to_padded(ray)
+    return [padded(v, ray, col, num_rays, max(M, 1)) for v in values]

@@ -137,8 +137,6 @@ def ray_positions(ray: torch.Tensor) -> torch.Tensor:
     >>> ray_positions(torch.tensor([0, 0, 2, 2, 2]))
     tensor([0, 1, 0, 1, 2])
     """
-    if ray.numel() == 0:
-        return ray.clone()
     counts = torch.bincount(ray)
     first = torch.cumsum(counts, 0) - counts
     return torch.arange(ray.shape[0], device=ray.device) - first.index_select(0, ray)

@@ -25,7 +25,7 @@ from pipeline.contraction import even_steps
 from pipeline.encoding import encoded_size, positional_encoding
 from pipeline.fields.mlp import MLPField
 from pipeline.models.base import RadianceModel
-from pipeline.occupancy import OccupancyGrid, packed_to_padded, padded, ray_box
+from pipeline.occupancy import OccupancyGrid, padded_samples, ray_box
 from pipeline.render import composite_packed, packed_compositing_weights, render_samples
 from pipeline.sampling import sample_pdf, stratified_samples
 
@@ -265,8 +265,7 @@ class Nerf(RadianceModel):
         weights = packed_compositing_weights(sigma, torch.full_like(sigma, self.step_size()), s.ray)
         out = composite_packed(weights, s.t, s.ray, R, rgb, background=background)
         if torch.is_grad_enabled():  # for the losses on a ray's samples (train.sparse_depth_loss)
-            col, M = packed_to_padded(s.ray)
-            out["weights"], out["t"] = (padded(v, s.ray, col, R, max(M, 1)) for v in (weights, s.t))
+            out["weights"], out["t"] = padded_samples(s.ray, R, weights, s.t)
         out["counts"] = (int(s.ray.shape[0]), int(s.ray.shape[0]), R)  # for logs and benchmarks
         return out
 

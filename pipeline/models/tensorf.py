@@ -62,12 +62,7 @@ from pipeline.config import model_settings
 from pipeline.contraction import OUTER, contract, even_steps, inner_box, lin_disp_steps
 from pipeline.fields.vm import TensoRFField, resolution_for
 from pipeline.models.base import RadianceModel
-from pipeline.occupancy import (
-    OccupancyGrid,
-    packed_to_padded,
-    padded,
-    ray_box,
-)
+from pipeline.occupancy import OccupancyGrid, padded_samples, ray_box
 from pipeline.render import composite_packed, distortion, packed_compositing_weights
 
 # Unbounded scenes: rays end this many inner-box half-sizes away (contracted radius 2 − ~1e-3).
@@ -516,15 +511,15 @@ class TensoRF(RadianceModel):
         if torch.is_grad_enabled():
             # The losses on a ray's samples (the distortion below, train.sparse_depth_loss) take
             # them padded: ``weights`` and ``t`` (R, M), 0 in the padding.
-            col, M = packed_to_padded(g.ray)
-            M = max(M, 1)
-            out["weights"], out["t"] = (padded(v, g.ray, col, R, M) for v in (g.weights, g.t))
+            wanted = [g.weights, g.t]
             if self._spec["distortion_weight"] > 0:
                 # Positions in bins (about one grid voxel each, in contracted space), scaled so a
                 # ray across the whole grid spans ~2.
                 unit = self._spec["step_ratio"] / (sum(self._spec["resolution"]) / 3 - 1)
-                s_pad = padded((g.k + offset.index_select(0, g.ray)) * unit, g.ray, col, R, M)
-                out["distortion"] = distortion(out["weights"], s_pad, torch.full_like(s_pad, unit))
+                wanted.append((g.k + offset.index_select(0, g.ray)) * unit)
+            out["weights"], out["t"], *s_pad = padded_samples(g.ray, R, *wanted)
+            if s_pad:
+                out["distortion"] = distortion(out["weights"], s_pad[0], torch.full_like(s_pad[0], unit))
         out["counts"] = (int(g.ray.shape[0]), int(g.show.numel()), R)
         return out
 
