@@ -633,12 +633,15 @@ def speck_rays(n: int = 3000):
     return origins, dirs / dirs.norm(dim=-1, keepdim=True), torch.rand(n, generator=g)
 
 
+@pytest.mark.parametrize("mode", ["fixed", "training"])
 @pytest.mark.parametrize("scene", ["box", "speck", "ceiling"])
-def test_a_fixed_model_with_a_mask_marches_in_the_compiled_loop_what_the_torch_march_keeps(scene, monkeypatch):
-    """A render of a fixed model with a mask marches with pipeline.compiled_march: the samples,
-    densities and image of the torch march (the reference, which training uses). The speck, a
-    few mask points across met by rays at every offset, finds a skip that jumps too far; the
-    ceiling, beyond the inner box of an unbounded scene, the contracted march."""
+def test_a_model_with_a_mask_marches_in_the_compiled_loop_what_the_torch_march_keeps(scene, mode, monkeypatch):
+    """With a mask, on the CPU, a model marches with pipeline.compiled_march: the samples,
+    densities and image of the torch march (the reference, which a GPU runs), whether it reads
+    a fixed model's density volume or, in training, the density factors; on one thread or its
+    rays split over three. The speck, a few mask points across met by rays at every offset,
+    finds a skip that jumps too far; the ceiling, beyond the inner box of an unbounded scene,
+    the contracted march."""
     from pipeline import compiled_march
     from pipeline.models import tensorf as tensorf_module
 
@@ -655,18 +658,26 @@ def test_a_fixed_model_with_a_mask_marches_in_the_compiled_loop_what_the_torch_m
     R = origins.shape[0]
     n, f = torch.full((R,), 0.2), torch.full((R,), 6.0)
     model.update_mask(shrink=False)
-    model.eval()
+    model.train(mode == "training")
     calls = []
     real = compiled_march.march
-    monkeypatch.setattr(compiled_march, "march", lambda *a, **kw: calls.append(1) or real(*a, **kw))
-    with torch.no_grad():
+    monkeypatch.setattr(compiled_march, "march", lambda *a, **kw: calls.append(kw["factors"]) or real(*a, **kw))
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(3)
+        split = model.march(origins, dirs, n, f, offset)
+        torch.set_num_threads(1)
         compiled = model.march(origins, dirs, n, f, offset)
         image = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
-        assert len(calls) == 2  # both marched in the compiled loop
-        monkeypatch.setattr(tensorf_module, "COMPILED_MARCH", False)
-        reference = model.march(origins, dirs, n, f, offset)
-        expected = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
-    assert len(calls) == 2 and reference.ray.numel() > 3000
+    finally:
+        torch.set_num_threads(threads)
+    assert calls == [mode == "training"] * 3  # all marched in the compiled loop, reading what they should
+    monkeypatch.setattr(tensorf_module, "COMPILED_MARCH", False)
+    reference = model.march(origins, dirs, n, f, offset)
+    expected = model(origins, dirs, n, f, num_samples=0, perturb=False, background=1.0)
+    assert len(calls) == 3 and reference.ray.numel() > 3000
+    for name in ("ray", "k", "t", "sigma"):
+        torch.testing.assert_close(getattr(split, name), getattr(compiled, name), rtol=0, atol=0)
     torch.testing.assert_close(compiled.ray, reference.ray, rtol=0, atol=0)
     torch.testing.assert_close(compiled.k, reference.k, rtol=0, atol=0)
     torch.testing.assert_close(compiled.t, reference.t, rtol=0, atol=0)

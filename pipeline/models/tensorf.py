@@ -88,8 +88,8 @@ AUTO_FAINT_STEPS = 100
 # view, trained at 1e-5): 19.763 -> 19.761 dB, 59 dB from the 1e-5 render; bench/bench_render.py:
 # 12.6 -> 7.8 coloured samples a pixel.
 RENDER_WEIGHT_THRESHOLD = 1e-3
-# A render of a fixed model marches with pipeline.compiled_march on the CPU (False: the torch
-# march of pipeline.occupancy, the reference, as training does).
+# With a mask, on the CPU, the march runs as pipeline.compiled_march's loop (False: the torch
+# march of pipeline.occupancy, the reference, which a GPU runs).
 COMPILED_MARCH = True
 # Submodules of the field that older checkpoints kept on the model itself.
 FIELD_PARTS = ("density.", "appearance.", "basis.", "decoder.", "codes.")
@@ -464,15 +464,17 @@ class TensoRF(RadianceModel):
             t0, t_end = torch.maximum(t_in, near), torch.minimum(t_out, far)
             steps = even_steps(t0, t_end, step_t)
             mask_o, mask_d = origins, dirs
-        if COMPILED_MARCH and not self.training and self.has_mask and origins.device.type == "cpu":
-            # A render of a fixed model: the same march as one compiled loop. Imported here: numba
-            # costs a process ~0.3 s and ~50 MB, which training, which never renders so, is spared.
+        if COMPILED_MARCH and self.has_mask and origins.device.type == "cpu":
+            # The same march as one compiled loop per ray, its rays split over torch's threads (a
+            # render's chunks already run one per thread). A model in training reads its density
+            # factors, a fixed one its cached density volume. Imported here: numba costs a
+            # process ~0.3 s and ~50 MB, which a model on a GPU is spared.
             from pipeline import compiled_march
 
             mask_rays = rays_f if self.unbounded else self.estimator.mask_rays(origins, dirs)
             return compiled_march.march(
                 self.estimator, self.field, steps, offset, t_end, mask_rays, rays_f, step_world,
-                self._spec["early_stop"],
+                self._spec["early_stop"], factors=self.training, parts=torch.get_num_threads(),
             )  # fmt: skip
 
         def sigma_fn(ray, t):
