@@ -474,6 +474,46 @@ def test_a_split_grid_read_equals_one_grid_sample_with_its_gradient(dims):
     assert torch.allclose(g_split, g_plain, atol=1e-4)
 
 
+def test_the_compiled_plane_line_reads_are_grid_samples_with_its_gradient(monkeypatch):
+    """On the CPU a VM grid reads its planes and lines in pipeline.fields.vm_cpu's loops: the
+    products and their gradients (planes and lines, through both the summed density and the
+    appearance features) are grid_sample's to rounding, points outside [−1, 1] reading zero;
+    the gradients are the same bits on one thread and on three."""
+    from pipeline.fields import vm
+
+    torch.manual_seed(0)
+    grid = vm.VMGrid([5, 3, 4], [9, 6, 7])  # non-square planes, ranks apart
+    x = torch.rand(4000, 3) * 2.3 - 1.15  # some outside [-1, 1]: within a spacing, partly zero padding
+    x[:3] = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [1.0, -1.0, 0.0]])  # on the edges
+    far = torch.rand(100, 3) * 0.1 + 1.45  # more than a grid spacing (2/5 at most) outside on every axis
+    x[-100:] = far * torch.randint(0, 2, (100, 3)).mul(2).sub(1)
+    w_sum, w_feat = torch.randn(4000), torch.randn(4000, 12)
+
+    def read(compiled: bool, threads: int = 1):
+        monkeypatch.setattr(vm, "COMPILED_READS", compiled)
+        before = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            products = grid.products(x)
+            loss = (grid.summed(x) * w_sum).sum() + (grid.features(x) * w_feat).sum()
+            grads = torch.autograd.grad(loss, list(grid.parameters()))
+        finally:
+            torch.set_num_threads(before)
+        return products, grads
+
+    compiled, grads = read(True)
+    reference, expected = read(False)
+    assert [p.shape for p in compiled] == [(5, 4000), (3, 4000), (4, 4000)]
+    assert all(torch.all(p[:, -100:] == 0) and p[:, :-100].abs().min(dim=0).values.max() > 0 for p in compiled)
+    for got, want in zip(compiled, reference):
+        torch.testing.assert_close(got, want, atol=1e-6, rtol=1e-5)
+    for got, want in zip(grads, expected):
+        assert want.abs().max() > 1.0
+        torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-5)
+    _, threaded = read(True, threads=3)
+    assert all(torch.equal(a, b) for a, b in zip(grads, threaded))
+
+
 def test_the_colour_mlp_takes_its_per_ray_inputs_once_per_ray_with_the_same_result():
     """AppearanceMLP's first layer split into a per-ray term (direction, code, bias) and a
     per-sample term (features) equals the layer over the concatenated input, with per-sample

@@ -25,6 +25,9 @@ from pipeline.occupancy import dilate_mask
 PLANE_AXES = ((0, 1), (0, 2), (1, 2))
 LINE_AXES = (2, 1, 0)
 GRID_READ_SPLIT = 4  # batch items per grid read (see grid_read)
+# VMGrid.products on the CPU as pipeline.fields.vm_cpu's compiled loops (False: grid_sample, the
+# reference, which a GPU runs).
+COMPILED_READS = True
 # Most memory the baked appearance features of a render may take (TensoRFField.baked_colour):
 # Lego's default grid keeps 2.7 M of its 7.7 M points, 292 MB of features and a 31 MB index.
 BAKED_LIMIT_BYTES = 1 << 30
@@ -99,7 +102,16 @@ class VMGrid(nn.Module):
             self.lines.append(nn.Parameter(scale * torch.randn(1, ranks[i], resolution[line], 1)))
 
     def products(self, x: torch.Tensor) -> list[torch.Tensor]:
-        """(P, 3) points in [−1, 1] -> three (r_i, P) plane·line products, one per pair."""
+        """(P, 3) points in [−1, 1] -> three (r_i, P) plane·line products, one per pair.
+
+        On the CPU as :mod:`pipeline.fields.vm_cpu`'s compiled loops (``COMPILED_READS``), for
+        points that need no gradient of their own; else with ``grid_sample``.
+        """
+        if COMPILED_READS and x.device.type == "cpu" and not x.requires_grad:
+            from pipeline.fields.vm_cpu import plane_line_products  # numba: imported on first use
+
+            pairs = tuple((a, b, LINE_AXES[i]) for i, (a, b) in enumerate(PLANE_AXES))
+            return plane_line_products(x, pairs, list(self.planes), list(self.lines))
         out = []
         for i, (a, b) in enumerate(PLANE_AXES):
             along = x[:, LINE_AXES[i]]
