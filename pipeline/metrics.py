@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
-from skimage.metrics import structural_similarity
+
+# skimage's Gaussian SSIM window (σ 1.5, truncate 3.5: radius int(3.5 · 1.5 + 0.5) = 5)
+SSIM_SIGMA = 1.5
+SSIM_RADIUS = 5
 
 
 def mse_to_psnr(mse: float) -> float:
@@ -25,18 +29,31 @@ def psnr(pred: np.ndarray, target: np.ndarray) -> float:
 def ssim(pred: np.ndarray, target: np.ndarray) -> float:
     """SSIM with the mip-NeRF settings: 11×11 Gaussian window, σ = 1.5, per channel, averaged.
 
-    skimage's Gaussian window with truncate 3.5 and σ 1.5 has radius 5, i.e. 11×11.
+    The value of skimage's ``structural_similarity(..., gaussian_weights=True, sigma=1.5,
+    use_sample_covariance=False)`` (its window: truncate 3.5, radius 5): the means, variances
+    and covariance filtered with the separable 11-tap Gaussian, the SSIM map averaged over the
+    pixels at least 5 from the border (where the window lies inside the image, so the border
+    mode is moot) and over channels. The filters run in OpenCV (float64): a 400×400 view's
+    SSIM took 0.11 s with skimage, ~0.03 s here.
     """
-    return float(
-        structural_similarity(
-            np.asarray(pred, np.float64),
-            np.asarray(target, np.float64),
-            data_range=1.0,
-            channel_axis=-1,
-            gaussian_weights=True,
-            sigma=1.5,
-            use_sample_covariance=False,
-            K1=0.01,
-            K2=0.03,
-        )
-    )
+    x = np.asarray(pred, np.float64)
+    y = np.asarray(target, np.float64)
+    x, y = (v.reshape(*v.shape[:2], -1) for v in (x, y))  # (H, W, C)
+    if min(x.shape[:2]) <= 2 * SSIM_RADIUS:
+        raise ValueError(f"SSIM needs images larger than its {2 * SSIM_RADIUS + 1}-pixel window, not {x.shape[:2]}")
+    taps = np.arange(-SSIM_RADIUS, SSIM_RADIUS + 1)
+    kernel = np.exp(-0.5 * (taps / SSIM_SIGMA) ** 2)
+    kernel /= kernel.sum()
+
+    def blur(z: np.ndarray) -> np.ndarray:  # (H, W, C) -> (H − 10, W − 10, C)
+        # OpenCV filters up to 4 channels in one call (3: one call ~5x faster than three)
+        parts = [np.ascontiguousarray(z[..., c : c + 4]) for c in range(0, z.shape[2], 4)]
+        out = [cv2.sepFilter2D(q, cv2.CV_64F, kernel, kernel).reshape(q.shape) for q in parts]
+        out = out[0] if len(out) == 1 else np.concatenate(out, axis=2)
+        return out[SSIM_RADIUS:-SSIM_RADIUS, SSIM_RADIUS:-SSIM_RADIUS]
+
+    c1, c2 = 0.01**2, 0.03**2  # (K1 · data range)², (K2 · data range)², data range 1
+    ux, uy = blur(x), blur(y)
+    vx, vy, vxy = blur(x * x) - ux * ux, blur(y * y) - uy * uy, blur(x * y) - ux * uy
+    s = (2 * ux * uy + c1) * (2 * vxy + c2) / ((ux * ux + uy * uy + c1) * (vx + vy + c2))
+    return float(np.mean(s.reshape(-1, s.shape[2]).mean(axis=0)))
