@@ -36,6 +36,9 @@ from pipeline.render import render_image
 from pipeline.report import StageClock, write_report
 
 STAGE = "evaluate"
+# zlib level of the render and depth PNGs: a Lego render|truth PNG took 60 ms at Pillow's default
+# (6) and 33 ms at 1, 11 % larger (208 -> 231 kB); evaluate writes 400 of them.
+PNG_LEVEL = 1
 
 
 def colorize_depth(depth: np.ndarray, acc: np.ndarray, near: float, far: float) -> np.ndarray:
@@ -163,9 +166,9 @@ def finish_view(out: Path, name: str, pred, gt, rendered: dict, split, with_ssim
     if with_ssim:
         row["ssim"] = ssim(pred, gt)
     row.update(extra)
-    iio.imwrite(out / "renders" / f"{name}.png", to_uint8(np.concatenate([pred, gt], axis=1)))
+    iio.imwrite(out / "renders" / f"{name}.png", to_uint8(np.concatenate([pred, gt], axis=1)), compress_level=PNG_LEVEL)
     depth = colorize_depth(rendered["depth"].numpy(), rendered["acc"].numpy(), split.near, split.far)
-    iio.imwrite(out / "depth" / f"{name}.png", depth)
+    iio.imwrite(out / "depth" / f"{name}.png", depth, compress_level=PNG_LEVEL)
     return row
 
 
