@@ -92,7 +92,7 @@ def _vm_read(plane, line, u, v, w):
 
 @njit(cache=True, nogil=True)
 def _march(mo, md, fo, fd, contracted, lo, scale, t0, step_t, n_lin, n, rate, du, u_far, t_end, offset,
-           mask, dilated, size, strides, factors, volume, planes, lines, shift, softplus_scale, step_world,
+           flags, size, strides, factors, volume, planes, lines, shift, softplus_scale, step_world,
            early_stop, skip, out_ray, out_k, out_sigma):  # fmt: skip
     """Fill out_* (cap,) with the kept samples of every ray, in ray then bin order; return how
     many, or -1 when they do not fit (the caller retries with more room).
@@ -142,10 +142,11 @@ def _march(mo, md, fo, fd, contracted, lo, scale, t0, step_t, n_lin, n, rate, du
                 k += 1
                 continue
             flat = ix * strides[0] + iy * strides[1] + iz * strides[2]
-            if jump > 0 and k < even and not dilated[flat]:
+            bits = flags[flat]  # 1: occupied, 2: occupied within SKIP points
+            if jump > 0 and k < even and not bits & 2:
                 k = min(k + jump + 1, even)  # the even bins within SKIP − 1 points are empty too
                 continue
-            if not mask[flat]:
+            if not bits & 1:
                 k += 1
                 continue
             # The summed density features at grid coordinates in [−1, 1].
@@ -170,6 +171,21 @@ def _march(mo, md, fo, fd, contracted, lo, scale, t0, step_t, n_lin, n, rate, du
                 break
             k += 1
     return count
+
+
+def march_flags(estimator) -> tuple[np.ndarray, torch.Tensor]:
+    """The padded mask (bit 1) and the padded mask dilated by SKIP (bit 2) in one byte per
+    point, flattened, and its strides: one memory read a bin instead of two (a Lego view's march
+    is bound by them). Cached on the estimator until its mask changes."""
+    mask, strides = estimator.padded_mask(0)
+    dilated, _ = estimator.padded_mask(SKIP)
+    key = (mask.data_ptr(), dilated.data_ptr())
+    cache = getattr(estimator, "_march_flags", None)
+    if cache is None or cache[0] != key:
+        flags = mask.numpy().astype(np.uint8) | (dilated.numpy().astype(np.uint8) << 1)
+        cache = (key, flags, strides)
+        estimator._march_flags = cache
+    return cache[1], cache[2]
 
 
 def march(
@@ -201,8 +217,7 @@ def march(
         parts: march the rays in this many contiguous parts on as many threads (the kernel
             releases the GIL); the samples are the same for any number.
     """
-    flat_mask, strides = estimator.padded_mask(0)
-    dilated, _ = estimator.padded_mask(SKIP)
+    flags, strides = march_flags(estimator)
     size = np.array([s + 2 for s in estimator.occupancy.shape], dtype=np.int64)
     contracted = bool(estimator.contracted)
     lo, scale = estimator.frame() if contracted else (torch.zeros(3), torch.ones(3))
@@ -228,7 +243,7 @@ def march(
     plan = [cpu(v) for v in (steps.t0, steps.step_t, steps.n_lin, steps.n, steps.rate, steps.du, steps.u_far)]
     plan += [cpu(t_end), cpu(offset)]
     shared = (
-        cpu(flat_mask), cpu(dilated), size, strides.to(torch.int64).numpy(), factors, volume, planes, lines,
+        flags, size, strides.to(torch.int64).numpy(), factors, volume, planes, lines,
         float(field.density_shift), float(field.density_scale), float(step_world), float(early_stop), float(SKIP),
     )  # fmt: skip
 
