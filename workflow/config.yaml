@@ -71,7 +71,7 @@ nerf:
 # (pipeline/models/tensorf.py). Samples per ray follow from step_ratio and the grid, not from
 # train.samples / evaluate.samples. Steps below count iterations from 1.
 tensorf:
-  iterations: 3000       # training steps (train.iterations overrides); Lego: 4,000 took 633 s on 2 CPU cores (2026-12-15), 3,000 keep it under 10 minutes
+  iterations: 3000       # training steps (train.iterations overrides); Lego: 3,000 took 532 s on 2 CPU cores (2026-12-21), 760 s before the compiled training loops
   init_voxels: 32768     # grid points at the start (32^3), spread over the scene box by its aspect
   final_voxels: 8000000  # ... grown log-evenly to this (200^3) at the upsample_steps
   upsample_steps: [100, 200, 350, 500, 700]  # iterations after which the grids are resampled finer
