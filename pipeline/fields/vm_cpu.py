@@ -142,21 +142,18 @@ class _PlaneLineProducts(torch.autograd.Function):
         planes, lines = factors[:n], factors[n:]
         grad_planes = [torch.zeros_like(p) for p in planes]
         grad_lines = [torch.zeros_like(q) for q in lines]
-        views = [
-            (
-                p.detach().contiguous().reshape(p.shape[1], -1).numpy(),
-                q.detach().contiguous().reshape(q.shape[1], -1).numpy(),
-                (g if g is not None else torch.zeros(p.shape[1], 0)).contiguous().numpy(),
-                gp.view(p.shape[1], -1).numpy(),
-                gq.view(q.shape[1], -1).numpy(),
-            )
-            for p, q, g, gp, gq in zip(planes, lines, grads, grad_planes, grad_lines)
-        ]
-        todo = [i for i, g in enumerate(grads) if g is not None]
+        todo = [i for i, g in enumerate(grads) if g is not None]  # pairs whose products were used
+
+        args = []  # per pair in todo: factors, geometry, output gradient, factor gradients
+        for i in todo:
+            p, q = planes[i].detach().contiguous(), lines[i].detach().contiguous()
+            flat = (p.reshape(p.shape[1], -1).numpy(), q.reshape(q.shape[1], -1).numpy())
+            into = (grad_planes[i].view(p.shape[1], -1).numpy(), grad_lines[i].view(q.shape[1], -1).numpy())
+            args.append((flat, ctx.geometry[i], grads[i].contiguous().numpy(), into))
         _by_channels(
             _backward,
             [planes[i].shape[1] for i in todo],
-            lambda j, a, b: (*views[todo[j]][:2], *ctx.geometry[todo[j]], views[todo[j]][2], a, b, *views[todo[j]][3:]),
+            lambda j, a, b: (*args[j][0], *args[j][1], args[j][2], a, b, *args[j][3]),
         )
         return (None, None, *grad_planes, *grad_lines)
 
