@@ -727,6 +727,42 @@ def test_a_model_with_a_mask_marches_in_the_compiled_loop_what_the_torch_march_k
         torch.testing.assert_close(image[key], expected[key], atol=1e-5, rtol=0)
 
 
+@pytest.mark.parametrize("change", ["in place", "rebuilt"])
+def test_the_compiled_march_follows_a_mask_that_changed(change, monkeypatch):
+    """The compiled march caches the mask as it reads it (pipeline.compiled_march.march_flags):
+    after the mask changes, in place or rebuilt by an update, it keeps what the torch march keeps
+    from the new mask, not the old one."""
+    from pipeline.models import tensorf as tensorf_module
+
+    model, _, _, _, _ = coloured_scene(box_model)
+    origins, dirs = camera_rays(4, 24)
+    R = origins.shape[0]
+    n, f, offset = torch.full((R,), 0.2), torch.full((R,), 6.0), torch.full((R,), 0.5)
+    model.update_mask(shrink=False)
+    model.eval()
+
+    def both():
+        with torch.no_grad():
+            compiled = model.march(origins, dirs, n, f, offset)
+            monkeypatch.setattr(tensorf_module, "COMPILED_MARCH", False)
+            reference = model.march(origins, dirs, n, f, offset)
+            monkeypatch.setattr(tensorf_module, "COMPILED_MARCH", True)
+        return compiled, reference
+
+    before, _ = both()
+    occupancy = model.estimator.occupancy
+    if change == "in place":
+        occupancy[: occupancy.shape[0] // 2] = False
+    else:
+        with torch.no_grad():
+            model.field.density.planes[0][:, :, :, : occupancy.shape[0] // 2] -= 100.0  # x < 0 empty
+        model.update_mask(shrink=False)
+    after, reference = both()
+    assert 0 < reference.ray.numel() < before.ray.numel()
+    torch.testing.assert_close(after.ray, reference.ray, rtol=0, atol=0)
+    torch.testing.assert_close(after.k, reference.k, rtol=0, atol=0)
+
+
 def test_a_grid_too_big_to_bake_is_read_from_its_grids(monkeypatch):
     """Above BAKED_LIMIT_BYTES nothing is baked: a render reads the grids, the same image."""
     from pipeline.fields import vm
