@@ -130,16 +130,17 @@ def training_plot(log: dict[str, np.ndarray]) -> str:
     return _png_data_uri(fig)
 
 
-def _frustum_lines(c2w: np.ndarray, K: np.ndarray, width: int, height: int, size: float) -> list[np.ndarray]:
-    """Line segments (each (2, 3)) of a camera pyramid of depth ``size`` (OpenGL: looks down -z)."""
-    corners = []
-    for u, v in ((0, 0), (width, 0), (width, height), (0, height)):
-        d = np.array([(u - K[0, 2]) / K[0, 0], -(v - K[1, 2]) / K[1, 1], -1.0]) * size
-        corners.append(c2w[:3, :3] @ d + c2w[:3, 3])
-    o = c2w[:3, 3]
-    lines = [np.stack([o, c]) for c in corners]
-    lines += [np.stack([corners[k], corners[(k + 1) % 4]]) for k in range(4)]
-    return lines
+def _frustum_lines(c2w: np.ndarray, K: np.ndarray, width: int, height: int, size: float) -> np.ndarray:
+    """(N, 8, 2, 3) line segments of the camera pyramids of depth ``size`` of cameras c2w
+    (N, 4, 4) (OpenGL: they look down −z): centre to each image corner, then the image's edges."""
+    u = np.array([0.0, width, width, 0.0])
+    v = np.array([0.0, 0.0, height, height])
+    d = np.stack([(u - K[0, 2]) / K[0, 0], -(v - K[1, 2]) / K[1, 1], -np.ones(4)], axis=1) * size  # (4, 3)
+    corners = np.einsum("nij,kj->nki", c2w[:, :3, :3], d) + c2w[:, None, :3, 3]  # (N, 4, 3)
+    centres = np.broadcast_to(c2w[:, None, :3, 3], corners.shape)
+    rays = np.stack([centres, corners], axis=2)  # (N, 4, 2, 3)
+    edges = np.stack([corners, np.roll(corners, -1, axis=1)], axis=2)
+    return np.concatenate([rays, edges], axis=1)
 
 
 def camera_plot(
@@ -150,7 +151,7 @@ def camera_plot(
     colours: np.ndarray | None = None,
 ) -> str:
     """3D plot of camera pyramids per split (``{split: (c2w (N, 4, 4), K (3, 3))}``) and points."""
-    import mpl_toolkits.mplot3d  # noqa: F401  (registers the 3d projection)
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection  # (also registers the 3d projection)
 
     fig = _figure(7.5, 6.5)
     ax = fig.add_subplot(projection="3d")
@@ -159,9 +160,10 @@ def camera_plot(
     palette = {"train": "tab:blue", "test": "tab:orange", "val": "tab:green"}
     for split, (c2w, K) in cameras.items():
         colour = palette.get(split, "tab:purple")
-        for pose in c2w:
-            for seg in _frustum_lines(pose, K, width, height, 0.06 * extent):
-                ax.plot(seg[:, 0], seg[:, 1], seg[:, 2], color=colour, linewidth=0.7)
+        # One collection of every pyramid's lines: a line artist each made Lego's 300 cameras
+        # take ~6 s to plot and draw.
+        segments = _frustum_lines(c2w, K, width, height, 0.06 * extent).reshape(-1, 2, 3)
+        ax.add_collection3d(Line3DCollection(segments, colors=colour, linewidths=0.7))
         ax.scatter(c2w[:, 0, 3], c2w[:, 1, 3], c2w[:, 2, 3], color=colour, s=6, label=f"{split} ({len(c2w)})")
     shown = centres
     if points is not None and len(points):

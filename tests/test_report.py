@@ -269,3 +269,27 @@ def test_capture_report_shows_frames_sfm_attempts_appearance_and_sparse_points(c
     assert "Per-image appearance (right half of each test view)" in page.titles
     assert html.escape(metrics["appearance"]["protocol"]) in (out / "report.html").read_text()
     assert f"{metrics['appearance']['psnr_right_fitted']:.3f}"[:5] in " ".join(cells)
+
+
+def test_the_camera_plot_draws_each_pyramid_from_its_centre_to_its_image_corners():
+    """Each camera's eight lines: centre to the four image-corner rays at the pyramid's depth
+    (OpenGL: the camera looks down its −z axis, +y up), then the four edges between them."""
+    from pipeline.report import _frustum_lines
+
+    K = np.array([[50.0, 0, 40], [0, 50.0, 30], [0, 0, 1]])  # 80 × 60 pixels, principal point centred
+    c2w = np.tile(np.eye(4), (2, 1, 1))
+    c2w[1, :3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]  # turned 90° about y: looks down −x
+    c2w[1, :3, 3] = [1.0, 2.0, 3.0]
+    lines = _frustum_lines(c2w, K, 80, 60, 2.0)
+    assert lines.shape == (2, 8, 2, 3)
+    # Camera 0 at the origin: the top-left image corner lies up and to the left, 2 ahead (−z).
+    corners = np.array([[-1.6, 1.2, -2.0], [1.6, 1.2, -2.0], [1.6, -1.2, -2.0], [-1.6, -1.2, -2.0]])
+    np.testing.assert_allclose(lines[0, :4, 0], 0.0)
+    np.testing.assert_allclose(lines[0, :4, 1], corners)
+    np.testing.assert_allclose(lines[0, 4:, 0], corners)
+    np.testing.assert_allclose(lines[0, 4:, 1], np.roll(corners, -1, axis=0))
+    # Camera 1: the same pyramid turned and moved with it.
+    moved = corners @ c2w[1, :3, :3].T + c2w[1, :3, 3]
+    np.testing.assert_allclose(lines[1, :4, 0], np.broadcast_to(c2w[1, :3, 3], (4, 3)))
+    np.testing.assert_allclose(lines[1, :4, 1], moved, atol=1e-12)
+    np.testing.assert_allclose(lines[1, 4:, 1], np.roll(moved, -1, axis=0), atol=1e-12)
