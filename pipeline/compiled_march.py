@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from numba import njit
 
+from pipeline.caches import cached, tensor_key
 from pipeline.occupancy import SKIP, Samples
 
 
@@ -176,18 +177,14 @@ def _march(mo, md, fo, fd, contracted, lo, scale, t0, step_t, n_lin, n, rate, du
 def march_flags(estimator) -> tuple[np.ndarray, torch.Tensor]:
     """The padded mask (bit 1) and the padded mask dilated by SKIP (bit 2) in one byte per
     point, flattened, and its strides: one memory read a bin instead of two (a Lego view's march
-    is bound by them). Cached on the estimator until its mask changes (the key of
-    :meth:`OccupancyGrid.padded_mask`'s cache)."""
-    occupancy = estimator.occupancy
-    key = (occupancy.data_ptr(), occupancy._version, occupancy.shape)
-    cache = getattr(estimator, "_march_flags", None)
-    if cache is None or cache[0] != key:
-        mask, strides = estimator.padded_mask(0)
-        dilated, _ = estimator.padded_mask(SKIP)
-        flags = mask.numpy().astype(np.uint8) | (dilated.numpy().astype(np.uint8) << 1)
-        cache = (key, flags, strides)
-        estimator._march_flags = cache
-    return cache[1], cache[2]
+    is bound by them). Cached on the estimator until its mask changes."""
+    return cached(estimator, "_march_flags", tensor_key(estimator.occupancy), lambda: _flags(estimator))
+
+
+def _flags(estimator) -> tuple[np.ndarray, torch.Tensor]:
+    mask, strides = estimator.padded_mask(0)
+    dilated, _ = estimator.padded_mask(SKIP)
+    return mask.numpy().astype(np.uint8) | (dilated.numpy().astype(np.uint8) << 1), strides
 
 
 def march(

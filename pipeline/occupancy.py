@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.profiler import record_function  # phase labels for bench/bench_render.py --profile
 
+from pipeline.caches import cached, tensor_key
 from pipeline.contraction import RaySteps, contract
 from pipeline.render import ray_positions, transmittance
 
@@ -150,21 +151,18 @@ class OccupancyGrid(nn.Module):
         """The occupancy (dilated by ``dilate`` points, Chebyshev) with one empty point of
         padding on every side, flattened, and its strides (3,): a point a rounding error
         outside the mask reads "empty", unclamped. Cached until the mask changes."""
-        key = (self.occupancy.data_ptr(), self.occupancy._version, self.occupancy.shape, dilate)
-        cache = getattr(self, "_padded", {})
-        if key not in cache:
-            occ = dilate_mask(self.occupancy, dilate) if dilate else self.occupancy
-            padded = F.pad(occ, (1, 1, 1, 1, 1, 1))
-            n = padded.shape
-            strides = torch.tensor(
-                [n[1] * n[2], n[2], 1],
-                dtype=torch.float64 if padded.numel() >= (1 << 24) else torch.float32,
-                device=padded.device,
-            )
-            cache = {k: v for k, v in cache.items() if k[:3] == key[:3]}  # drop stale masks
-            cache[key] = (padded.reshape(-1), strides)
-            self._padded = cache
-        return cache[key]
+        return cached(self, f"_padded_{dilate}", tensor_key(self.occupancy), lambda: self._pad(dilate))
+
+    def _pad(self, dilate: int) -> tuple[torch.Tensor, torch.Tensor]:
+        occ = dilate_mask(self.occupancy, dilate) if dilate else self.occupancy
+        padded = F.pad(occ, (1, 1, 1, 1, 1, 1))
+        n = padded.shape
+        strides = torch.tensor(
+            [n[1] * n[2], n[2], 1],
+            dtype=torch.float64 if padded.numel() >= (1 << 24) else torch.float32,
+            device=padded.device,
+        )
+        return padded.reshape(-1), strides
 
     def lookup(self, g: torch.Tensor, clamp: bool = True, dilate: int = 0) -> torch.Tensor:
         """(..., 3) mask coordinates -> (...) bool occupancy of the nearest mask point.

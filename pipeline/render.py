@@ -288,8 +288,9 @@ def render_rays(
     each chunk's operators on one core: a chunk is mostly small operators that torch runs on
     one thread anyway (a Lego view kept 1.24 of 2 cores busy rendered chunk after chunk; two at
     a time, 0.80 against 1.17 s). The image is the one a single thread renders chunk after
-    chunk, bit for bit. The first chunk runs alone (on one core too), so that the caches a
-    model builds on first use (the summed density volume, the dilated mask) are built once.
+    chunk, bit for bit. What a model builds on first use (the summed density volume, the baked
+    features, the padded masks) is built by one of the threads while the others wait
+    (:mod:`pipeline.caches`).
 
     Returns:
         dict with ``rgb`` (R, 3), ``depth`` (R,) and ``acc`` (R,), on the CPU.
@@ -322,9 +323,8 @@ def render_rays(
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one core per chunk; restored below
     try:
-        outs = [render_chunk(starts[0])]
         with ThreadPoolExecutor(workers) as pool:
-            outs += list(pool.map(render_chunk, starts[1:]))
+            outs = list(pool.map(render_chunk, starts))
     finally:
         torch.set_num_threads(threads)
     return concat_chunks(outs)

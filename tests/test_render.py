@@ -1,4 +1,5 @@
 import math
+import time
 
 import pytest
 import torch
@@ -161,3 +162,33 @@ def test_chunks_rendered_side_by_side_give_the_image_one_thread_renders():
     with pytest.raises(RenderCancelled):
         render_rays(model, origins, dirs, 1.0, 5.0, workers=2, cancel=cancel, **kw)
     assert len(asked) == 3  # the third answer stopped it: no chunk asked (or started) after that
+
+
+def test_what_a_fixed_model_builds_on_first_use_is_built_once_however_many_threads_render():
+    """A fresh model in eval mode builds its summed density volume and its baked features in
+    whichever rendering thread asks first; the others wait for it (pipeline.caches), so each is
+    built once and every chunk reads the same one."""
+    from pipeline.fields.vm import TensoRFField
+
+    torch.manual_seed(0)
+    model = tensorf([[-1.0] * 3, [1.0] * 3], [24, 24, 24], density_shift=0.0).eval()
+    dirs = torch.nn.functional.normalize(torch.randn(400, 3) * 0.3 + torch.tensor([0.0, 0.0, -1.0]), dim=-1)
+    origins = torch.tensor([0.0, 0.0, 3.0]).expand(400, 3)
+    builds = {"_dense_density": 0, "_bake_colour": 0}
+
+    def counted(name):
+        build = getattr(TensoRFField, name)
+
+        def slow_build(*args):
+            builds[name] += 1
+            time.sleep(0.05)  # long enough for every other thread to ask meanwhile
+            return build(*args)
+
+        return slow_build
+
+    with pytest.MonkeyPatch.context() as patch:
+        for name in builds:
+            patch.setattr(TensoRFField, name, counted(name))
+        out = render_rays(model, origins, dirs, 1.0, 5.0, workers=4, num_samples=16, background=1.0, chunk=50)
+    assert builds == {"_dense_density": 1, "_bake_colour": 1}
+    assert 0.1 < float(out["acc"].mean()) < 0.9  # something was rendered
