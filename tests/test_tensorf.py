@@ -616,11 +616,16 @@ def test_a_render_gives_what_a_training_pass_gives_when_both_colour_the_same_sam
         torch.testing.assert_close(rendered[key], trained[key].detach(), atol=1e-6, rtol=0)
 
 
-def test_a_baked_grid_reads_what_trilinear_grid_sample_reads_and_says_what_it_lacks():
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "torch"])
+def test_a_baked_grid_reads_what_trilinear_grid_sample_reads_and_says_what_it_lacks(compiled, monkeypatch):
     """BakedGrid: values stored at grid points and read as a weighted sum of a cell's 8 corners
     are grid_sample's trilinear reads (align_corners=True); a point outside the grid, or with a
-    corner not kept, is reported missing instead of read wrong."""
+    corner not kept, is reported missing instead of read wrong. Both reads: the compiled loop
+    (the CPU's) and torch's (a GPU's)."""
+    from pipeline.fields import baked
     from pipeline.fields.baked import BakedGrid
+
+    monkeypatch.setattr(baked, "COMPILED_READ", compiled)
 
     torch.manual_seed(0)
     volume = torch.randn(1, 4, 5, 7, 6)  # (1, C, Z, Y, X)

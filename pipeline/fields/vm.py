@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pipeline.caches import cached, tensor_key
 from pipeline.encoding import encoded_size, positional_encoding
 from pipeline.fields.baked import BakedGrid
 from pipeline.occupancy import dilate_mask
@@ -213,13 +214,24 @@ class AppearanceMLP(nn.Module):
         ``viewdir`` (unit directions, 3 columns) and ``code`` (code_dim columns) have a row per
         sample, or, with ``ray`` (P,), a row per ray, sample i then taking row ``ray[i]``.
         """
-        first = self.net[0]
+        first, last = self.net[0], self.net[4]
+        rendering = not torch.is_grad_enabled()
+        if ray is not None and rendering:
+            # Only the rays with a coloured sample get a per-ray term (a Lego chunk: 3,452 of 8,192).
+            used, ray = torch.unique_consecutive(ray, return_inverse=True)
+            viewdir = viewdir.index_select(0, used)
+            code = code.index_select(0, used) if code is not None else None
         per_ray = [positional_encoding(viewdir, self.view_pe)] + ([code] if code is not None else [])
         ray_term = torch.addmm(first.bias, torch.cat(per_ray, -1), first.weight[:, self.feat_in :].T)
         if ray is not None:
             ray_term = ray_term.index_select(0, ray)  # (~10x faster than ray_term[ray], forward and backward)
         hidden = torch.addmm(ray_term, positional_encoding(feat, self.feat_pe), first.weight[:, : self.feat_in].T)
-        return torch.sigmoid(self.net[2:](torch.relu_(hidden)))
+        h = self.net[3](self.net[2](torch.relu_(hidden)))
+        if rendering:
+            # The last layer as W · hᵀ: MKL's product with 3 output columns took ~3x as long as with
+            # 3 rows. Training keeps nn.Linear's (the same sums, but not always the same last bits).
+            return torch.sigmoid(torch.addmm(last.bias[:, None], last.weight, h.T).T)
+        return torch.sigmoid(last(h))
 
 
 def sh_basis(d: torch.Tensor) -> torch.Tensor:
@@ -336,12 +348,10 @@ class TensoRFField(nn.Module):
     def density_volume(self) -> torch.Tensor:
         """(1, 1, Z, Y, X) summed density features at the grid points, cached until the density
         factors change (they change every training step: only used in eval mode)."""
-        key = tuple((p.data_ptr(), p._version) for p in self.density.parameters())
-        cache = getattr(self, "_volume", None)
-        if cache is None or cache[0] != key:
-            cache = (key, self.density.dense()[None, None].contiguous())
-            self._volume = cache
-        return cache[1]
+        return cached(self, "_volume", tensor_key(*self.density.parameters()), self._dense_density)
+
+    def _dense_density(self) -> torch.Tensor:
+        return self.density.dense()[None, None].contiguous()
 
     # --- colour ------------------------------------------------------------------------------
     def rgb(
@@ -379,18 +389,13 @@ class TensoRFField(nn.Module):
         density: trilinear, then monotone), cached until the grids change; None if they would
         take more than ``BAKED_LIMIT_BYTES`` (the grids are read instead)."""
         params = [*self.density.parameters(), *self.appearance.parameters(), *self.basis.parameters()]
-        key = (tuple((p.data_ptr(), p._version) for p in params), float(min_sigma))
-        cache = getattr(self, "_baked", None)
-        if cache is None or cache[0] != key:
-            seen = self.activate(self.density_volume()[0, 0]) >= min_sigma * (1.0 - 1e-4)  # (Z, Y, X), margin: rounding
-            keep = dilate_mask(seen, 1)
-            size = int(keep.sum()) * self.basis.out_features * 4 + keep.numel() * 4  # features + row index
-            baked = None
-            if size <= BAKED_LIMIT_BYTES:
-                baked = BakedGrid(keep, self.grid_features)
-            cache = (key, baked)
-            self._baked = cache
-        return cache[1]
+        return cached(self, "_baked", (tensor_key(*params), float(min_sigma)), lambda: self._bake_colour(min_sigma))
+
+    def _bake_colour(self, min_sigma: float) -> BakedGrid | None:
+        seen = self.activate(self.density_volume()[0, 0]) >= min_sigma * (1.0 - 1e-4)  # (Z, Y, X), margin: rounding
+        keep = dilate_mask(seen, 1)
+        size = int(keep.sum()) * self.basis.out_features * 4 + keep.numel() * 4  # features + row index
+        return BakedGrid(keep, self.grid_features) if size <= BAKED_LIMIT_BYTES else None
 
     def decode(
         self,
