@@ -300,6 +300,30 @@ def ceiling_model(**kw) -> TensoRF:
     return model
 
 
+def inner_speck_model(**kw) -> TensoRF:
+    """An unbounded field, near-empty but for a speck a few grid points wide inside the inner box,
+    at world (0.5, 0.2, −0.3) (there grid coordinates are contracted / 2 = world / 2): the
+    contracted march's even bins skip the empty space before it."""
+    model = tensorf(BOX, [41] * 3, density_scale=1.0, unbounded=True, **{**SMALL, **kw})
+    axis = torch.linspace(-1.0, 1.0, 41)
+    near = lambda c: ((axis - c).abs() <= 0.05 + 1e-6).float()  # noqa: E731
+    with torch.no_grad():
+        for p in model.field.density.parameters():
+            p.zero_()
+        model.field.density.planes[0][0, 0] = 20.0 * near(0.1)[:, None] * near(0.25)[None, :]  # (y, x)
+        model.field.density.lines[0][0, 0, :, 0] = near(-0.15)  # z
+    return model
+
+
+def inner_speck_rays(n: int = 3000):
+    """Rays from around (−0.6, −0.4, 0.4), ~14 mask points from :func:`inner_speck_model`'s
+    speck, aimed within ±0.12 of it, each at its own offset."""
+    g = torch.Generator().manual_seed(5)
+    origins = torch.tensor([-0.6, -0.4, 0.4]) + (torch.rand(n, 3, generator=g) * 2 - 1) * 0.2
+    dirs = torch.tensor([0.5, 0.2, -0.3]) + (torch.rand(n, 3, generator=g) * 2 - 1) * 0.12 - origins
+    return origins, dirs / dirs.norm(dim=-1, keepdim=True), torch.rand(n, generator=g)
+
+
 def up_and_down_rays(n: int = 400):
     """Rays from points near the centre, half within 20° of straight up, half of straight down."""
     g = torch.Generator().manual_seed(0)
@@ -679,20 +703,25 @@ def speck_rays(n: int = 3000):
 
 
 @pytest.mark.parametrize("mode", ["fixed", "training"])
-@pytest.mark.parametrize("scene", ["box", "speck", "ceiling"])
+@pytest.mark.parametrize("scene", ["box", "speck", "ceiling", "inner speck"])
 def test_a_model_with_a_mask_marches_in_the_compiled_loop_what_the_torch_march_keeps(scene, mode, monkeypatch):
     """With a mask, on the CPU, a model marches with pipeline.compiled_march: the samples,
     densities and image of the torch march (the reference, which a GPU runs), whether it reads
     a fixed model's density volume or, in training, the density factors; on one thread or its
     rays split over three. The speck, a few mask points across met by rays at every offset,
-    finds a skip that jumps too far; the ceiling, beyond the inner box of an unbounded scene,
-    the contracted march."""
+    finds a skip that jumps too far (by two bins or more); the ceiling, beyond the inner box of
+    an unbounded scene, the contracted march; the inner speck, a skip of the contracted march's
+    even bins that jumps too far."""
     from pipeline import compiled_march
     from pipeline.models import tensorf as tensorf_module
 
     half = (0.05, 0.05, 0.05) if scene == "speck" else None
-    model, _, _, _, _ = coloured_scene(ceiling_model if scene == "ceiling" else lambda **kw: box_model(half=half, **kw))
-    if scene == "box":
+    boxed = lambda **kw: box_model(half=half, **kw)  # noqa: E731
+    make = {"ceiling": ceiling_model, "inner speck": inner_speck_model}.get(scene, boxed)
+    model, _, _, _, _ = coloured_scene(make)
+    if scene == "inner speck":
+        origins, dirs, offset = inner_speck_rays()
+    elif scene == "box":
         origins, dirs = camera_rays(4, 24)
         offset = torch.full((origins.shape[0],), 0.5)
     elif scene == "speck":
@@ -732,9 +761,32 @@ def test_a_model_with_a_mask_marches_in_the_compiled_loop_what_the_torch_march_k
         torch.testing.assert_close(image[key], expected[key], atol=1e-5, rtol=0)
 
 
+def test_the_compiled_march_skips_by_each_mask_points_chebyshev_distance_to_the_nearest_occupied_one():
+    """march_distances: for every point of the padded mask, the Chebyshev distance to the nearest
+    occupied point (0 on one, at most 255), flattened as the padded mask; with nothing occupied,
+    255 everywhere (no point is near anything)."""
+    from pipeline.compiled_march import march_distances
+    from pipeline.occupancy import OccupancyGrid
+
+    grid = OccupancyGrid([[-1.0] * 3, [1.0] * 3], [7, 9, 8])
+    occupied = torch.zeros(7, 9, 8, dtype=torch.bool)
+    occupied[1, 2, 3] = occupied[5, 7, 1] = occupied[6, 0, 7] = True
+    grid.occupancy.copy_(occupied)
+    distances, strides = march_distances(grid)
+    padded = torch.nn.functional.pad(occupied, (1, 1, 1, 1, 1, 1))
+    points = torch.stack(torch.meshgrid(*[torch.arange(n) for n in padded.shape], indexing="ij"), -1).reshape(-1, 3)
+    brute = (points[:, None, :] - torch.nonzero(padded)[None]).abs().amax(-1).amin(-1)  # (P,)
+    flat = (points.double() @ strides.double()).long()  # where the march reads each point
+    assert torch.equal(torch.from_numpy(distances).long()[flat], brute)
+    assert (distances == 0).sum() == 3 and brute.max() > 3  # the points, and far from them
+
+    grid.occupancy.zero_()
+    assert (march_distances(grid)[0] == 255).all()
+
+
 @pytest.mark.parametrize("change", ["in place", "rebuilt"])
 def test_the_compiled_march_follows_a_mask_that_changed(change, monkeypatch):
-    """The compiled march caches the mask as it reads it (pipeline.compiled_march.march_flags):
+    """The compiled march caches the mask as it reads it (pipeline.compiled_march.march_distances):
     after the mask changes, in place or rebuilt by an update, it keeps what the torch march keeps
     from the new mask, not the old one."""
     from pipeline.models import tensorf as tensorf_module
