@@ -27,13 +27,13 @@ Compiled on first use and cached beside this file (``cache=True``).
 from __future__ import annotations
 
 import math
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
 from numba import njit
 
 from pipeline.caches import cached, tensor_key
+from pipeline.kernel_threads import run_parts
 from pipeline.occupancy import Samples
 
 
@@ -263,12 +263,7 @@ def march(
             cap *= 4
 
     bounds = np.linspace(0, R, max(1, min(parts, R // 256)) + 1).astype(int)
-    if len(bounds) > 2:
-        with ThreadPoolExecutor(len(bounds) - 2) as pool:
-            later = [pool.submit(run, a, b) for a, b in zip(bounds[1:-1], bounds[2:])]
-            found = [run(bounds[0], bounds[1])] + [f.result() for f in later]
-    else:
-        found = [run(0, R)]
+    found = run_parts(run, list(zip(bounds[:-1], bounds[1:])), len(bounds) - 1)
     ray, k, sigma = (torch.from_numpy(np.concatenate(v)) for v in zip(*found))
     t = steps.rows(ray).t_at(k + offset.index_select(0, ray))  # as the torch march computes it
     return Samples(ray, k, t, torch.full_like(t, step_world), sigma)

@@ -20,11 +20,12 @@ gradient is not computed): :meth:`VMGrid.products` reads points that need one wi
 from __future__ import annotations
 
 import math
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
 from numba import njit
+
+from pipeline.kernel_threads import run_parts
 
 __all__ = ["plane_line_products"]
 
@@ -88,9 +89,6 @@ def _backward(plane, line, idx, w, lidx, lw, grad, first, last, grad_plane, grad
             gl[lidx[p, 1]] += lw[p, 1] * g * pv
 
 
-_POOLS: dict[int, ThreadPoolExecutor] = {}  # by thread count, kept for the process's life
-
-
 def _by_channels(kernel, ranks: list[int], args_of) -> None:
     """Run ``kernel(*args_of(i), first, last, ...)`` over the channels of every pair i, the
     channels split between torch's threads (the kernels release the GIL)."""
@@ -99,13 +97,7 @@ def _by_channels(kernel, ranks: list[int], args_of) -> None:
     for i, r in enumerate(ranks):
         bounds = np.linspace(0, r, min(threads, r) + 1).astype(int)
         jobs += [(i, int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
-    if threads == 1:
-        for i, a, b in jobs:
-            kernel(*args_of(i, a, b))
-        return
-    pool = _POOLS.get(threads) or _POOLS.setdefault(threads, ThreadPoolExecutor(threads, thread_name_prefix="vm_cpu"))
-    for f in [pool.submit(kernel, *args_of(i, a, b)) for i, a, b in jobs]:
-        f.result()
+    run_parts(lambda i, a, b: kernel(*args_of(i, a, b)), jobs, threads)
 
 
 class _PlaneLineProducts(torch.autograd.Function):
