@@ -101,7 +101,9 @@ def _march(mo, md, fo, fd, contracted, lo, scale, t0, step_t, n_lin, n, rate, du
 
     Bounded (``contracted`` False): mo, md are the rays in mask coordinates, fo, fd in grid
     coordinates. Contracted: both are the rays in normalised coordinates; a point x is at
-    contract(x) in the [−2, 2]³ of the mask (frame lo, scale) and contract(x) / 2 in the grid.
+    contract(x) in the [−2, 2]³ of the mask (frame lo, scale) and contract(x) / 2 in the grid,
+    and ``finest`` is the largest of ``scale`` (mask points per unit along the finest axis).
+    ``distances``: :func:`march_distances`'s bytes, read at ``strides`` of a padded mask ``size``.
     """
     count, cap = 0, out_ray.shape[0]
     g = np.empty(3)
