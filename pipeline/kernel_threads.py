@@ -21,7 +21,7 @@ def run_parts(job: Callable, parts: Sequence[tuple], threads: int) -> list:
     if threads <= 1 or len(parts) <= 1:
         return [job(*args) for args in parts]
     with _MAKING:
-        pool = _POOLS.get(threads) or _POOLS.setdefault(
-            threads, ThreadPoolExecutor(threads, thread_name_prefix="kernel")
-        )
+        if threads not in _POOLS:
+            _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="kernel")
+        pool = _POOLS[threads]
     return [f.result() for f in [pool.submit(job, *args) for args in parts]]
