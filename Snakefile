@@ -22,7 +22,7 @@ validate(config, os.path.join(workflow.basedir, "workflow", "schemas", "config.s
 
 # Scene names are plain words; the folder names results/ uses for itself are not scenes.
 wildcard_constraints:
-    scene=r"(?!(?:train|logs|benchmarks|ablation|image2d|runs)$)[A-Za-z0-9_-]+",
+    scene=r"(?!(?:train|eval|video|export|logs|benchmarks|ablation|image2d|runs)$)[A-Za-z0-9_-]+",
     name=r"(?!runs$)[A-Za-z0-9_-]+",
     variant=r"[A-Za-z0-9_-]+",
 

@@ -28,7 +28,7 @@ import numpy as np
 from pipeline import PipelineError
 from pipeline.cameras import focal_from_fov, orbit_poses
 
-STAGE = "evaluate"
+STAGE = "render_video"
 PATHS = ("auto", "orbit", "capture")
 KEYFRAMES = 12  # keyframes of the capture path: fewer smooth more of a hand-held capture's jitter
 

@@ -20,10 +20,9 @@ STAGES: dict[str, tuple[str, str]] = {
     "sfm": ("pipeline.sfm", "frames -> COLMAP sparse model (pycolmap): intrinsics and poses"),
     "to_transforms": ("pipeline.transforms", "COLMAP model -> Lego-style transforms_{train,val,test}.json"),
     "train": ("pipeline.train", "Lego-style dataset -> trained radiance field (checkpoint + log)"),
-    "evaluate": (
-        "pipeline.evaluate",
-        "checkpoint -> PSNR/SSIM on test views, renders, depth, orbit video, report.html",
-    ),
+    "evaluate": ("pipeline.evaluate", "checkpoint -> PSNR/SSIM on the test views, their renders and depth maps"),
+    "render_video": ("pipeline.render_video", "checkpoint -> video of novel views along evaluate.path"),
+    "scene_report": ("pipeline.scene_report", "scores + video + training log -> results/<scene>/ with report.html"),
     "export": ("pipeline.export", "checkpoint -> coloured mesh (PLY, GLB), dense point cloud, cameras"),
     "view": (
         "pipeline.viewer",

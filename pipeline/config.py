@@ -204,6 +204,7 @@ def resolve(
 STAGE_KEYS = {
     "train": ("seed", "device", "model", "downscale", "background", "near", "far", "train"),
     "evaluate": ("device", "downscale", "background", "near", "far", "evaluate"),
+    "render_video": ("device", "downscale", "background", "near", "far", "evaluate"),  # the evaluate.video_* keys
     "export": ("device", "downscale", "background", "near", "far", "evaluate", "export"),
 }
 # Keys of a model's config section that the trainer reads, not the model's constructor.

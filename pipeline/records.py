@@ -1,5 +1,5 @@
 """The files the stages hand on, as checked records: ``frames.json`` and ``sfm.json`` (the
-capture stages), ``metrics.json`` and ``run.json`` (evaluate).
+capture stages), ``metrics.json`` and ``run.json`` (evaluate), ``video.json`` (render_video).
 
 ``extract_frames`` writes ``frames.json`` (read by ``sfm`` and the report); ``sfm`` writes
 ``sfm.json`` (read by ``to_transforms`` and the report); ``evaluate`` writes ``metrics.json``
@@ -545,14 +545,22 @@ METRICS_KEYS = {
     "render_seconds_per_view": NUMBER,
     "samples_per_ray": optional(INT),  # None: the model steps through a grid (its own keys say how)
     "appearance": optional(OBJECT),
-    "video": optional(OBJECT),
     "ssim_settings": STR,
     "lpips": optional(NUMBER),
     "pipeline_version": STR,
     "torch_version": STR,
 }
 VIEW_KEYS = {"view": STR, "psnr": NUMBER}
-VIDEO_KEYS = {"path": STR, "frames": INT, "fps": NUMBER, "size": list_of(INT, 2)}
+# render_video's video.json; a video of 0 frames (evaluate.video_frames: 0) has nulls.
+VIDEO_WRITER = "render_video"
+VIDEO_KEYS = {
+    "frames": INT,
+    "path": optional(STR),
+    "fps": optional(NUMBER),
+    "size": optional(list_of(INT, 2)),
+    "render_seconds_per_frame": optional(NUMBER),
+    "pipeline_version": STR,
+}
 RUN_KEYS = {
     "versions": OBJECT,
     "train_settings": optional(OBJECT),
@@ -582,7 +590,6 @@ class MetricsRecord:
     render_seconds_per_view: float
     samples_per_ray: int | None
     appearance: dict | None  # the appearance protocol and its scores (None: no per-image codes)
-    video: dict | None  # {"path", "frames", "fps", "size"} (None: no video)
     ssim_settings: str
     lpips: float | None
     pipeline_version: str
@@ -600,8 +607,6 @@ class MetricsRecord:
             check.keys(row, VIEW_KEYS, f"per_view {i}")
         if len(obj["per_view"]) != obj["num_views"] or len(obj["views"]) != obj["num_views"]:
             raise check.fail(f"num_views is {obj['num_views']} but {len(obj['per_view'])} views are listed")
-        if obj["video"] is not None:
-            check.keys(obj["video"], VIDEO_KEYS, "'video'")
         extra = {k: v for k, v in obj.items() if k not in METRICS_KEYS}
         return cls(**_fields(cls, obj, extra=extra))
 
@@ -609,6 +614,13 @@ class MetricsRecord:
     def read(cls, path: str | Path, stage: str) -> MetricsRecord:
         """metrics.json at ``path``, checked (a PipelineError of ``stage`` if it is not one)."""
         return cls.from_json(_load(Path(path), _Check(Path(path), stage, EVALUATE_WRITER, False)), path, stage)
+
+
+def read_metrics(path: str | Path, stage: str) -> dict:
+    """metrics.json at ``path`` as the dict it holds, checked as :meth:`MetricsRecord.read` checks it."""
+    obj = _load(Path(path), _Check(Path(path), stage, EVALUATE_WRITER, False))
+    MetricsRecord.from_json(obj, path, stage)
+    return obj
 
 
 def check_run(obj: dict, path: str | Path, stage: str, writing: bool = False) -> dict:
@@ -624,3 +636,18 @@ def check_run(obj: dict, path: str | Path, stage: str, writing: bool = False) ->
 def read_run(path: str | Path, stage: str) -> dict:
     """run.json at ``path``, checked."""
     return check_run(_load(Path(path), _Check(Path(path), stage, EVALUATE_WRITER, False)), path, stage)
+
+
+def check_video(obj: dict, path: str | Path, stage: str, writing: bool = False) -> dict:
+    """Check render_video's ``video.json`` (what video.mp4 shows: its camera path, frames, fps,
+    size and the seconds a frame took); returns it unchanged."""
+    check = _Check(Path(path), stage, VIDEO_WRITER, writing)
+    if not isinstance(obj, dict):
+        raise check.fail("it is not a JSON object")
+    check.keys(obj, VIDEO_KEYS, "the file")
+    return obj
+
+
+def read_video(path: str | Path, stage: str) -> dict:
+    """video.json at ``path``, checked."""
+    return check_video(_load(Path(path), _Check(Path(path), stage, VIDEO_WRITER, False)), path, stage)

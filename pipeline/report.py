@@ -1,4 +1,4 @@
-"""The per-scene report: ``results/<scene>/report.html``, written by the evaluate stage.
+"""The per-scene report: ``results/<scene>/report.html``, written by the scene_report stage.
 
 One self-contained page that opens offline: plots are embedded as base64 PNGs; the renders,
 depth maps, the orbit video and the raw files (metrics.json, train_log.csv, run.json) are
@@ -9,11 +9,11 @@ linked by relative paths inside the same results folder. Sections:
 * cameras: a 3D plot of the train/test cameras (and, for captures, the sparse SfM points);
 * capture (captures only): frame selection (``frames.json``) and SfM statistics (``sfm.json``);
 * stages: time and peak memory of each stage from Snakemake's ``benchmark:`` files, and of
-  the evaluate stage itself as measured inside it;
+  the scene_report stage itself as measured inside it;
 * renders: prediction | ground truth with the depth map, per view;
 * video: the orbit of novel views.
 
-Everything optional is skipped when its file is absent, so ``python -m pipeline evaluate``
+Everything optional is skipped when its file is absent, so ``python -m pipeline scene_report``
 without Snakemake still writes a report (without the capture and stage sections).
 """
 
@@ -41,7 +41,10 @@ STAGE = "report"
 REPORT_NAME = "report.html"
 POSTER_NAME = "video_poster.png"
 # Stage order of the pipeline, for the benchmark table (others follow alphabetically).
-STAGE_ORDER = ["demo_video", "prepare_lego", "extract_frames", "sfm", "to_transforms", "train", "evaluate"]
+STAGE_ORDER = [
+    "demo_video", "prepare_lego", "extract_frames", "sfm", "to_transforms", "train", "evaluate", "render_video",
+    "scene_report",
+]  # fmt: skip
 MAX_POINTS = 5000  # sparse points drawn in the camera plot (a fixed subsample beyond this)
 THUMB_PX = 128  # renders are shown about this tall (small ones enlarged, pixelated)
 
@@ -591,16 +594,16 @@ VIDEO_PATHS = {
 }
 
 
-def _video_section(out_dir: Path, metrics: dict) -> str:
+def _video_section(out_dir: Path, metrics: dict, info: dict | None) -> str:
     video = out_dir / "video.mp4"
     if not video.exists():
         return _section("video", "Video", '<p class="note">No video was rendered (evaluate.video_frames: 0).</p>')
-    info = metrics.get("video") or {"path": "orbit", "size": metrics["image_size"]}
+    info = info or {"path": "orbit", "size": metrics["image_size"]}
     title, what = VIDEO_PATHS.get(
         info["path"],
         ("Video along a camera path", f"Novel views along the camera path {html.escape(str(info['path']))}"),
     )
-    h, w = info.get("size", metrics["image_size"])
+    h, w = info.get("size") or metrics["image_size"]
     scale = _display_height(h, 2 * THUMB_PX) / h
     poster = f' poster="{POSTER_NAME}"' if _write_poster(video, out_dir / POSTER_NAME) else ""
     return _section(
@@ -621,6 +624,7 @@ def write_report(
     metrics: dict,
     train_log: str | Path | None = None,
     *,
+    video: dict | None = None,
     data_dir: str | Path | None = None,
     frames_json: str | Path | None = None,
     sfm_json: str | Path | None = None,
@@ -633,8 +637,9 @@ def write_report(
 
     ``out_dir`` already holds what the page links to (renders/, depth/, video.mp4, metrics.json,
     run.json, train_log.csv). ``train_log``: the log to plot (normally ``out_dir/train_log.csv``);
-    ``data_dir``: the dataset, for the cameras; ``frames_json``/``sfm_json``/``points_ply``: the
-    capture stages' reports and sparse points; ``benchmarks``: Snakemake's benchmark files of
+    ``video``: video.json's content (what video.mp4 shows); ``data_dir``: the dataset, for the
+    cameras; ``frames_json``/``sfm_json``/``points_ply``: the capture stages' reports and sparse
+    points; ``benchmarks``: Snakemake's benchmark files of
     the earlier stages; ``current_stage``: the running stage's own row (:class:`StageClock`).
     Each is optional.
     """
@@ -651,7 +656,7 @@ def write_report(
         _capture_section(path_or_none(frames_json), path_or_none(sfm_json)),
         _benchmark_section(benchmarks, current_stage),
         _renders_section(out_dir, metrics),
-        _video_section(out_dir, metrics),
+        _video_section(out_dir, metrics, video),
     ]
     path = out_dir / REPORT_NAME
     write_text(path, _page(title, metrics, body))

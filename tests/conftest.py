@@ -139,3 +139,17 @@ def tiny_settings():
         return resolve(overrides=TINY + list(overrides))
 
     return make
+
+
+def scene_results(model: Path, data: Path, root: Path, settings: dict, name: str = "scene", **page) -> dict:
+    """The three result stages as the workflow chains them: evaluate into root/eval,
+    render_video into root/video, scene_report into root/<name>; returns the metrics. ``page``:
+    scene_report's optional inputs (train_log, frames_json, benchmarks, ...)."""
+    from pipeline.evaluate import evaluate
+    from pipeline.render_video import render_video
+    from pipeline.scene_report import scene_report
+
+    metrics = evaluate(model, data, root / "eval", settings, progress=False)
+    render_video(model, data, root / "video", settings, progress=False)
+    scene_report(root / "eval", root / "video", root / name, data_dir=data, **page)
+    return metrics

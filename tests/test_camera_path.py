@@ -13,7 +13,7 @@ from pipeline import PipelineError
 from pipeline.camera_path import along_capture, choose_path, orbit, read_camera_path
 from pipeline.cameras import look_at
 from pipeline.dataset import load_split
-from pipeline.evaluate import capture_cameras, video_cameras
+from pipeline.render_video import capture_cameras, video_cameras
 from tests.conftest import write_synthetic_dataset
 
 K = np.array([[50.0, 0.0, 32.0], [0.0, 50.0, 24.0], [0.0, 0.0, 1.0]])

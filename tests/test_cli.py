@@ -101,8 +101,8 @@ def test_every_rule_runs_a_stage_whose_parser_takes_the_rules_arguments(tmp_path
     by_rule = {}
     for rule, command in jobs:
         by_rule.setdefault(rule, []).append(command)
-    # evaluate passes the capture stages' reports for captures only.
-    clip = next(c for c in by_rule["evaluate"] if "--data data/clip" in c)
+    # scene_report passes the capture stages' reports for captures only, and every stage's benchmark.
+    clip = next(c for c in by_rule["scene_report"] if "--data data/clip" in c)
     assert all(
         f in clip
         for f in (
@@ -110,9 +110,11 @@ def test_every_rule_runs_a_stage_whose_parser_takes_the_rules_arguments(tmp_path
             "--sfm-json data/clip/colmap/sfm.json",
             "--points-ply data/clip/colmap/points3D.ply",
             "--benchmark results/benchmarks/clip/sfm.tsv",
+            "--benchmark results/benchmarks/clip/evaluate.tsv",
+            "--benchmark results/benchmarks/clip/render_video.tsv",
         )
     )
-    lego = next(c for c in by_rule["evaluate"] if "--data data/lego" in c)
+    lego = next(c for c in by_rule["scene_report"] if "--data data/lego" in c)
     assert "--frames-json" not in lego and "--benchmark results/benchmarks/lego/train.tsv" in lego
 
 

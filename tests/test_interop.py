@@ -491,12 +491,12 @@ def test_camera_models_it_cannot_undistort_are_refused_by_name(tmp_path, model):
 
 
 def test_training_and_evaluation_run_directly_on_a_nerfstudio_capture(tmp_path, tiny_settings):
-    from pipeline.evaluate import evaluate
     from pipeline.train import train
+    from tests.conftest import scene_results
 
     write_capture(tmp_path / "scene", count=10, coeffs=(-0.05, 0.0, 0.0, 0.0))
     settings = tiny_settings("train.iterations=3", "evaluate.video_frames=2", "background=black")
     train(tmp_path / "scene", tmp_path / "train", settings, progress=False)
-    metrics = evaluate(tmp_path / "train" / "model.pt", tmp_path / "scene", tmp_path / "res", settings, progress=False)
+    metrics = scene_results(tmp_path / "train" / "model.pt", tmp_path / "scene", tmp_path, settings, "res")
     assert metrics["num_views"] == 2 and metrics["views"] == ["frame_00001", "frame_00009"]
     assert (tmp_path / "res" / "report.html").exists() and (tmp_path / "res" / "video.mp4").exists()

@@ -317,3 +317,26 @@ def test_evaluate_writes_metrics_and_run_that_read_back_and_an_edited_one_is_ref
         path.write_text(json.dumps(broken))
         with pytest.raises(PipelineError, match=rf"{key}.*rerun the evaluate stage"):
             MetricsRecord.read(path, "ablation_report")
+
+
+def test_render_video_writes_a_video_record_that_reads_back_and_an_edited_one_is_refused(
+    synthetic_dataset, tmp_path, tiny_settings
+):
+    from pipeline.records import read_video
+    from pipeline.render_video import render_video
+    from pipeline.train import train
+
+    settings = tiny_settings("train.iterations=0", "evaluate.video_frames=2")
+    train(synthetic_dataset, tmp_path / "train", settings, progress=False)
+    written = render_video(
+        tmp_path / "train" / "model.pt", synthetic_dataset, tmp_path / "video", settings, progress=False
+    )
+    path = tmp_path / "video" / "video.json"
+    assert read_video(path, "scene_report") == written and written["frames"] == 2 and written["size"] == [16, 16]
+    for broken, key in (
+        ({k: v for k, v in written.items() if k != "frames"}, "'frames'"),
+        ({**written, "fps": "x"}, "'fps'"),
+    ):
+        path.write_text(json.dumps(broken))
+        with pytest.raises(PipelineError, match=rf"{key}.*rerun the render_video stage"):
+            read_video(path, "scene_report")

@@ -1,4 +1,4 @@
-"""results/<scene>/report.html: written by the evaluate stage, self-contained, every link resolving.
+"""results/<scene>/report.html: written by the scene_report stage, self-contained, every link resolving.
 
 Real stages throughout: a tiny NeRF trained and evaluated on Lego, and a synthetic capture
 taken through extract_frames -> sfm -> to_transforms (which also checks the COLMAP text model
@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.evaluate import evaluate
 from pipeline.io import read_ply
 from pipeline.report import read_benchmarks
 from pipeline.train import train
 from tests.capture_fixtures import default_settings, write_orbit_video
+from tests.conftest import scene_results
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # What Snakemake's `benchmark:` writes (header and one row, as in a real run).
@@ -90,18 +90,16 @@ def lego_result(lego_dir, tmp_path_factory):
     bench.mkdir()
     (bench / "train.tsv").write_text(BENCHMARK_HEADER + "12.50\t0:00:12\t850.25\t2000\t800\t810\t0\t1\t95\t11.9\n")
     (bench / "prepare_lego.tsv").write_text(BENCHMARK_HEADER + "1.00\t0:00:01\t90.5\t300\t80\t85\t0\t2\t50\t0.5\n")
-    (bench / "evaluate.tsv").write_text(BENCHMARK_HEADER + "99\t0:01:39\t1\t1\t1\t1\t0\t0\t1\t1\n")  # stale
+    (bench / "evaluate.tsv").write_text(BENCHMARK_HEADER + "42\t0:00:42\t1200\t1\t1\t1\t0\t0\t1\t80\n")
+    (bench / "scene_report.tsv").write_text(BENCHMARK_HEADER + "99\t0:01:39\t1\t1\t1\t1\t0\t0\t1\t1\n")  # stale
     (bench / "sfm.tsv").write_text(BENCHMARK_HEADER + "7\t0:00:07\t1\t1\t1\t1\t0\t0\t1\t1\n")  # not this scene's
-    metrics = evaluate(
-        root / "train" / "model.pt",
-        data,
-        root / "results" / "lego",
-        settings,
-        train_log=root / "train" / "train_log.csv",
-        progress=False,
-        benchmarks=[bench / "train.tsv", bench / "prepare_lego.tsv"],
-    )
-    return root / "results" / "lego", metrics
+    named = [bench / f"{stage}.tsv" for stage in ("train", "prepare_lego", "scene_report", "evaluate")]
+    results = root / "results"
+    metrics = scene_results(
+        root / "train" / "model.pt", data, results, settings, "lego", train_log=root / "train" / "train_log.csv",
+        benchmarks=named,
+    )  # fmt: skip
+    return results / "lego", metrics
 
 
 def test_lego_report_has_every_section_and_only_working_links(lego_result):
@@ -118,12 +116,14 @@ def test_lego_report_has_every_section_and_only_working_links(lego_result):
         i = page.cells.index(row["view"])
         assert page.cells[i + 1] == f"{row['psnr']:.3f}" and page.cells[i + 2] == f"{row['ssim']:.3f}"
     assert page.cells[page.cells.index("mean") + 1] == f"{metrics['psnr']:.3f}"
-    # Stage benchmarks: the files named, in pipeline order, then evaluate as measured inside it
-    # (its own file would be the previous run's; other files in the folder are not read).
-    stages = [c for c in page.cells if c in ("prepare_lego", "sfm", "train", "evaluate")]
-    assert stages == ["prepare_lego", "train", "evaluate"]
+    # Stage benchmarks: the files named, in pipeline order, then scene_report as measured inside
+    # it (its own file would be the previous run's; other files in the folder are not read).
+    stages = [c for c in page.cells if c in ("prepare_lego", "sfm", "train", "evaluate", "scene_report")]
+    assert stages == ["prepare_lego", "train", "evaluate", "scene_report"]
     assert page.cells[page.cells.index("train") + 1 : page.cells.index("train") + 3] == ["12.500", "850.250"]
-    wall, rss, cpu = (float(c) for c in page.cells[page.cells.index("evaluate") + 1 : page.cells.index("evaluate") + 4])
+    assert page.cells[page.cells.index("evaluate") + 1 : page.cells.index("evaluate") + 3] == ["42.000", "1200.000"]
+    at = page.cells.index("scene_report")
+    wall, rss, cpu = (float(c) for c in page.cells[at + 1 : at + 4])
     assert 0 < wall < 99 and rss > 50 and cpu > 0  # this process's, not the stale 99 s / 1 MB
     assert "Lego" not in page.titles and "lego" in (out / "report.html").read_text().split("<h1>")[1][:20]
 
@@ -238,16 +238,16 @@ def test_capture_report_shows_frames_sfm_attempts_appearance_and_sparse_points(c
     )
     train(capture, tmp_path / "train", settings, progress=False)
     out = tmp_path / "results" / "clip"
-    evaluate(
+    scene_results(
         tmp_path / "train" / "model.pt",
         capture,
-        out,
+        tmp_path / "results",
         settings,
+        "clip",
         train_log=tmp_path / "train" / "train_log.csv",
         frames_json=capture / "frames.json",
         sfm_json=capture / "colmap" / "sfm.json",
         points_ply=capture / "colmap" / "points3D.ply",
-        progress=False,
     )
     page = check_links(out / "report.html")
     assert page.sections == ["metrics", "training", "cameras", "capture", "renders", "video"]

@@ -254,14 +254,7 @@ def test_train_resume_and_evaluate_on_a_tiny_dataset(synthetic_dataset, tmp_path
     state = load_state(tmp_path / "run" / "model.pt")
     assert state["model_name"] == "tensorf" and state["model_spec"]["mask_resolution"] != [1, 1, 1]
 
-    metrics = evaluate(
-        tmp_path / "run" / "model.pt",
-        synthetic_dataset,
-        tmp_path / "res",
-        settings,
-        train_log=tmp_path / "run" / "train_log.csv",
-        progress=False,
-    )
+    metrics = evaluate(tmp_path / "run" / "model.pt", synthetic_dataset, tmp_path / "res", settings, progress=False)
     saved = json.loads((tmp_path / "res" / "metrics.json").read_text())
     assert saved["model"] == "tensorf" and saved["num_views"] == 2
     # The metrics say how it sampled: fixed steps through the grid, not evaluate.samples per ray.

@@ -11,9 +11,8 @@ import torch
 from pipeline import PipelineError
 from pipeline.checkpoint import load_state
 from pipeline.config import STAGE_KEYS
-from pipeline.evaluate import evaluate
 from pipeline.train import learning_rate, train, training_progress
-from tests.conftest import TINY, TINY_TENSORF
+from tests.conftest import TINY, TINY_TENSORF, scene_results
 
 
 def read_log(path):
@@ -119,31 +118,41 @@ def test_other_settings_start_over(synthetic_dataset, tmp_path, tiny_settings, c
     assert "starting over" in capsys.readouterr().out
 
 
-def test_evaluate_writes_metrics_renders_depth_and_video(synthetic_dataset, tmp_path, tiny_settings):
+def test_the_result_stages_write_scores_renders_a_video_and_the_scene_folder(
+    synthetic_dataset, tmp_path, tiny_settings
+):
+    import imageio.v3 as iio
+
     settings = tiny_settings("train.iterations=30")
     train(synthetic_dataset, tmp_path / "run", settings, progress=False)
-    metrics = evaluate(
+    metrics = scene_results(
         tmp_path / "run" / "model.pt",
         synthetic_dataset,
-        tmp_path / "res",
+        tmp_path,
         settings,
+        "res",
         train_log=tmp_path / "run" / "train_log.csv",
-        progress=False,
     )
+    # evaluate: the scores and renders, no video (render_video's)
+    assert sorted(p.name for p in (tmp_path / "eval").iterdir()) == ["depth", "metrics.json", "renders", "run.json"]
+    assert sorted(p.name for p in (tmp_path / "video").iterdir()) == ["video.json", "video.mp4"]
     saved = json.loads((tmp_path / "res" / "metrics.json").read_text())
-    assert saved == metrics
+    assert saved == metrics == json.loads((tmp_path / "eval" / "metrics.json").read_text())
     for key in ("psnr", "ssim", "num_views", "views", "per_view", "train_seconds", "iterations"):
         assert key in saved
     assert saved["num_views"] == 2 and saved["views"] == ["r_0", "r_1"] and saved["iterations"] == 30
     assert saved["samples_per_ray"] == settings["evaluate"]["samples"]
     assert all(torch.isfinite(torch.tensor(v["psnr"])) for v in saved["per_view"])
-    import imageio.v3 as iio
-
     side = iio.imread(tmp_path / "res" / "renders" / "r_0.png")
     assert side.shape == (16, 32, 3)  # prediction | ground truth
     assert iio.imread(tmp_path / "res" / "depth" / "r_1.png").shape == (16, 16, 3)
     assert iio.imread(tmp_path / "res" / "video.mp4").shape[0] == 2
-    assert (tmp_path / "res" / "train_log.csv").exists()
+    video = json.loads((tmp_path / "res" / "video.json").read_text())
+    assert video["frames"] == 2 and video["path"] == "orbit" and video["size"] == [16, 16]
+    assert (tmp_path / "res" / "train_log.csv").exists() and (tmp_path / "res" / "report.html").exists()
+    # the stages' files are linked into the scene folder, not stored twice
+    assert (tmp_path / "res" / "renders" / "r_0.png").samefile(tmp_path / "eval" / "renders" / "r_0.png")
+    assert (tmp_path / "res" / "video.mp4").samefile(tmp_path / "video" / "video.mp4")
     run = json.loads((tmp_path / "res" / "run.json").read_text())
     assert run["train_settings"]["train"]["iterations"] == 30
     # what evaluate read, not the defaults of what it did not (train.*: the training's, above)
@@ -151,7 +160,18 @@ def test_evaluate_writes_metrics_renders_depth_and_video(synthetic_dataset, tmp_
     assert "train" not in run["evaluate_settings"]
     for lib in ("pipeline", "torch", "pycolmap", "opencv", "numpy"):
         assert run["versions"][lib]
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".res")]  # no temp folders left
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp folders left
+
+
+def test_no_video_frames_write_a_video_record_saying_so_and_a_page_without_one(
+    synthetic_dataset, tmp_path, tiny_settings
+):
+    settings = tiny_settings("train.iterations=2", "evaluate.video_frames=0")
+    train(synthetic_dataset, tmp_path / "run", settings, progress=False)
+    scene_results(tmp_path / "run" / "model.pt", synthetic_dataset, tmp_path, settings, "res")
+    assert sorted(p.name for p in (tmp_path / "video").iterdir()) == ["video.json"]
+    assert json.loads((tmp_path / "video" / "video.json").read_text())["frames"] == 0
+    assert "No video was rendered" in (tmp_path / "res" / "report.html").read_text()
 
 
 def test_missing_dataset_is_a_clear_error(tmp_path, tiny_settings):

@@ -75,7 +75,11 @@ def test_lego_end_to_end_outputs(lego_run):
     assert all(v["psnr"] == v["psnr"] and abs(v["psnr"]) < 100 for v in metrics["per_view"])  # finite
     assert sorted(p.name for p in (res / "renders").iterdir()) == sorted(f"{v}.png" for v in metrics["views"])
     assert (res / "video.mp4").stat().st_size > 0 and (res / "train_log.csv").exists()
-    for rule in ("prepare_lego", "train", "evaluate"):
+    assert json.loads((res / "video.json").read_text())["frames"] == 4  # .test/config.yaml's video_frames
+    assert (res / "renders" / f"{metrics['views'][0]}.png").samefile(
+        work / "results" / "eval" / "lego" / "renders" / f"{metrics['views'][0]}.png"
+    )
+    for rule in ("prepare_lego", "train", "evaluate", "render_video", "scene_report"):
         assert (work / "results" / "benchmarks" / "lego" / f"{rule}.tsv").exists()
         assert (work / "results" / "logs" / "lego" / f"{rule}.log").exists()
 
@@ -96,19 +100,29 @@ def test_training_beats_the_untrained_model_by_3_db(lego_run, tmp_path):
     assert trained >= untrained + 3.0, (trained, untrained)
 
 
-def test_forcerun_evaluate_rerenders_without_retraining(lego_run):
+def test_forcerun_evaluate_rescores_without_retraining_or_rendering_the_video_again(lego_run):
     work, src, env = lego_run
     assert jobs_planned(snakemake(work, env, "results/lego", "-n", "--config", f"lego_source={src}")) == set()
     plan = snakemake(work, env, "results/lego", "-n", "--forcerun", "evaluate", "--config", f"lego_source={src}")
-    assert jobs_planned(plan) == {"evaluate"}
+    assert jobs_planned(plan) == {"evaluate", "scene_report"}
 
 
-def test_a_training_parameter_retrains_without_preparing_data_again(lego_run):
+def test_a_setting_reruns_the_stages_that_read_it_and_no_others(lego_run):
+    """A training parameter retrains (not preparing the data again); of the evaluate section, the
+    scoring keys rerun the scores, the video keys the video (UNREAD in common.smk), the keys both
+    read both; the scene's folder is put together again after any of them."""
     work, src, env = lego_run
-    plan = snakemake(work, env, "results/lego", "-n", "--config", f"lego_source={src}", "train={'iterations': 301}")
-    assert jobs_planned(plan) == {"train", "evaluate"}
-    plan = snakemake(work, env, "results/lego", "-n", "--config", f"lego_source={src}", "evaluate={'every': 2}")
-    assert jobs_planned(plan) == {"evaluate"}
+    results = {"evaluate", "render_video", "scene_report"}
+    for change, expected in (
+        ("train={'iterations': 301}", {"train"} | results),
+        ("evaluate={'every': 2}", {"evaluate", "scene_report"}),
+        ("evaluate={'ssim': False}", {"evaluate", "scene_report"}),
+        ("evaluate={'video_frames': 3}", {"render_video", "scene_report"}),
+        ("evaluate={'path': 'capture'}", {"render_video", "scene_report"}),
+        ("evaluate={'samples': 17}", results),
+    ):
+        plan = snakemake(work, env, "results/lego", "-n", "--config", f"lego_source={src}", change)
+        assert jobs_planned(plan) == expected, change
 
 
 def test_unknown_config_key_fails_before_any_job(lego_run):
@@ -148,6 +162,7 @@ def test_operational_settings_retrain_and_re_evaluate_nothing_but_reach_the_stag
     ):
         assert flag in train_cmd, train_cmd
     assert "--set device=cpu" in evaluate_cmd and "--set evaluate.chunk=100" in evaluate_cmd
+    assert "--set evaluate.chunk=100" in job_field(forced, "render_video", "shell")
     assert "log_every" not in train_cmd.split("--config-json")[1].split("--set")[0]  # not in params.settings
 
 
@@ -174,7 +189,7 @@ def test_training_and_evaluation_run_on_the_cores_snakemake_gives_them(lego_run)
             "--config",
             f"lego_source={src}",
         )
-        for rule in ("train", "evaluate"):
+        for rule in ("train", "evaluate", "render_video"):
             assert f" --threads {cores} " in job_field(forced, rule, "shell"), (rule, cores)
 
 
@@ -252,19 +267,21 @@ def test_the_report_shows_the_stage_figures_of_the_runs_that_made_it(lego_run, t
     work, src, env = lego_run
     bench = work / "results" / "benchmarks" / "lego"
     cells = Page((work / "results" / "lego" / "report.html").read_text()).cells
-    for stage in ("prepare_lego", "train"):
+    earlier = ("prepare_lego", "train", "evaluate", "render_video")
+    for stage in earlier:
         with open(bench / f"{stage}.tsv", newline="") as f:
             seconds = float(next(csv.DictReader(f, delimiter="\t"))["s"])
         assert cells[cells.index(stage) + 1] == f"{seconds:.3f}", stage
-    assert float(cells[cells.index("evaluate") + 1]) > 0  # measured inside the stage
-    plan = snakemake(work, env, "results/lego", "-n", "--forcerun", "evaluate", "--config", f"lego_source={src}")
-    inputs = job_field(plan, "evaluate", "input").split(", ")
-    assert {str(Path("results/benchmarks/lego") / f"{s}.tsv") for s in ("prepare_lego", "train")} <= set(inputs)
+    assert float(cells[cells.index("scene_report") + 1]) > 0  # measured inside the stage
+    force = ("--forcerun", "scene_report", "--config", f"lego_source={src}")
+    plan = snakemake(work, env, "results/lego", "-n", *force)
+    inputs = job_field(plan, "scene_report", "input").split(", ")
+    assert {str(Path("results/benchmarks/lego") / f"{s}.tsv") for s in earlier} <= set(inputs)
     # A benchmark file deleted on its own leaves the report; it does not rerun its stage.
     (bench / "train.tsv").rename(tmp_path / "train.tsv")
     try:
-        plan = snakemake(work, env, "results/lego", "-n", "--forcerun", "evaluate", "--config", f"lego_source={src}")
-        assert jobs_planned(plan) == {"evaluate"}
+        plan = snakemake(work, env, "results/lego", "-n", *force)
+        assert jobs_planned(plan) == {"scene_report"}
     finally:
         (tmp_path / "train.tsv").rename(bench / "train.tsv")
 
@@ -307,7 +324,9 @@ def test_prepare_lego_reruns_when_its_source_changes_and_training_only_when_the_
         pixels[0, 0] = 255 - pixels[0, 0]  # changed
         iio.imwrite(image, pixels)
         snakemake(work, env, "data/lego/transforms_train.json", *cfg)
-        assert jobs_planned(snakemake(work, env, "results/lego", "-n", *cfg)) == {"train", "evaluate"}
+        assert jobs_planned(snakemake(work, env, "results/lego", "-n", *cfg)) == {
+            "train", "evaluate", "render_video", "scene_report"
+        }  # fmt: skip
     finally:
         image.write_bytes(original)
         snakemake(work, env, "data/lego/transforms_train.json", *cfg)  # back to the data the model saw

@@ -19,7 +19,7 @@ from tests.test_interop import write_capture
 
 SLURM_PROFILE = REPO / "workflow" / "profiles" / "slurm"
 DEFAULT_PROFILE = REPO / "workflow" / "profiles" / "default"
-GPU_RULES = {"train", "evaluate", "ablation_train", "ablation_evaluate", "fit_image"}
+GPU_RULES = {"train", "evaluate", "render_video", "ablation_train", "ablation_evaluate", "fit_image"}
 TINY_CONFIG = {
     "downscale": 1,
     "background": "black",
@@ -161,14 +161,14 @@ def test_default_profile_is_valid_and_prints_shell_commands(tmp_path, subprocess
 
 @pytest.mark.slow
 def test_a_nerfstudio_transforms_json_is_a_ready_dataset_end_to_end_with_report(tmp_path, subprocess_env):
-    """data/<scene>/transforms.json (no split files): train and evaluate only, no capture stages;
+    """data/<scene>/transforms.json (no split files): train and the result stages only, no capture stages;
     then `snakemake --report` packs the scene's report page with everything it links."""
     write_capture(tmp_path / "data" / "ns", count=10, w=32, h=24)
     config = tmp_path / "tiny.yaml"
     config.write_text(yaml.safe_dump(TINY_CONFIG))
     dry = snakemake(tmp_path, subprocess_env, "-n", "--configfile=" + str(config), "results/ns")
     jobs = planned_jobs(dry)
-    assert sorted(j["rule"] for j in jobs) == ["evaluate", "train"]
+    assert sorted(j["rule"] for j in jobs) == ["evaluate", "render_video", "scene_report", "train"]
     assert next(j for j in jobs if j["rule"] == "train")["input"] == "data/ns/transforms.json"
 
     snakemake(tmp_path, subprocess_env, "--cores", "2", "--configfile=" + str(config), "results/ns")

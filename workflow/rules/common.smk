@@ -28,16 +28,25 @@ if DeploymentMethod.CONDA in workflow.deployment_settings.deployment_method:
 #                    command's text, the code trigger, is the same whatever the values.
 # A time cap is operational too: a capped run is not reproducible anyway, so after changing
 # one, `--forcerun train` retrains. tests/test_workflow.py checks this with real dry runs.
-TRAIN_KEYS, EVALUATE_KEYS, EXPORT_KEYS = (list(STAGE_KEYS[stage]) for stage in ("train", "evaluate", "export"))
+TRAIN_KEYS, EVALUATE_KEYS, RENDER_VIDEO_KEYS, EXPORT_KEYS = (
+    list(STAGE_KEYS[stage]) for stage in ("train", "evaluate", "render_video", "export"))
 OPERATIONAL = {
     # device: CPU and CUDA agree to rounding; log_every/checkpoint_every: rows of train_log.csv
     # and resumable checkpoints (train.fingerprint ignores them too).
     "train": ["device", "train.log_every", "train.checkpoint_every", "train.time_budget_s"],
     # chunk: rays per forward pass; every ray is rendered on its own, so only rounding changes.
     "evaluate": ["device", "evaluate.chunk"],
+    "render_video": ["device", "evaluate.chunk"],
     "export": ["device", "evaluate.chunk"],
     "fit_image": ["device", "image2d.log_every"],
     "sfm": ["sfm.verbose"],  # COLMAP's own log lines
+}
+# Keys of a section a stage shares with another but does not read: left out of its params, so
+# that changing them reruns only the stage that reads them (a new video path: not the scores).
+UNREAD = {
+    "evaluate": ["evaluate.video_frames", "evaluate.video_fps", "evaluate.video_scale",
+                 "evaluate.video_elevation_deg", "evaluate.path"],
+    "render_video": ["evaluate.every", "evaluate.ssim"],
 }
 
 
@@ -53,12 +62,12 @@ def scene_settings(wildcards):
 
 def result_settings(settings, keys, stage):
     """The settings of `keys` (and the chosen model's own section, when `model` is one of them)
-    without the stage's operational ones: what decides the stage's result."""
+    without the stage's operational ones and those it does not read: what decides its result."""
     keys = list(keys) + ([settings["model"]] if "model" in keys else [])
     out = {key: copy.deepcopy(settings[key]) for key in keys}
     if "model" in keys and out.get("train", {}).get("iterations") is not None:
         out[settings["model"]].pop("iterations", None)  # the model's own step count, overridden
-    for dotted in OPERATIONAL.get(stage, []):
+    for dotted in OPERATIONAL.get(stage, []) + UNREAD.get(stage, []):
         *parents, last = dotted.split(".")
         section = out
         for part in parents:
@@ -128,7 +137,7 @@ def capture_report_inputs(wildcards):
 
 
 def capture_report_args(input):
-    """evaluate's --frames-json/--sfm-json/--points-ply for the inputs above, if any."""
+    """scene_report's --frames-json/--sfm-json/--points-ply for the inputs above, if any."""
     if not input.get("colmap"):
         return []
     return ["--frames-json", input.frames, "--sfm-json", f"{input.colmap}/sfm.json",
@@ -146,7 +155,8 @@ def dataset_inputs(wildcards, split):
 
 
 def upstream_stages(scene):
-    """(stage, a file it writes) for each stage that makes the scene's data and model."""
+    """(stage, a file it writes) for each stage before scene_report: the scene's data, model,
+    scores and video."""
     kind = scene_kind(scene)
     stages = [("demo_video", "data/demo/video.mp4")] if scene == "demo" else []
     if kind == "lego":
@@ -154,17 +164,18 @@ def upstream_stages(scene):
     elif kind == "capture":
         stages += [("extract_frames", f"data/{scene}/frames.json"), ("sfm", f"data/{scene}/colmap"),
                    ("to_transforms", f"data/{scene}/transforms_train.json")]
-    return stages + [("train", f"results/train/{scene}/model.pt")]
+    return stages + [("train", f"results/train/{scene}/model.pt"), ("evaluate", f"results/eval/{scene}"),
+                     ("render_video", f"results/video/{scene}")]
 
 
 def stage_benchmarks(wildcards):
-    """The benchmark files of those stages, as inputs of evaluate: its report then shows the
-    figures of the runs that made this model and its data (Snakemake writes a job's benchmark
-    when the job ends, so evaluate runs after them). A file is declared when it exists or when
+    """The benchmark files of those stages, as inputs of scene_report: its page then shows the
+    figures of the runs that made this result (Snakemake writes a job's benchmark when the job
+    ends, so scene_report runs after them). A file is declared when it exists or when
     its stage has still to run (its output is missing): one deleted on its own drops out of the
     report rather than rerunning its stage. ancient(): new timings alone rerun nothing (a stage
     rerun that left its outputs as they were, say after a touched Lego source, does not
-    re-evaluate); a changed model or dataset reruns evaluate anyway."""
+    rebuild the page); new scores or a new video rebuild it anyway."""
     scene = wildcards.scene
     return [ancient(bench) for stage, output in upstream_stages(scene)
             if os.path.exists(bench := f"results/benchmarks/{scene}/{stage}.tsv") or not os.path.exists(output)]

@@ -21,6 +21,8 @@ set-resources:
     gpu: 1
   evaluate:
     gpu: 1
+  render_video:
+    gpu: 1
   ablation_train:
     gpu: 1
   ablation_evaluate:
