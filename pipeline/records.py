@@ -552,7 +552,7 @@ METRICS_KEYS = {
 }
 VIEW_KEYS = {"view": STR, "psnr": NUMBER}
 # render_video's video.json; a video of 0 frames (evaluate.video_frames: 0) has nulls.
-VIDEO_WRITER = "render_video"
+VIDEO_WRITER, VIDEO_RECORD = "render_video", "video.json"
 VIDEO_KEYS = {
     "frames": INT,
     "path": optional(STR),

@@ -24,11 +24,11 @@ from pipeline.dataset import read_split
 from pipeline.evaluate import load_test_split, render_options
 from pipeline.io import atomic_dir, to_uint8, write_json
 from pipeline.progress import bar
-from pipeline.records import check_video
+from pipeline.records import VIDEO_RECORD, check_video
 from pipeline.render import render_image
 
 STAGE = "render_video"
-VIDEO_NAME, RECORD_NAME = "video.mp4", "video.json"
+VIDEO_NAME = "video.mp4"
 
 
 def render_video(
@@ -54,7 +54,7 @@ def render_video(
                 "render_seconds_per_frame": seconds,
             }
         record["pipeline_version"] = __version__
-        write_json(tmp / RECORD_NAME, check_video(record, tmp / RECORD_NAME, STAGE, writing=True))
+        write_json(tmp / VIDEO_RECORD, check_video(record, tmp / VIDEO_RECORD, STAGE, writing=True))
     return record
 
 
@@ -145,4 +145,4 @@ def run(args: argparse.Namespace) -> None:
     if record["frames"]:
         print(f"[{STAGE}] {record['frames']} frames along the {record['path']} path -> {Path(args.out) / VIDEO_NAME}")
     else:
-        print(f"[{STAGE}] evaluate.video_frames is 0: no video, {Path(args.out) / RECORD_NAME} says so")
+        print(f"[{STAGE}] evaluate.video_frames is 0: no video, {Path(args.out) / VIDEO_RECORD} says so")

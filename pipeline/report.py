@@ -8,8 +8,8 @@ linked by relative paths inside the same results folder. Sections:
 * training: PSNR and loss against seconds (``train_log.csv``);
 * cameras: a 3D plot of the train/test cameras (and, for captures, the sparse SfM points);
 * capture (captures only): frame selection (``frames.json``) and SfM statistics (``sfm.json``);
-* stages: time and peak memory of each stage from Snakemake's ``benchmark:`` files, and of
-  the scene_report stage itself as measured inside it;
+* stages: time and peak memory of each stage before the page, from Snakemake's ``benchmark:``
+  files;
 * renders: prediction | ground truth with the depth map, per view;
 * video: the orbit of novel views.
 
@@ -26,9 +26,6 @@ import html
 import io
 import json
 import math
-import resource
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -509,43 +506,20 @@ def _attempts_table(sfm: SfmRecord) -> str:
     )
 
 
-class StageClock:
-    """Wall time, CPU time and peak memory of the running stage, measured in its own process:
-    Snakemake writes a job's benchmark file only after the job ends, too late for its page."""
-
-    def __init__(self, stage: str):
-        self.stage = stage
-        self.wall, self.cpu = time.perf_counter(), time.process_time()
-
-    def row(self) -> dict:
-        """A row like :func:`read_benchmarks`' for the stage so far (peak memory of the whole
-        process; ``ru_maxrss`` is KiB on Linux, bytes on macOS)."""
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / (2**20 if sys.platform == "darwin" else 2**10)
-        return {
-            "stage": self.stage,
-            "s": time.perf_counter() - self.wall,
-            "max_rss_mb": peak,
-            "cpu_time_s": time.process_time() - self.cpu,
-            "repeats": 1,
-        }
-
-
-def _benchmark_section(files, current: dict | None) -> str:
-    """The stages table: the earlier stages' benchmark files, then the running stage's own row.
-    Without benchmark files (a run without Snakemake) there is no table."""
+def _benchmark_section(files) -> str:
+    """The stages table, from the benchmark files of the stages before the page (this stage's
+    own is written only after it ends). Without benchmark files (a run without Snakemake)
+    there is no table."""
     if not files:
         return ""
-    rows = [r for r in read_benchmarks(files) if current is None or r["stage"] != current["stage"]]
-    notes = [f"From Snakemake's benchmark files of the runs that made this result ({_e(Path(files[0]).parent)}/)."]
-    if current is not None:
-        rows.append(current)
-        notes.append(f"{_e(current['stage'])}: measured inside the stage, up to writing this page.")
+    rows = read_benchmarks(files)
+    note = f"From Snakemake's benchmark files of the runs that made this result ({_e(Path(files[0]).parent)}/)."
     table = _table(
         ["stage", "wall time (s)", "peak memory (MB)", "CPU time (s)"],
         [[r["stage"], r["s"], r["max_rss_mb"], r["cpu_time_s"]] for r in rows],
         "benchmarks",
     )
-    return _section("stages", "Stages", table + f'<p class="note">{" ".join(notes)}</p>')
+    return _section("stages", "Stages", table + f'<p class="note">{note}</p>')
 
 
 def _renders_section(out_dir: Path, metrics: dict) -> str:
@@ -630,7 +604,6 @@ def write_report(
     sfm_json: str | Path | None = None,
     points_ply: str | Path | None = None,
     benchmarks=None,
-    current_stage: dict | None = None,
     title: str | None = None,
 ) -> Path:
     """Write ``out_dir/report.html`` for a finished evaluation; returns its path.
@@ -640,8 +613,7 @@ def write_report(
     ``video``: video.json's content (what video.mp4 shows); ``data_dir``: the dataset, for the
     cameras; ``frames_json``/``sfm_json``/``points_ply``: the capture stages' reports and sparse
     points; ``benchmarks``: Snakemake's benchmark files of
-    the earlier stages; ``current_stage``: the running stage's own row (:class:`StageClock`).
-    Each is optional.
+    the earlier stages. Each is optional.
     """
     out_dir = Path(out_dir)
     title = title or out_dir.name.lstrip(".").split(".")[0]
@@ -654,7 +626,7 @@ def write_report(
         _training_section(log_path, log_path is not None and log_path.parent == out_dir),
         _camera_section(path_or_none(data_dir), metrics["image_size"], path_or_none(points_ply)),
         _capture_section(path_or_none(frames_json), path_or_none(sfm_json)),
-        _benchmark_section(benchmarks, current_stage),
+        _benchmark_section(benchmarks),
         _renders_section(out_dir, metrics),
         _video_section(out_dir, metrics, video),
     ]

@@ -18,9 +18,8 @@ from pathlib import Path
 
 from pipeline import PipelineError
 from pipeline.io import atomic_dir
-from pipeline.records import read_metrics, read_video
-from pipeline.render_video import RECORD_NAME
-from pipeline.report import StageClock, write_report
+from pipeline.records import VIDEO_RECORD, read_metrics, read_video
+from pipeline.report import write_report
 
 STAGE = "scene_report"
 
@@ -44,10 +43,9 @@ def scene_report(
     (a capture's extract_frames and sfm outputs) and ``benchmarks`` (Snakemake's benchmark files of
     the stages before this one) only feed the page.
     """
-    clock = StageClock(STAGE)  # Snakemake writes this stage's benchmark file only after it ends
     eval_dir = Path(eval_dir)
     metrics = read_metrics(eval_dir / "metrics.json", STAGE)
-    video = read_video(Path(video_dir) / RECORD_NAME, STAGE) if video_dir is not None else None
+    video = read_video(Path(video_dir) / VIDEO_RECORD, STAGE) if video_dir is not None else None
     with atomic_dir(out_dir) as tmp:
         link_tree(eval_dir, tmp)
         if video_dir is not None:
@@ -64,7 +62,6 @@ def scene_report(
             sfm_json=sfm_json,
             points_ply=points_ply,
             benchmarks=benchmarks,
-            current_stage=clock.row(),
             title=Path(out_dir).name,
         )
     return Path(out_dir) / "report.html"

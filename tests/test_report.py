@@ -91,9 +91,9 @@ def lego_result(lego_dir, tmp_path_factory):
     (bench / "train.tsv").write_text(BENCHMARK_HEADER + "12.50\t0:00:12\t850.25\t2000\t800\t810\t0\t1\t95\t11.9\n")
     (bench / "prepare_lego.tsv").write_text(BENCHMARK_HEADER + "1.00\t0:00:01\t90.5\t300\t80\t85\t0\t2\t50\t0.5\n")
     (bench / "evaluate.tsv").write_text(BENCHMARK_HEADER + "42\t0:00:42\t1200\t1\t1\t1\t0\t0\t1\t80\n")
-    (bench / "scene_report.tsv").write_text(BENCHMARK_HEADER + "99\t0:01:39\t1\t1\t1\t1\t0\t0\t1\t1\n")  # stale
+    (bench / "render_video.tsv").write_text(BENCHMARK_HEADER + "9\t0:00:09\t1100\t1\t1\t1\t0\t0\t1\t17\n")
     (bench / "sfm.tsv").write_text(BENCHMARK_HEADER + "7\t0:00:07\t1\t1\t1\t1\t0\t0\t1\t1\n")  # not this scene's
-    named = [bench / f"{stage}.tsv" for stage in ("train", "prepare_lego", "scene_report", "evaluate")]
+    named = [bench / f"{stage}.tsv" for stage in ("render_video", "train", "prepare_lego", "evaluate")]
     results = root / "results"
     metrics = scene_results(
         root / "train" / "model.pt", data, results, settings, "lego", train_log=root / "train" / "train_log.csv",
@@ -116,15 +116,11 @@ def test_lego_report_has_every_section_and_only_working_links(lego_result):
         i = page.cells.index(row["view"])
         assert page.cells[i + 1] == f"{row['psnr']:.3f}" and page.cells[i + 2] == f"{row['ssim']:.3f}"
     assert page.cells[page.cells.index("mean") + 1] == f"{metrics['psnr']:.3f}"
-    # Stage benchmarks: the files named, in pipeline order, then scene_report as measured inside
-    # it (its own file would be the previous run's; other files in the folder are not read).
-    stages = [c for c in page.cells if c in ("prepare_lego", "sfm", "train", "evaluate", "scene_report")]
-    assert stages == ["prepare_lego", "train", "evaluate", "scene_report"]
-    assert page.cells[page.cells.index("train") + 1 : page.cells.index("train") + 3] == ["12.500", "850.250"]
-    assert page.cells[page.cells.index("evaluate") + 1 : page.cells.index("evaluate") + 3] == ["42.000", "1200.000"]
-    at = page.cells.index("scene_report")
-    wall, rss, cpu = (float(c) for c in page.cells[at + 1 : at + 4])
-    assert 0 < wall < 99 and rss > 50 and cpu > 0  # this process's, not the stale 99 s / 1 MB
+    # Stage benchmarks: the files named, in pipeline order (other files in the folder are not read).
+    stages = [c for c in page.cells if c in ("prepare_lego", "sfm", "train", "evaluate", "render_video")]
+    assert stages == ["prepare_lego", "train", "evaluate", "render_video"]
+    for stage, figures in (("train", ["12.500", "850.250"]), ("evaluate", ["42.000", "1200.000"])):
+        assert page.cells[page.cells.index(stage) + 1 : page.cells.index(stage) + 3] == figures
     assert "Lego" not in page.titles and "lego" in (out / "report.html").read_text().split("<h1>")[1][:20]
 
 

@@ -272,7 +272,6 @@ def test_the_report_shows_the_stage_figures_of_the_runs_that_made_it(lego_run, t
         with open(bench / f"{stage}.tsv", newline="") as f:
             seconds = float(next(csv.DictReader(f, delimiter="\t"))["s"])
         assert cells[cells.index(stage) + 1] == f"{seconds:.3f}", stage
-    assert float(cells[cells.index("scene_report") + 1]) > 0  # measured inside the stage
     force = ("--forcerun", "scene_report", "--config", f"lego_source={src}")
     plan = snakemake(work, env, "results/lego", "-n", *force)
     inputs = job_field(plan, "scene_report", "input").split(", ")
