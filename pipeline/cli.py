@@ -70,6 +70,27 @@ def add_threads_argument(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_model_stage_arguments(parser: argparse.ArgumentParser, data_help: str, out_help: str) -> None:
+    """The flags of a stage that reads a trained model and its dataset (evaluate, render_video,
+    export): ``--model``, ``--data``, ``--out``, ``--threads``, ``--no-progress`` and the config."""
+    parser.add_argument("--model", required=True, help="model.pt written by the train stage")
+    parser.add_argument("--data", required=True, help=data_help)
+    parser.add_argument("--out", required=True, help=out_help)
+    add_threads_argument(parser)
+    parser.add_argument("--no-progress", action="store_true")
+    add_config_arguments(parser)
+
+
+def start_model_stage(args: argparse.Namespace, stage: str) -> dict:
+    """Apply ``--threads``, check that ``--model`` exists; returns the settings."""
+    from pathlib import Path
+
+    use_threads(args)
+    if not Path(args.model).exists():
+        raise PipelineError(stage, f"{args.model} does not exist: run the train stage first")
+    return settings_from_args(args)
+
+
 def use_threads(args: argparse.Namespace) -> None:
     """Apply ``--threads`` before any torch work: Snakemake runs several jobs side by side on
     the cores it was given, and each must stay within its rule's share."""

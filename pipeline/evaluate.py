@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from matplotlib import colormaps
 
-from pipeline import PipelineError, __version__, appearance
+from pipeline import __version__, appearance
 from pipeline.checkpoint import load_state, model_from_state, pick_device
 from pipeline.config import STAGE_KEYS
 from pipeline.dataset import load_split
@@ -176,23 +176,20 @@ def run_record(state: dict, settings: dict, device) -> dict:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from pipeline.cli import add_config_arguments, add_threads_argument
+    from pipeline.cli import add_model_stage_arguments
 
-    parser.add_argument("--model", required=True, help="model.pt written by the train stage")
-    parser.add_argument("--data", required=True, help="Lego-style dataset folder (transforms_test.json)")
-    parser.add_argument("--out", required=True, help="folder to write the scores and renders in (replaced as a whole)")
-    add_threads_argument(parser)
-    parser.add_argument("--no-progress", action="store_true")
-    add_config_arguments(parser)
+    add_model_stage_arguments(
+        parser,
+        "Lego-style dataset folder (transforms_test.json)",
+        "folder to write the scores and renders in (replaced as a whole)",
+    )
 
 
 def run(args: argparse.Namespace) -> None:
-    from pipeline.cli import settings_from_args, use_threads
+    from pipeline.cli import start_model_stage
 
-    use_threads(args)
-    if not Path(args.model).exists():
-        raise PipelineError(STAGE, f"{args.model} does not exist: run the train stage first")
-    metrics = evaluate(args.model, args.data, args.out, settings_from_args(args), progress=not args.no_progress)
+    settings = start_model_stage(args, STAGE)
+    metrics = evaluate(args.model, args.data, args.out, settings, progress=not args.no_progress)
     print(
         f"[evaluate] PSNR {metrics['psnr']:.2f} dB, SSIM {metrics['ssim']}, {metrics['num_views']} views -> {args.out}"
     )

@@ -225,18 +225,15 @@ def export_scene(
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from pipeline.cli import add_config_arguments, add_threads_argument
+    from pipeline.cli import add_model_stage_arguments
 
-    parser.add_argument("--model", required=True, help="model.pt of the train stage")
-    parser.add_argument("--data", required=True, help="the dataset it was trained on (data/<scene>)")
-    parser.add_argument("--out", required=True, help="output folder, e.g. results/export/<scene>")
-    add_threads_argument(parser)
-    parser.add_argument("--no-progress", action="store_true")
-    add_config_arguments(parser)
+    add_model_stage_arguments(
+        parser, "the dataset it was trained on (data/<scene>)", "output folder, e.g. results/export/<scene>"
+    )
 
 
 def run(args: argparse.Namespace) -> None:
-    from pipeline.cli import settings_from_args, use_threads
+    from pipeline.cli import start_model_stage
 
-    use_threads(args)
-    export_scene(args.model, args.data, args.out, settings_from_args(args), progress=not args.no_progress)
+    settings = start_model_stage(args, STAGE)
+    export_scene(args.model, args.data, args.out, settings, progress=not args.no_progress)

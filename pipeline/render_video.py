@@ -18,7 +18,7 @@ import imageio.v3 as iio
 import numpy as np
 import torch
 
-from pipeline import PipelineError, __version__, camera_path
+from pipeline import __version__, camera_path
 from pipeline.checkpoint import load_state, model_from_state, pick_device
 from pipeline.dataset import read_split
 from pipeline.evaluate import load_test_split, render_options
@@ -123,25 +123,20 @@ def write_video(path: Path, model, split, cameras: dict, render: dict, progress:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from pipeline.cli import add_config_arguments, add_threads_argument
+    from pipeline.cli import add_model_stage_arguments
 
-    parser.add_argument("--model", required=True, help="model.pt written by the train stage")
-    parser.add_argument("--data", required=True, help="Lego-style dataset folder (its test cameras place the orbit)")
-    parser.add_argument(
-        "--out", required=True, help="folder to write video.mp4 and video.json in (replaced as a whole)"
+    add_model_stage_arguments(
+        parser,
+        "Lego-style dataset folder (its test cameras place the orbit)",
+        "folder to write video.mp4 and video.json in (replaced as a whole)",
     )
-    add_threads_argument(parser)
-    parser.add_argument("--no-progress", action="store_true")
-    add_config_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> None:
-    from pipeline.cli import settings_from_args, use_threads
+    from pipeline.cli import start_model_stage
 
-    use_threads(args)
-    if not Path(args.model).exists():
-        raise PipelineError(STAGE, f"{args.model} does not exist: run the train stage first")
-    record = render_video(args.model, args.data, args.out, settings_from_args(args), progress=not args.no_progress)
+    settings = start_model_stage(args, STAGE)
+    record = render_video(args.model, args.data, args.out, settings, progress=not args.no_progress)
     if record["frames"]:
         print(f"[{STAGE}] {record['frames']} frames along the {record['path']} path -> {Path(args.out) / VIDEO_NAME}")
     else:

@@ -33,6 +33,16 @@ def test_every_stage_has_a_working_help(stage, capsys):
     assert out.startswith(f"usage: python -m pipeline {stage}") and STAGES[stage][1] in " ".join(out.split())
 
 
+@pytest.mark.parametrize("stage", ["evaluate", "render_video", "export"])
+def test_a_stage_given_a_missing_model_says_which_stage_to_run(stage, synthetic_dataset, tmp_path, capsys):
+    code = main(
+        [stage, "--model", str(tmp_path / "none.pt"), "--data", str(synthetic_dataset), "--out", str(tmp_path / "o")]
+    )
+    err = capsys.readouterr().err
+    assert code == 1 and f"[{stage}] {tmp_path / 'none.pt'} does not exist: run the train stage first" in err, err
+    assert not (tmp_path / "o").exists()
+
+
 def test_an_unknown_stage_fails_naming_the_choices(capsys):
     with pytest.raises(SystemExit) as exit_:
         main(["no_such_stage"])
