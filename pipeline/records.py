@@ -623,14 +623,19 @@ def read_metrics(path: str | Path, stage: str) -> dict:
     return obj
 
 
+def _check_flat(obj: dict, path: str | Path, stage: str, writer: str, keys: dict, writing: bool) -> dict:
+    """Check a record that is one JSON object of ``keys``; returns it unchanged."""
+    check = _Check(Path(path), stage, writer, writing)
+    if not isinstance(obj, dict):
+        raise check.fail("it is not a JSON object")
+    check.keys(obj, keys, "the file")
+    return obj
+
+
 def check_run(obj: dict, path: str | Path, stage: str, writing: bool = False) -> dict:
     """Check evaluate's ``run.json`` (what a result was made with: versions, both stages'
     settings, the model spec, the runtimes); returns it unchanged."""
-    check = _Check(Path(path), stage, EVALUATE_WRITER, writing)
-    if not isinstance(obj, dict):
-        raise check.fail("it is not a JSON object")
-    check.keys(obj, RUN_KEYS, "the file")
-    return obj
+    return _check_flat(obj, path, stage, EVALUATE_WRITER, RUN_KEYS, writing)
 
 
 def read_run(path: str | Path, stage: str) -> dict:
@@ -641,11 +646,7 @@ def read_run(path: str | Path, stage: str) -> dict:
 def check_video(obj: dict, path: str | Path, stage: str, writing: bool = False) -> dict:
     """Check render_video's ``video.json`` (what video.mp4 shows: its camera path, frames, fps,
     size and the seconds a frame took); returns it unchanged."""
-    check = _Check(Path(path), stage, VIDEO_WRITER, writing)
-    if not isinstance(obj, dict):
-        raise check.fail("it is not a JSON object")
-    check.keys(obj, VIDEO_KEYS, "the file")
-    return obj
+    return _check_flat(obj, path, stage, VIDEO_WRITER, VIDEO_KEYS, writing)
 
 
 def read_video(path: str | Path, stage: str) -> dict:
