@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from pathlib import Path
 
 from pipeline import PipelineError, __version__
 
@@ -83,8 +84,6 @@ def add_model_stage_arguments(parser: argparse.ArgumentParser, data_help: str, o
 
 def start_model_stage(args: argparse.Namespace, stage: str) -> dict:
     """Apply ``--threads``, check that ``--model`` exists; returns the settings."""
-    from pathlib import Path
-
     use_threads(args)
     if not Path(args.model).exists():
         raise PipelineError(stage, f"{args.model} does not exist: run the train stage first")

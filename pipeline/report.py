@@ -612,8 +612,7 @@ def write_report(
     run.json, train_log.csv). ``train_log``: the log to plot (normally ``out_dir/train_log.csv``);
     ``video``: video.json's content (what video.mp4 shows); ``data_dir``: the dataset, for the
     cameras; ``frames_json``/``sfm_json``/``points_ply``: the capture stages' reports and sparse
-    points; ``benchmarks``: Snakemake's benchmark files of
-    the earlier stages. Each is optional.
+    points; ``benchmarks``: Snakemake's benchmark files of the earlier stages. Each is optional.
     """
     out_dir = Path(out_dir)
     title = title or out_dir.name.lstrip(".").split(".")[0]
