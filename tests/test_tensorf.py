@@ -7,6 +7,7 @@ import io
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -775,6 +776,27 @@ def test_the_compiled_march_skips_by_each_mask_points_chebyshev_distance_to_the_
 
     grid.occupancy.zero_()
     assert (march_distances(grid)[0] == 255).all()
+
+
+def test_the_chessboard_distances_are_scipys_on_random_masks_and_stop_at_255():
+    """The compiled chamfer transform equals scipy's chessboard ``distance_transform_cdt``, an
+    independent implementation, on masks of every density and odd shapes, and saturates at 255
+    along a line longer than that."""
+    from scipy.ndimage import distance_transform_cdt
+
+    from pipeline.compiled_march import _chessboard_distances
+
+    rng = np.random.default_rng(0)
+    cases = [rng.random(tuple(rng.integers(1, 24, 3))) < p for p in (0.002, 0.02, 0.2, 0.6) for _ in range(25)]
+    line = np.zeros((3, 2, 600), bool)
+    line[1, 0, 3] = True
+    for occupied in [*cases, line]:
+        if not occupied.any():
+            continue
+        got = np.empty(occupied.shape, np.uint8)
+        _chessboard_distances(occupied, got)
+        assert np.array_equal(got, np.minimum(distance_transform_cdt(~occupied, metric="chessboard"), 255))
+    assert got.max() == 255 and got[1, 0, 258] == 255 and got[1, 0, 257] == 254
 
 
 @pytest.mark.parametrize("change", ["in place", "rebuilt"])
