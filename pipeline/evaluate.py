@@ -15,12 +15,12 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import imageio.v3 as iio
+import cv2
 import numpy as np
 import torch
 from matplotlib import colormaps
 
-from pipeline import __version__, appearance
+from pipeline import PipelineError, __version__, appearance
 from pipeline.checkpoint import load_state, model_from_state, pick_device
 from pipeline.config import STAGE_KEYS
 from pipeline.dataset import load_split
@@ -32,9 +32,14 @@ from pipeline.records import MetricsRecord, check_run
 from pipeline.render import render_image
 
 STAGE = "evaluate"
-# zlib level of the render and depth PNGs: a Lego render|truth PNG took 60 ms at Pillow's default
-# (6) and 33 ms at 1, 11 % larger (208 -> 231 kB); evaluate writes 400 of them.
-PNG_LEVEL = 1
+# How the render and depth PNGs are encoded (evaluate writes 400 for Lego): zlib level 1, every
+# row "up"-filtered, run-length matches. A Lego render|truth PNG: 60 ms at Pillow's defaults (level
+# 6, each row's filter chosen by trying all five), 26 ms at level 1, 13 ms and 4 % smaller (249 kB)
+# so; its depth PNG 10 -> 4 ms (62 kB). Lossless whatever the settings.
+PNG_PARAMS = [
+    cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP,
+    cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
+]  # fmt: skip
 
 
 def colorize_depth(depth: np.ndarray, acc: np.ndarray, near: float, far: float) -> np.ndarray:
@@ -43,6 +48,15 @@ def colorize_depth(depth: np.ndarray, acc: np.ndarray, near: float, far: float) 
     rgb = colormaps["turbo"](1.0 - norm)[..., :3]  # near is warm
     rgb = rgb * acc[..., None] + (1.0 - acc[..., None])
     return to_uint8(rgb)
+
+
+def write_png(path: Path, rgb: np.ndarray) -> None:
+    """Write an (H, W, 3) uint8 RGB image as a PNG (``PNG_PARAMS``); its folder is the stage's
+    temporary output, so the file needs no atomic write of its own."""
+    ok, data = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]), PNG_PARAMS)  # OpenCV: BGR
+    if not ok:
+        raise PipelineError(STAGE, f"could not encode {path.name} as PNG ({rgb.shape} {rgb.dtype})")
+    path.write_bytes(data.tobytes())
 
 
 def view_name(file_path: str) -> str:
@@ -131,9 +145,9 @@ def finish_view(out: Path, name: str, pred, gt, rendered: dict, split, with_ssim
     if with_ssim:
         row["ssim"] = ssim(pred, gt)
     row.update(extra)
-    iio.imwrite(out / "renders" / f"{name}.png", to_uint8(np.concatenate([pred, gt], axis=1)), compress_level=PNG_LEVEL)
+    write_png(out / "renders" / f"{name}.png", to_uint8(np.concatenate([pred, gt], axis=1)))
     depth = colorize_depth(rendered["depth"].numpy(), rendered["acc"].numpy(), split.near, split.far)
-    iio.imwrite(out / "depth" / f"{name}.png", depth, compress_level=PNG_LEVEL)
+    write_png(out / "depth" / f"{name}.png", depth)
     return row
 
 

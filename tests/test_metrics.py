@@ -82,11 +82,30 @@ def test_ssim_uses_the_mipnerf_window():
     assert abs(value - structural_similarity(noisy, smooth, data_range=1.0, channel_axis=-1, win_size=7)) > 1e-3
 
 
+@pytest.mark.parametrize("channels", [1, 3, 5])
+def test_ssim_of_an_image_of_several_bands_is_skimages(channels):
+    """ssim makes its map SSIM_BAND rows at a time: an image of two bands and a part, of one,
+    three and five channels (OpenCV filters at most four at once), scores as skimage scores it."""
+    from pipeline.metrics import SSIM_BAND, SSIM_RADIUS
+
+    rng = np.random.default_rng(channels)
+    shape = (2 * SSIM_RADIUS + 2 * SSIM_BAND + 7, 37, channels)
+    yy, xx = np.mgrid[: shape[0], : shape[1]] / 9.0
+    smooth = 0.5 + 0.4 * np.sin(xx[..., None] * (1 + np.arange(channels)) + yy[..., None])
+    noisy = np.clip(smooth + rng.normal(0, 0.1, shape), 0, 1)
+    expected = structural_similarity(
+        noisy, smooth, data_range=1.0, channel_axis=-1, gaussian_weights=True, sigma=1.5, use_sample_covariance=False
+    )
+    assert ssim(noisy, smooth) == pytest.approx(expected, abs=1e-9)
+
+
 def test_evaluate_averages_psnr_per_view_not_over_pooled_pixels(synthetic_dataset, tmp_path, tiny_settings):
-    """metrics.json's psnr is the mean of each view's −10·log10(MSE of that view)."""
+    """metrics.json's psnr is the mean of each view's −10·log10(MSE of that view); each view's
+    render PNG holds exactly the render that was scored, beside the truth."""
     from pipeline.checkpoint import load_state, model_from_state
     from pipeline.dataset import load_split
     from pipeline.evaluate import evaluate
+    from pipeline.io import to_uint8
     from pipeline.render import render_image
     from pipeline.train import train
 
@@ -112,6 +131,9 @@ def test_evaluate_averages_psnr_per_view_not_over_pooled_pixels(synthetic_datase
             background=1.0,
         )
         mses.append(float(torch.mean((out["rgb"].double() - test.images[i].double()) ** 2)))
+        # its PNG: the render beside the truth, losslessly, in RGB order
+        side = iio.imread(tmp_path / "eval" / "renders" / f"r_{i}.png")
+        np.testing.assert_array_equal(side, to_uint8(torch.cat([out["rgb"], test.images[i]], dim=1)))
     per_view = [-10 * math.log10(m) for m in mses]
     assert [v["psnr"] for v in metrics["per_view"]] == pytest.approx(per_view, abs=1e-4)
     assert metrics["psnr"] == pytest.approx(np.mean(per_view), abs=1e-4)
