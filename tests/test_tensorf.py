@@ -492,6 +492,22 @@ def test_a_split_grid_read_equals_one_grid_sample_with_its_gradient(dims):
     assert torch.allclose(g_split, g_plain, atol=1e-4)
 
 
+def test_a_vm_grids_gridpoint_reader_gives_its_features_at_those_points():
+    """VMGrid.gridpoint_reader (what a bake stores): at every grid point of a grid with
+    non-square planes and ranks apart, the components features() reads there, in its order."""
+    from pipeline.fields import vm
+
+    torch.manual_seed(0)
+    grid = vm.VMGrid([5, 3, 4], [9, 6, 7])
+    ijk = torch.stack(torch.meshgrid(*[torch.arange(n) for n in (9, 6, 7)], indexing="ij"), -1).reshape(-1, 3)
+    at = ijk.float() * (2.0 / torch.tensor([8.0, 5.0, 6.0])) - 1.0  # their grid coordinates
+    with torch.no_grad():
+        expected = grid.features(at)
+    got = grid.gridpoint_reader()(ijk)
+    assert got.shape == (9 * 6 * 7, 12) and expected.abs().min() > 0
+    torch.testing.assert_close(got, expected, atol=1e-6, rtol=1e-5)
+
+
 def test_the_compiled_plane_line_reads_are_grid_samples_with_its_gradient(monkeypatch):
     """On the CPU a VM grid reads its planes and lines in pipeline.fields.vm_cpu's loops: the
     products and their gradients (planes and lines, through both the summed density and the
@@ -651,8 +667,11 @@ def test_a_baked_grid_reads_what_trilinear_grid_sample_reads_and_says_what_it_la
     def values_at(x):  # (P, 3) grid coordinates -> (P, C), the exact read
         return F.grid_sample(volume, x.reshape(1, -1, 1, 1, 3), align_corners=True).reshape(4, -1).T
 
+    def stored(ijk):  # (P, 3) grid points (x, y, z) -> (P, C): what a bake stores
+        return volume[0, :, ijk[:, 2], ijk[:, 1], ijk[:, 0]].T
+
     points = torch.cat([torch.rand(3000, 3) * 2 - 1, torch.tensor([[1.0, 1.0, 1.0], [-1.0, -1.0, -1.0]])])
-    full = BakedGrid(torch.ones(5, 7, 6, dtype=torch.bool), values_at)
+    full = BakedGrid(torch.ones(5, 7, 6, dtype=torch.bool), stored)
     values, missing = full.read(points)
     assert not missing.any()
     torch.testing.assert_close(values, values_at(points), atol=1e-5, rtol=0)
@@ -661,7 +680,7 @@ def test_a_baked_grid_reads_what_trilinear_grid_sample_reads_and_says_what_it_la
 
     keep = torch.ones(5, 7, 6, dtype=torch.bool)
     keep[2, 3, 4] = False  # grid point z=2, y=3, x=4: at grid coordinates (0.6, 0, 0)
-    sparse = BakedGrid(keep, values_at)
+    sparse = BakedGrid(keep, stored)
     values, missing = sparse.read(points)
     u = (points + 1) / 2 * torch.tensor([5.0, 6.0, 4.0])  # in grid points, x, y, z
     touches = ((u - torch.tensor([4.0, 3.0, 2.0])).abs() < 1).all(dim=1)  # a cell with that corner

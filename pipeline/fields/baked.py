@@ -82,7 +82,7 @@ class BakedGrid:
 
     Args:
         keep: (Z, Y, X) bool, the grid points to store (x fastest, as ``VMGrid.dense``).
-        values_at: (P, 3) grid coordinates -> (P, C) values (the slow, exact read).
+        values_at: (P, 3) grid points, int64 indices (x, y, z) -> (P, C) the values there.
         chunk: points per ``values_at`` call while baking.
     """
 
@@ -100,7 +100,7 @@ class BakedGrid:
         for i in range(0, flat.numel(), chunk):
             part = flat[i : i + chunk]
             ijk = torch.stack([part % X, (part // X) % Y, part // (X * Y)], dim=1)
-            values = values_at(ijk.float() * (2.0 / self.top) - 1.0)
+            values = values_at(ijk)
             if i == 0:
                 self.table = values.new_empty(flat.numel(), values.shape[1])
             self.table[i : i + part.numel()] = values

@@ -13,6 +13,8 @@ through the scene contraction for an unbounded scene; see :mod:`pipeline.models.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -121,6 +123,25 @@ class VMGrid(nn.Module):
             plane_coords = torch.stack([x[:, a], x[:, b]], dim=-1)  # (several times faster than x[:, (a, b)])
             out.append(grid_read(self.planes[i], plane_coords) * grid_read(self.lines[i], line_coords))
         return out
+
+    @torch.no_grad()
+    def gridpoint_reader(self) -> Callable[[torch.Tensor], torch.Tensor]:
+        """A function from (P, 3) grid points, int64 indices (x, y, z), to their (P, Σ r_i)
+        components (as :meth:`features`): the factors' stored values multiplied, nothing
+        interpolated, so what :meth:`features` reads at those points to rounding. Reads the
+        factors as they are now (copied into row-per-point tables once, here)."""
+        planes = [p[0].flatten(1).T.contiguous() for p in self.planes]  # (H·W, r_i)
+        lines = [q[0, :, :, 0].T.contiguous() for q in self.lines]  # (L, r_i)
+        widths = [p.shape[3] for p in self.planes]
+
+        def read(ijk: torch.Tensor) -> torch.Tensor:
+            parts = []
+            for i, (a, b) in enumerate(PLANE_AXES):
+                plane = planes[i].index_select(0, ijk[:, b] * widths[i] + ijk[:, a])
+                parts.append(plane * lines[i].index_select(0, ijk[:, LINE_AXES[i]]))
+            return torch.cat(parts, dim=1)
+
+        return read
 
     def summed(self, x: torch.Tensor) -> torch.Tensor:
         """(P, 3) -> (P,): the sum of all components (a scalar field, e.g. density)."""
@@ -391,7 +412,9 @@ class TensoRFField(nn.Module):
         """The appearance features at every grid point that is a corner of a cell where the
         density reaches ``min_sigma`` (a sample's density is at most its cell's largest corner
         density: trilinear, then monotone), cached until the grids change; None if they would
-        take more than ``BAKED_LIMIT_BYTES`` (the grids are read instead)."""
+        take more than ``BAKED_LIMIT_BYTES`` (the grids are read instead). The values are the
+        factors' own at those points (:meth:`VMGrid.gridpoint_reader`; Lego's 2.7 M points:
+        0.62 s, 1.5 s read through the interpolating grid reads)."""
         params = [*self.density.parameters(), *self.appearance.parameters(), *self.basis.parameters()]
         return cached(self, "_baked", (tensor_key(*params), float(min_sigma)), lambda: self._bake_colour(min_sigma))
 
@@ -399,7 +422,10 @@ class TensoRFField(nn.Module):
         seen = self.activate(self.density_volume()[0, 0]) >= min_sigma * (1.0 - 1e-4)  # (Z, Y, X), margin: rounding
         keep = dilate_mask(seen, 1)
         size = int(keep.sum()) * self.basis.out_features * 4 + keep.numel() * 4  # features + row index
-        return BakedGrid(keep, self.grid_features) if size <= BAKED_LIMIT_BYTES else None
+        if size > BAKED_LIMIT_BYTES:
+            return None
+        components = self.appearance.gridpoint_reader()
+        return BakedGrid(keep, lambda ijk: self.basis(components(ijk)))
 
     def decode(
         self,
