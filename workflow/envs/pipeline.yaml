@@ -11,7 +11,7 @@ dependencies:
       - torch==2.13.0
       - numpy>=1.26
       - pycolmap>=4.0,<5
-      - opencv-contrib-python-headless>=4.9
+      - opencv-contrib-python-headless>=4.11
       - snakemake>=9.0,<10
       - imageio>=2.34
       - imageio-ffmpeg>=0.5
