@@ -124,7 +124,8 @@ def main(argv: list[str] | None = None) -> int:
         "--profile",
         action="store_true",
         help="also print where a view's time goes (torch.profiler; CPU time summed over threads: "
-        "--threads 1 shows one core's work)",
+        "--threads 1 shows one core's work). The chunks then render one after another on this "
+        "thread: the profiler does not see render_rays' worker threads",
     )
     p.add_argument("--top", type=int, default=12, help="operators to list with --profile")
     args = p.parse_args(argv)
@@ -140,6 +141,11 @@ def main(argv: list[str] | None = None) -> int:
     cfg = settings["evaluate"]
     indices = np.linspace(0, len(split) - 1, min(args.views, len(split))).round().astype(int).tolist()
     render = render_options(settings, device)  # exactly as evaluate renders
+    if args.profile:
+        # torch.profiler records the thread that starts it: chunks rendered by render_rays' worker
+        # threads would leave every phase at 0 ms (their operators then run on torch's threads).
+        render["workers"] = 1
+        print("[bench_render] --profile: chunks rendered one after another on this thread")
     # The first render builds what a model caches for rendering (the summed density volume, the
     # dilated mask, the baked appearance features): once per evaluate run, so timed on its own.
     t0 = time.perf_counter()
