@@ -226,15 +226,15 @@ def test_a_view_that_fails_to_write_stops_evaluate_and_leaves_no_results(lego_ru
 
     work, _, _ = lego_run
     written = []
-    real = pipeline.evaluate.iio.imwrite
+    real = pipeline.evaluate.write_png
 
-    def imwrite(path, *args, **kwargs):
+    def write_png(path, *args, **kwargs):
         written.append(path)
         if len(written) == 3:
             raise OSError(28, "No space left on device", str(path))
         return real(path, *args, **kwargs)
 
-    monkeypatch.setattr(pipeline.evaluate.iio, "imwrite", imwrite)
+    monkeypatch.setattr(pipeline.evaluate, "write_png", write_png)
     out = tmp_path / "results" / "lego"
     with pytest.raises(OSError, match="No space left"):
         evaluate(
