@@ -453,7 +453,7 @@ def load_split(
     maps: dict = {}
     any_alpha = False
     # Decoded IMAGE_READERS at a time (PNG decoding and numpy's arithmetic release the GIL: Lego's
-    # 200 test images 2.7 -> 1.6 s), each taken in order and copied into one array, so the split
+    # 200 test images 2.5 -> 1.35-1.8 s), each taken in order and copied into one array, so the split
     # never lies in memory twice (a list, then its stack).
     with ThreadPoolExecutor(min(IMAGE_READERS, len(paths))) as pool:
         read = pool.map(read_image, paths, [background] * len(paths))

@@ -31,6 +31,8 @@ def positional_encoding(x: torch.Tensor, num_freqs: int, include_input: bool = T
     >>> positional_encoding(torch.tensor([[0.25, 0.5]]), 1, include_input=False)
     tensor([[ 7.0711e-01,  1.0000e+00,  7.0711e-01, -4.3711e-08]])
     """
+    if num_freqs == 0 and include_input:
+        return x  # nothing to append: x itself, not a copy of it (the colour MLP's features)
     freqs = (2.0 ** torch.arange(num_freqs, dtype=x.dtype, device=x.device)) * math.pi
     angles = x[..., None, :] * freqs[:, None]  # (..., L, D)
     enc = torch.stack([torch.sin(angles), torch.cos(angles)], dim=-2)  # (..., L, 2, D)

@@ -41,5 +41,5 @@ def test_any_input_dimension_and_leading_batch_dims():
 
 def test_zero_frequencies_is_identity_or_empty():
     x = torch.rand(4, 3)
-    assert torch.equal(positional_encoding(x, 0, include_input=True), x)
+    assert positional_encoding(x, 0, include_input=True) is x  # x itself: no copy to make
     assert positional_encoding(x, 0, include_input=False).shape == (4, 0)

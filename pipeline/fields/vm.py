@@ -246,8 +246,7 @@ class AppearanceMLP(nn.Module):
         ray_term = torch.addmm(first.bias, torch.cat(per_ray, -1), first.weight[:, self.feat_in :].T)
         if ray is not None:
             ray_term = ray_term.index_select(0, ray)  # (~10x faster than ray_term[ray], forward and backward)
-        encoded = positional_encoding(feat, self.feat_pe) if self.feat_pe else feat  # (γ of nothing: a copy)
-        feature_term = (encoded, first.weight[:, : self.feat_in].T)
+        feature_term = (positional_encoding(feat, self.feat_pe), first.weight[:, : self.feat_in].T)
         # A render adds the features' share into ray_term's rows (its own buffer): the same sums
         # with one (P, width) buffer fewer to fill (a fresh one costs its page faults).
         hidden = ray_term.addmm_(*feature_term) if rendering else torch.addmm(ray_term, *feature_term)
